@@ -1,0 +1,42 @@
+# patchflow developer entry points. Every target does its own setup.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.patchflow-installed
+
+.PHONY: setup system-deps demo test bench bench-quick clean
+
+# Debian packages open3d needs (libusb) plus GL/OpenMP runtimes for slim images.
+system-deps:
+	@if command -v apt-get >/dev/null 2>&1; then \
+	  if ! dpkg -s libusb-1.0-0 libgomp1 >/dev/null 2>&1; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 libgl1 libegl1 libgomp1; \
+	  fi; \
+	else echo "warning: no apt-get; install libusb-1.0 and libgomp yourself"; fi
+
+$(STAMP): pyproject.toml
+	$(MAKE) system-deps
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# CPU build of torch from the local wheel cache; an unpinned torch pulls a CUDA build.
+	$(BIN)/python -m pip install -q "torch==2.13.0"
+	$(BIN)/python -m pip install -q -e ".[test]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# One real reconstruction in local mode on the embedded synthetic scene.
+demo: setup
+	$(BIN)/patchflow demo --out outputs/demo
+
+test: setup
+	$(BIN)/python -m pytest -q tests
+
+bench-quick: setup
+	$(BIN)/python benchmarks/report.py --quick
+
+bench: setup
+	$(BIN)/python benchmarks/report.py
+
+clean:
+	rm -rf $(VENV) outputs

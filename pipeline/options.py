@@ -1,0 +1,142 @@
+"""Frozen option models of the algorithm steps (PatchMatch, fusion).
+
+Owns every tunable number of `pipeline/`, with units in field names and bounds. The job spec
+(`service/spec.py`) embeds these models; nothing here reads files or knows about Ray.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PatchMatchOptions(_Frozen):
+    """Coarse-to-fine PatchMatch inference (paper Sec. 3)."""
+
+    scales: tuple[float, ...] = Field(
+        (0.125, 0.25, 0.5),
+        description="Resolution of each stage as a fraction of the working image, coarse to fine "
+        "(paper: 1/8, 1/4, 1/2).",
+    )
+    iterations_per_scale: tuple[int, ...] = Field(
+        (8, 3, 3), description="PatchMatch iterations run at each stage (paper inference: 8, 3, 3)."
+    )
+    scorer: Literal["learned", "ncc"] = Field(
+        "ncc",
+        description="Photometric scorer: 'learned' (coplanarity-weighted group-wise correlation + "
+        "MLP log-disbelief) or 'ncc' (bilaterally weighted NCC on intensities, no learned parts).",
+    )
+    num_selected_views: int = Field(
+        3, ge=1, le=16, description="Source views kept per pixel by pixelwise view selection (top-k)."
+    )
+    geometric_consistency: bool = Field(
+        True, description="Add the forward-backward reprojection term of paper Eq. 5 at stages > 0."
+    )
+    geometric_max_px: float = Field(
+        3.0, gt=0, le=100, description="G_max: cap of the reprojection error term, pixels."
+    )
+    geometric_weight: float | None = Field(
+        None,
+        ge=0,
+        le=10,
+        description="Weight of the capped reprojection error against the photometric score; unset "
+        "resolves per scorer (learned: 1.0 as in the paper, ncc: 0.2 as in ACMM).",
+    )
+    adaptive_sampling_k: int = Field(
+        8,
+        ge=1,
+        le=8,
+        description="Supporting pixels used of the 8 non-centre ones, drawn from the coplanarity "
+        "distribution (3 or 5 trade quality for speed; 8 uses all).",
+    )
+    support_dilation_px: int = Field(
+        3, ge=1, le=8, description="Dilation of the 3x3 supporting-pixel pattern, pixels."
+    )
+    depth_perturbation: float = Field(
+        0.25,
+        gt=0,
+        le=1,
+        description="Initial random depth perturbation as a fraction of the view's inverse-depth "
+        "range; halves every iteration.",
+    )
+    normal_perturbation_deg: float = Field(
+        30.0, gt=0, le=90, description="Initial random normal perturbation, degrees; halves per iteration."
+    )
+    perturbation_decay: float = Field(
+        0.5, gt=0, le=1, description="Factor applied to both perturbations after each iteration."
+    )
+    score_max: float = Field(
+        4.0, gt=0, le=100, description="S_max: upper end of the photometric log-disbelief range."
+    )
+    ncc_sigma_color: float = Field(
+        0.2, gt=0, le=10, description="Bilateral colour sigma of the ncc scorer (intensity in [0, 1])."
+    )
+    ncc_sigma_spatial_px: float = Field(
+        3.0, gt=0, le=50, description="Bilateral spatial sigma of the ncc scorer, pixels."
+    )
+    fused_kernel: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Use the fused supporting-pixel correlation kernel (C++/OpenMP on CPU, Triton on "
+        "CUDA) instead of plain PyTorch; 'auto' uses it where it builds.",
+    )
+    seed: int = Field(0, ge=0, description="Seed of the random initialisation and perturbations.")
+
+    @model_validator(mode="after")
+    def _check(self) -> "PatchMatchOptions":
+        if len(self.scales) != len(self.iterations_per_scale):
+            raise ValueError(
+                f"scales has {len(self.scales)} entries but iterations_per_scale has "
+                f"{len(self.iterations_per_scale)}"
+            )
+        if not self.scales:
+            raise ValueError("scales must name at least one stage")
+        for s in self.scales:
+            if not (0 < s <= 1):
+                raise ValueError(f"scales entries must be in (0, 1], got {s}")
+        if list(self.scales) != sorted(self.scales):
+            raise ValueError("scales must increase from coarse to fine")
+        for n in self.iterations_per_scale:
+            if not (1 <= n <= 64):
+                raise ValueError(f"iterations_per_scale entries must be in [1, 64], got {n}")
+        return self
+
+    def resolved_geometric_weight(self) -> float:
+        if self.geometric_weight is not None:
+            return self.geometric_weight
+        return 1.0 if self.scorer == "learned" else 0.2
+
+
+class FusionOptions(_Frozen):
+    """Consistency fusion of per-view depth/normal maps into one point cloud."""
+
+    max_reprojection_px: float = Field(
+        2.0, gt=0, le=50, description="Reprojection error below which a source view agrees, pixels."
+    )
+    max_relative_depth: float = Field(
+        0.01, gt=0, le=1, description="Relative depth difference below which a source view agrees."
+    )
+    max_normal_deg: float = Field(
+        10.0, gt=0, le=180, description="Normal angle below which a source view agrees, degrees."
+    )
+    min_consistent_views: int = Field(
+        2, ge=1, le=32, description="Agreeing source views needed to keep a pixel."
+    )
+    upsample_median: bool = Field(
+        True,
+        description="Upsample maps to the working image by nearest neighbour, then 5x5 median "
+        "(paper: +3.3 F1 at 2 cm).",
+    )
+    median_kernel_px: int = Field(5, ge=1, le=15, description="Median filter size, pixels (odd).")
+    rows_per_chunk: int = Field(
+        128, ge=8, le=4096, description="Rows of the reference image processed at once (memory bound)."
+    )
+
+    @model_validator(mode="after")
+    def _odd(self) -> "FusionOptions":
+        if self.median_kernel_px % 2 == 0:
+            raise ValueError("median_kernel_px must be odd")
+        return self

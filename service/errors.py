@@ -1,0 +1,26 @@
+"""User-facing errors of patchflow.
+
+Everything a user can get wrong (spec, scene files, store paths) raises `PatchflowInputError`
+with a message that names the file and the field. The CLI prints it and exits with code 2,
+the REST API answers 4xx with it; neither shows a traceback.
+"""
+from __future__ import annotations
+
+
+class PatchflowInputError(Exception):
+    """Bad user input. `str(err)` is the complete message shown to the user."""
+
+    def __init__(self, message: str, *, path: str | None = None, field: str | None = None):
+        self.path = path
+        self.field = field
+        parts = []
+        if path:
+            parts.append(str(path))
+        if field:
+            parts.append(f"field '{field}'")
+        prefix = ": ".join(parts)
+        super().__init__(f"{prefix}: {message}" if prefix else message)
+
+
+class StoreMismatchError(PatchflowInputError):
+    """The output store already holds a different job."""
