@@ -1,0 +1,435 @@
+"""The job spec: one frozen, validated description of a patchflow job.
+
+Owns `JobSpec` (scene source, view and size choices, PatchMatch/fusion options, output store,
+compute mode), loading it from YAML/JSON with user-facing errors, the named presets and a
+stable hash of the result-determining parts. It reads the spec file only: it never opens the
+scene (that is `service/scene.py`) nor the store.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from pipeline.options import FusionOptions, PatchMatchOptions
+from service.errors import PatchflowInputError
+
+__all__ = [
+    "ColmapSource",
+    "MvsnetSource",
+    "OutputSpec",
+    "LocalCompute",
+    "RayCompute",
+    "JobSpec",
+    "PRESETS",
+    "apply_preset",
+    "load_spec",
+    "spec_from_dict",
+    "json_schema",
+    "spec_hash",
+    "spec_to_yaml",
+]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _nonblank(value: str, what: str) -> str:
+    if not value.strip():
+        raise ValueError(f"{what} must not be empty")
+    return value
+
+
+class ColmapSource(_Frozen):
+    """A COLMAP workspace: undistorted (or pinhole) images plus a sparse model (bin or txt)."""
+
+    type: Literal["colmap"] = Field("colmap", description="Scene format tag: 'colmap'.")
+    path: str = Field(
+        ...,
+        min_length=1,
+        description="Scene folder holding the image folder and the sparse model; relative paths "
+        "resolve against the spec file's folder.",
+    )
+    images_dir: str = Field(
+        "images", min_length=1, description="Image folder, relative to `path` (or absolute)."
+    )
+    sparse_dir: str = Field(
+        "sparse",
+        min_length=1,
+        description="Sparse model folder relative to `path`: cameras/images/points3D as .bin or "
+        ".txt; a model in `<sparse_dir>/0` is found too.",
+    )
+
+    @field_validator("path", "images_dir", "sparse_dir")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        return _nonblank(v, "path")
+
+
+class MvsnetSource(_Frozen):
+    """An MVSNet-layout scene: images, cams/%08d_cam.txt and pair.txt."""
+
+    type: Literal["mvsnet"] = Field("mvsnet", description="Scene format tag: 'mvsnet'.")
+    path: str = Field(
+        ...,
+        min_length=1,
+        description="Scene folder holding cams/ and pair.txt; relative paths resolve against the "
+        "spec file's folder.",
+    )
+    images_dir: str = Field(
+        "images",
+        min_length=1,
+        description="Image folder relative to `path` (may leave it, e.g. '../dtu_scan24/images'); "
+        "view i is the file named %08d.<ext>.",
+    )
+    cams_dir: str = Field("cams", min_length=1, description="Camera file folder, relative to `path`.")
+    pair_file: str = Field(
+        "pair.txt", min_length=1, description="View-pair file, relative to `path`."
+    )
+
+    @field_validator("path", "images_dir", "cams_dir", "pair_file")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        return _nonblank(v, "path")
+
+
+SceneSource = Annotated[Union[ColmapSource, MvsnetSource], Field(discriminator="type")]
+
+
+class OutputSpec(_Frozen):
+    """Where the job's Zarr store lives."""
+
+    store: str = Field(
+        ...,
+        min_length=1,
+        description="Job store directory (Zarr v3, e.g. 'out/job.zarr'); relative paths resolve "
+        "against the spec file's folder. One store holds one job.",
+    )
+
+    @field_validator("store")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        return _nonblank(v, "store")
+
+
+class LocalCompute(_Frozen):
+    """Single-machine run on an embedded Ray instance."""
+
+    mode: Literal["local"] = Field("local", description="Compute tag: 'local'.")
+    num_cpus: int | None = Field(
+        None, ge=1, le=1024, description="CPU cores the local run may use; unset uses all."
+    )
+
+
+class RayCompute(_Frozen):
+    """Run on an existing Ray cluster."""
+
+    mode: Literal["ray"] = Field("ray", description="Compute tag: 'ray'.")
+    address: str = Field(
+        ...,
+        min_length=1,
+        description="Ray cluster address, e.g. 'ray://head:10001' or 'auto'.",
+    )
+    num_gpus_per_task: float = Field(
+        0.0, ge=0, le=16, description="GPUs reserved by each feature/stage task (fractions allowed)."
+    )
+    num_cpus_per_task: float = Field(
+        1.0, ge=0.1, le=256, description="CPU cores reserved by each task (fractions allowed)."
+    )
+    max_retries: int = Field(
+        3, ge=0, le=100, description="Times Ray retries a task after a worker crash or I/O error."
+    )
+
+
+Compute = Annotated[Union[LocalCompute, RayCompute], Field(discriminator="mode")]
+
+
+class JobSpec(_Frozen):
+    """One reconstruction job (see docs/architecture.md)."""
+
+    name: str = Field(
+        ...,
+        min_length=1,
+        max_length=128,
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
+        description="Job name: letters, digits, '_', '.', '-' (starts with a letter or digit).",
+    )
+    scene: SceneSource = Field(
+        ..., description="Scene source, discriminated on `type` ('colmap' or 'mvsnet')."
+    )
+    ref_views: list[str] | None = Field(
+        None,
+        min_length=1,
+        description="Image names (relative to the image folder) of the views to reconstruct; "
+        "unset reconstructs every view.",
+    )
+    num_source_views: int = Field(
+        6,
+        ge=1,
+        le=32,
+        description="Source views kept per reference view by view selection (best first).",
+    )
+    max_image_size_px: int = Field(
+        1600,
+        ge=16,
+        le=16384,
+        description="Longest side of the working images, pixels; larger images are downsized "
+        "(INTER_AREA), never upsized.",
+    )
+    depth_range: tuple[float, float] | None = Field(
+        None,
+        description="(min, max) reference-camera depth for every view, scene units; unset derives "
+        "a range per view from the sparse points (or the MVSNet cam files).",
+    )
+    patchmatch: PatchMatchOptions = Field(
+        default_factory=PatchMatchOptions, description="PatchMatch inference options."
+    )
+    fusion: FusionOptions = Field(
+        default_factory=FusionOptions, description="Point cloud fusion options."
+    )
+    output: OutputSpec = Field(..., description="Output store.")
+    compute: Compute = Field(
+        default_factory=LocalCompute,
+        description="Where tasks run, discriminated on `mode` ('local' or 'ray').",
+    )
+
+    @field_validator("ref_views")
+    @classmethod
+    def _unique_names(cls, v: list[str] | None) -> list[str] | None:
+        if v is None:
+            return v
+        seen: set[str] = set()
+        for name in v:
+            if not name.strip():
+                raise ValueError("image names must not be empty")
+            if name in seen:
+                raise ValueError(f"image name '{name}' is listed twice")
+            seen.add(name)
+        return v
+
+    @field_validator("depth_range")
+    @classmethod
+    def _check_range(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is None:
+            return v
+        lo, hi = v
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError(f"depth range must be finite, got ({lo}, {hi})")
+        if lo <= 0:
+            raise ValueError(f"depth range min must be > 0 (camera z), got {lo}")
+        if lo >= hi:
+            raise ValueError(f"depth range min must be < max, got ({lo}, {hi})")
+        return v
+
+
+# ------------------------------------------------------------------------------ presets
+# Overrides applied on top of a spec. Nested dicts (patchmatch, fusion) merge field by field.
+PRESETS: dict[str, dict[str, Any]] = {
+    # About a third of `paper`: half the iterations, 3 of 8 supporting pixels, fewer sources.
+    "fast": {
+        "num_source_views": 4,
+        "patchmatch": {
+            "iterations_per_scale": (4, 2, 1),
+            "adaptive_sampling_k": 3,
+            "num_selected_views": 2,
+            "geometric_consistency": True,
+        },
+        "fusion": {"min_consistent_views": 2},
+    },
+    # Paper inference (Sec. 4): 8/3/3 iterations, 3 selected views, all 8 supporting pixels,
+    # geometric consistency, up to 10 sources, 1920 px (their low-resolution setting).
+    "paper": {
+        "num_source_views": 10,
+        "max_image_size_px": 1920,
+        "patchmatch": {
+            "scales": (0.125, 0.25, 0.5),
+            "iterations_per_scale": (8, 3, 3),
+            "scorer": "learned",
+            "num_selected_views": 3,
+            "geometric_consistency": True,
+            "adaptive_sampling_k": 8,
+        },
+        "fusion": {
+            "max_reprojection_px": 2.0,
+            "max_relative_depth": 0.01,
+            "max_normal_deg": 10.0,
+            "upsample_median": True,
+        },
+    },
+    # Paper high-resolution setting: 3200 px longest side (ETH3D 3200x2112).
+    "hr": {
+        "num_source_views": 10,
+        "max_image_size_px": 3200,
+        "patchmatch": {
+            "scales": (0.125, 0.25, 0.5),
+            "iterations_per_scale": (8, 3, 3),
+            "scorer": "learned",
+            "num_selected_views": 3,
+            "geometric_consistency": True,
+            "adaptive_sampling_k": 8,
+        },
+        "fusion": {"max_reprojection_px": 2.0, "rows_per_chunk": 64},
+    },
+}
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def apply_preset(spec: JobSpec, name: str) -> JobSpec:
+    """A new spec with preset `name`'s overrides applied (the input spec is not changed)."""
+    if name not in PRESETS:
+        raise PatchflowInputError(
+            f"unknown preset '{name}' (choose from {', '.join(sorted(PRESETS))})", field="preset"
+        )
+    merged = _deep_merge(spec.model_dump(mode="python"), PRESETS[name])
+    return spec_from_dict(merged, source=f"<preset {name}>")
+
+
+# ------------------------------------------------------------------------------ loading
+_TAGS = {"colmap", "mvsnet", "local", "ray"}
+
+
+def _loc_to_field(loc: tuple) -> str:
+    parts = [str(p) for p in loc]
+    # Discriminated unions put the tag into the location: scene.colmap.path -> scene.path.
+    if len(parts) > 1 and parts[0] in ("scene", "compute") and parts[1] in _TAGS:
+        parts = [parts[0]] + parts[2:]
+    out = ""
+    for p in parts:
+        if p.isdigit():
+            out += f"[{p}]"
+        else:
+            out += ("." if out else "") + p
+    return out or "<root>"
+
+
+def _validation_to_input_error(err: ValidationError, source: str) -> PatchflowInputError:
+    items = []
+    for e in err.errors():
+        field = _loc_to_field(tuple(e.get("loc", ())))
+        msg = e.get("msg", "invalid value")
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        if e.get("type") == "extra_forbidden":
+            msg = "unknown field (not part of the job spec; check the spelling)"
+        items.append((field, msg))
+    if len(items) == 1:
+        return PatchflowInputError(items[0][1], path=source, field=items[0][0])
+    listing = "\n".join(f"  - field '{f}': {m}" for f, m in items)
+    out = PatchflowInputError(f"{len(items)} errors in the job spec:\n{listing}", path=source)
+    out.field = items[0][0]
+    return out
+
+
+def _is_url(p: str) -> bool:
+    return "://" in p
+
+
+def _resolve_paths(d: dict, base_dir: Path) -> dict:
+    d = dict(d)
+    scene = d.get("scene")
+    if isinstance(scene, dict) and isinstance(scene.get("path"), str) and scene["path"].strip():
+        p = Path(scene["path"]).expanduser()
+        if not p.is_absolute():
+            p = base_dir / p
+        d["scene"] = {**scene, "path": str(p.resolve())}
+    out = d.get("output")
+    if isinstance(out, dict) and isinstance(out.get("store"), str) and out["store"].strip():
+        s = out["store"]
+        if not _is_url(s):
+            p = Path(s).expanduser()
+            if not p.is_absolute():
+                p = base_dir / p
+            d["output"] = {**out, "store": str(p.resolve())}
+    return d
+
+
+def spec_from_dict(d: Any, source: str = "<dict>", base_dir: str | Path | None = None) -> JobSpec:
+    """Validate a plain dict into a `JobSpec`.
+
+    source: shown in error messages (a file name, '<request>'...).
+    base_dir: when given, relative `scene.path` and `output.store` resolve against it.
+    Raises PatchflowInputError listing every problem with its dotted field path.
+    """
+    if not isinstance(d, dict):
+        raise PatchflowInputError(
+            f"a job spec must be a mapping of fields, got {type(d).__name__}", path=source
+        )
+    if base_dir is not None:
+        d = _resolve_paths(d, Path(base_dir))
+    try:
+        return JobSpec.model_validate(d)
+    except ValidationError as err:
+        raise _validation_to_input_error(err, source) from None
+
+
+def load_spec(path: str | Path) -> JobSpec:
+    """Read a job spec from a YAML (.yaml/.yml) or JSON file.
+
+    Relative `scene.path` and `output.store` resolve against the file's folder.
+    Raises PatchflowInputError naming the file and the field.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise PatchflowInputError("job spec file does not exist", path=str(p))
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise PatchflowInputError(f"cannot read job spec: {e}", path=str(p)) from None
+    try:
+        if p.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            data = yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as e:
+        raise PatchflowInputError(f"not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'}: {e}",
+                                  path=str(p)) from None
+    if data is None:
+        raise PatchflowInputError("job spec file is empty", path=str(p))
+    return spec_from_dict(data, source=str(p), base_dir=p.resolve().parent)
+
+
+def json_schema() -> dict:
+    """JSON schema of `JobSpec` (for editors, the REST API and `patchflow spec --schema`)."""
+    return JobSpec.model_json_schema()
+
+
+def spec_to_yaml(spec: JobSpec) -> str:
+    """The spec as YAML text that `load_spec` reads back to an equal spec."""
+    return yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False)
+
+
+_RESULT_FIELDS = (
+    "scene",
+    "ref_views",
+    "num_source_views",
+    "max_image_size_px",
+    "depth_range",
+    "patchmatch",
+    "fusion",
+)
+
+
+def spec_hash(spec: JobSpec) -> str:
+    """Stable hex SHA-256 of the canonical JSON of the parts that determine results.
+
+    Name, output and compute are left out: a job renamed or moved to another cluster is the
+    same job; a different scene, view choice, size or option is not.
+    """
+    data = spec.model_dump(mode="json", include=set(_RESULT_FIELDS))
+    canon = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(canon.encode("utf-8")).hexdigest()
