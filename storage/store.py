@@ -1,0 +1,866 @@
+"""The job store: one Zarr v3 directory (LocalStore) per reconstruction job.
+
+Owns the on-disk layout, typed reads and writes, and the done-markers that make a job
+resumable. It knows nothing about Ray or the job spec's fields (it keeps the spec as opaque
+JSON); the service decides what to compute, this module only says what is complete.
+
+Layout (view index `v` as `v%05d`, scale index `s<i>`, stage `stage<k>`, part `part%05d`):
+
+    job.zarr/                          attrs: format, format_version, patchflow_version,
+                                              job_json, spec_hash, state, state_at
+      scene/images/v00000              uint8   (H, W, 3) RGB          chunks <= (512, 512, 3)
+      scene/cameras/                   group;  attrs: names, has_points3d, done marker
+        K                              float64 (N, 3, 3)  working resolution, (0,0) centre
+        cam_T_world                    float64 (N, 4, 4)  world-to-camera
+        sizes, original_sizes          int64   (N, 2)     (H, W)
+        depth_ranges                   float64 (N, 2)     (min, max)
+        pairs                          int64   (N, S)     -1 padded
+        pair_scores                    float64 (N, S)
+        ref_views                      int64   (R,)
+        points3d                       float64 (P, 3)     only when has_points3d
+      features/s<i>/v00000             float16 (C, H, W)                chunks <= (C, 256, 256)
+      coplanarity/s<i>/v00000          float16 (9, H, W)                chunks <= (9, 256, 256)
+      stage<k>/v00000/                 group;  done marker on the group
+        depth, score                   float32 (H, W)                   chunks <= (256, 256)
+        normal                         float32 (3, H, W)                chunks <= (3, 256, 256)
+        visibility                     float32 (S, H, W)                chunks <= (S, 256, 256)
+      fused/part00000/                 group;  done marker on the group
+        points, normals                float32 (M, 3)                   chunks <= (65536, 3)
+        colors                         uint8   (M, 3)
+
+Compression: Blosc zstd, clevel 5, byte shuffle. Spatial chunks never exceed the sizes above
+and are chosen to split each axis evenly (1920 rows -> 8 chunks of 240), so one worker reads
+tiles, never a whole scene. No sharding: every array has exactly one writer, so no chunk is
+ever shared by two writers.
+
+Done-markers: an array (or a maps/fused group) is complete when its `zarr.json` carries
+`done: true`; the single owner writes it after the data. A LocalStore key is replaced by
+rename, so a reader sees either the old or the new metadata. Writing an incomplete array
+rewrites it from scratch; with `overwrite=False` a complete array is left alone and the write
+returns False. Inputs are checked before anything on disk is touched, so bad input never
+damages what is already computed. Optional `attrs` given to a write are stored with the done
+marker and returned by `JobStore.marker` (the service records which run computed what).
+Only the driver writes the root attributes (`create`, `set_state`); parallel tasks write only
+their own arrays.
+
+`JobStore` pickles as its path (the zarr handles are reopened lazily), so it can be passed to
+Ray tasks or subprocesses.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import zarr
+from zarr.codecs import BloscCodec
+from zarr.storage import LocalStore
+
+from pipeline.types import SceneMeta, StageMaps
+
+FORMAT = "patchflow-job-store"
+FORMAT_VERSION = 1
+IMAGE_CHUNK_PX = 512
+MAP_CHUNK_PX = 256
+POINT_CHUNK_ROWS = 65536
+NETWORK_SCALES = 3
+MAP_NAMES = ("depth", "normal", "visibility", "score")
+FUSED_NAMES = ("points", "normals", "colors")
+_RESERVED_MARKER_KEYS = {"done_at"}
+_CAMERA_ARRAYS = (
+    "K",
+    "cam_T_world",
+    "sizes",
+    "original_sizes",
+    "depth_ranges",
+    "pairs",
+    "pair_scores",
+    "ref_views",
+)
+
+
+class StoreError(Exception):
+    """A store path is unusable (missing, not a patchflow store, wrong contents).
+
+    `path` names the store. The CLI and the REST API treat it as a user error.
+    """
+
+    def __init__(self, message: str, *, path: str | os.PathLike | None = None):
+        self.path = str(path) if path is not None else None
+        self.field = None
+        super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+class StoreMismatchError(StoreError):
+    """The store already holds a different job."""
+
+
+def _compressors() -> BloscCodec:
+    return BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
+
+
+def _chunk_len(n: int, target: int) -> int:
+    """Chunk length <= target that splits an axis of length n into equal-ish pieces."""
+    if n <= 0:
+        return 1
+    pieces = math.ceil(n / target)
+    return math.ceil(n / pieces)
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("patchflow")
+    except Exception:  # pragma: no cover - not installed
+        return "unknown"
+
+
+def _vkey(view: int) -> str:
+    return f"v{int(view):05d}"
+
+
+def _pkey(part: int) -> str:
+    return f"part{int(part):05d}"
+
+
+def _to_numpy(x: Any, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    if isinstance(x, np.ndarray):
+        return x
+    raise ValueError(f"{name}: expected a numpy array or torch tensor, got {type(x).__name__}")
+
+
+def _as_array(x: Any) -> np.ndarray:
+    """numpy view of a tensor, array or nested list."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def _check_float(arr: np.ndarray, name: str) -> None:
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"{name}: expected a real-valued array, got dtype {arr.dtype}")
+
+
+def _check_attrs(attrs: dict | None) -> dict:
+    if attrs is None:
+        return {}
+    if not isinstance(attrs, dict):
+        raise ValueError(f"attrs must be a dict, got {type(attrs).__name__}")
+    bad = _RESERVED_MARKER_KEYS & set(attrs)
+    if bad:
+        raise ValueError(f"attrs may not use reserved keys {sorted(bad)}")
+    try:
+        return json.loads(json.dumps(attrs))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"attrs must be JSON-serialisable: {err}") from None
+
+
+def _json_diff(a: str, b: str) -> str:
+    """Names of the top-level keys in which two JSON documents differ (for messages)."""
+    try:
+        da, db = json.loads(a), json.loads(b)
+    except ValueError:
+        return "job_json"
+    if not (isinstance(da, dict) and isinstance(db, dict)):
+        return "job_json"
+    keys = sorted(k for k in set(da) | set(db) if da.get(k) != db.get(k))
+    return ", ".join(keys) if keys else "formatting only"
+
+
+class JobStore:
+    """Typed access to one job's Zarr store. See the module docstring for the layout."""
+
+    def __init__(self, path: str | os.PathLike, *, read_only: bool = False):
+        """Use `JobStore.create` or `JobStore.open`; this constructor does not check the path."""
+        self.path = Path(path).resolve()
+        self.read_only = read_only
+        self._zstore: LocalStore | None = None
+
+    # ------------------------------------------------------------------ pickling / opening
+    def __getstate__(self) -> dict:
+        return {"path": str(self.path), "read_only": self.read_only}
+
+    def __setstate__(self, state: dict) -> None:
+        self.path = Path(state["path"])
+        self.read_only = state["read_only"]
+        self._zstore = None
+
+    def __repr__(self) -> str:
+        return f"JobStore({str(self.path)!r})"
+
+    @property
+    def zstore(self) -> LocalStore:
+        """The underlying zarr LocalStore (opened on first use)."""
+        if self._zstore is None:
+            self._zstore = LocalStore(str(self.path), read_only=self.read_only)
+        return self._zstore
+
+    @classmethod
+    def create(
+        cls, path: str | os.PathLike, job_json: str, spec_hash: str | None = None
+    ) -> "JobStore":
+        """Create a store for a job, or reopen it when it already holds the same job.
+
+        Same job: equal `spec_hash` when both the store and the call have one, otherwise equal
+        JSON documents. A matching reopen records the new job_json (driver only). Raises
+        StoreMismatchError for a different job and StoreError when the path is a file or a
+        non-empty folder that is not a patchflow store (nothing is overwritten).
+        """
+        if not isinstance(job_json, str):
+            raise TypeError("job_json must be a JSON string")
+        try:
+            json.loads(job_json)
+        except ValueError as err:
+            raise ValueError(f"job_json is not valid JSON: {err}") from None
+        p = Path(path).expanduser().resolve()
+        if p.exists() and not p.is_dir():
+            raise StoreError("exists and is not a folder", path=p)
+        if p.is_dir() and any(p.iterdir()):
+            store = cls.open(p)
+            root = store._root_attrs()
+            old_hash = root.get("spec_hash")
+            if spec_hash is not None and old_hash is not None:
+                same = spec_hash == old_hash
+                detail = f"spec hash {old_hash} != {spec_hash}"
+            else:
+                same = json.loads(root.get("job_json", "null")) == json.loads(job_json)
+                detail = f"job differs in: {_json_diff(root.get('job_json', 'null'), job_json)}"
+            if not same:
+                raise StoreMismatchError(
+                    f"holds a different job ({detail}); choose another output store or delete "
+                    "this one",
+                    path=p,
+                )
+            update = {}
+            if root.get("job_json") != job_json:
+                update["job_json"] = job_json
+            if spec_hash is not None and old_hash is None:
+                update["spec_hash"] = spec_hash
+            if update:
+                store._group("", mode="r+").update_attributes(update)
+            return store
+        p.mkdir(parents=True, exist_ok=True)
+        store = cls(p)
+        zarr.open_group(
+            store.zstore,
+            mode="w",
+            attributes={
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "patchflow_version": _version(),
+                "job_json": job_json,
+                "spec_hash": spec_hash,
+                "state": "created",
+                "state_at": time.time(),
+            },
+        )
+        return store
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, *, read_only: bool = False) -> "JobStore":
+        """Open an existing store; StoreError when `path` is not a patchflow job store."""
+        p = Path(path).expanduser().resolve()
+        if not p.exists():
+            raise StoreError("no such store", path=p)
+        meta_file = p / "zarr.json"
+        if not p.is_dir() or not meta_file.is_file():
+            raise StoreError("not a patchflow job store (no zarr.json)", path=p)
+        try:
+            meta = json.loads(meta_file.read_text())
+        except ValueError:
+            raise StoreError("not a patchflow job store (unreadable zarr.json)", path=p) from None
+        attrs = meta.get("attributes", {})
+        if meta.get("node_type") != "group" or attrs.get("format") != FORMAT:
+            raise StoreError("is a Zarr store but not a patchflow job store", path=p)
+        if int(attrs.get("format_version", 0)) > FORMAT_VERSION:
+            raise StoreError(
+                f"store format version {attrs.get('format_version')} is newer than this patchflow "
+                f"reads ({FORMAT_VERSION})",
+                path=p,
+            )
+        return cls(p, read_only=read_only)
+
+    # ------------------------------------------------------------------ low-level helpers
+    def _meta(self, key: str) -> dict | None:
+        """The zarr.json of a node, read fresh from disk, or None when absent."""
+        f = self.path / key / "zarr.json" if key else self.path / "zarr.json"
+        try:
+            return json.loads(f.read_text())
+        except FileNotFoundError:
+            return None
+        except ValueError:
+            return None
+
+    def _node_attrs(self, key: str) -> dict:
+        meta = self._meta(key)
+        return (meta or {}).get("attributes", {}) or {}
+
+    def _root_attrs(self) -> dict:
+        return self._node_attrs("")
+
+    def _is_done(self, key: str) -> bool:
+        return bool(self._node_attrs(key).get("done", False))
+
+    def _group(self, key: str, mode: str = "r"):
+        return zarr.open_group(self.zstore, path=key, mode=mode)
+
+    def _array(self, key: str):
+        try:
+            return zarr.open_array(self.zstore, path=key, mode="r")
+        except (FileNotFoundError, KeyError, ValueError) as err:
+            raise KeyError(f"{self.path}: array {key} is not in the store") from err
+        except Exception as err:  # zarr raises its own NodeNotFoundError types
+            if type(err).__name__.endswith("NotFoundError"):
+                raise KeyError(f"{self.path}: array {key} is not in the store") from err
+            raise
+
+    def _require_writable(self) -> None:
+        if self.read_only:
+            raise StoreError("store was opened read-only", path=self.path)
+
+    def _remove(self, key: str) -> None:
+        """Delete a node (array or group) and everything below it."""
+        target = self.path / key
+        if target.is_dir():
+            shutil.rmtree(target, ignore_errors=True)
+        elif target.exists():
+            target.unlink()
+
+    def _new_array(self, key: str, data: np.ndarray, chunks: tuple[int, ...], attrs: dict | None = None):
+        arr = zarr.create_array(
+            self.zstore,
+            name=key,
+            shape=data.shape,
+            dtype=data.dtype,
+            chunks=tuple(max(1, c) for c in chunks),
+            compressors=_compressors(),
+            fill_value=0,
+            attributes=attrs or {},
+            overwrite=True,
+        )
+        if data.size:
+            arr[...] = data
+        return arr
+
+    def _mark_done(self, node, attrs: dict) -> None:
+        node.update_attributes({"done": True, "done_at": time.time(), "marker": attrs})
+
+    def _begin(self, key: str, overwrite: bool) -> bool:
+        """Prepare to (re)write node `key`: False when it is complete and may be kept."""
+        self._require_writable()
+        if self._is_done(key) and not overwrite:
+            return False
+        self._remove(key)  # an incomplete or to-be-overwritten node is rewritten from scratch
+        return True
+
+    def _scene_meta_cached(self) -> SceneMeta | None:
+        if not self.scene_done():
+            return None
+        cached = getattr(self, "_scene_cache", None)
+        stamp = self._node_attrs("scene/cameras").get("done_at")
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        meta = self.read_scene()
+        self._scene_cache = (stamp, meta)
+        return meta
+
+    def _check_view(self, view: int) -> None:
+        if not isinstance(view, (int, np.integer)) or isinstance(view, bool) or view < 0:
+            raise ValueError(f"view must be a non-negative integer, got {view!r}")
+        meta = self._scene_meta_cached()
+        if meta is not None and view >= meta.num_views:
+            raise ValueError(f"view {view} out of range: the scene has {meta.num_views} views")
+
+    def _spatial_chunks(self, shape: tuple[int, ...]) -> tuple[int, ...]:
+        """Chunks for (..., H, W): leading axes whole, H and W split into <= 256 tiles."""
+        lead = tuple(max(1, s) for s in shape[:-2])
+        return lead + (_chunk_len(shape[-2], MAP_CHUNK_PX), _chunk_len(shape[-1], MAP_CHUNK_PX))
+
+    # ------------------------------------------------------------------ job attributes
+    @property
+    def job_json(self) -> str:
+        """The job spec as stored (JSON string)."""
+        return self._root_attrs().get("job_json", "")
+
+    @property
+    def spec_hash(self) -> str | None:
+        return self._root_attrs().get("spec_hash")
+
+    def get_state(self) -> str:
+        """Job state as last set by the driver ('created' after `create`)."""
+        return str(self._root_attrs().get("state", "created"))
+
+    def set_state(self, state: str) -> None:
+        """Record the job state. Driver only: parallel tasks never write the root attributes."""
+        self._require_writable()
+        if not isinstance(state, str) or not state:
+            raise ValueError("state must be a non-empty string")
+        self._group("", mode="r+").update_attributes({"state": state, "state_at": time.time()})
+
+    # ------------------------------------------------------------------ markers
+    def _marker_key(self, kind: str, args: tuple) -> str:
+        def need(n: int) -> None:
+            if len(args) != n:
+                raise TypeError(f"marker({kind!r}, ...) takes {n} index argument(s), got {len(args)}")
+
+        if kind == "scene":
+            need(0)
+            return "scene/cameras"
+        if kind == "image":
+            need(1)
+            return f"scene/images/{_vkey(args[0])}"
+        if kind in ("features", "coplanarity"):
+            need(2)
+            return f"{kind}/s{int(args[0])}/{_vkey(args[1])}"
+        if kind == "maps":
+            need(2)
+            return f"stage{int(args[0])}/{_vkey(args[1])}"
+        if kind == "fused":
+            need(1)
+            return f"fused/{_pkey(args[0])}"
+        raise ValueError(
+            f"unknown marker kind {kind!r}: scene, image, features, coplanarity, maps, fused"
+        )
+
+    def marker(self, kind: str, *args: int) -> dict | None:
+        """Attributes stored with a done-marker, or None when that output is not complete.
+
+        kind/args: 'scene'; 'image', view; 'features'|'coplanarity', scale_idx, view;
+        'maps', stage, view; 'fused', part. Returns the `attrs` given to the write plus
+        'done_at' (epoch seconds of completion).
+        """
+        a = self._node_attrs(self._marker_key(kind, args))
+        if not a.get("done"):
+            return None
+        return {**(a.get("marker") or {}), "done_at": a.get("done_at")}
+
+    # ------------------------------------------------------------------ scene
+    def write_scene(self, meta: SceneMeta, *, attrs: dict | None = None, overwrite: bool = False) -> bool:
+        """Write cameras and the view graph (not the images). Returns False when kept."""
+        attrs = _check_attrs(attrs)
+        arrays = self._scene_arrays(meta)
+        key = "scene/cameras"
+        if not self._begin(key, overwrite):
+            return False
+        self._scene_cache = None
+        group = zarr.open_group(
+            self.zstore,
+            path=key,
+            mode="w",
+            attributes={"names": list(meta.names), "has_points3d": meta.points3d is not None},
+        )
+        for name, arr in arrays.items():
+            if arr.ndim == 1:
+                chunks = (max(1, arr.shape[0]),)
+            else:
+                rows = _chunk_len(arr.shape[0], 131072) if name == "points3d" else max(1, arr.shape[0])
+                chunks = (rows,) + tuple(max(1, s) for s in arr.shape[1:])
+            self._new_array(f"{key}/{name}", arr, chunks)
+        self._mark_done(group, attrs)
+        return True
+
+    @staticmethod
+    def _scene_arrays(meta: SceneMeta) -> dict[str, np.ndarray]:
+        if not isinstance(meta, SceneMeta):
+            raise ValueError(f"expected a SceneMeta, got {type(meta).__name__}")
+        names = list(meta.names)
+        n = len(names)
+        if not all(isinstance(x, str) and x for x in names):
+            raise ValueError("SceneMeta.names must be non-empty strings")
+        if len(set(names)) != n:
+            raise ValueError("SceneMeta.names must be unique")
+        spec = {
+            "K": (np.float64, (n, 3, 3)),
+            "cam_T_world": (np.float64, (n, 4, 4)),
+            "sizes": (np.int64, (n, 2)),
+            "original_sizes": (np.int64, (n, 2)),
+            "depth_ranges": (np.float64, (n, 2)),
+            "pairs": (np.int64, (n, None)),
+            "pair_scores": (np.float64, (n, None)),
+        }
+        out: dict[str, np.ndarray] = {}
+        for name, (dtype, shape) in spec.items():
+            arr = _as_array(getattr(meta, name))
+            if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape)):
+                want = "x".join("S" if s is None else str(s) for s in shape)
+                raise ValueError(f"SceneMeta.{name}: expected shape {want}, got {arr.shape}")
+            out[name] = np.ascontiguousarray(arr.astype(dtype))
+        if out["pairs"].shape != out["pair_scores"].shape:
+            raise ValueError("SceneMeta.pairs and pair_scores must have the same shape")
+        if n and ((out["pairs"] < -1) | (out["pairs"] >= n)).any():
+            raise ValueError("SceneMeta.pairs holds view indices out of range")
+        if (out["sizes"] <= 0).any() or (out["original_sizes"] <= 0).any():
+            raise ValueError("SceneMeta.sizes and original_sizes must be positive")
+        ref = np.asarray(list(meta.ref_views), dtype=np.int64).reshape(-1)
+        if ((ref < 0) | (ref >= n)).any():
+            raise ValueError("SceneMeta.ref_views holds view indices out of range")
+        out["ref_views"] = ref
+        if meta.points3d is not None:
+            pts = _as_array(meta.points3d).astype(np.float64)
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise ValueError(f"SceneMeta.points3d: expected shape Px3, got {pts.shape}")
+            out["points3d"] = np.ascontiguousarray(pts)
+        return out
+
+    def scene_done(self) -> bool:
+        return self._is_done("scene/cameras")
+
+    def read_scene(self) -> SceneMeta:
+        """The SceneMeta written by `write_scene` (exact round trip); KeyError if incomplete."""
+        key = "scene/cameras"
+        if not self.scene_done():
+            raise KeyError(f"{self.path}: the scene (cameras) is not written yet")
+        attrs = self._node_attrs(key)
+        vals = {name: self._array(f"{key}/{name}")[...] for name in _CAMERA_ARRAYS}
+        points = self._array(f"{key}/points3d")[...] if attrs.get("has_points3d") else None
+        return SceneMeta(
+            names=list(attrs["names"]),
+            K=vals["K"],
+            cam_T_world=vals["cam_T_world"],
+            sizes=vals["sizes"],
+            original_sizes=vals["original_sizes"],
+            depth_ranges=vals["depth_ranges"],
+            pairs=vals["pairs"],
+            pair_scores=vals["pair_scores"],
+            ref_views=[int(v) for v in vals["ref_views"]],
+            points3d=points,
+        )
+
+    # ------------------------------------------------------------------ images
+    def write_image(
+        self, view: int, rgb: np.ndarray, *, attrs: dict | None = None, overwrite: bool = False
+    ) -> bool:
+        """Store a working-size image. rgb: (H, W, 3) uint8 RGB (must match the scene's size)."""
+        attrs = _check_attrs(attrs)
+        self._check_view(view)
+        rgb = _to_numpy(rgb, "image")
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"image of view {view}: expected (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        meta = self._scene_meta_cached()
+        if meta is not None:
+            want = tuple(int(s) for s in meta.sizes[view])
+            if rgb.shape[:2] != want:
+                raise ValueError(f"image of view {view}: shape {rgb.shape[:2]} != working size {want}")
+        key = f"scene/images/{_vkey(view)}"
+        if not self._begin(key, overwrite):
+            return False
+        h, w = rgb.shape[:2]
+        chunks = (_chunk_len(h, IMAGE_CHUNK_PX), _chunk_len(w, IMAGE_CHUNK_PX), 3)
+        extra = {"name": meta.names[view]} if meta is not None else {}
+        arr = self._new_array(key, np.ascontiguousarray(rgb), chunks, attrs=extra)
+        self._mark_done(arr, attrs)
+        return True
+
+    def read_image(self, view: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB working image of `view`; KeyError if not complete."""
+        key = f"scene/images/{_vkey(view)}"
+        if not self._is_done(key):
+            raise KeyError(f"{self.path}: image of view {view} is not written yet")
+        return self._array(key)[...]
+
+    def image_done(self, view: int) -> bool:
+        return self._is_done(f"scene/images/{_vkey(view)}")
+
+    # ------------------------------------------------------------------ features
+    def _write_chw(
+        self, kind: str, scale_idx: int, view: int, arr: Any, channels: int | None, attrs: dict | None, overwrite: bool
+    ) -> bool:
+        attrs = _check_attrs(attrs)
+        self._check_view(view)
+        if not isinstance(scale_idx, (int, np.integer)) or scale_idx < 0:
+            raise ValueError(f"scale_idx must be a non-negative integer, got {scale_idx!r}")
+        a = _to_numpy(arr, kind)
+        _check_float(a, kind)
+        if a.ndim != 3 or (channels is not None and a.shape[0] != channels):
+            want = f"({channels}, H, W)" if channels else "(C, H, W)"
+            raise ValueError(f"{kind} of view {view} scale {scale_idx}: expected {want}, got {a.shape}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            a16 = a.astype(np.float16)
+        if not np.isfinite(a16).all():
+            raise ValueError(f"{kind} of view {view} scale {scale_idx}: non-finite values (float16 range)")
+        key = f"{kind}/s{int(scale_idx)}/{_vkey(view)}"
+        if not self._begin(key, overwrite):
+            return False
+        z = self._new_array(key, np.ascontiguousarray(a16), self._spatial_chunks(a16.shape))
+        self._mark_done(z, attrs)
+        return True
+
+    def _read_chw(self, kind: str, scale_idx: int, view: int) -> torch.Tensor:
+        key = f"{kind}/s{int(scale_idx)}/{_vkey(view)}"
+        if not self._is_done(key):
+            raise KeyError(f"{self.path}: {kind} of view {view} at scale {scale_idx} is not written yet")
+        return torch.from_numpy(self._array(key)[...].astype(np.float32))
+
+    def write_features(
+        self, scale_idx: int, view: int, arr: Any, *, attrs: dict | None = None, overwrite: bool = False
+    ) -> bool:
+        """Store learned features, arr: (C, H, W) float (torch or numpy), kept as float16."""
+        return self._write_chw("features", scale_idx, view, arr, None, attrs, overwrite)
+
+    def read_features(self, scale_idx: int, view: int) -> torch.Tensor:
+        """(C, H, W) float32 torch tensor (stored float16)."""
+        return self._read_chw("features", scale_idx, view)
+
+    def write_coplanarity(
+        self, scale_idx: int, view: int, arr: Any, *, attrs: dict | None = None, overwrite: bool = False
+    ) -> bool:
+        """Store coplanarity weights, arr: (9, H, W) float in [0, 1], kept as float16."""
+        return self._write_chw("coplanarity", scale_idx, view, arr, 9, attrs, overwrite)
+
+    def read_coplanarity(self, scale_idx: int, view: int) -> torch.Tensor:
+        """(9, H, W) float32 torch tensor (stored float16)."""
+        return self._read_chw("coplanarity", scale_idx, view)
+
+    def features_done(self, view: int, num_scales: int = NETWORK_SCALES, coplanarity: bool = True) -> bool:
+        """True when features (and coplanarity, unless disabled) exist at scales 0..num_scales-1."""
+        kinds = ("features", "coplanarity") if coplanarity else ("features",)
+        return all(
+            self._is_done(f"{k}/s{s}/{_vkey(view)}") for k in kinds for s in range(num_scales)
+        )
+
+    # ------------------------------------------------------------------ stage maps
+    def write_maps(
+        self, stage: int, view: int, maps: StageMaps, *, attrs: dict | None = None, overwrite: bool = False
+    ) -> bool:
+        """Store one stage's maps of one view (float32; torch or numpy fields)."""
+        attrs = _check_attrs(attrs)
+        self._check_view(view)
+        if not isinstance(stage, (int, np.integer)) or stage < 0:
+            raise ValueError(f"stage must be a non-negative integer, got {stage!r}")
+        arrays = {}
+        for name in MAP_NAMES:
+            a = _to_numpy(getattr(maps, name), f"maps.{name}")
+            _check_float(a, f"maps.{name}")
+            arrays[name] = np.ascontiguousarray(a.astype(np.float32))
+        d = arrays["depth"]
+        if d.ndim != 2:
+            raise ValueError(f"maps.depth of view {view} stage {stage}: expected (H, W), got {d.shape}")
+        h, w = d.shape
+        checks = {"normal": (3, h, w), "score": (h, w)}
+        for name, shape in checks.items():
+            if arrays[name].shape != shape:
+                raise ValueError(f"maps.{name} of view {view} stage {stage}: expected {shape}, got {arrays[name].shape}")
+        vis = arrays["visibility"]
+        if vis.ndim != 3 or vis.shape[1:] != (h, w):
+            raise ValueError(f"maps.visibility of view {view} stage {stage}: expected (S, {h}, {w}), got {vis.shape}")
+        key = f"stage{int(stage)}/{_vkey(view)}"
+        if not self._begin(key, overwrite):
+            return False
+        group = zarr.open_group(self.zstore, path=key, mode="w", attributes={"shape": [h, w]})
+        for name, a in arrays.items():
+            self._new_array(f"{key}/{name}", a, self._spatial_chunks(a.shape))
+        self._mark_done(group, attrs)
+        return True
+
+    def read_maps(self, stage: int, view: int) -> StageMaps:
+        """StageMaps of float32 torch tensors; KeyError if not complete."""
+        key = f"stage{int(stage)}/{_vkey(view)}"
+        if not self._is_done(key):
+            raise KeyError(f"{self.path}: stage {stage} maps of view {view} are not written yet")
+        return StageMaps(**{n: torch.from_numpy(self._array(f"{key}/{n}")[...]) for n in MAP_NAMES})
+
+    def maps_done(self, stage: int, view: int) -> bool:
+        return self._is_done(f"stage{int(stage)}/{_vkey(view)}")
+
+    def map_array(self, stage: int, view: int, name: str):
+        """The zarr array of one map (read-only), for chunked slicing; KeyError if incomplete."""
+        if name not in MAP_NAMES:
+            raise ValueError(f"unknown map {name!r}; one of {MAP_NAMES}")
+        if not self.maps_done(stage, view):
+            raise KeyError(f"{self.path}: stage {stage} maps of view {view} are not written yet")
+        return self._array(f"stage{int(stage)}/{_vkey(view)}/{name}")
+
+    def map_arrays(self, stage: int, view: int) -> dict:
+        """All four maps of a view as zarr arrays (what fusion's `get_maps` wants)."""
+        return {n: self.map_array(stage, view, n) for n in MAP_NAMES}
+
+    # ------------------------------------------------------------------ fused cloud
+    def write_fused_part(
+        self,
+        part: int,
+        points: Any,
+        normals: Any,
+        colors: Any,
+        *,
+        attrs: dict | None = None,
+        overwrite: bool = False,
+    ) -> bool:
+        """Store one part of the fused cloud: points/normals (M, 3) float32, colors (M, 3) uint8."""
+        attrs = _check_attrs(attrs)
+        if not isinstance(part, (int, np.integer)) or part < 0:
+            raise ValueError(f"part must be a non-negative integer, got {part!r}")
+        pts = _to_numpy(points, "points")
+        nrm = _to_numpy(normals, "normals")
+        col = _to_numpy(colors, "colors")
+        _check_float(pts, "points")
+        _check_float(nrm, "normals")
+        for name, a in (("points", pts), ("normals", nrm), ("colors", col)):
+            if a.ndim != 2 or a.shape[1] != 3:
+                raise ValueError(f"fused part {part} {name}: expected (M, 3), got {a.shape}")
+        if not (len(pts) == len(nrm) == len(col)):
+            raise ValueError(f"fused part {part}: points, normals, colors have different lengths")
+        if col.dtype != np.uint8:
+            if not np.issubdtype(col.dtype, np.integer) or (col.size and (col.min() < 0 or col.max() > 255)):
+                raise ValueError(f"fused part {part} colors: expected uint8, got {col.dtype}")
+            col = col.astype(np.uint8)
+        key = f"fused/{_pkey(part)}"
+        if not self._begin(key, overwrite):
+            return False
+        group = zarr.open_group(self.zstore, path=key, mode="w", attributes={"count": int(len(pts))})
+        rows = _chunk_len(len(pts), POINT_CHUNK_ROWS)
+        for name, a in (("points", pts.astype(np.float32)), ("normals", nrm.astype(np.float32)), ("colors", col)):
+            self._new_array(f"{key}/{name}", np.ascontiguousarray(a), (rows, 3))
+        self._mark_done(group, attrs)
+        return True
+
+    def _list(self, key: str, prefix: str) -> list[int]:
+        d = self.path / key
+        try:
+            names = os.listdir(d)
+        except FileNotFoundError:
+            return []
+        out = []
+        for n in names:
+            if n.startswith(prefix) and n[len(prefix):].isdigit():
+                out.append(int(n[len(prefix):]))
+        return sorted(out)
+
+    def fused_parts(self) -> list[int]:
+        """Indices of the complete fused parts, ascending."""
+        return [p for p in self._list("fused", "part") if self._is_done(f"fused/{_pkey(p)}")]
+
+    def fused_count(self) -> int:
+        """Total number of points over the complete fused parts."""
+        return sum(int(self._node_attrs(f"fused/{_pkey(p)}").get("count", 0)) for p in self.fused_parts())
+
+    def read_fused_part(self, part: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = f"fused/{_pkey(part)}"
+        if not self._is_done(key):
+            raise KeyError(f"{self.path}: fused part {part} is not written yet")
+        return tuple(self._array(f"{key}/{n}")[...] for n in FUSED_NAMES)  # type: ignore[return-value]
+
+    def iter_fused(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Yield (points (M,3) float32, normals (M,3) float32, colors (M,3) uint8) per part."""
+        for p in self.fused_parts():
+            yield self.read_fused_part(p)
+
+    # ------------------------------------------------------------------ summaries
+    def completed(self) -> dict:
+        """What is complete, for progress reports and resume decisions.
+
+        Returns {"state", "scene": bool, "num_views", "num_ref_views", "images": [views],
+        "features": {scale_idx: [views]}, "coplanarity": {scale_idx: [views]},
+        "stages": {stage: [views]}, "fused_parts": [parts], "fused_points": int}.
+        """
+        meta = self._scene_meta_cached()
+        out: dict[str, Any] = {
+            "state": self.get_state(),
+            "scene": meta is not None,
+            "num_views": meta.num_views if meta is not None else None,
+            "num_ref_views": len(meta.ref_views) if meta is not None else None,
+            "images": [v for v in self._list("scene/images", "v") if self.image_done(v)],
+        }
+        for kind in ("features", "coplanarity"):
+            out[kind] = {
+                s: [v for v in self._list(f"{kind}/s{s}", "v") if self._is_done(f"{kind}/s{s}/{_vkey(v)}")]
+                for s in self._list(kind, "s")
+            }
+        stages = sorted(
+            int(n[5:]) for n in (os.listdir(self.path) if self.path.is_dir() else [])
+            if n.startswith("stage") and n[5:].isdigit()
+        )
+        out["stages"] = {k: [v for v in self._list(f"stage{k}", "v") if self.maps_done(k, v)] for k in stages}
+        out["fused_parts"] = self.fused_parts()
+        out["fused_points"] = self.fused_count()
+        return out
+
+
+def _fmt_list(xs: list[int], limit: int = 12) -> str:
+    if not xs:
+        return "-"
+    # compress runs: 0-4,7,9-10
+    runs, start, prev = [], xs[0], xs[0]
+    for x in xs[1:] + [None]:  # type: ignore[list-item]
+        if x is not None and x == prev + 1:
+            prev = x
+            continue
+        runs.append(f"{start}" if start == prev else f"{start}-{prev}")
+        if x is not None:
+            start = prev = x
+    s = ",".join(runs[:limit])
+    return s + (f",... ({len(runs) - limit} more runs)" if len(runs) > limit else "")
+
+
+def inspect_store(path: str | os.PathLike, max_views: int = 50) -> str:
+    """A printable report of a job store: job, cameras, pairs, depth ranges, completeness.
+
+    Raises StoreError when `path` is not a patchflow store.
+    """
+    store = JobStore.open(path, read_only=True)
+    root = store._root_attrs()
+    done = store.completed()
+    lines = [f"store     {store.path}"]
+    job_name = "?"
+    try:
+        job_name = json.loads(root.get("job_json") or "{}").get("name", "?")
+    except (ValueError, AttributeError):
+        pass
+    lines.append(f"job       {job_name}   spec_hash {root.get('spec_hash') or '-'}")
+    lines.append(
+        f"format    {root.get('format')} v{root.get('format_version')}   "
+        f"written by patchflow {root.get('patchflow_version')}"
+    )
+    state_at = root.get("state_at")
+    when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(state_at)) + " UTC" if state_at else "?"
+    lines.append(f"state     {done['state']}   (set {when})")
+    if not done["scene"]:
+        lines.append("scene     not imported yet")
+        return "\n".join(lines) + "\n"
+    meta = store.read_scene()
+    n = meta.num_views
+    pts = "none" if meta.points3d is None else str(len(meta.points3d))
+    lines.append(
+        f"scene     {n} views, {len(meta.ref_views)} reference views, pairs {meta.pairs.shape[1]} "
+        f"sources max, sparse points {pts}"
+    )
+    lines.append(f"images    {len(done['images'])}/{n} complete")
+    for kind in ("features", "coplanarity"):
+        for s, views in sorted(done[kind].items()):
+            lines.append(f"{kind:<11s} s{s}: {len(views)}/{n} views  [{_fmt_list(views)}]")
+    for k, views in sorted(done["stages"].items()):
+        lines.append(f"stage{k}    {len(views)}/{len(meta.ref_views)} reference views  [{_fmt_list(views)}]")
+    lines.append(f"fused     {len(done['fused_parts'])} parts, {done['fused_points']} points  [{_fmt_list(done['fused_parts'])}]")
+    lines.append("")
+    ref = set(meta.ref_views)
+    img_done = set(done["images"])
+    stage_sets = {k: set(v) for k, v in done["stages"].items()}
+    feat_sets = {s: set(v) for s, v in done["features"].items()}
+    header = f"{'view':>5} {'name':<28} {'size HxW':>11} {'orig HxW':>11} {'depth range':>21}  ref img feat stages  sources (score)"
+    lines.append(header)
+    for v in range(min(n, max_views)):
+        h, w = (int(x) for x in meta.sizes[v])
+        oh, ow = (int(x) for x in meta.original_sizes[v])
+        d0, d1 = (float(x) for x in meta.depth_ranges[v])
+        feats = "".join(str(s) for s in sorted(feat_sets) if v in feat_sets[s]) or "-"
+        stages = "".join(str(k) for k in sorted(stage_sets) if v in stage_sets[k]) or "-"
+        srcs = " ".join(
+            f"{int(j)}({float(sc):.3g})" for j, sc in zip(meta.pairs[v], meta.pair_scores[v]) if j >= 0
+        )
+        name = meta.names[v] if len(meta.names[v]) <= 28 else "..." + meta.names[v][-25:]
+        lines.append(
+            f"{v:>5} {name:<28} {f'{h}x{w}':>11} {f'{oh}x{ow}':>11} {f'{d0:.4g}..{d1:.4g}':>21}  "
+            f"{'y' if v in ref else '-':>3} {'y' if v in img_done else '-':>3} {feats:>4} {stages:>6}  {srcs or '-'}"
+        )
+    if n > max_views:
+        lines.append(f"... {n - max_views} more views (use --max-views)")
+    return "\n".join(lines) + "\n"
