@@ -1,0 +1,247 @@
+"""CPU fused kernels: JIT build of `pipeline/csrc/support_kernels.cpp` (C++/OpenMP) and the
+Python wrappers with the plain path's signatures (`pipeline/scoring.py`).
+
+Owns building, caching and calling the extension; it must not change the results of the plain
+path (same conventions, same masks). Forward only: the wrappers refuse inputs that need a
+gradient. The build runs once per machine into `TORCH_EXTENSIONS_DIR` (when set) or
+`~/.cache/patchflow/torch_extensions/<python>-<torch>`; it needs `ninja` (a dependency) and a
+C++ compiler with OpenMP.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import sys
+import threading
+import time
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from pipeline.geometry import MIN_Z
+
+log = logging.getLogger(__name__)
+
+CSRC = Path(__file__).resolve().parents[1] / "csrc"
+SOURCES = [CSRC / "support_kernels.cpp"]
+EXT_NAME = "patchflow_support_kernels"
+
+_lock = threading.Lock()
+_ext = None
+_error: str | None = None
+_build_seconds: float | None = None
+
+
+def build_dir() -> Path:
+    """Where the extension is built and cached (created on demand)."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    if root:
+        base = Path(root)
+    else:
+        tag = f"py{sys.version_info.major}{sys.version_info.minor}-torch{torch.__version__.split('+')[0]}"
+        base = Path.home() / ".cache" / "patchflow" / "torch_extensions" / tag
+    path = base / EXT_NAME
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _ensure_ninja_on_path() -> None:
+    """torch's JIT builder runs `ninja` from PATH; a venv used without activation lacks it."""
+    if shutil.which("ninja"):
+        return
+    candidates = [Path(sys.executable).parent]
+    try:
+        import ninja  # the PyPI package ships the binary
+
+        candidates.insert(0, Path(ninja.BIN_DIR))
+    except Exception:  # noqa: BLE001 - optional
+        pass
+    for c in candidates:
+        if (c / "ninja").exists():
+            os.environ["PATH"] = f"{c}{os.pathsep}{os.environ.get('PATH', '')}"
+            return
+
+
+def load_extension():
+    """The compiled module, building it on first use; None (reason in `load_error()`) when the
+    build or load fails. Thread-safe; the result, failure included, is cached per process."""
+    global _ext, _error, _build_seconds
+    if _ext is not None or _error is not None:
+        return _ext
+    with _lock:
+        if _ext is not None or _error is not None:
+            return _ext
+        if os.environ.get("PATCHFLOW_NO_CPU_EXTENSION", "") not in ("", "0"):
+            _error = "disabled by PATCHFLOW_NO_CPU_EXTENSION"
+            log.warning("fused CPU kernel unavailable: %s", _error)
+            return None
+        t0 = time.perf_counter()
+        try:
+            _ensure_ninja_on_path()
+            from torch.utils.cpp_extension import load
+
+            _ext = load(
+                name=EXT_NAME,
+                sources=[str(s) for s in SOURCES],
+                extra_cflags=["-O3", "-fopenmp", "-ffp-contract=off"],
+                extra_ldflags=["-fopenmp"],
+                build_directory=str(build_dir()),
+                verbose=False,
+            )
+            _build_seconds = time.perf_counter() - t0
+            log.info("fused CPU kernel loaded in %.1f s (build dir %s)", _build_seconds, build_dir())
+        except Exception as exc:  # noqa: BLE001 - any build/load failure means "use the plain path"
+            _error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+            log.warning("fused CPU kernel unavailable, using the plain PyTorch path: %s", _error)
+            _ext = None
+        return _ext
+
+
+def load_error() -> str | None:
+    """Why the extension is unavailable (None when it loaded or was not tried yet)."""
+    return _error
+
+
+def load_seconds() -> float | None:
+    """Seconds the first `load_extension()` of this process took (build or cache hit)."""
+    return _build_seconds
+
+
+# ---------------------------------------------------------------------------------------------
+# argument preparation shared with the Triton path
+
+
+def _check_no_grad(*tensors: Tensor) -> None:
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        raise RuntimeError(
+            "the fused supporting-pixel kernels are forward-only; call the plain path "
+            "(pipeline.scoring) for inputs that require grad"
+        )
+
+
+def check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, hw, num_src):
+    """Validate the geometric arguments shared by both kernels (shapes as in `scoring.py`)."""
+    h, w = hw
+    if depth.dim() != 3 or tuple(depth.shape[1:]) != (h, w):
+        raise ValueError(f"depth must be (N, {h}, {w}), got {tuple(depth.shape)}")
+    n = depth.shape[0]
+    if tuple(normal.shape) != (n, 3, h, w):
+        raise ValueError(f"normal must be ({n}, 3, {h}, {w}), got {tuple(normal.shape)}")
+    if tuple(K_ref.shape) != (3, 3):
+        raise ValueError(f"K_ref must be (3, 3), got {tuple(K_ref.shape)}")
+    if tuple(K_src.shape) != (num_src, 3, 3):
+        raise ValueError(f"K_src must be ({num_src}, 3, 3), got {tuple(K_src.shape)}")
+    if tuple(src_T_ref.shape) != (num_src, 4, 4):
+        raise ValueError(f"src_T_ref must be ({num_src}, 4, 4), got {tuple(src_T_ref.shape)}")
+    if offsets.dim() != 2 or offsets.shape[1] != 2:
+        raise ValueError(f"offsets must be (Q, 2), got {tuple(offsets.shape)}")
+    q = offsets.shape[0]
+    if tuple(weights.shape) != (q, h, w):
+        raise ValueError(f"weights must be ({q}, {h}, {w}), got {tuple(weights.shape)}")
+
+
+def source_geometry(K_ref: Tensor, K_src: Tensor, src_T_ref: Tensor, dtype: torch.dtype):
+    """(K_ref^-1 flat (9,), geo (S, 12)): per source A = K_src R K_ref^-1 (row-major) and
+    b = K_src t, computed in float64 and cast to `dtype`, on the inputs' device."""
+    Kr = K_ref.detach().to(torch.float64)
+    Kinv = torch.linalg.inv(Kr)
+    Ks = K_src.detach().to(torch.float64)
+    T = src_T_ref.detach().to(torch.float64)
+    A = Ks @ T[:, :3, :3] @ Kinv
+    b = (Ks @ T[:, :3, 3:4])[..., 0]
+    geo = torch.cat([A.reshape(-1, 9), b], dim=1)
+    return Kinv.reshape(9).to(dtype).contiguous(), geo.to(dtype).contiguous()
+
+
+def _float_dtype(*tensors: Tensor) -> torch.dtype:
+    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
+
+
+# ---------------------------------------------------------------------------------------------
+# public wrappers (CPU tensors)
+
+
+def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, groups):
+    """Fused `pipeline.scoring.support_correlation` on CPU tensors (same semantics).
+
+    ref_feat: (C, H, W) reference features; src_feat: (S, C, Hs, Ws); depth: (N, H, W) candidate
+    reference depths; normal: (N, 3, H, W) reference frame; K_ref (3, 3); K_src (S, 3, 3);
+    src_T_ref (S, 4, 4); offsets (Q, 2) int64 (dx, dy); weights (Q, H, W); groups G | C.
+    Returns (S, N, G, H, W) in float32 (float64 when any float input is float64).
+    Computes in that dtype with accumulators of that dtype; forward only.
+    """
+    ext = load_extension()
+    if ext is None:
+        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
+    _check_no_grad(ref_feat, src_feat, depth, normal, weights)
+    if ref_feat.dim() != 3 or src_feat.dim() != 4 or src_feat.shape[1] != ref_feat.shape[0]:
+        raise ValueError(
+            f"ref_feat (C, H, W) and src_feat (S, C, Hs, Ws) expected, got {tuple(ref_feat.shape)} "
+            f"and {tuple(src_feat.shape)}"
+        )
+    c, h, w = ref_feat.shape
+    groups = int(groups)
+    if groups < 1 or c % groups:
+        raise ValueError(f"groups={groups} must divide C={c}")
+    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_feat.shape[0])
+    dt = _float_dtype(ref_feat, src_feat, depth, normal, weights)
+    kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
+    with torch.no_grad():
+        ref = ref_feat.detach().to(dt).permute(1, 2, 0).contiguous()  # H x W x C
+        src = src_feat.detach().to(dt).permute(0, 2, 3, 1).contiguous()  # S x Hs x Ws x C
+        out = ext.support_correlation(
+            ref,
+            src,
+            depth.detach().to(dt).contiguous(),
+            normal.detach().to(dt).contiguous(),
+            kinv,
+            geo,
+            offsets.detach().to(torch.int64).contiguous(),
+            weights.detach().to(dt).contiguous(),
+            groups,
+            MIN_Z,
+        )
+    return out
+
+
+def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights):
+    """Fused `pipeline.scoring.support_ncc` on CPU tensors (same semantics and constants).
+
+    ref_img: (1, H, W) reference intensity in [0, 1]; src_img: (S, 1, Hs, Ws); depth (N, H, W);
+    normal (N, 3, H, W) reference frame; K_ref (3, 3); K_src (S, 3, 3); src_T_ref (S, 4, 4);
+    offsets (Q, 2) int64; weights (Q, H, W) >= 0. Returns (S, N, H, W) weighted NCC in [-1, 1],
+    NCC_INVALID where invalid; float32 (float64 when any float input is float64), moments
+    accumulated in that dtype in the plain path's order. Forward only.
+    """
+    from pipeline import scoring
+
+    ext = load_extension()
+    if ext is None:
+        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
+    _check_no_grad(ref_img, src_img, depth, normal, weights)
+    if ref_img.dim() != 3 or ref_img.shape[0] != 1:
+        raise ValueError(f"ref_img must be (1, H, W), got {tuple(ref_img.shape)}")
+    if src_img.dim() != 4 or src_img.shape[1] != 1:
+        raise ValueError(f"src_img must be (S, 1, Hs, Ws), got {tuple(src_img.shape)}")
+    _, h, w = ref_img.shape
+    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_img.shape[0])
+    dt = _float_dtype(ref_img, src_img, depth, normal, weights)
+    kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
+    with torch.no_grad():
+        out = ext.support_ncc(
+            ref_img.detach().to(dt)[0].contiguous(),
+            src_img.detach().to(dt)[:, 0].contiguous(),
+            depth.detach().to(dt).contiguous(),
+            normal.detach().to(dt).contiguous(),
+            kinv,
+            geo,
+            offsets.detach().to(torch.int64).contiguous(),
+            weights.detach().to(dt).contiguous(),
+            MIN_Z,
+            float(scoring.NCC_MIN_VAR),
+            float(scoring.NCC_MIN_WEIGHT_FRACTION),
+            float(scoring.NCC_INVALID),
+        )
+    return out
