@@ -1,0 +1,105 @@
+"""`patchflow spec`: the job spec's JSON schema, the presets, a template, or a check of a spec file.
+
+  patchflow spec --schema                                   JSON schema of a job spec
+  patchflow spec --list-presets                             the preset overrides (YAML)
+  patchflow spec --preset fast --scene-type colmap --scene data/temple --store out/temple.zarr
+                                                            an example spec (YAML) to edit
+  patchflow spec --check job.yaml [--preset fast]           validate a spec and read its scene
+
+Reads files only; never writes a store.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import yaml
+
+from service.errors import PatchflowInputError
+from service.spec import PRESETS, apply_preset, json_schema, load_spec, spec_from_dict, spec_to_yaml
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    what = parser.add_mutually_exclusive_group()
+    what.add_argument("--schema", action="store_true", help="print the JSON schema of a job spec")
+    what.add_argument("--list-presets", action="store_true", help="print every preset's overrides")
+    what.add_argument(
+        "--check", metavar="SPEC", help="validate a job spec file (YAML/JSON) and read its scene"
+    )
+    parser.add_argument(
+        "--preset", choices=sorted(PRESETS), help="apply a preset (template or --check)"
+    )
+    parser.add_argument(
+        "--scene-type", choices=("colmap", "mvsnet"), default="colmap",
+        help="scene format of the template (default colmap)",
+    )
+    parser.add_argument("--scene", metavar="PATH", help="scene folder of the template")
+    parser.add_argument(
+        "--images-dir", metavar="DIR",
+        help="image folder of the template, relative to the scene folder (default 'images')",
+    )
+    parser.add_argument("--store", metavar="PATH", help="output store of the template")
+    parser.add_argument("--name", default="my-job", help="job name of the template")
+    parser.add_argument(
+        "--no-scene", action="store_true", help="with --check: validate the spec only, do not read the scene"
+    )
+
+
+def _template(args: argparse.Namespace) -> str:
+    if not args.scene or not args.store:
+        raise PatchflowInputError(
+            "a template needs --scene PATH and --store PATH (or use --schema / --check)",
+            field="--scene/--store",
+        )
+    scene = {"type": args.scene_type, "path": args.scene}
+    if args.images_dir:
+        scene["images_dir"] = args.images_dir
+    spec = spec_from_dict(
+        {"name": args.name, "scene": scene, "output": {"store": args.store}}, source="<command line>"
+    )
+    if args.preset:
+        spec = apply_preset(spec, args.preset)
+    head = (
+        f"# patchflow job spec ({'preset ' + args.preset if args.preset else 'defaults'}); "
+        "relative paths resolve against this file's folder.\n"
+        "# Every field: `patchflow spec --schema`.\n"
+    )
+    return head + spec_to_yaml(spec)
+
+
+def _check(args: argparse.Namespace) -> int:
+    spec = load_spec(args.check)
+    if args.preset:
+        spec = apply_preset(spec, args.preset)
+    print(f"{args.check}: spec ok (job '{spec.name}', scene {spec.scene.type} at {spec.scene.path})")
+    if args.no_scene:
+        return 0
+    from service.scene import read_scene
+
+    scene = read_scene(spec)
+    m = scene.meta
+    h, w = (int(x) for x in m.sizes[0])
+    oh, ow = (int(x) for x in m.original_sizes[0])
+    no_src = sum(1 for v in m.ref_views if m.pairs[v, 0] < 0)
+    print(
+        f"scene ok: {m.num_views} views, {len(m.ref_views)} to reconstruct, working size {w}x{h} "
+        f"(files {ow}x{oh}), {0 if m.points3d is None else len(m.points3d)} sparse points, "
+        f"depth {m.depth_ranges[:, 0].min():.4g}..{m.depth_ranges[:, 1].max():.4g}"
+        + (f", {no_src} reference view(s) without a source view" if no_src else "")
+    )
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.schema:
+        json.dump(json_schema(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    if args.list_presets:
+        sys.stdout.write(yaml.safe_dump(json.loads(json.dumps(PRESETS)), sort_keys=False))
+        return 0
+    if args.check:
+        return _check(args)
+    sys.stdout.write(_template(args))
+    return 0
