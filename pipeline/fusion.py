@@ -1,0 +1,320 @@
+"""Consistency fusion of per-view depth/normal maps into one oriented, coloured point cloud.
+
+Owns the fusion math (Galliani et al. 2015, as used by the paper): per reference pixel, count the
+source views whose maps agree within a reprojection, relative-depth and normal-angle tolerance,
+keep pixels with enough agreeing views, and average the agreeing points, normals and colours.
+It never opens files: maps and images arrive as array-likes (numpy or zarr arrays; only basic
+slicing is used), read a block of reference rows at a time and only the bounding region of each
+source view that the block projects into, so memory does not grow with the number of views.
+
+Duplicate policy: every reference view emits its own consistent pixels, each averaged with the
+points its agreeing source views see at the projected pixel. No state is shared between reference
+views (so views can be fused as independent tasks); a surface point seen by several reference
+views is emitted once per view (Galliani-style), each time as an average, so the copies lie
+within the tolerance of one another.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from pipeline.camera import scale_intrinsics
+from pipeline.options import FusionOptions
+from pipeline.types import SceneMeta
+
+log = logging.getLogger(__name__)
+
+ArrayLike = Any  # numpy array or zarr array: anything that supports numpy basic slicing
+MapsGetter = Callable[[int], "dict[str, ArrayLike] | None"]
+ImageGetter = Callable[[int], ArrayLike]
+
+
+# ---------------------------------------------------------------------------------------------
+# upsampling + median filter, region by region
+# ---------------------------------------------------------------------------------------------
+def nearest_index(start: int, stop: int, n_out: int, n_in: int) -> np.ndarray:
+    """Source indices (stop-start,) int64 of output pixels [start, stop) for a nearest resize
+    from n_in to n_out pixels (pixel centres: out centre o maps to in index floor((o+0.5)*n_in/n_out))."""
+    o = np.arange(start, stop, dtype=np.float64)
+    idx = np.floor((o + 0.5) * (n_in / n_out)).astype(np.int64)
+    return np.clip(idx, 0, n_in - 1)
+
+
+def median_filter(img: np.ndarray, k: int) -> np.ndarray:
+    """k x k median of a (h, w) float32 image, replicated borders (cv2 for k <= 5, else scipy)."""
+    if k <= 1:
+        return img
+    img = np.ascontiguousarray(img, dtype=np.float32)
+    if k in (3, 5):
+        return cv2.medianBlur(img, k)
+    return ndimage.median_filter(img, size=k, mode="nearest")
+
+
+class ViewMaps:
+    """Random access to one view's depth/normal maps at the fusion resolution.
+
+    depth: array-like (h, w) float32, scene units, camera z, 0 where invalid.
+    normal: array-like (3, h, w) float32 unit normals in this view's camera frame.
+    out_hw: fusion resolution (H, W): the working image size when upsampling (nearest, then a
+        median of `median_px`), else (h, w).
+    `region(r0, r1, c0, c1)` returns exactly the pixels the whole-image filter would give there.
+    """
+
+    def __init__(self, depth: ArrayLike, normal: ArrayLike, out_hw: tuple[int, int], median_px: int):
+        self.depth_arr = depth
+        self.normal_arr = normal
+        self.in_hw = (int(depth.shape[0]), int(depth.shape[1]))
+        if tuple(normal.shape) != (3, *self.in_hw):
+            raise ValueError(f"normal map shape {tuple(normal.shape)} does not match depth {self.in_hw}")
+        self.out_hw = (int(out_hw[0]), int(out_hw[1]))
+        self.median_px = int(median_px)
+        self.resample = self.out_hw != self.in_hw or self.median_px > 1
+
+    def region(self, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Depth (r1-r0, c1-c0) float32 and normal (3, r1-r0, c1-c0) float32 of an output box."""
+        H, W = self.out_hw
+        h, w = self.in_hw
+        if not self.resample:
+            d = np.asarray(self.depth_arr[r0:r1, c0:c1], dtype=np.float32)
+            n = np.asarray(self.normal_arr[:, r0:r1, c0:c1], dtype=np.float32)
+            return d, n
+        hk = self.median_px // 2
+        pr0, pr1 = max(0, r0 - hk), min(H, r1 + hk)
+        pc0, pc1 = max(0, c0 - hk), min(W, c1 + hk)
+        ri = nearest_index(pr0, pr1, H, h)
+        ci = nearest_index(pc0, pc1, W, w)
+        a0, a1, b0, b1 = int(ri[0]), int(ri[-1]) + 1, int(ci[0]), int(ci[-1]) + 1
+        ri -= a0
+        ci -= b0
+        d_in = np.asarray(self.depth_arr[a0:a1, b0:b1], dtype=np.float32)
+        n_in = np.asarray(self.normal_arr[:, a0:a1, b0:b1], dtype=np.float32)
+        d = d_in[ri][:, ci]  # padded rows x padded cols
+        crop = (slice(r0 - pr0, r0 - pr0 + (r1 - r0)), slice(c0 - pc0, c0 - pc0 + (c1 - c0)))
+        d = median_filter(d, self.median_px)[crop]
+        n = np.stack([median_filter(n_in[c][ri][:, ci], self.median_px)[crop] for c in range(3)])
+        norm = np.linalg.norm(n, axis=0)
+        ok = (d > 0) & (norm > 1e-6)
+        n = np.where(ok[None], n / np.maximum(norm, 1e-6)[None], 0.0).astype(np.float32)
+        d = np.where(ok, d, 0.0).astype(np.float32)
+        return d, n
+
+
+class _Camera:
+    """One view's camera at the fusion resolution (float64)."""
+
+    def __init__(self, meta: SceneMeta, view: int, out_hw: tuple[int, int]):
+        H, W = (int(x) for x in meta.sizes[view])
+        self.hw = out_hw
+        self.work_hw = (H, W)
+        self.K = scale_intrinsics(meta.K[view], out_hw[1] / W, out_hw[0] / H)
+        self.K_inv = np.linalg.inv(self.K)
+        T = np.asarray(meta.cam_T_world[view], dtype=np.float64)
+        self.R = T[:3, :3]
+        self.t = T[:3, 3]
+
+    def to_cam(self, X_world: np.ndarray) -> np.ndarray:
+        """(M, 3) world -> (M, 3) camera."""
+        return X_world @ self.R.T + self.t
+
+    def to_world(self, X_cam: np.ndarray) -> np.ndarray:
+        return (X_cam - self.t) @ self.R
+
+    def backproject(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Pixels (M,) and depths (M,) -> camera points (M, 3)."""
+        pix = np.stack([u, v, np.ones_like(u)], axis=1).astype(np.float64)
+        return (pix @ self.K_inv.T) * d[:, None]
+
+    def project(self, X_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Camera points (M, 3) -> (u, v, z), each (M,); u, v undefined where z <= 0."""
+        z = X_cam[:, 2]
+        zs = np.where(z > 1e-12, z, 1.0)
+        p = X_cam @ self.K.T
+        return p[:, 0] / zs, p[:, 1] / zs, z
+
+
+def _image_colors(get_image: ImageGetter | None, cam: _Camera, view: int, u: np.ndarray,
+                  v: np.ndarray) -> np.ndarray:
+    """RGB (M, 3) float64 of integer fusion pixels (u, v) of `view`, read from its working image
+    (bounding region only); zeros without an image getter."""
+    if get_image is None or len(u) == 0:
+        return np.zeros((len(u), 3))
+    H, W = cam.work_hw
+    Hf, Wf = cam.hw
+    if (Hf, Wf) != (H, W):  # fusion pixel centre -> working pixel (nearest)
+        v = np.clip(np.floor((v + 0.5) * H / Hf).astype(np.int64), 0, H - 1)
+        u = np.clip(np.floor((u + 0.5) * W / Wf).astype(np.int64), 0, W - 1)
+    img = get_image(view)
+    r0, r1, c0, c1 = int(v.min()), int(v.max()) + 1, int(u.min()), int(u.max()) + 1
+    block = np.asarray(img[r0:r1, c0:c1])
+    return block[v - r0, u - c0].astype(np.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# fusion
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class FusedChunk:
+    """Result of one block of reference rows [r0, r1) at the fusion resolution.
+
+    depth: (r1-r0, W) float32 filtered reference depth (after upsampling + median), 0 = none.
+    normal: (3, r1-r0, W) float32 filtered reference normals, reference camera frame.
+    keep: (r1-r0, W) bool pixels kept by fusion (enough agreeing source views).
+    points / normals: (M, 3) float32 world frame; colors: (M, 3) uint8 RGB (M = keep.sum()).
+    """
+
+    r0: int
+    r1: int
+    depth: np.ndarray
+    normal: np.ndarray
+    keep: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+
+
+def fusion_size(meta: SceneMeta, view: int, map_hw: tuple[int, int], options: FusionOptions) -> tuple[int, int]:
+    """Resolution (H, W) at which `view` is fused: its working size when options.upsample_median,
+    else the size of its maps."""
+    if options.upsample_median:
+        return int(meta.sizes[view][0]), int(meta.sizes[view][1])
+    return int(map_hw[0]), int(map_hw[1])
+
+
+def _open_view(meta: SceneMeta, view: int, get_maps: MapsGetter, options: FusionOptions):
+    try:
+        maps = get_maps(view)
+    except KeyError:
+        maps = None
+    if maps is None:
+        return None
+    d, n = maps["depth"], maps["normal"]
+    hw = fusion_size(meta, view, (int(d.shape[0]), int(d.shape[1])), options)
+    k = options.median_kernel_px if options.upsample_median else 1
+    return ViewMaps(d, n, hw, k), _Camera(meta, view, hw)
+
+
+def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageGetter | None,
+                   options: FusionOptions, sources: list[int] | None = None) -> Iterator[FusedChunk]:
+    """Fuse reference view `ref` block by block (options.rows_per_chunk rows); see `fuse_view`."""
+    opened = _open_view(meta, ref, get_maps, options)
+    if opened is None:
+        raise KeyError(f"no maps for reference view {ref}")
+    ref_maps, ref_cam = opened
+    srcs = meta.sources(ref) if sources is None else [int(s) for s in sources]
+    src_views = []
+    for j in srcs:
+        if j == ref:
+            continue
+        o = _open_view(meta, j, get_maps, options)
+        if o is not None:
+            src_views.append((j, *o))
+    Hf, Wf = ref_cam.hw
+    cos_max = math.cos(math.radians(options.max_normal_deg))
+    step = options.rows_per_chunk
+    for r0 in range(0, Hf, step):
+        r1 = min(Hf, r0 + step)
+        D, N = ref_maps.region(r0, r1, 0, Wf)
+        vv, uu = np.nonzero(D > 0)
+        d = D[vv, uu].astype(np.float64)
+        u = uu.astype(np.float64)
+        v = (vv + r0).astype(np.float64)
+        X_world = ref_cam.to_world(ref_cam.backproject(u, v, d))
+        n_world = N[:, vv, uu].T.astype(np.float64) @ ref_cam.R  # R^T n, (M, 3)
+        count = np.zeros(len(d), dtype=np.int32)
+        pts_sum = X_world.copy()
+        nrm_sum = n_world.copy()
+        col_sum = _image_colors(get_image, ref_cam, ref, uu, vv + r0)
+        for j, maps_j, cam_j in src_views:
+            if len(d) == 0:
+                break
+            uj, vj, zj = cam_j.project(cam_j.to_cam(X_world))
+            hj, wj = cam_j.hw
+            ui = np.rint(uj)
+            vi = np.rint(vj)
+            inside = (zj > 0) & (ui >= 0) & (ui < wj) & (vi >= 0) & (vi < hj)
+            idx = np.nonzero(inside)[0]
+            if len(idx) == 0:
+                continue
+            ui = ui[idx].astype(np.int64)
+            vi = vi[idx].astype(np.int64)
+            a0, a1, b0, b1 = int(vi.min()), int(vi.max()) + 1, int(ui.min()), int(ui.max()) + 1
+            Dj, Nj = maps_j.region(a0, a1, b0, b1)
+            dj = Dj[vi - a0, ui - b0].astype(np.float64)
+            has = dj > 0
+            idx, ui, vi, dj = idx[has], ui[has], vi[has], dj[has]
+            if len(idx) == 0:
+                continue
+            Xj_world = cam_j.to_world(cam_j.backproject(ui.astype(np.float64), vi.astype(np.float64), dj))
+            pu, pv, pz = ref_cam.project(ref_cam.to_cam(Xj_world))
+            reproj = np.hypot(pu - u[idx], pv - v[idx])
+            rel = np.abs(pz - d[idx]) / d[idx]
+            nj_world = Nj[:, vi - a0, ui - b0].T.astype(np.float64) @ cam_j.R
+            cos = np.sum(nj_world * n_world[idx], axis=1)
+            agree = (pz > 0) & (reproj < options.max_reprojection_px) & (rel < options.max_relative_depth) & (
+                cos > cos_max
+            )
+            if not agree.any():
+                continue
+            a = idx[agree]
+            count[a] += 1
+            pts_sum[a] += Xj_world[agree]
+            nrm_sum[a] += nj_world[agree]
+            if get_image is not None:
+                col_sum[a] += _image_colors(get_image, cam_j, j, ui[agree], vi[agree])
+        keep_pix = count >= options.min_consistent_views
+        w = (count[keep_pix] + 1).astype(np.float64)[:, None]
+        points = (pts_sum[keep_pix] / w).astype(np.float32)
+        nrm = nrm_sum[keep_pix]
+        nrm = (nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+        colors = np.clip(np.rint(col_sum[keep_pix] / w), 0, 255).astype(np.uint8)
+        keep = np.zeros(D.shape, dtype=bool)
+        keep[vv[keep_pix], uu[keep_pix]] = True
+        yield FusedChunk(r0, r1, D, N, keep, points, nrm, colors)
+
+
+def fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageGetter | FusionOptions | None = None,
+              options: FusionOptions | None = None, sources: list[int] | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fused points of one reference view.
+
+    ref: reference view index into `meta`; its sources are `meta.sources(ref)` unless given.
+    get_maps(view) -> {'depth': (h, w) float32 scene units, 0 = none; 'normal': (3, h, w) float32,
+        view camera frame} at the final stage resolution (array-likes; None or KeyError = missing
+        view, skipped as a source).
+    get_image(view) -> (H, W, 3) uint8 RGB working image (array-like), or None for black colours.
+    Returns points (M, 3) float32 world frame, normals (M, 3) float32 unit, world frame, facing
+    the reference camera, colors (M, 3) uint8 RGB. Also accepts (ref, meta, get_maps, options).
+    """
+    if isinstance(get_image, FusionOptions):
+        get_image, options = None, get_image
+    options = options or FusionOptions()
+    pts, nrm, col = [], [], []
+    for chunk in iter_fuse_view(ref, meta, get_maps, get_image, options, sources):
+        pts.append(chunk.points)
+        nrm.append(chunk.normals)
+        col.append(chunk.colors)
+    if not pts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+    return np.concatenate(pts), np.concatenate(nrm), np.concatenate(col)
+
+
+def consistency_mask(ref: int, meta: SceneMeta, get_maps: MapsGetter, options: FusionOptions | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Filtered maps of one view at the fusion resolution (H, W), as fusion sees them.
+
+    Returns depth (H, W) float32 and normal (3, H, W) float32 (after upsampling + median, before
+    consistency), and keep (H, W) bool: pixels fusion keeps.
+    """
+    options = options or FusionOptions()
+    d, n, k = [], [], []
+    for chunk in iter_fuse_view(ref, meta, get_maps, None, options):
+        d.append(chunk.depth)
+        n.append(chunk.normal)
+        k.append(chunk.keep)
+    return np.concatenate(d), np.concatenate(n, axis=1), np.concatenate(k)
