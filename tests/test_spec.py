@@ -1,0 +1,243 @@
+"""Job spec: schema, presets, bounds and units, relative path resolution, error messages."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.options import FusionOptions, PatchMatchOptions
+from service.errors import PatchflowInputError
+from service.spec import (
+    PRESETS,
+    ColmapSource,
+    JobSpec,
+    LocalCompute,
+    MvsnetSource,
+    RayCompute,
+    apply_preset,
+    json_schema,
+    load_spec,
+    spec_from_dict,
+    spec_hash,
+    spec_to_yaml,
+)
+
+
+def _d(**kw) -> dict:
+    d = {"name": "job", "scene": {"type": "colmap", "path": "/data/s"}, "output": {"store": "/out/s.zarr"}}
+    d.update(kw)
+    return d
+
+
+def test_minimal_spec_defaults():
+    s = spec_from_dict(_d())
+    assert isinstance(s.scene, ColmapSource)
+    assert s.scene.images_dir == "images" and s.scene.sparse_dir == "sparse"
+    assert isinstance(s.compute, LocalCompute) and s.compute.num_cpus is None
+    assert isinstance(s.patchmatch, PatchMatchOptions) and isinstance(s.fusion, FusionOptions)
+    assert s.ref_views is None and s.depth_range is None
+    assert 1 <= s.num_source_views <= 32 and s.max_image_size_px == 1600
+
+
+def test_discriminated_unions():
+    s = spec_from_dict(
+        _d(
+            scene={"type": "mvsnet", "path": "/d", "images_dir": "../other/images"},
+            compute={"mode": "ray", "address": "ray://head:10001", "num_gpus_per_task": 0.5},
+        )
+    )
+    assert isinstance(s.scene, MvsnetSource) and s.scene.cams_dir == "cams" and s.scene.pair_file == "pair.txt"
+    assert isinstance(s.compute, RayCompute)
+    assert s.compute.num_gpus_per_task == 0.5 and s.compute.num_cpus_per_task == 1 and s.compute.max_retries == 3
+    with pytest.raises(PatchflowInputError, match="scene"):
+        spec_from_dict(_d(scene={"type": "nerf", "path": "/d"}))
+    with pytest.raises(PatchflowInputError, match="compute.address"):
+        spec_from_dict(_d(compute={"mode": "ray"}))
+
+
+def test_frozen_and_extra_forbidden():
+    s = spec_from_dict(_d())
+    with pytest.raises(Exception):
+        s.name = "other"  # frozen
+    with pytest.raises(PatchflowInputError) as ei:
+        spec_from_dict(_d(num_source_veiws=3))
+    assert ei.value.field == "num_source_veiws" and "unknown field" in str(ei.value)
+    with pytest.raises(PatchflowInputError) as ei:
+        spec_from_dict(_d(patchmatch={"iterations": 3}))
+    assert ei.value.field == "patchmatch.iterations"
+
+
+@pytest.mark.parametrize(
+    "update, field",
+    [
+        ({"num_source_views": 0}, "num_source_views"),
+        ({"num_source_views": 100}, "num_source_views"),
+        ({"max_image_size_px": 4}, "max_image_size_px"),
+        ({"max_image_size_px": 100000}, "max_image_size_px"),
+        ({"depth_range": [2.0, 1.0]}, "depth_range"),
+        ({"depth_range": [1.0, 1.0]}, "depth_range"),
+        ({"depth_range": [-1.0, 1.0]}, "depth_range"),
+        ({"depth_range": [1.0, float("nan")]}, "depth_range"),
+        ({"ref_views": []}, "ref_views"),
+        ({"ref_views": ["a.png", "a.png"]}, "ref_views"),
+        ({"name": "has space"}, "name"),
+        ({"compute": {"mode": "ray", "address": "auto", "num_gpus_per_task": -1}}, "compute.num_gpus_per_task"),
+        ({"compute": {"mode": "ray", "address": "auto", "max_retries": 1000}}, "compute.max_retries"),
+        ({"compute": {"mode": "local", "num_cpus": 0}}, "compute.num_cpus"),
+        ({"patchmatch": {"num_selected_views": 0}}, "patchmatch.num_selected_views"),
+        ({"fusion": {"median_kernel_px": 4}}, "fusion"),
+        ({"output": {"store": ""}}, "output.store"),
+    ],
+)
+def test_bounds(update, field):
+    with pytest.raises(PatchflowInputError) as ei:
+        spec_from_dict(_d(**update), source="job.yaml")
+    assert ei.value.field == field, str(ei.value)
+    assert str(ei.value).startswith("job.yaml: ")
+
+
+def test_all_errors_listed():
+    with pytest.raises(PatchflowInputError) as ei:
+        spec_from_dict({"name": "j", "scene": {"type": "colmap"}, "num_source_views": -2}, source="x.yaml")
+    msg = str(ei.value)
+    for f in ("scene.path", "num_source_views", "output"):
+        assert f"'{f}'" in msg, msg
+    assert "3 errors" in msg
+
+
+def test_every_field_described_and_numbers_bounded():
+    schema = json_schema()
+    defs = schema["$defs"]
+    assert set(defs) >= {"ColmapSource", "MvsnetSource", "LocalCompute", "RayCompute", "OutputSpec"}
+
+    def walk(props: dict, where: str):
+        for name, p in props.items():
+            assert p.get("description"), f"{where}.{name} has no description"
+
+    walk(schema["properties"], "JobSpec")
+    for dname, d in defs.items():
+        walk(d.get("properties", {}), dname)
+    # Every plain number of the spec's own models has bounds.
+    for model in (JobSpec, LocalCompute, RayCompute):
+        for name, f in model.model_fields.items():
+            if f.annotation in (int, float) or str(f.annotation) in ("int | None", "float | None"):
+                metas = [type(m).__name__ for m in f.metadata]
+                assert any(m in metas for m in ("Ge", "Gt", "Interval")), f"{model.__name__}.{name}"
+                assert any(m in metas for m in ("Le", "Lt", "Interval")), f"{model.__name__}.{name}"
+    assert "max_image_size_px" in JobSpec.model_fields  # unit in the name
+
+
+def test_relative_paths_resolve_against_spec_folder(tmp_path: Path):
+    sub = tmp_path / "jobs"
+    sub.mkdir()
+    (sub / "job.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "name": "rel",
+                "scene": {"type": "mvsnet", "path": "../scenes/a", "images_dir": "../b/images"},
+                "output": {"store": "out/a.zarr"},
+            }
+        )
+    )
+    s = load_spec(sub / "job.yaml")
+    assert Path(s.scene.path) == (tmp_path / "scenes" / "a").resolve()
+    assert Path(s.output.store) == (sub / "out" / "a.zarr").resolve()
+    assert s.scene.images_dir == "../b/images"  # relative to the scene folder, resolved by the reader
+    # JSON too, and absolute paths stay as they are.
+    (sub / "job.json").write_text(
+        json.dumps({"name": "abs", "scene": {"type": "colmap", "path": "/abs/scene"}, "output": {"store": "/abs/o"}})
+    )
+    s = load_spec(sub / "job.json")
+    assert s.scene.path == "/abs/scene" and s.output.store == "/abs/o"
+
+
+def test_load_spec_errors_name_the_file(tmp_path: Path):
+    with pytest.raises(PatchflowInputError, match="does not exist"):
+        load_spec(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: [unclosed\n")
+    with pytest.raises(PatchflowInputError, match="bad.yaml: not valid YAML"):
+        load_spec(bad)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    with pytest.raises(PatchflowInputError, match="empty"):
+        load_spec(empty)
+    lst = tmp_path / "list.yaml"
+    lst.write_text("- 1\n- 2\n")
+    with pytest.raises(PatchflowInputError, match="mapping"):
+        load_spec(lst)
+    typo = tmp_path / "typo.yaml"
+    typo.write_text(
+        yaml.safe_dump({"name": "t", "scene": {"type": "colmap", "path": "s", "sparse": "x"}, "output": {"store": "o"}})
+    )
+    with pytest.raises(PatchflowInputError) as ei:
+        load_spec(typo)
+    assert str(typo) in str(ei.value) and ei.value.field == "scene.sparse"
+
+
+def test_yaml_round_trip(tmp_path: Path):
+    s = spec_from_dict(_d(ref_views=["a.png"], depth_range=[0.5, 2.0]))
+    f = tmp_path / "s.yaml"
+    f.write_text(spec_to_yaml(s))
+    assert load_spec(f) == s
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_apply_and_validate(name: str, tmp_path: Path):
+    base = spec_from_dict(_d())
+    s = apply_preset(base, name)
+    assert isinstance(s, JobSpec)
+    assert base == spec_from_dict(_d())  # never mutated
+    for key, val in PRESETS[name].items():
+        if isinstance(val, dict):
+            for k2, v2 in val.items():
+                got = getattr(getattr(s, key), k2)
+                assert got == (tuple(v2) if isinstance(v2, list) else v2), (key, k2)
+        else:
+            assert getattr(s, key) == val
+    # A preset result survives the YAML round trip and loads as a spec file.
+    f = tmp_path / f"{name}.yaml"
+    f.write_text(spec_to_yaml(s))
+    assert load_spec(f) == s
+
+
+def test_presets_order_by_cost():
+    def cost(s: JobSpec) -> float:
+        pm = s.patchmatch
+        pix = s.max_image_size_px**2
+        return pix * sum(
+            it * sc * sc * (pm.adaptive_sampling_k + 1) * s.num_source_views
+            for it, sc in zip(pm.iterations_per_scale, pm.scales)
+        )
+
+    base = spec_from_dict(_d())
+    fast, paper, hr = (apply_preset(base, n) for n in ("fast", "paper", "hr"))
+    assert cost(fast) < cost(paper) / 3
+    assert cost(hr) > cost(paper)
+    assert paper.patchmatch.iterations_per_scale == (8, 3, 3)
+    assert paper.patchmatch.num_selected_views == 3 and paper.patchmatch.geometric_consistency
+    assert hr.max_image_size_px > paper.max_image_size_px
+    with pytest.raises(PatchflowInputError, match="unknown preset"):
+        apply_preset(base, "ultra")
+
+
+def test_spec_hash_tracks_results_only():
+    a = spec_from_dict(_d())
+    assert spec_hash(a) == spec_hash(spec_from_dict(_d()))
+    assert len(spec_hash(a)) == 64
+    # Name, store and compute do not change the result.
+    assert spec_hash(a) == spec_hash(spec_from_dict(_d(name="other", output={"store": "/elsewhere"})))
+    assert spec_hash(a) == spec_hash(spec_from_dict(_d(compute={"mode": "ray", "address": "auto"})))
+    # Anything that changes the maps does.
+    for upd in (
+        {"max_image_size_px": 800},
+        {"ref_views": ["x.png"]},
+        {"depth_range": [1.0, 2.0]},
+        {"patchmatch": {"seed": 1}},
+        {"fusion": {"min_consistent_views": 3}},
+        {"scene": {"type": "colmap", "path": "/data/other"}},
+    ):
+        assert spec_hash(spec_from_dict(_d(**upd))) != spec_hash(a), upd
+    assert spec_hash(apply_preset(a, "fast")) != spec_hash(a)
