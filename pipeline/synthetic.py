@@ -200,21 +200,18 @@ def look_at(center, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 # textures
 
 
-def _hash3(ix, iy, iz, seed: int) -> np.ndarray:
-    """Deterministic uint32 hash of integer lattice coordinates -> float64 in [0, 1)."""
+def _mix32(h: np.ndarray) -> np.ndarray:
+    """Avalanche a uint32 array -> float64 in [0, 1)."""
     with np.errstate(over="ignore"):
-        h = (
-            (ix.astype(np.int64) & 0xFFFFFFFF).astype(np.uint32) * np.uint32(0x8DA6B343)
-            ^ (iy.astype(np.int64) & 0xFFFFFFFF).astype(np.uint32) * np.uint32(0xD8163841)
-            ^ (iz.astype(np.int64) & 0xFFFFFFFF).astype(np.uint32) * np.uint32(0xCB1AB31F)
-            ^ np.uint32((seed * 0x165667B1 + 0x27D4EB2F) & 0xFFFFFFFF)
-        )
-        h ^= h >> np.uint32(13)
-        h *= np.uint32(0x5BD1E995)
-        h ^= h >> np.uint32(15)
-        h *= np.uint32(0x27D4EB2F)
-        h ^= h >> np.uint32(16)
-    return h.astype(np.float64) / 4294967296.0
+        h = h ^ (h >> np.uint32(13))
+        h = h * np.uint32(0x5BD1E995)
+        h = h ^ (h >> np.uint32(15))
+        h = h * np.uint32(0x27D4EB2F)
+        h = h ^ (h >> np.uint32(16))
+    return h.astype(np.float64) * (1.0 / 4294967296.0)
+
+
+_PRIMES = (np.uint32(0x8DA6B343), np.uint32(0xD8163841), np.uint32(0xCB1AB31F))
 
 
 def value_noise(p: np.ndarray, freq: float, seed: int) -> np.ndarray:
@@ -224,14 +221,20 @@ def value_noise(p: np.ndarray, freq: float, seed: int) -> np.ndarray:
     f = q - i
     f = f * f * (3.0 - 2.0 * f)
     i = i.astype(np.int64)
+    salt = np.uint32((seed * 0x165667B1 + 0x27D4EB2F) & 0xFFFFFFFF)
+    with np.errstate(over="ignore"):
+        # per-axis hashed lattice coordinates for the two corners along that axis
+        hx = [(i[:, 0] + k).astype(np.uint32) * _PRIMES[0] for k in (0, 1)]
+        hy = [(i[:, 1] + k).astype(np.uint32) * _PRIMES[1] for k in (0, 1)]
+        hz = [(i[:, 2] + k).astype(np.uint32) * _PRIMES[2] ^ salt for k in (0, 1)]
+    w = [(1.0 - f[:, a], f[:, a]) for a in range(3)]
     out = np.zeros(len(p))
     for dx in (0, 1):
-        wx = f[:, 0] if dx else 1.0 - f[:, 0]
         for dy in (0, 1):
-            wy = f[:, 1] if dy else 1.0 - f[:, 1]
+            hxy = hx[dx] ^ hy[dy]
+            wxy = w[0][dx] * w[1][dy]
             for dz in (0, 1):
-                wz = f[:, 2] if dz else 1.0 - f[:, 2]
-                out += wx * wy * wz * _hash3(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed)
+                out += wxy * w[2][dz] * _mix32(hxy ^ hz[dz])
     return out
 
 
