@@ -78,6 +78,17 @@ class PatchMatchOptions(_Frozen):
     ncc_sigma_spatial_px: float = Field(
         3.0, gt=0, le=50, description="Bilateral spatial sigma of the ncc scorer, pixels."
     )
+    ncc_window_radius: int = Field(
+        1,
+        ge=1,
+        le=7,
+        description="ncc scorer: half-size of the square window of supporting samples; 1 is the 3x3 "
+        "pattern with support_dilation_px spacing, r > 1 a (2r+1)^2 window with ncc_window_step_px "
+        "spacing (denser, slower). Adaptive sampling applies to the 3x3 pattern only.",
+    )
+    ncc_window_step_px: int = Field(
+        2, ge=1, le=8, description="ncc scorer: spacing of the window samples when ncc_window_radius > 1, pixels."
+    )
     fused_kernel: Literal["auto", "on", "off"] = Field(
         "auto",
         description="Use the fused supporting-pixel correlation kernel (C++/OpenMP on CPU, Triton on "

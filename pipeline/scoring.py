@@ -21,7 +21,6 @@ contribute 0.
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 
 import torch
@@ -285,10 +284,105 @@ def support_ncc(
     return out
 
 
+# --------------------------------------------------------------------------------------------
+# Scorers built on the primitives
+# --------------------------------------------------------------------------------------------
+
+
+def bilateral_weights(ref_img: Tensor, offsets: Tensor, sigma_color: float, sigma_spatial_px: float) -> Tensor:
+    """Bilateral support weights (Q, H, W) of the ncc scorer.
+
+    ref_img: (1, H, W) intensity in [0, 1]; offsets: (Q, 2) int64. w_q(p) =
+    exp(-(I(p + o_q) - I(p))^2 / (2 sigma_color^2) - |o_q|^2 / (2 sigma_spatial_px^2)), 0 where p + o_q
+    is outside the image.
+    """
+    _, H, W = ref_img.shape
+    out = []
+    for dx, dy in offsets.tolist():
+        shifted = _shift(ref_img[0], int(dx), int(dy), 0, H)
+        inside = _inside_mask(H, W, int(dx), int(dy), 0, H, ref_img.device).to(ref_img.dtype)
+        dc = (shifted - ref_img[0]) ** 2
+        w = torch.exp(-dc / (2 * sigma_color**2) - (dx * dx + dy * dy) / (2 * sigma_spatial_px**2))
+        out.append(w * inside)
+    return torch.stack(out, dim=0)
+
+
+def sample_support_mask(
+    weights: Tensor, k: int, generator: torch.Generator | None = None, centre: int = 4
+) -> Tensor:
+    """Adaptive supporting-pixel sampling (paper Sec. 3.3): keep the centre and draw k of the other
+    Q - 1 supports per pixel without replacement, with probability proportional to `weights`.
+
+    weights: (Q, H, W) >= 0 (coplanarity or bilateral). Returns a (Q, H, W) 0/1 mask of the same
+    dtype; k >= Q - 1 keeps everything. Uses Gumbel top-k on log-weights (ties: tiny epsilon).
+    """
+    Q = weights.shape[0]
+    if k >= Q - 1:
+        return torch.ones_like(weights)
+    logw = torch.log(weights.detach().clamp_min(1e-12))
+    u = torch.rand(weights.shape, generator=generator, device=weights.device, dtype=weights.dtype)
+    g = logw - torch.log(-torch.log(u.clamp(1e-12, 1 - 1e-7)))
+    g[centre] = float("inf")
+    idx = torch.topk(g, k + 1, dim=0).indices
+    mask = torch.zeros_like(weights)
+    mask.scatter_(0, idx, 1.0)
+    return mask
+
+
+def ncc_to_score(ncc: Tensor, score_max: float) -> Tensor:
+    """Photometric log-disbelief of the ncc scorer: (1 - ncc) / 2 * S_max, in [0, S_max]."""
+    return (1.0 - ncc) * (0.5 * score_max)
+
+
+def learned_score(model, corr: Tensor) -> Tensor:
+    """Photometric log-disbelief (S, N, H, W) of correlations corr (S, N, G, H, W) via
+    `model.photometric_score` (..., G) -> (...) in [0, S_max]."""
+    return model.photometric_score(corr.permute(0, 1, 3, 4, 2))
+
+
+def _kernel(name: str, device, mode: str):
+    if mode == "off":
+        return None
+    try:
+        from pipeline import kernels  # noqa: PLC0415 - optional module of the KERNEL engineer
+    except Exception:  # noqa: BLE001
+        if mode == "on":
+            raise
+        return None
+    getter = getattr(kernels, name, None)
+    if getter is None:
+        return None
+    try:
+        return getter(device)
+    except Exception:  # noqa: BLE001
+        if mode == "on":
+            raise
+        return None
+
+
+def correlation_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
+    """`support_correlation` implementation to use: the fused kernel when options allow and it is
+    available (and no gradient is needed), else the plain path."""
+    if needs_grad:
+        return support_correlation
+    return _kernel("get_support_correlation", device, fused_kernel) or support_correlation
+
+
+def ncc_fn(device, fused_kernel: str = "auto"):
+    """`support_ncc` implementation to use (fused kernel or plain path)."""
+    return _kernel("get_support_ncc", device, fused_kernel) or support_ncc
+
+
 __all__ = [
     "support_offsets",
     "support_correlation",
     "support_ncc",
+    "bilateral_weights",
+    "sample_support_mask",
+    "ncc_to_score",
+    "learned_score",
+    "correlation_fn",
+    "ncc_fn",
     "iter_support_samples",
     "CHUNK_ELEMENTS",
     "NCC_MIN_VAR",
@@ -296,4 +390,3 @@ __all__ = [
     "NCC_INVALID",
 ]
 
-_ = math

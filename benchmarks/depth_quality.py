@@ -1,0 +1,197 @@
+"""Depth quality of the PatchMatch engine on hololens_000_dev against the sensor depth.
+
+Runs `pipeline.patchmatch.reconstruct_views` on reference frames 19, 34, 49, 68, 84, 109, 132,
+159, 174 (images 00019.png, ...), each with the three previous frames and the next one as
+sources, at 540x360, and compares the final depth (nearest-upsampled to 540x360) with
+depth_gt/NNNNN.png (uint16 mm) on valid GT pixels (a missing prediction is a miss).
+Reports fraction within 2/5/10 cm, AbsRel and median absolute error per configuration, and the
+margin over the PatchmatchNet reference (36.0 % within 5 cm, 58.5 % within 10 cm, AbsRel 0.077).
+
+Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,learned,learned+gc]
+       [--frames 19,34,...] [--set key=value ...] (PatchMatchOptions overrides, JSON values)
+Reads cameras with pycolmap (COLMAP (0.5, 0.5) pixel centres converted to (0, 0)); depth range
+per view = 1st/99th percentile of its sparse point depths x 0.75 / x 1.25.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipeline.options import PatchMatchOptions  # noqa: E402
+from pipeline.patchmatch import reconstruct_views  # noqa: E402
+from pipeline.types import SceneMeta  # noqa: E402
+
+SCENE = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data")) / "hololens_000_dev"
+FRAMES = (19, 34, 49, 68, 84, 109, 132, 159, 174)
+REFERENCE = {"name": "PatchmatchNet", "within_5cm": 0.360, "within_10cm": 0.585, "abs_rel": 0.077}
+
+
+def read_colmap(scene: Path):
+    """names, K (N,3,3) (0,0)-centre, cam_T_world (N,4,4), per-image sparse depths, size (H, W)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(scene / "sparse"))
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    names, Ks, Ts, sparse = [], [], [], []
+    size = None
+    for im in images:
+        cam = rec.cameras[im.camera_id]
+        K = np.array(cam.calibration_matrix(), dtype=np.float64)
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        T = np.eye(4)
+        T[:3, :] = np.array(im.cam_from_world().matrix())
+        ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
+        X = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3)
+        z = (X @ T[:3, :3].T + T[:3, 3])[:, 2]
+        names.append(im.name)
+        Ks.append(K)
+        Ts.append(T)
+        sparse.append(z[z > 0])
+        size = (cam.height, cam.width)
+    return names, np.stack(Ks), np.stack(Ts), sparse, size
+
+
+def depth_range(z: np.ndarray) -> tuple[float, float]:
+    lo, hi = np.percentile(z, [1, 99])
+    return float(lo * 0.75), float(hi * 1.25)
+
+
+def metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
+    valid = gt > 0
+    p = pred[valid]
+    g = gt[valid]
+    has = (p > 0) & np.isfinite(p)
+    err = np.where(has, np.abs(p - g), np.inf)
+    out = {f"within_{int(t * 100)}cm": float((err <= t).mean()) for t in (0.02, 0.05, 0.10)}
+    out["abs_rel"] = float(np.mean(np.abs(p[has] - g[has]) / g[has])) if has.any() else float("nan")
+    out["median_abs_m"] = float(np.median(np.abs(p[has] - g[has]))) if has.any() else float("nan")
+    out["completeness"] = float(has.mean())
+    out["n"] = int(valid.sum())
+    return out
+
+
+def build_meta(frames, names, K, T, sparse, size, num_src=4):
+    index = {n: i for i, n in enumerate(names)}
+    views: list[int] = []
+    pairs = {}
+    for f in frames:
+        ref = index[f"{f:05d}.png"]
+        srcs = [index[f"{f + d:05d}.png"] for d in (-1, -2, -3, 1)][:num_src]
+        pairs[ref] = srcs
+    # reconstruct refs and their sources (so geometric consistency has the sources' maps); every
+    # reconstructed view uses the same 3-previous + 1-next pattern
+    needed = sorted({v for r, s in pairs.items() for v in [r, *s]})
+    for v in needed:
+        if v not in pairs:
+            num = int(names[v][:5])
+            pairs[v] = [index[f"{num + d:05d}.png"] for d in (-1, -2, -3, 1) if f"{num + d:05d}.png" in index][:num_src]
+    N = len(names)
+    S = max(len(s) for s in pairs.values())
+    pair_arr = -np.ones((N, S), dtype=np.int64)
+    for v, s in pairs.items():
+        pair_arr[v, : len(s)] = s
+    ranges = np.array([depth_range(z) if len(z) > 10 else (0.5, 10.0) for z in sparse])
+    meta = SceneMeta(
+        names=names,
+        K=K,
+        cam_T_world=T,
+        sizes=np.tile(np.array(size, dtype=np.int64), (N, 1)),
+        original_sizes=np.tile(np.array(size, dtype=np.int64), (N, 1)),
+        depth_ranges=ranges,
+        pairs=pair_arr,
+        pair_scores=(pair_arr >= 0).astype(np.float64),
+        ref_views=needed,
+    )
+    return meta, [index[f"{f:05d}.png"] for f in frames], needed
+
+
+CONFIGS = {
+    "ncc": dict(scorer="ncc", geometric_consistency=False),
+    "ncc+gc": dict(scorer="ncc", geometric_consistency=True),
+    "learned": dict(scorer="learned", geometric_consistency=False),
+    "learned+gc": dict(scorer="learned", geometric_consistency=True),
+}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--configs", default="ncc,ncc+gc,learned,learned+gc")
+    ap.add_argument("--frames", default=",".join(str(f) for f in FRAMES))
+    ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave)")
+    ap.add_argument("--json", default="", help="write results to this JSON file")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    frames = [int(f) for f in args.frames.split(",")]
+    names, K, T, sparse, size = read_colmap(SCENE)
+    meta, refs, needed = build_meta(frames, names, K, T, sparse, size)
+    images = [None] * len(names)
+    for v in set(needed) | {j for v in needed for j in meta.sources(v)}:
+        images[v] = cv2.cvtColor(cv2.imread(str(SCENE / "images" / names[v])), cv2.COLOR_BGR2RGB)
+    gts = {r: cv2.imread(str(SCENE / "depth_gt" / names[r]), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0 for r in refs}
+    overrides = {}
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        overrides[k] = json.loads(v)
+    results = {}
+    for cfg in args.configs.split(","):
+        opts = PatchMatchOptions(**{**CONFIGS[cfg], **overrides})
+        model = None
+        if opts.scorer == "learned":
+            try:
+                from pipeline.networks import load_pretrained
+
+                model = load_pretrained("cpu")
+            except Exception as e:  # noqa: BLE001
+                print(f"[{cfg}] skipped: no learned model ({e})")
+                continue
+        t0 = time.perf_counter()
+        maps = reconstruct_views(opts, meta, images, model=model, views=needed)
+        dt = time.perf_counter() - t0
+        per = []
+        acc = {k: [] for k in ("pred", "gt")}
+        for r in refs:
+            d = maps[r].depth.cpu().numpy()
+            gt = gts[r]
+            up = cv2.resize(d, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
+            per.append(metrics(up, gt))
+            acc["pred"].append(up)
+            acc["gt"].append(gt)
+        allm = metrics(np.concatenate([p.ravel() for p in acc["pred"]]), np.concatenate([g.ravel() for g in acc["gt"]]))
+        allm["seconds_per_view"] = dt / len(needed)
+        results[cfg] = {"all": allm, "per_frame": dict(zip(frames, per))}
+        print(f"[{cfg}] {len(needed)} views in {dt:.1f} s ({dt / len(needed):.2f} s/view); "
+              f"per frame within 5cm: " + " ".join(f"{f}:{m['within_5cm']:.2f}" for f, m in zip(frames, per)), flush=True)
+    print()
+    print(f"{'config':<12} {'<2cm':>7} {'<5cm':>7} {'<10cm':>7} {'AbsRel':>7} {'med[m]':>7} {'s/view':>7}")
+    for cfg, r in results.items():
+        a = r["all"]
+        print(f"{cfg:<12} {a['within_2cm']:7.3f} {a['within_5cm']:7.3f} {a['within_10cm']:7.3f} "
+              f"{a['abs_rel']:7.3f} {a['median_abs_m']:7.3f} {a['seconds_per_view']:7.2f}")
+    ref = REFERENCE
+    print(f"{ref['name']:<12} {'':>7} {ref['within_5cm']:7.3f} {ref['within_10cm']:7.3f} {ref['abs_rel']:7.3f}")
+    if "ncc+gc" in results:
+        a = results["ncc+gc"]["all"]
+        print(f"\nncc+gc vs {ref['name']}: within 5cm {100 * (a['within_5cm'] - ref['within_5cm']):+.1f} pts, "
+              f"within 10cm {100 * (a['within_10cm'] - ref['within_10cm']):+.1f} pts, "
+              f"AbsRel {a['abs_rel'] - ref['abs_rel']:+.3f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"overrides": overrides, "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

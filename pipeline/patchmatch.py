@@ -1,0 +1,638 @@
+"""Coarse-to-fine PatchMatch inference (paper Sec. 3): one iteration, one stage, all stages.
+
+Owns plane initialisation, candidate propagation and perturbation, pixelwise view selection,
+candidate scoring (photometric via `pipeline.scoring` + geometric consistency, paper Eq. 5) and
+candidate selection (argmin at inference, sampled with log-probabilities for REINFORCE training).
+Pure tensor functions; no file or store access (the service reads/writes the maps).
+
+A plane per reference pixel is (depth d (H, W), unit normal n (3, H, W), reference frame, facing
+the camera). Candidates are stacked along a leading N axis: index 0 is always the current plane.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .camera import relative_pose, scale_intrinsics, scaled_size
+from .geometry import (
+    face_camera,
+    perturb_normals,
+    pixel_rays,
+    propagate_plane_depth,
+    random_normals,
+    reprojection_error,
+)
+from .options import PatchMatchOptions
+from .scoring import (
+    bilateral_weights,
+    correlation_fn,
+    learned_score,
+    ncc_fn,
+    ncc_to_score,
+    sample_support_mask,
+    support_offsets,
+)
+from .types import SceneMeta, StageMaps, StageProblem, ViewTensors
+
+log = logging.getLogger(__name__)
+
+#: neighbour offsets (dx, dy) of candidate propagation (PatchMatch-RL: +-1, +-3, +-5 on row/column)
+PROPAGATION_OFFSETS: tuple[tuple[int, int], ...] = tuple(
+    [(s * k, 0) for k in (1, 3, 5) for s in (-1, 1)] + [(0, s * k) for k in (1, 3, 5) for s in (-1, 1)]
+)
+#: random candidates appended after propagation: (d', n), (d, n'), (d', n'), (random d, random n)
+NUM_PERTURBED = 4
+#: width (in units of 1 - NCC) of the soft visibility weights of the ncc scorer's views
+NCC_VIEW_SIGMA = 0.6
+#: temperature of the candidate-selection softmax over -score (training policy)
+CANDIDATE_TEMPERATURE = 1.0
+NUM_CANDIDATES = 1 + len(PROPAGATION_OFFSETS) + NUM_PERTURBED
+
+
+# ------------------------------------------------------------------------------------------------
+# Views
+# ------------------------------------------------------------------------------------------------
+
+
+def rgb_to_gray(image: Tensor) -> Tensor:
+    """(3, H, W) RGB in [0, 1] -> (1, H, W) luma (ITU-R 601 weights)."""
+    w = image.new_tensor([0.299, 0.587, 0.114])
+    return (image * w[:, None, None]).sum(dim=0, keepdim=True)
+
+
+def make_view_tensors(
+    image_u8: np.ndarray,
+    K: np.ndarray,
+    cam_T_world: np.ndarray,
+    scale: float,
+    features: Tensor | None = None,
+    coplanarity: Tensor | None = None,
+    device: str | torch.device = "cpu",
+) -> ViewTensors:
+    """One view at `scale` of its working resolution.
+
+    image_u8: (H, W, 3) uint8 RGB at working size; K: (3, 3) working intrinsics ((0, 0) centre
+    convention); cam_T_world: (4, 4) world-to-camera; features (C, h, w) / coplanarity (9, h, w):
+    optional maps, resized bilinearly to (h, w) = scaled_size(H, W, scale) when they differ.
+    Returns ViewTensors with image (3, h, w) float32 in [0, 1] (area-resampled), K scaled by
+    (w / W, h / H).
+    """
+    img = np.asarray(image_u8)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"image_u8 must be (H, W, 3) uint8, got {img.shape} {img.dtype}")
+    H, W = img.shape[:2]
+    h, w = scaled_size(H, W, scale)
+    if (h, w) != (H, W):
+        interp = cv2.INTER_AREA if h < H else cv2.INTER_LINEAR
+        img = cv2.resize(img, (w, h), interpolation=interp)
+    Ks = scale_intrinsics(np.asarray(K, dtype=np.float64), w / W, h / H)
+    image = torch.from_numpy(np.ascontiguousarray(img)).to(device).permute(2, 0, 1).float() / 255.0
+
+    def _fit(x):
+        if x is None:
+            return None
+        x = torch.as_tensor(x).to(device=device, dtype=torch.float32)
+        if tuple(x.shape[-2:]) != (h, w):
+            x = F.interpolate(x[None], size=(h, w), mode="bilinear", align_corners=False)[0]
+        return x
+
+    return ViewTensors(
+        image=image,
+        K=torch.as_tensor(Ks, dtype=torch.float32, device=device),
+        cam_T_world=torch.as_tensor(np.asarray(cam_T_world), dtype=torch.float32, device=device),
+        features=_fit(features),
+        coplanarity=_fit(coplanarity),
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Stage context: everything constant over the iterations of one stage
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StageContext:
+    """Per-stage constants of one reference view (built by `build_context`).
+
+    H, W: reference size; rays (3, H, W) = K_ref^-1 [u, v, 1]; K_ref (3, 3); K_src (S, 3, 3);
+    src_T_ref (S, 4, 4); inv_range (inv_min, inv_max) of the depth range; offsets (Q, 2);
+    support (Q, H, W) base support weights (coplanarity or bilateral); ref (C, H, W) and src
+    (S, C, Hs, Ws): features (learned) or intensities (ncc, C = 1); src_depth: per source a
+    previous-stage depth map (Hm, Wm) or None; K_src_map: per source (3, 3) intrinsics of that map.
+    """
+
+    options: PatchMatchOptions
+    H: int
+    W: int
+    rays: Tensor
+    K_ref: Tensor
+    K_src: Tensor
+    src_T_ref: Tensor
+    depth_range: tuple[float, float]
+    offsets: Tensor
+    support: Tensor
+    ref: Tensor
+    src: Tensor
+    src_centres: Tensor
+    src_depth: list[Tensor | None] = field(default_factory=list)
+    K_src_map: list[Tensor | None] = field(default_factory=list)
+    model: object = None
+
+    @property
+    def num_sources(self) -> int:
+        return int(self.K_src.shape[0])
+
+    @property
+    def use_geometric(self) -> bool:
+        return any(d is not None for d in self.src_depth)
+
+
+def build_context(options: PatchMatchOptions, problem: StageProblem, model=None) -> StageContext:
+    """Precompute the stage constants of `problem` (see StageContext)."""
+    ref = problem.ref
+    if not problem.sources:
+        raise ValueError("StageProblem needs at least one source view")
+    dev = ref.image.device
+    H, W = ref.hw
+    K_ref = ref.K.float()
+    K_src = torch.stack([s.K.float() for s in problem.sources])
+    src_T_ref = torch.stack(
+        [
+            torch.as_tensor(
+                relative_pose(s.cam_T_world.double().cpu().numpy(), ref.cam_T_world.double().cpu().numpy()),
+                dtype=torch.float32,
+                device=dev,
+            )
+            for s in problem.sources
+        ]
+    )
+    sizes = {s.hw for s in problem.sources}
+    if len(sizes) != 1:
+        raise ValueError(f"source views at one stage must share one size, got {sorted(sizes)}")
+    if options.scorer == "learned":
+        if model is None:
+            raise ValueError("scorer 'learned' needs a model")
+        if ref.features is None or ref.coplanarity is None or any(s.features is None for s in problem.sources):
+            raise ValueError("scorer 'learned' needs features for all views and the reference coplanarity")
+        feat_ref = ref.features.float()
+        feat_src = torch.stack([s.features.float() for s in problem.sources])
+        offsets = support_offsets(options.support_dilation_px, 1, device=dev)
+        support = ref.coplanarity.float()
+    else:
+        feat_ref = rgb_to_gray(ref.image.float())
+        feat_src = torch.stack([rgb_to_gray(s.image.float()) for s in problem.sources])
+        radius = options.ncc_window_radius
+        step = options.ncc_window_step_px if radius > 1 else options.support_dilation_px
+        offsets = support_offsets(step, radius, device=dev)
+        support = bilateral_weights(feat_ref, offsets, options.ncc_sigma_color, options.ncc_sigma_spatial_px)
+    R = src_T_ref[:, :3, :3]
+    t = src_T_ref[:, :3, 3]
+    centres = -(R.transpose(1, 2) @ t.unsqueeze(-1)).squeeze(-1)  # S x 3, source centres (ref frame)
+    src_depth: list[Tensor | None] = []
+    K_map: list[Tensor | None] = []
+    use_geo = options.geometric_consistency and problem.stage > 0 and problem.prev_sources is not None
+    for i, s in enumerate(problem.sources):
+        prev = problem.prev_sources[i] if use_geo and i < len(problem.prev_sources) else None
+        if prev is None:
+            src_depth.append(None)
+            K_map.append(None)
+            continue
+        d = prev.depth.to(dev).float()
+        hm, wm = d.shape
+        hs, ws = s.hw
+        src_depth.append(d)
+        K_map.append(torch.as_tensor(scale_intrinsics(s.K.double().cpu().numpy(), wm / ws, hm / hs), dtype=torch.float32, device=dev))
+    dmin, dmax = float(problem.depth_range[0]), float(problem.depth_range[1])
+    if not (0 < dmin < dmax):
+        raise ValueError(f"depth_range must satisfy 0 < min < max, got {problem.depth_range}")
+    return StageContext(
+        options=options,
+        H=H,
+        W=W,
+        rays=pixel_rays(K_ref, H, W),
+        K_ref=K_ref,
+        K_src=K_src,
+        src_T_ref=src_T_ref,
+        depth_range=(dmin, dmax),
+        offsets=offsets,
+        support=support,
+        ref=feat_ref,
+        src=feat_src,
+        src_centres=centres,
+        src_depth=src_depth,
+        K_src_map=K_map,
+        model=model,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Initialisation and candidates
+# ------------------------------------------------------------------------------------------------
+
+
+def random_depths(shape, depth_range, generator=None, device=None) -> Tensor:
+    """Depths uniform in inverse depth over depth_range (min, max); shape e.g. (N, H, W)."""
+    dmin, dmax = depth_range
+    u = torch.rand(shape, generator=generator, device=device)
+    inv = 1.0 / dmax + u * (1.0 / dmin - 1.0 / dmax)
+    return 1.0 / inv
+
+
+def init_planes(ctx: StageContext, generator=None) -> tuple[Tensor, Tensor]:
+    """Random planes: depth (H, W) uniform in inverse depth, normal (3, H, W) facing the camera."""
+    d = random_depths((1, ctx.H, ctx.W), ctx.depth_range, generator, ctx.rays.device)[0]
+    n = random_normals(1, ctx.rays, generator=generator, max_angle_deg=60.0)[0]
+    return d, n
+
+
+def upsample_planes(prev: StageMaps, ctx: StageContext, generator=None) -> tuple[Tensor, Tensor]:
+    """Nearest upsampling of a previous stage's maps to (H, W); invalid depths are re-drawn."""
+    d = prev.depth.to(ctx.rays.device).float()[None, None]
+    n = prev.normal.to(ctx.rays.device).float()[None]
+    d = F.interpolate(d, size=(ctx.H, ctx.W), mode="nearest")[0, 0]
+    n = F.interpolate(n, size=(ctx.H, ctx.W), mode="nearest")[0]
+    dr, nr = init_planes(ctx, generator)
+    bad = ~(d > 0) | ~torch.isfinite(d)
+    d = torch.where(bad, dr, d).clamp(*ctx.depth_range)
+    n = torch.where(bad[None], nr, n)
+    n = n / torch.linalg.vector_norm(n, dim=0, keepdim=True).clamp_min(1e-12)
+    return d, face_camera(n, ctx.rays)
+
+
+def _gather_shift(x: Tensor, dx: int, dy: int) -> Tensor:
+    """out[..., v, u] = x[..., clamp(v + dy), clamp(u + dx)] (border replicated)."""
+    H, W = x.shape[-2:]
+    iy = (torch.arange(H, device=x.device) + dy).clamp(0, H - 1)
+    ix = (torch.arange(W, device=x.device) + dx).clamp(0, W - 1)
+    return x[..., iy, :][..., ix]
+
+
+def _gather_rays(rays: Tensor, dx: int, dy: int) -> Tensor:
+    return _gather_shift(rays, dx, dy)
+
+
+def propose_candidates(
+    ctx: StageContext, depth: Tensor, normal: Tensor, iteration: int, generator=None
+) -> tuple[Tensor, Tensor]:
+    """Candidate planes (N, H, W), (N, 3, H, W) for every pixel.
+
+    Order: current plane; the planes of the 12 neighbours at PROPAGATION_OFFSETS re-intersected
+    with this pixel's ray; then (perturbed depth, current normal), (current depth, perturbed
+    normal), (both perturbed), (random depth, random normal). Perturbations: inverse depth by
+    U(-a, a) * (1/d_min - 1/d_max), a = depth_perturbation * decay^iteration; normals rotated by
+    up to normal_perturbation_deg * decay^iteration. Depths clamped to the depth range.
+    """
+    o = ctx.options
+    rays = ctx.rays
+    ds, ns = [depth], [normal]
+    for dx, dy in PROPAGATION_OFFSETS:
+        dn = _gather_shift(depth, dx, dy)
+        nn_ = _gather_shift(normal, dx, dy)
+        ds.append(propagate_plane_depth(dn, nn_, _gather_rays(rays, dx, dy), rays))
+        ns.append(nn_)
+    f = o.perturbation_decay**iteration
+    dmin, dmax = ctx.depth_range
+    span = 1.0 / dmin - 1.0 / dmax
+    dev = depth.device
+    u = torch.rand((2, ctx.H, ctx.W), generator=generator, device=dev) * 2 - 1
+    inv = (1.0 / depth)[None] + u * (o.depth_perturbation * f * span)
+    inv = inv.clamp(1.0 / dmax, 1.0 / dmin)
+    d_pert = 1.0 / inv
+    n_pert = perturb_normals(normal[None].expand(2, -1, -1, -1), rays, o.normal_perturbation_deg * f, generator)
+    d_rand = random_depths((1, ctx.H, ctx.W), ctx.depth_range, generator, dev)[0]
+    n_rand = random_normals(1, rays, generator=generator, max_angle_deg=60.0)[0]
+    ds += [d_pert[0], depth, d_pert[1], d_rand]
+    ns += [normal, n_pert[0], n_pert[1], n_rand]
+    cd = torch.stack(ds).clamp(dmin, dmax)
+    cn = torch.stack(ns)
+    return cd, cn
+
+
+# ------------------------------------------------------------------------------------------------
+# Scoring
+# ------------------------------------------------------------------------------------------------
+
+
+def photometric_scores(
+    ctx: StageContext, depth: Tensor, normal: Tensor, weights: Tensor, need_corr: bool = False
+) -> tuple[Tensor, Tensor | None]:
+    """Per-view photometric log-disbelief (S, N, H, W) in [0, S_max] of candidates depth (N, H, W),
+    normal (N, 3, H, W), with support weights (Q, H, W). Also returns the learned correlations of
+    candidate 0 (S, G, H, W) when need_corr (learned scorer; None for ncc)."""
+    o = ctx.options
+    dev = depth.device
+    if o.scorer == "ncc":
+        fn = ncc_fn(dev, o.fused_kernel)
+        ncc = fn(ctx.ref, ctx.src, depth, normal, ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets, weights)
+        return ncc_to_score(ncc, o.score_max), None
+    model = ctx.model
+    grad = torch.is_grad_enabled() and (
+        weights.requires_grad or ctx.ref.requires_grad or ctx.src.requires_grad
+        or any(p.requires_grad for p in model.parameters())
+    )
+    fn = correlation_fn(dev, o.fused_kernel, needs_grad=grad)
+    corr = fn(ctx.ref, ctx.src, depth, normal, ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets, weights, model.num_groups)
+    score = learned_score(model, corr)
+    return score, (corr[:, 0] if need_corr else None)
+
+
+def geometric_errors(ctx: StageContext, depth: Tensor) -> Tensor | None:
+    """Capped forward-backward reprojection errors min(E_i, G_max) (S, N, H, W) of candidate
+    depths (N, H, W) through the sources' previous-stage depth (G_max where missing/invalid), or
+    None when geometric consistency is off for this stage."""
+    if not ctx.use_geometric:
+        return None
+    gmax = ctx.options.geometric_max_px
+    out = []
+    for i, d_src in enumerate(ctx.src_depth):
+        if d_src is None:
+            out.append(torch.full_like(depth, gmax))
+            continue
+        e = reprojection_error(
+            depth, ctx.K_ref, ctx.K_src[i : i + 1], ctx.src_T_ref[i : i + 1], d_src[None],
+            K_src_map=ctx.K_src_map[i][None], mode="nearest", invalid_value=gmax,
+        )[0]
+        out.append(e.clamp_max(gmax))
+    return torch.stack(out)
+
+
+def geometric_priors(ctx: StageContext, depth: Tensor, normal: Tensor) -> Tensor:
+    """View-selection priors (S, H, W, 3) at planes depth (H, W), normal (3, H, W):
+    triangulation angle (rad) between the rays from the reference and the source centre to the
+    3D point X, incidence angle (rad) between the normal and the direction X -> source centre,
+    and log(z_src / d_ref) (depth ratio)."""
+    X = depth[None] * ctx.rays  # 3 x H x W
+    to_ref = -X / torch.linalg.vector_norm(X, dim=0, keepdim=True).clamp_min(1e-12)
+    to_src = ctx.src_centres[:, :, None, None] - X[None]
+    to_src = to_src / torch.linalg.vector_norm(to_src, dim=1, keepdim=True).clamp_min(1e-12)
+    tri = torch.acos((to_src * to_ref[None]).sum(1).clamp(-1, 1))
+    inc = torch.acos((to_src * normal[None]).sum(1).clamp(-1, 1))
+    R = ctx.src_T_ref[:, :3, :3]
+    t = ctx.src_T_ref[:, :3, 3]
+    z_src = torch.einsum("sj,jhw->shw", R[:, 2], X) + t[:, 2, None, None]
+    ratio = torch.log(z_src.clamp_min(1e-6) / depth.clamp_min(1e-6)[None])
+    return torch.stack([tri, inc, ratio], dim=-1)
+
+
+@dataclass
+class ViewSelection:
+    """visibility (S, H, W) >= 0 summing to 1 over the selected views (0 elsewhere); selected
+    (k, H, W) int64 view indices; log_prob (H, W) of the selection under the view policy (only when
+    sampled, else None)."""
+
+    visibility: Tensor
+    selected: Tensor
+    log_prob: Tensor | None = None
+
+
+def select_views(
+    ctx: StageContext,
+    pho_current: Tensor,
+    corr_current: Tensor | None,
+    depth: Tensor,
+    normal: Tensor,
+    sample: bool = False,
+    generator=None,
+) -> ViewSelection:
+    """Pixelwise view selection (step 1) from the per-view scores of the current plane.
+
+    pho_current: (S, H, W) photometric log-disbelief of the current plane per source.
+    ncc: top-k lowest score, soft weights exp(-c^2 / (2 NCC_VIEW_SIGMA^2)) with c = 1 - NCC.
+    learned: logits = model.view_logits(corr (S, H, W, G), priors (S, H, W, 3)); top-k (or
+    Gumbel top-k sampling when `sample`, with its Plackett-Luce log-probability), weights =
+    softmax of the selected logits.
+    """
+    o = ctx.options
+    S = ctx.num_sources
+    k = min(o.num_selected_views, S)
+    if o.scorer == "ncc":
+        c = pho_current * (2.0 / o.score_max)
+        logits = -c
+        soft = torch.exp(-(c**2) / (2 * NCC_VIEW_SIGMA**2))
+    else:
+        priors = geometric_priors(ctx, depth, normal)
+        logits = ctx.model.view_logits(corr_current.permute(0, 2, 3, 1), priors)
+        soft = None
+    log_prob = None
+    if sample:
+        u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
+        g = logits.detach() - torch.log(-torch.log(u.clamp(1e-12, 1 - 1e-7)))
+        selected = torch.topk(g, k, dim=0).indices
+        lp = torch.zeros_like(logits[0])
+        remaining = torch.ones_like(logits, dtype=torch.bool)
+        for j in range(k):
+            masked = torch.where(remaining, logits, torch.full_like(logits, -float("inf")))
+            lse = torch.logsumexp(masked, dim=0)
+            lp = lp + torch.gather(logits, 0, selected[j : j + 1])[0] - lse
+            remaining = remaining.scatter(0, selected[j : j + 1], False)
+        log_prob = lp
+    else:
+        selected = torch.topk(logits.detach(), k, dim=0).indices
+    sel_mask = torch.zeros_like(logits, dtype=torch.bool).scatter(0, selected, True)
+    if soft is None:
+        masked = torch.where(sel_mask, logits, torch.full_like(logits, -float("inf")))
+        vis = torch.softmax(masked, dim=0)
+    else:
+        w = soft * sel_mask
+        total = w.sum(0, keepdim=True)
+        vis = torch.where(total > 1e-8, w / total.clamp_min(1e-8), sel_mask.float() / k)
+    return ViewSelection(visibility=vis, selected=selected, log_prob=log_prob)
+
+
+@dataclass
+class IterationResult:
+    """One PatchMatch iteration's output.
+
+    depth (H, W), normal (3, H, W), visibility (S, H, W), score (H, W): the selected planes.
+    candidate_depth (N, H, W), candidate_normal (N, 3, H, W), candidate_score (N, H, W): all
+    scored candidates (for the training losses); chosen (H, W) int64 candidate index.
+    candidate_log_prob (H, W) and view_log_prob (H, W): log-probabilities of the chosen
+    candidate / view selection under the policies (only when sampled, else None); both carry
+    gradients w.r.t. features, support weights and network outputs when grad is enabled.
+    """
+
+    depth: Tensor
+    normal: Tensor
+    visibility: Tensor
+    score: Tensor
+    candidate_depth: Tensor
+    candidate_normal: Tensor
+    candidate_score: Tensor
+    chosen: Tensor
+    candidate_log_prob: Tensor | None = None
+    view_log_prob: Tensor | None = None
+
+
+def patchmatch_iteration(
+    ctx: StageContext,
+    depth: Tensor,
+    normal: Tensor,
+    iteration: int,
+    generator: torch.Generator | None = None,
+    sample: bool = False,
+    epsilon: float = 0.0,
+) -> IterationResult:
+    """One PatchMatch iteration: view selection, propagation, scoring, selection.
+
+    depth (H, W), normal (3, H, W): current planes. iteration: index within the stage (controls
+    the perturbation size). sample=False: argmin selection (inference). sample=True (training):
+    views by Gumbel top-k from the view logits, candidate by epsilon-greedy over
+    softmax(-score / CANDIDATE_TEMPERATURE) (sampled with probability `epsilon`, else argmin);
+    log-probabilities returned.
+    Scores: S = sum_i v_i (S_pho_i + w min(E_i, G_max)) (paper Eq. 5, w = resolved geometric
+    weight; the geometric part only when the context has previous-stage source depths).
+    """
+    o = ctx.options
+    cd, cn = propose_candidates(ctx, depth, normal, iteration, generator)
+    weights = ctx.support
+    if o.adaptive_sampling_k < 8 and ctx.offsets.shape[0] == 9:
+        weights = weights * sample_support_mask(weights, o.adaptive_sampling_k, generator)
+    pho, corr0 = photometric_scores(ctx, cd, cn, weights, need_corr=o.scorer == "learned")
+    sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=sample, generator=generator)
+    total = pho
+    geo = geometric_errors(ctx, cd)
+    if geo is not None:
+        total = total + o.resolved_geometric_weight() * geo
+    score = (sel.visibility[:, None] * total).sum(dim=0)  # N x H x W
+    cand_lp = None
+    if sample:
+        logp = torch.log_softmax(-score / CANDIDATE_TEMPERATURE, dim=0)
+        greedy = torch.argmin(score.detach(), dim=0)
+        u = torch.rand(greedy.shape, generator=generator, device=greedy.device)
+        gum = torch.rand(score.shape, generator=generator, device=greedy.device).clamp(1e-12, 1 - 1e-7)
+        drawn = torch.argmax(logp.detach() - torch.log(-torch.log(gum)), dim=0)
+        chosen = torch.where(u < epsilon, drawn, greedy)
+        cand_lp = torch.gather(logp, 0, chosen[None])[0]
+    else:
+        chosen = torch.argmin(score.detach(), dim=0)
+    idx = chosen[None]
+    new_d = torch.gather(cd, 0, idx)[0]
+    new_n = torch.gather(cn, 0, idx[:, None].expand(1, 3, -1, -1))[0]
+    new_s = torch.gather(score, 0, idx)[0]
+    return IterationResult(
+        depth=new_d.detach(),
+        normal=new_n.detach(),
+        visibility=sel.visibility,
+        score=new_s,
+        candidate_depth=cd,
+        candidate_normal=cn,
+        candidate_score=score,
+        chosen=chosen,
+        candidate_log_prob=cand_lp,
+        view_log_prob=sel.log_prob,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Stage and scene drivers
+# ------------------------------------------------------------------------------------------------
+
+
+def stage_generator(options: PatchMatchOptions, stage: int, device, salt: int = 0) -> torch.Generator:
+    """Deterministic generator of one stage (seed, stage, salt e.g. the view index)."""
+    g = torch.Generator(device=device)
+    g.manual_seed(int(options.seed) * 1_000_003 + stage * 7919 + int(salt) * 104_729)
+    return g
+
+
+def run_stage(
+    options: PatchMatchOptions, problem: StageProblem, model=None, generator: torch.Generator | None = None
+) -> StageMaps:
+    """Run all iterations of one stage for one reference view (inference, no gradients).
+
+    Stage 0 starts from random planes; later stages from the nearest-upsampled `prev_ref`.
+    Geometric consistency uses `prev_sources` when options.geometric_consistency and stage > 0.
+    Returns StageMaps at the reference view's resolution.
+    """
+    dev = problem.ref.image.device
+    if generator is None:
+        generator = stage_generator(options, problem.stage, dev, problem.extra.get("view", 0))
+    with torch.no_grad():
+        ctx = build_context(options, problem, model)
+        if problem.stage == 0 or problem.prev_ref is None:
+            depth, normal = init_planes(ctx, generator)
+        else:
+            depth, normal = upsample_planes(problem.prev_ref, ctx, generator)
+        n_iter = options.iterations_per_scale[problem.stage]
+        res = None
+        for it in range(n_iter):
+            res = patchmatch_iteration(ctx, depth, normal, it, generator)
+            depth, normal = res.depth, res.normal
+        return StageMaps(
+            depth=depth.float().contiguous(),
+            normal=normal.float().contiguous(),
+            visibility=res.visibility.float().contiguous(),
+            score=res.score.float().contiguous(),
+        )
+
+
+def _network_scale_index(scale: float) -> int:
+    from .networks import NETWORK_SCALES  # noqa: PLC0415
+
+    return int(np.argmin([abs(math.log(scale / s)) for s in NETWORK_SCALES]))
+
+
+def reconstruct_views(
+    options: PatchMatchOptions,
+    meta: SceneMeta,
+    images: list[np.ndarray],
+    model=None,
+    views: list[int] | None = None,
+    progress=None,
+    device: str | torch.device = "cpu",
+) -> dict[int, StageMaps]:
+    """All stages for the given views (default meta.ref_views), everything in memory.
+
+    images: per scene view (index as in meta) (H, W, 3) uint8 RGB at working size (entries of
+    views nobody uses may be None). Stage-major: every view finishes stage k before any starts
+    stage k + 1, so geometric consistency sees the sources' stage-k maps (a source outside
+    `views` has none and contributes the constant G_max). learned: features via model.extract.
+    progress: optional callable(stage, view) called after each (stage, view).
+    Returns the finest-stage maps per view.
+    """
+    views = list(meta.ref_views if views is None else views)
+    needed = sorted(set(views) | {j for v in views for j in meta.sources(v)})
+    feats: dict[int, tuple[list[Tensor], list[Tensor]]] = {}
+    if options.scorer == "learned":
+        if model is None:
+            raise ValueError("scorer 'learned' needs a model")
+        with torch.no_grad():
+            for j in needed:
+                img = torch.from_numpy(np.ascontiguousarray(images[j])).to(device).permute(2, 0, 1).float()[None] / 255
+                f, c = model.extract(img)
+                feats[j] = ([x[0] for x in f], [x[0] for x in c])
+    prev: dict[int, StageMaps] = {}
+    for stage, scale in enumerate(options.scales):
+        cur: dict[int, StageMaps] = {}
+        si = _network_scale_index(scale) if options.scorer == "learned" else None
+
+        def vt(j):
+            f = c = None
+            if si is not None:
+                f, c = feats[j][0][si], feats[j][1][si]
+            return make_view_tensors(images[j], meta.K[j], meta.cam_T_world[j], scale, f, c, device)
+
+        cache = {j: vt(j) for j in needed}
+        for v in views:
+            srcs = meta.sources(v)
+            problem = StageProblem(
+                stage=stage,
+                ref=cache[v],
+                sources=[cache[j] for j in srcs],
+                depth_range=(float(meta.depth_ranges[v][0]), float(meta.depth_ranges[v][1])),
+                prev_ref=prev.get(v),
+                prev_sources=[prev.get(j) for j in srcs] if stage > 0 else None,
+                extra={"view": v},
+            )
+            cur[v] = run_stage(options, problem, model)
+            if progress is not None:
+                progress(stage, v)
+        prev = cur
+    return prev
