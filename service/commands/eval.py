@@ -1,0 +1,205 @@
+"""Evaluate a fused cloud or per-view depth maps against ground truth.
+
+Cloud (ETH3D-style accuracy / completeness / F1 at each threshold, scene units):
+  patchflow eval --cloud fused.ply --gt-cloud gt.ply --thresholds 0.02,0.05 --json out.json
+Depth maps, matched by file stem (.npy, .pfm, COLMAP .bin, 16-bit .png); a ground-truth pixel
+without a prediction counts as a miss; predictions are resized (nearest) to the gt grid:
+  patchflow eval --depth-dir export/depth --gt-depth-dir scene/depth_gt --gt-scale 0.001
+(--gt-scale 0.001: HoloLens depth_gt is uint16 millimetres, predictions in metres.)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import PatchflowInputError
+
+DEPTH_EXTS = (".npy", ".pfm", ".bin", ".png", ".tif", ".tiff", ".exr")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("point cloud")
+    g.add_argument("--cloud", help="reconstructed cloud (.ply, or .npy (M, 3))")
+    g.add_argument("--gt-cloud", help="ground-truth cloud (.ply, .pcd, .xyz via Open3D, or .npy)")
+    g.add_argument("--thresholds", default="0.02,0.05", help="distance thresholds, scene units (default 0.02,0.05)")
+    g.add_argument("--max-points", type=int, default=0,
+                   help="randomly keep at most this many points of each cloud (0: all)")
+    d = parser.add_argument_group("depth maps")
+    d.add_argument("--depth-dir", help="folder of predicted depth maps")
+    d.add_argument("--gt-depth-dir", help="folder of ground-truth depth maps (same stems)")
+    d.add_argument("--gt-scale", type=float, default=1.0, help="multiply gt values by this (0.001: mm -> m)")
+    d.add_argument("--pred-scale", type=float, default=1.0, help="multiply predicted values by this")
+    d.add_argument("--depth-thresholds", default="0.01,0.02,0.05",
+                   help="absolute depth error thresholds, scene units after scaling")
+    d.add_argument("--rel-thresholds", default="0.01,0.02,0.05", help="relative depth error thresholds")
+    parser.add_argument("--json", help="also write the metrics as JSON here")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="patchflow eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure(p)
+    return p
+
+
+def _floats(text: str, field: str) -> list[float]:
+    try:
+        vals = [float(x) for x in str(text).split(",") if x.strip()]
+    except ValueError:
+        raise PatchflowInputError(f"expected comma-separated numbers, got {text!r}", field=field) from None
+    if any(v <= 0 for v in vals):
+        raise PatchflowInputError(f"thresholds must be positive, got {text!r}", field=field)
+    return vals
+
+
+def read_cloud(path: str | Path, field: str) -> np.ndarray:
+    """(M, 3) float64 points of a cloud file; PatchflowInputError naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise PatchflowInputError("file not found", path=str(path), field=field)
+    if path.suffix.lower() == ".npy":
+        pts = np.load(path)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise PatchflowInputError(f"expected an (M, 3) array, got {pts.shape}", path=str(path), field=field)
+        return np.asarray(pts[:, :3], dtype=np.float64)
+    if path.suffix.lower() == ".ply":
+        from storage.export import read_ply
+
+        try:
+            return read_ply(path)["points"].astype(np.float64)
+        except (ValueError, KeyError):
+            pass  # faces before vertices, list properties...: let Open3D try
+    import open3d as o3d
+
+    pc = o3d.io.read_point_cloud(str(path))
+    pts = np.asarray(pc.points, dtype=np.float64)
+    if len(pts) == 0:
+        raise PatchflowInputError("no points could be read", path=str(path), field=field)
+    return pts
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """(H, W) float64 depth map of one file (values unscaled)."""
+    from storage.export import read_colmap_bin, read_pfm
+
+    suf = path.suffix.lower()
+    if suf == ".npy":
+        a = np.load(path)
+    elif suf == ".pfm":
+        a = read_pfm(path)
+    elif suf == ".bin":
+        a = read_colmap_bin(path)
+    else:
+        import cv2
+
+        a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)
+        if a is None:
+            raise PatchflowInputError("cannot read this depth image", path=str(path))
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim != 2:
+        raise PatchflowInputError(f"expected an (H, W) depth map, got {a.shape}", path=str(path))
+    return a
+
+
+def _depth_files(folder: Path, field: str) -> dict[str, Path]:
+    if not folder.is_dir():
+        raise PatchflowInputError("folder not found", path=str(folder), field=field)
+    out: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.is_file() and p.suffix.lower() in DEPTH_EXTS:
+            key = p.name.split(".")[0]  # '00003.png.geometric.bin' -> '00003'
+            if p.suffix.lower() == ".bin" and key in out and ".geometric." not in p.name:
+                continue  # prefer COLMAP's geometric over photometric maps
+            out[key] = p
+    return out
+
+
+def eval_depth(args) -> dict:
+    from pipeline.evaluation import DepthMetrics
+    from storage.export import resize_nearest
+
+    pred_files = _depth_files(Path(args.depth_dir), "--depth-dir")
+    gt_files = _depth_files(Path(args.gt_depth_dir), "--gt-depth-dir")
+    common = sorted(set(pred_files) & set(gt_files))
+    if not common:
+        raise PatchflowInputError(f"no file stem in common with {args.gt_depth_dir}", path=args.depth_dir,
+                                  field="--depth-dir")
+    acc = DepthMetrics(_floats(args.depth_thresholds, "--depth-thresholds"),
+                       _floats(args.rel_thresholds, "--rel-thresholds"))
+    for key in common:
+        gt = read_depth(gt_files[key]) * args.gt_scale
+        pred = read_depth(pred_files[key]) * args.pred_scale
+        if pred.shape != gt.shape:
+            pred = resize_nearest(pred, gt.shape)
+        acc.add(pred, gt)
+    res = acc.result()
+    res["missing_predictions"] = sorted(set(gt_files) - set(pred_files))
+    return res
+
+
+def eval_cloud(args) -> dict:
+    from pipeline.evaluation import cloud_metrics
+
+    pred = read_cloud(args.cloud, "--cloud")
+    gt = read_cloud(args.gt_cloud, "--gt-cloud")
+    rng = np.random.default_rng(0)
+    if args.max_points and len(pred) > args.max_points:
+        pred = pred[rng.choice(len(pred), args.max_points, replace=False)]
+    if args.max_points and len(gt) > args.max_points:
+        gt = gt[rng.choice(len(gt), args.max_points, replace=False)]
+    return cloud_metrics(pred, gt, _floats(args.thresholds, "--thresholds"))
+
+
+def format_cloud_table(res: dict) -> str:
+    lines = [f"cloud: {res['num_pred']} points vs {res['num_gt']} ground-truth points",
+             f"{'threshold':>10} {'accuracy %':>11} {'completeness %':>15} {'F1':>7}"]
+    for t, r in res["thresholds"].items():
+        lines.append(f"{t:>10} {100 * r['accuracy']:>11.2f} {100 * r['completeness']:>15.2f} {100 * r['f1']:>7.2f}")
+    return "\n".join(lines)
+
+
+def format_depth_table(res: dict) -> str:
+    lines = [f"depth: {res['num_views']} views, {res['num_gt_pixels']} gt pixels",
+             f"  completeness      {100 * res['completeness']:.2f} %",
+             f"  AbsRel            {res['abs_rel']:.5f}",
+             f"  median abs error  {res['median_abs_error']:.5g}",
+             f"  mean abs error    {res['mean_abs_error']:.5g}",
+             f"  RMSE              {res['rmse']:.5g}"]
+    for t, f in res["within"].items():
+        lines.append(f"  |err| < {t:<9} {100 * f:.2f} % of gt pixels")
+    for t, f in res["within_rel"].items():
+        lines.append(f"  |err|/gt < {t:<6} {100 * f:.2f} % of gt pixels")
+    if res.get("missing_predictions"):
+        lines.append(f"  {len(res['missing_predictions'])} gt maps without a prediction (not counted)")
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    want_cloud = bool(args.cloud or args.gt_cloud)
+    want_depth = bool(args.depth_dir or args.gt_depth_dir)
+    if not (want_cloud or want_depth):
+        raise PatchflowInputError("give --cloud and --gt-cloud, or --depth-dir and --gt-depth-dir")
+    if want_cloud and not (args.cloud and args.gt_cloud):
+        raise PatchflowInputError("cloud evaluation needs both --cloud and --gt-cloud",
+                                  field="--gt-cloud" if args.cloud else "--cloud")
+    if want_depth and not (args.depth_dir and args.gt_depth_dir):
+        raise PatchflowInputError("depth evaluation needs both --depth-dir and --gt-depth-dir",
+                                  field="--gt-depth-dir" if args.depth_dir else "--depth-dir")
+    out: dict = {}
+    if want_cloud:
+        out["cloud"] = eval_cloud(args)
+        print(format_cloud_table(out["cloud"]))
+    if want_depth:
+        out["depth"] = eval_depth(args)
+        print(format_depth_table(out["depth"]))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2, default=float))
+        print(f"metrics written to {args.json}", file=sys.stderr)
+    return 0
