@@ -1,0 +1,141 @@
+"""The `patchflow` console script: argparse front end over service/commands/<name>.py.
+
+Each command module exposes `configure(parser)` and `main(args) -> int` and is imported
+lazily, so `patchflow --help` stays fast and lists every command even when one module is
+missing (that command then says it is unavailable). User errors (PatchflowInputError,
+StoreError) become `error: <message>` on stderr and exit code 2, without a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Callable, Sequence
+
+# name -> one-line help, in the order shown by `patchflow --help`.
+COMMANDS: dict[str, str] = {
+    "demo": "reconstruct the built-in synthetic scene locally (the quickest first run)",
+    "run": "run a job spec (YAML/JSON) locally with an embedded Ray instance",
+    "submit": "submit a job spec to a Ray cluster through the Ray Jobs API",
+    "status": "show the status of a submitted Ray job",
+    "cancel": "stop a submitted Ray job",
+    "logs": "print the logs of a submitted Ray job",
+    "inspect": "summarise the contents of a job store",
+    "spec": "print the job spec JSON schema, presets or a template",
+    "export": "export maps and point clouds from a job store",
+    "eval": "evaluate depth maps or point clouds against ground truth",
+    "train": "train the learned scorer",
+    "serve": "start the REST trigger (FastAPI)",
+}
+
+EPILOG = """\
+examples:
+  patchflow demo --out outputs/demo        synthetic scene, local, ~1-3 minutes on 2 cores
+  patchflow run job.yaml --preset fast     local run of your own scene
+  patchflow submit job.yaml --address http://HEAD:8265
+  patchflow status raysubmit_XXXX --address http://HEAD:8265
+
+A job writes everything to one Zarr store (spec field output.store); rerunning a job skips
+work whose outputs are complete. Exit codes: 0 ok, 1 failure, 2 bad input.
+"""
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    from service.errors import PatchflowInputError
+
+    types: list[type[BaseException]] = [PatchflowInputError]
+    try:
+        from storage.store import StoreError  # store engineer's
+
+        types.append(StoreError)
+    except Exception:  # store module not there yet, or it does not define StoreError
+        pass
+    return tuple(types)
+
+
+def _load_command(name: str):
+    """The command module, or None with the reason when it cannot be imported."""
+    try:
+        return importlib.import_module(f"service.commands.{name}"), None
+    except ModuleNotFoundError as err:
+        return None, f"module {err.name} is not available"
+    except Exception as err:  # noqa: BLE001 - a broken module must not break the whole CLI
+        return None, f"{type(err).__name__}: {err}"
+
+
+def _unavailable(name: str, reason: str) -> Callable[[argparse.Namespace], int]:
+    def main(args: argparse.Namespace) -> int:
+        print(f"error: command '{name}' is unavailable in this installation ({reason})", file=sys.stderr)
+        return 1
+
+    return main
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argparse tree. Only the `only` command's module is imported (others are listed with
+    their one-line help); with `only=None` no command module is imported."""
+    parser = argparse.ArgumentParser(
+        prog="patchflow",
+        description="patchflow: learned PatchMatch multi-view stereo as a batch service. "
+        "Calibrated photos in; per-view depth/normal/visibility maps and a fused, "
+        "coloured, oriented point cloud (PLY) out.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"patchflow {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, help_text in COMMANDS.items():
+        if name != only:
+            sub.add_parser(name, help=help_text, add_help=False)
+            continue
+        module, reason = _load_command(name)
+        doc = (module.__doc__ or "").strip() if module is not None else ""
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=doc or help_text,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        if module is None:
+            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+            p.set_defaults(_main=_unavailable(name, reason))
+            continue
+        module.configure(p)
+        p.set_defaults(_main=module.main)
+    return parser
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("patchflow")
+    except Exception:  # noqa: BLE001
+        return "unknown"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `patchflow` console script; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # Import only the chosen command (fast startup, and one broken module cannot break others).
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    only = chosen if chosen in COMMANDS else None
+    parser = build_parser(only=only)
+    args = parser.parse_args(argv)
+    if getattr(args, "_main", None) is None:
+        parser.print_help()
+        return 0 if not argv else 2
+    user_errors = _user_error_types()
+    try:
+        code = args._main(args)
+    except user_errors as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,302 @@
+"""Ray cluster helpers: the Jobs API client used by submit/status/cancel/logs, and
+`LocalCluster`, a real multi-node Ray cluster on this machine for tests and benchmarks.
+
+`LocalCluster` starts `ray start --head ... --block` and worker `ray start --address ...
+--block` as subprocesses in their own process groups and temp dir, and stops exactly those
+processes (and their descendants) by PID: SIGTERM, then SIGKILL after a grace period
+(gcs_server may ignore SIGTERM). It never runs `ray stop`.
+"""
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from service.errors import PatchflowInputError
+
+__all__ = ["jobs_client", "resolve_address", "LocalCluster", "free_port"]
+
+
+# ----------------------------------------------------------------------------- Jobs API
+def resolve_address(address: str | None) -> str:
+    """The dashboard (Jobs API) address: the argument, else $RAY_API_SERVER_ADDRESS/$RAY_ADDRESS."""
+    addr = address or os.environ.get("RAY_API_SERVER_ADDRESS") or os.environ.get("RAY_ADDRESS")
+    if not addr:
+        raise PatchflowInputError(
+            "no Ray cluster address: pass --address http://HEAD:8265 (the head's dashboard port) "
+            "or set RAY_API_SERVER_ADDRESS",
+            field="--address",
+        )
+    if "://" not in addr:
+        addr = "http://" + addr
+    return addr
+
+
+def jobs_client(address: str | None):
+    """A `JobSubmissionClient` for the cluster's dashboard; PatchflowInputError when unreachable."""
+    from ray.job_submission import JobSubmissionClient
+
+    addr = resolve_address(address)
+    try:
+        return JobSubmissionClient(addr)
+    except Exception as err:  # ConnectionError, ValueError for a bad scheme
+        raise PatchflowInputError(
+            f"cannot reach the Ray Jobs API at {addr} ({type(err).__name__}: {err}); pass the "
+            "head's dashboard address, e.g. http://HEAD:8265",
+            field="--address",
+        ) from None
+
+
+def job_call(fn, job_id: str, *args, **kwargs):
+    """Run a client call, turning 'no such job' into a PatchflowInputError."""
+    try:
+        return fn(job_id, *args, **kwargs)
+    except RuntimeError as err:
+        text = str(err)
+        if "404" in text or "does not exist" in text or "not found" in text.lower():
+            raise PatchflowInputError(f"no Ray job with id '{job_id}' on this cluster",
+                                      field="job id") from None
+        raise
+
+
+# ----------------------------------------------------------------------------- local cluster
+def free_port() -> int:
+    """A TCP port that is free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ray_exe() -> str:
+    cand = Path(sys.executable).with_name("ray")
+    return str(cand) if cand.exists() else (shutil.which("ray") or "ray")
+
+
+def _children_map() -> dict[int, list[int]]:
+    out: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                stat = f.read()
+            ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        out.setdefault(ppid, []).append(int(d))
+    return out
+
+
+def descendants(pid: int) -> list[int]:
+    """PIDs of all live descendants of `pid` (Linux /proc; empty elsewhere)."""
+    if not os.path.isdir("/proc"):
+        return []
+    kids = _children_map()
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for c in kids.get(p, []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+        return state not in ("Z", "X")
+    except OSError:
+        try:
+            os.kill(pid, 0)
+            return True
+        except OSError:
+            return False
+
+
+def stop_process_tree(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """Stop a process we started and everything below it: SIGTERM, then SIGKILL."""
+    pids = [proc.pid] + descendants(proc.pid)
+    pgid = proc.pid  # started with start_new_session=True
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        pids = list(dict.fromkeys(pids + descendants(proc.pid)))
+        try:
+            os.killpg(pgid, sig)
+        except OSError:
+            pass
+        for p in pids:
+            try:
+                os.kill(p, sig)
+            except OSError:
+                pass
+        deadline = time.monotonic() + (grace_s if sig == signal.SIGTERM else 5.0)
+        while time.monotonic() < deadline:
+            proc.poll()
+            if not any(_alive(p) for p in pids):
+                break
+            time.sleep(0.1)
+        else:
+            continue
+        break
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        pass
+
+
+class LocalCluster:
+    """A real Ray cluster of `num_nodes` nodes on 127.0.0.1, one `ray start` process each.
+
+    Use as a context manager or call start()/stop(). Attributes after start: `gcs_address`
+    ('127.0.0.1:PORT', for ray.init), `dashboard_url` ('http://127.0.0.1:PORT', Jobs API),
+    `temp_dir`, `procs` (Popen per node), `env` (environment the nodes run with; clients
+    must use it too: it carries RAY_AUTH_MODE=token and this cluster's RAY_AUTH_TOKEN).
+    auth_token: None = a fresh random token; '' = token auth disabled.
+    Worker processes of the nodes are children of their raylets, so `stop()` finds them.
+    """
+
+    def __init__(self, num_nodes: int = 2, num_cpus_per_node: int = 1, *, temp_dir: str | None = None,
+                 env: dict[str, str] | None = None, start_timeout_s: float = 60.0,
+                 auth_token: str | None = None):
+        self.num_nodes = int(num_nodes)
+        self.num_cpus = int(num_cpus_per_node)
+        # Ray socket paths must stay short (AF_UNIX limit ~107 bytes): use a short temp root.
+        self._own_tmp = temp_dir is None
+        self.temp_dir = temp_dir or tempfile.mkdtemp(prefix="pfray", dir="/tmp")
+        self.env = {**os.environ, **(env or {})}
+        # Make `patchflow` and the venv's python visible to job entrypoints.
+        bindir = str(Path(sys.executable).parent)
+        self.env["PATH"] = bindir + os.pathsep + self.env.get("PATH", "")
+        self.env.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        self.env.pop("RAY_ADDRESS", None)
+        # `ray start` turns token auth on by itself when ~/.ray/auth_token exists (any earlier
+        # local ray.init() writes one) and clients then need RAY_AUTH_MODE=token. Make it
+        # explicit and private to this cluster: its own token, passed to every node and to
+        # every client started with `self.env`.
+        if auth_token is None:
+            auth_token = secrets.token_hex(16)
+        if auth_token:
+            self.env["RAY_AUTH_MODE"] = "token"
+            self.env["RAY_AUTH_TOKEN"] = auth_token
+            self.env.pop("RAY_AUTH_TOKEN_PATH", None)
+        else:
+            self.env["RAY_AUTH_MODE"] = "disabled"
+        self.auth_token = auth_token
+        self.start_timeout_s = start_timeout_s
+        self.procs: list[subprocess.Popen] = []
+        self.logs: list[Path] = []
+        self.port = self.dashboard_port = 0
+
+    @property
+    def gcs_address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    @property
+    def dashboard_url(self) -> str:
+        return f"http://127.0.0.1:{self.dashboard_port}"
+
+    def _spawn(self, args: list[str], log_name: str) -> subprocess.Popen:
+        log = Path(self.temp_dir) / log_name
+        self.logs.append(log)
+        fh = open(log, "wb")
+        try:
+            p = subprocess.Popen([_ray_exe(), "start", *args, "--block"], stdout=fh,
+                                 stderr=subprocess.STDOUT, env=self.env, start_new_session=True,
+                                 cwd=self.temp_dir)
+        finally:
+            fh.close()
+        self.procs.append(p)
+        return p
+
+    def start(self) -> "LocalCluster":
+        self.port = free_port()
+        self.dashboard_port = free_port()
+        common = [f"--num-cpus={self.num_cpus}", "--num-gpus=0", f"--temp-dir={self.temp_dir}",
+                  "--disable-usage-stats"]
+        self._spawn(["--head", f"--port={self.port}", "--node-ip-address=127.0.0.1",
+                     "--dashboard-host=127.0.0.1", f"--dashboard-port={self.dashboard_port}",
+                     f"--dashboard-agent-listen-port={free_port()}",
+                     f"--ray-client-server-port={free_port()}", *common], "head.log")
+        self._wait_nodes(1)
+        for i in range(1, self.num_nodes):
+            self._spawn([f"--address={self.gcs_address}", "--node-ip-address=127.0.0.1",
+                         f"--dashboard-agent-listen-port={free_port()}", *common], f"worker{i}.log")
+        self._wait_nodes(self.num_nodes)
+        self._wait_jobs_api()
+        return self
+
+    def _check_procs(self) -> None:
+        for p, log in zip(self.procs, self.logs):
+            if p.poll() is not None:
+                tail = log.read_text(errors="replace")[-3000:] if log.exists() else ""
+                raise RuntimeError(f"ray start exited with {p.returncode}:\n{tail}")
+
+    def _wait_nodes(self, n: int) -> None:
+        deadline = time.monotonic() + self.start_timeout_s
+        while time.monotonic() < deadline:
+            self._check_procs()
+            if self._count_nodes() >= n:
+                return
+            time.sleep(0.5)
+        raise TimeoutError(f"Ray cluster did not reach {n} nodes in {self.start_timeout_s:.0f} s")
+
+    def _count_nodes(self) -> int:
+        """Alive raylets counted from the GCS with a short-lived subprocess client."""
+        code = (
+            "import ray,sys\n"
+            f"ray.init(address='{self.gcs_address}', logging_level='ERROR', log_to_driver=False)\n"
+            "print(sum(1 for n in ray.nodes() if n['Alive']))\n"
+        )
+        try:
+            out = subprocess.run([sys.executable, "-c", code], env=self.env, capture_output=True,
+                                 text=True, timeout=30)
+        except subprocess.TimeoutExpired:
+            return 0
+        try:
+            return int(out.stdout.strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            return 0
+
+    def _wait_jobs_api(self) -> None:
+        import urllib.request
+
+        deadline = time.monotonic() + self.start_timeout_s
+        while time.monotonic() < deadline:
+            self._check_procs()
+            req = urllib.request.Request(self.dashboard_url + "/api/version")
+            if self.auth_token:
+                req.add_header("Authorization", f"Bearer {self.auth_token}")
+            try:
+                with urllib.request.urlopen(req, timeout=2) as r:
+                    if r.status == 200:
+                        return
+            except OSError:
+                pass
+            time.sleep(0.5)
+        raise TimeoutError(f"Ray Jobs API at {self.dashboard_url} did not come up")
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        """Stop the nodes this object started (workers first), by PID; never `ray stop`."""
+        for p in reversed(self.procs):
+            stop_process_tree(p, grace_s=grace_s)
+        self.procs.clear()
+        if self._own_tmp:
+            shutil.rmtree(self.temp_dir, ignore_errors=True)
+
+    def __enter__(self) -> "LocalCluster":
+        try:
+            return self.start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()

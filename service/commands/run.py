@@ -1,0 +1,60 @@
+"""Run a job spec with Ray: locally (embedded Ray, the default) or on a cluster (--address).
+
+Reads the spec (YAML or JSON), applies an optional preset, imports the scene into the job's
+store, runs every feature / PatchMatch stage / fusion task and writes the PLY. Work whose
+outputs are already complete in the store is skipped, so rerunning after a crash resumes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", help="job spec file (.yaml, .yml or .json)")
+    parser.add_argument("--preset", metavar="NAME",
+                        help="apply a named preset on top of the spec (fast, paper, hr)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="recompute outputs that are already complete in the store")
+    parser.add_argument("--address", metavar="ADDR",
+                        help="Ray address to connect to instead of the spec's compute mode: "
+                        "'local' (embedded Ray), 'auto' (the cluster this machine belongs to, "
+                        "what `patchflow submit` uses) or HOST:PORT / ray://HOST:10001")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def print_summary(summary: dict, as_json: bool = False) -> None:
+    if as_json:
+        print(json.dumps(summary, indent=2, default=str))
+        return
+    state = summary.get("state")
+    print(f"job {summary.get('name')}: {state} (run {summary.get('run_id')})")
+    computed = summary.get("computed", {})
+    skipped = summary.get("skipped", {})
+    timings = summary.get("timings", {})
+    for group, total in summary.get("counts", {}).items():
+        t = timings.get(group)
+        tt = f", finished at {t:.1f} s" if t is not None else ""
+        print(f"  {group:>9}: {total} tasks, {computed.get(group, 0)} computed, "
+              f"{skipped.get(group, 0)} skipped{tt}")
+    if "total" in timings:
+        print(f"  wall time: {timings['total']:.1f} s")
+    print(f"  store: {summary.get('store')}")
+    if summary.get("ply"):
+        print(f"  point cloud: {summary['ply']}")
+
+
+def main(args: argparse.Namespace) -> int:
+    from service.runner import run_job
+    from service.spec import apply_preset, load_spec
+
+    spec = load_spec(args.spec)
+    if args.preset:
+        spec = apply_preset(spec, args.preset)
+    summary = run_job(spec, address=args.address, progress=not args.no_progress,
+                      overwrite=args.overwrite)
+    sys.stderr.flush()
+    print_summary(summary, as_json=args.json)
+    return 0 if summary.get("state") == "done" else 1

@@ -1,0 +1,241 @@
+"""Driver of one job: connect to Ray, import the scene, submit the task graph, follow it.
+
+`run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/api.py) call.
+Local mode starts an in-process Ray instance (no dashboard); cluster mode connects to an
+address. The driver alone sets the store's state attribute (running / done / failed /
+cancelled); tasks only write their own arrays. Progress is one tqdm bar per stage, updated
+as tasks finish.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+from service import dag, steps
+from service.errors import PatchflowInputError
+from service.spec import JobSpec
+
+log = logging.getLogger(__name__)
+
+__all__ = ["run_job", "JobCancelled", "open_or_create_store"]
+
+_INIT_LOCK = threading.Lock()
+
+
+class JobCancelled(Exception):
+    """Raised inside the driver loop when `cancel_event` is set (caught by run_job)."""
+
+
+def open_or_create_store(spec: JobSpec):
+    """The job's store, created on first use (StoreMismatchError when it holds another job)."""
+    from storage.store import JobStore
+
+    from service.spec import spec_hash
+
+    return JobStore.create(spec.output.store, spec.model_dump_json(), spec_hash=spec_hash(spec))
+
+
+def _ray_init(spec: JobSpec, address: str | None) -> bool:
+    """Connect to Ray; returns True when this call started the connection (and must stop it)."""
+    import ray
+
+    with _INIT_LOCK:
+        if ray.is_initialized():
+            return False
+        kwargs: dict[str, Any] = dict(
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            log_to_driver=True,
+        )
+        if address is None and spec.compute.mode == "ray":
+            address = spec.compute.address
+        if address is None or address == "local":
+            num_cpus = getattr(spec.compute, "num_cpus", None) or os.cpu_count() or 1
+            ray.init(address="local", num_cpus=int(num_cpus), **kwargs)
+        else:
+            kwargs.pop("include_dashboard")
+            ray.init(address=address, **kwargs)
+        return True
+
+
+class _Progress:
+    """One tqdm bar per group (features, stage0.., fusion), or nothing when disabled."""
+
+    def __init__(self, totals: dict[str, int], skipped: dict[str, int], enabled: bool):
+        self.bars: dict[str, Any] = {}
+        if not enabled:
+            return
+        from tqdm import tqdm
+
+        for pos, (name, total) in enumerate(totals.items()):
+            bar = tqdm(total=total, desc=f"{name:>8}", unit="task", position=pos, leave=True,
+                       dynamic_ncols=True)
+            bar.update(skipped.get(name, 0))
+            self.bars[name] = bar
+
+    def update(self, name: str) -> None:
+        bar = self.bars.get(name)
+        if bar is not None:
+            bar.update(1)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+
+
+def run_job(
+    spec: JobSpec,
+    *,
+    address: str | None = None,
+    progress: bool = True,
+    cancel_event: threading.Event | None = None,
+    overwrite: bool = False,
+    on_event: Callable[[dict], None] | None = None,
+) -> dict:
+    """Run `spec` to completion and return a summary dict.
+
+    address: None = the spec's compute mode (local: in-process Ray; ray: its address);
+        'local' forces local mode; anything else is a Ray address ('auto', 'ray://h:10001').
+    progress: show tqdm bars on stderr.
+    cancel_event: when set, pending tasks are cancelled and the summary says 'cancelled'.
+    overwrite: recompute outputs that are already complete.
+    on_event: called with {'task', 'group', 'done', 'total'} after each finished task (the
+        REST API uses it for per-stage progress).
+
+    Summary keys: state, store, ply, run_id, timings (seconds per group and total), computed
+    and skipped (task counts per group), counts (totals per group).
+    Raises PatchflowInputError for bad input; task failures re-raise the task's exception
+    after setting the store state to 'failed'.
+    """
+    import ray
+
+    t_start = time.perf_counter()
+    run_id = uuid.uuid4().hex[:12]
+    store = open_or_create_store(spec)
+    store_path = str(spec.output.store)
+    store.set_state("running")
+    started = False
+    state = "failed"
+    try:
+        t0 = time.perf_counter()
+        imported = steps.import_step(spec, store, overwrite=overwrite)
+        t_import = time.perf_counter() - t0
+        meta = store.read_scene()
+        if not meta.ref_views:
+            raise PatchflowInputError("the job has no reference views to reconstruct", field="ref_views")
+        started = _ray_init(spec, address)
+        opts = dag.task_options(spec, ray.cluster_resources())
+        dag.check_resources(opts, ray.nodes())
+        plan = dag.plan_job(spec, meta, store, overwrite=overwrite)
+        totals = plan.totals()
+        skipped: dict[str, int] = {}
+        for tid in plan.complete:
+            g = plan.group_name(tid)
+            skipped[g] = skipped.get(g, 0) + 1
+        submitted = dag.submit_plan(plan, spec, store_path, run_id=run_id, overwrite=overwrite,
+                                    options=opts)
+        log.info("job %s run %s: %d tasks submitted, %d complete", spec.name, run_id,
+                 len(submitted), len(plan.complete))
+        bars = _Progress(totals, skipped, progress)
+        done_count = dict(skipped)
+        computed: dict[str, int] = {}
+        group_t0: dict[str, float] = {}
+        group_end: dict[str, float] = {}
+        results: dict[str, Any] = {}
+        pending = list(submitted)
+        t_graph = time.perf_counter()
+        try:
+            while pending:
+                if cancel_event is not None and cancel_event.is_set():
+                    raise JobCancelled()
+                ready, pending = ray.wait(pending, num_returns=1, timeout=0.25)
+                for r in ready:
+                    tid = submitted[r]
+                    res = _get(r)  # re-raises the task's exception
+                    g = plan.group_name(tid)
+                    group_t0.setdefault(g, t_graph)
+                    group_end[g] = time.perf_counter()
+                    done_count[g] = done_count.get(g, 0) + 1
+                    if isinstance(res, dict) and res.get("skipped"):
+                        skipped[g] = skipped.get(g, 0) + 1
+                    else:
+                        computed[g] = computed.get(g, 0) + 1
+                    if tid.kind == "ply":
+                        results["ply"] = res
+                    bars.update(g)
+                    if on_event is not None:
+                        on_event({"task": tid.label(), "group": g, "done": done_count[g],
+                                  "total": totals.get(g, 0)})
+        except BaseException:
+            for r in pending:
+                try:
+                    ray.cancel(r, force=True)
+                except Exception:  # noqa: BLE001 - already finished or gone
+                    pass
+            raise
+        finally:
+            bars.close()
+        state = "done"
+        ply = (results.get("ply") or {}).get("ply")
+        timings = {g: round(group_end[g] - t_graph, 3) for g in group_end}
+        timings["import"] = round(t_import, 3)
+        timings["total"] = round(time.perf_counter() - t_start, 3)
+        return {
+            "state": state,
+            "name": spec.name,
+            "run_id": run_id,
+            "store": store_path,
+            "ply": ply,
+            "num_views": imported["num_views"],
+            "ref_views": list(plan.stage_views[-1]),
+            "timings": timings,
+            "computed": computed,
+            "skipped": skipped,
+            "counts": totals,
+        }
+    except JobCancelled:
+        state = "cancelled"
+        return {"state": state, "name": spec.name, "run_id": run_id, "store": store_path,
+                "ply": None, "timings": {"total": round(time.perf_counter() - t_start, 3)},
+                "computed": {}, "skipped": {}, "counts": {}}
+    finally:
+        try:
+            store.set_state(state)
+        except Exception:  # noqa: BLE001 - do not hide the real error
+            log.exception("could not record job state %s", state)
+        if started:
+            ray.shutdown()
+
+
+def _get(ref):
+    """ray.get that re-raises user errors from tasks as themselves (clean CLI/REST message)."""
+    import ray
+
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as err:
+        cause = getattr(err, "cause", None)
+        if isinstance(cause, _user_errors()):
+            raise cause from None
+        raise
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    types: list[type[BaseException]] = [PatchflowInputError]
+    try:
+        from storage.store import StoreError
+
+        types.append(StoreError)
+    except Exception:  # noqa: BLE001
+        pass
+    return tuple(types)
+
+
+def ply_path(summary: dict) -> Path | None:
+    p = summary.get("ply")
+    return Path(p) if p else None

@@ -1,0 +1,296 @@
+"""The job's steps: import, features, one PatchMatch stage of one view, fusion.
+
+Each step is a plain function `step(spec, store, ..., overwrite=False) -> dict`: it reads its
+inputs from the job store, calls a pure `pipeline` function, writes its outputs and writes
+their done-marker last. A step whose outputs are complete returns at once (unless
+`overwrite`), so a restarted job redoes only unfinished work. Steps know nothing about Ray;
+`service/dag.py` wraps them in tasks. They return small dicts (never arrays), which travel
+as Ray results.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from service.spec import JobSpec
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "import_step",
+    "features_step",
+    "stage_step",
+    "fusion_step",
+    "stage_seed",
+    "task_record",
+    "needed_views",
+]
+
+# Per-process caches: a Ray worker runs many tasks of the same job.
+_LOCK = threading.Lock()
+_MODELS: dict[str, Any] = {}
+_SCENES: dict[tuple[str, str], Any] = {}
+
+
+def stage_seed(base_seed: int, stage: int, view: int) -> int:
+    """Seed of the random initialisation/perturbation of one (stage, view) task.
+
+    Derived from `PatchMatchOptions.seed` only, so results do not depend on which worker runs
+    a task or in which order tasks run.
+    """
+    state = np.random.SeedSequence([int(base_seed), int(stage), int(view)]).generate_state(2)
+    return ((int(state[0]) << 32) | int(state[1])) & 0x7FFF_FFFF_FFFF_FFFF
+
+
+def task_record(run_id: str | None, **extra: Any) -> dict:
+    """Who computed an output: run id, pid, host, time (stored with the output's done-marker)."""
+    rec = {
+        "run_id": run_id or "",
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "time": time.time(),
+    }
+    rec.update(extra)
+    return rec
+
+
+def _device() -> str:
+    import torch
+
+    # Ray hides GPUs from tasks that did not ask for one (CUDA_VISIBLE_DEVICES=""), so this
+    # picks CUDA exactly when the task was given a GPU.
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def get_model(device: str):
+    """The pretrained learned scorer, loaded once per process and device."""
+    with _LOCK:
+        model = _MODELS.get(device)
+        if model is None:
+            from pipeline.networks import load_pretrained
+
+            model = load_pretrained(device=device)
+            _MODELS[device] = model
+        return model
+
+
+def _scene(store) -> Any:
+    """SceneMeta of the store, read once per process (it never changes within a job)."""
+    key = (str(getattr(store, "path", id(store))), str(getattr(store, "job_json", "")))
+    with _LOCK:
+        meta = _SCENES.get(key)
+    if meta is None:
+        meta = store.read_scene()
+        with _LOCK:
+            if len(_SCENES) > 8:
+                _SCENES.clear()
+            _SCENES[key] = meta
+    return meta
+
+
+def needed_views(meta, spec: JobSpec) -> list[list[int]]:
+    """Views computed at each stage (list over stages of sorted view indices).
+
+    The finest stage computes the reference views. With geometric consistency a stage-k task
+    reads the stage-(k-1) maps of all its source views, so stage k-1 covers the closure:
+    needed[k-1] = needed[k] + sources of needed[k].
+    """
+    opts = spec.patchmatch
+    num_stages = len(opts.scales)
+    need: list[set[int]] = [set() for _ in range(num_stages)]
+    need[-1] = {int(v) for v in meta.ref_views}
+    for k in range(num_stages - 1, 0, -1):
+        below = set(need[k])
+        if opts.geometric_consistency:
+            for v in need[k]:
+                below.update(meta.sources(v))
+        need[k - 1] = below
+    return [sorted(s) for s in need]
+
+
+# ----------------------------------------------------------------------------- steps
+def import_step(spec: JobSpec, store, overwrite: bool = False) -> dict:
+    """Write cameras and working-size images to the store (resumable; see service/importer)."""
+    from service.importer import import_scene
+
+    t0 = time.perf_counter()
+    meta = import_scene(spec, store, overwrite=overwrite)
+    return {
+        "step": "import",
+        "num_views": int(meta.num_views),
+        "ref_views": [int(v) for v in meta.ref_views],
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def features_step(
+    spec: JobSpec, store, view: int, overwrite: bool = False, *, run_id: str | None = None
+) -> dict:
+    """Features + coplanarity of one image at the 3 network scales, stored float16.
+
+    Only the learned scorer uses them; with `scorer='ncc'` this is a no-op.
+    """
+    out = {"step": "features", "view": int(view), "skipped": False, "computed": False}
+    if spec.patchmatch.scorer != "learned":
+        out["skipped"] = True
+        out["reason"] = "ncc scorer needs no features"
+        return out
+    if not overwrite and store.features_done(view):
+        out["skipped"] = True
+        return out
+    import torch
+
+    t0 = time.perf_counter()
+    device = _device()
+    model = get_model(device)
+    rgb = store.read_image(view)  # (H, W, 3) uint8
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device)
+    x = x.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # 1 x 3 x H x W
+    with torch.no_grad():
+        feats, cops = model.extract(x)
+    record = task_record(run_id, device=device)
+    for s, (f, c) in enumerate(zip(feats, cops)):
+        store.write_features(s, view, f[0].to(torch.float16).cpu().numpy(), attrs=record,
+                             overwrite=overwrite)
+        store.write_coplanarity(s, view, c[0].to(torch.float16).cpu().numpy(), attrs=record,
+                                overwrite=overwrite)
+    out["computed"] = True
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _nearest_network_scale(scale: float) -> int:
+    from pipeline.networks import NETWORK_SCALES
+
+    return int(np.argmin([abs(np.log(scale / s)) for s in NETWORK_SCALES]))
+
+
+def _as_tensor(a, device: str, dtype=None):
+    import torch
+
+    if a is None:
+        return None
+    t = a if isinstance(a, torch.Tensor) else torch.from_numpy(np.asarray(a))
+    if dtype is not None:
+        t = t.to(dtype)
+    return t.to(device)
+
+
+def _maps_to(maps, device: str):
+    """StageMaps with float32 tensors on `device` (the store may hand back numpy arrays)."""
+    import torch
+
+    from pipeline.types import StageMaps
+
+    if maps is None:
+        return None
+    return StageMaps(
+        depth=_as_tensor(maps.depth, device, torch.float32),
+        normal=_as_tensor(maps.normal, device, torch.float32),
+        visibility=_as_tensor(maps.visibility, device, torch.float32),
+        score=_as_tensor(maps.score, device, torch.float32),
+    )
+
+
+def _maps_to_cpu(maps):
+    import torch
+
+    from pipeline.types import StageMaps
+
+    def cpu(t):
+        return t.detach().to("cpu", torch.float32).contiguous() if isinstance(t, torch.Tensor) else t
+
+    return StageMaps(depth=cpu(maps.depth), normal=cpu(maps.normal),
+                     visibility=cpu(maps.visibility), score=cpu(maps.score))
+
+
+def stage_step(
+    spec: JobSpec,
+    store,
+    stage: int,
+    view: int,
+    overwrite: bool = False,
+    *,
+    run_id: str | None = None,
+) -> dict:
+    """One PatchMatch stage of one reference view: read inputs, `run_stage`, write StageMaps.
+
+    Reads the view's and its sources' images (and features for the learned scorer), their
+    cameras, this view's stage-1 maps and (geometric consistency) the sources' stage-1 maps.
+    Writes the maps with a record of who computed them (run id, pid, host, time) and the
+    done-marker last.
+    """
+    out = {"step": "stage", "stage": int(stage), "view": int(view), "skipped": False,
+           "computed": False}
+    if not overwrite and store.maps_done(stage, view):
+        out["skipped"] = True
+        return out
+    import torch
+
+    from pipeline.patchmatch import make_view_tensors, run_stage
+    from pipeline.types import StageProblem
+
+    t0 = time.perf_counter()
+    opts = spec.patchmatch
+    meta = _scene(store)
+    device = _device()
+    scale = float(opts.scales[stage])
+    learned = opts.scorer == "learned"
+    s_idx = _nearest_network_scale(scale) if learned else None
+    sources = meta.sources(view)
+
+    def view_tensors(j: int):
+        feats = cop = None
+        if learned:
+            feats = _as_tensor(store.read_features(s_idx, j), device, torch.float32)
+            cop = _as_tensor(store.read_coplanarity(s_idx, j), device, torch.float32)
+        return make_view_tensors(
+            store.read_image(j),
+            np.asarray(meta.K[j]),
+            np.asarray(meta.cam_T_world[j]),
+            scale,
+            features=feats,
+            coplanarity=cop,
+            device=device,
+        )
+
+    prev_ref = prev_sources = None
+    if stage > 0:
+        prev_ref = _maps_to(store.read_maps(stage - 1, view), device)
+        if opts.geometric_consistency:
+            prev_sources = [
+                _maps_to(store.read_maps(stage - 1, j), device) if store.maps_done(stage - 1, j) else None
+                for j in sources
+            ]
+    problem = StageProblem(
+        stage=int(stage),
+        ref=view_tensors(view),
+        sources=[view_tensors(j) for j in sources],
+        depth_range=(float(meta.depth_ranges[view][0]), float(meta.depth_ranges[view][1])),
+        prev_ref=prev_ref,
+        prev_sources=prev_sources,
+    )
+    seed = stage_seed(opts.seed, stage, view)
+    generator = torch.Generator(device=device)
+    generator.manual_seed(seed)
+    model = get_model(device) if learned else None
+    with torch.no_grad():
+        maps = run_stage(opts, problem, model=model, generator=generator)
+    seconds = time.perf_counter() - t0
+    record = task_record(run_id, seconds=seconds, seed=seed, device=device)
+    store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
+    out.update(computed=True, seconds=seconds, pid=record["pid"])
+    return out
+
+
+def fusion_step(*args, **kwargs):
+    """Fusion of a group of reference views into one fused part (service/fusion_step.py)."""
+    from service import fusion_step as _fusion
+
+    return _fusion.fusion_step(*args, **kwargs)
