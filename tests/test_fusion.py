@@ -258,3 +258,43 @@ def test_zarr_arrays_and_colours(tmp_path):
     # legacy call order (ref, meta, get_maps, options)
     p_legacy = fuse_view(1, meta, maps.get, opts)[0]
     np.testing.assert_array_equal(p_legacy, a[0])
+
+
+def synthetic_meta(sc, num_sources=4) -> SceneMeta:
+    """SceneMeta of a pipeline.synthetic scene (working = original size)."""
+    from pipeline.synthetic import view_pairs
+
+    pairs, scores = view_pairs(sc, num_sources=num_sources)
+    N, (H, W) = sc.num_views, sc.hw
+    return SceneMeta(names=list(sc.names), K=sc.K, cam_T_world=sc.cam_T_world,
+                     sizes=np.tile([H, W], (N, 1)), original_sizes=np.tile([H, W], (N, 1)),
+                     depth_ranges=sc.depth_ranges, pairs=pairs, pair_scores=scores, ref_views=list(range(N)))
+
+
+def test_synthetic_demo_scene_accuracy():
+    """pipeline.synthetic 'demo' scene, exact maps + 0.1% depth noise: >= 95% of the fused points
+    of every view lie within 1% of the exact depth along their own pixel ray."""
+    from pipeline.synthetic import cast_depth, make_scene
+
+    sc = make_scene("demo", num_views=8, height=72, width=96, seed=0, num_surface_points=30000)
+    meta = synthetic_meta(sc)
+    rng = np.random.default_rng(3)
+    maps = {i: {"depth": (sc.depth[i] * (1 + 0.001 * rng.standard_normal(sc.depth[i].shape))).astype(np.float32),
+                "normal": np.ascontiguousarray(sc.normal[i].transpose(2, 0, 1))} for i in range(sc.num_views)}
+    opts = FusionOptions(rows_per_chunk=32)
+    cloud = []
+    for ref in range(sc.num_views):
+        pts, nrm, col = fuse_view(ref, meta, maps.get, lambda j: sc.images[j], opts)
+        assert len(pts) > 0.3 * int((sc.depth[ref] > 0).sum())
+        T = meta.cam_T_world[ref]
+        x = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        uv = (x @ meta.K[ref].T)[:, :2] / x[:, 2:3]
+        true = cast_depth(sc, ref, uv)
+        rel = np.abs(x[:, 2] - true) / np.maximum(true, 1e-9)
+        assert np.mean((true > 0) & (rel < 0.01)) >= 0.95
+        cloud.append(pts)
+    m = cloud_metrics(np.concatenate(cloud), sc.points, thresholds=(0.02, 0.05))
+    for t, r in m["thresholds"].items():
+        print(f"\n[fusion synthetic demo, 8 views 96x72] threshold {t}: accuracy {100 * r['accuracy']:.1f}% "
+              f"completeness {100 * r['completeness']:.1f}% F1 {100 * r['f1']:.1f}")
+    assert m["thresholds"]["0.05"]["f1"] > 0.5
