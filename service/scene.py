@@ -945,7 +945,7 @@ def read_scene(spec: JobSpec) -> LoadedScene:
             if name not in index:
                 close = [n for n in raw.names if Path(n).stem == Path(name).stem][:3]
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise _err(f"image '{name}' is not in the scene{hint}", None, f"ref_views[{k}]")
+                raise _err(f"image '{name}' is not in the scene{hint}", root, f"ref_views[{k}]")
             ref_views.append(index[name])
 
     K_work = np.zeros_like(raw.K)
