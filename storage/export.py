@@ -352,14 +352,28 @@ def _quat_wxyz(R: np.ndarray) -> np.ndarray:
 
 
 def write_colmap_text_model(folder: str | os.PathLike, names: list[str], K: np.ndarray,
-                            cam_T_world: np.ndarray, sizes: np.ndarray) -> Path:
-    """cameras.txt (one PINHOLE camera per image), images.txt (no keypoints), empty points3D.txt.
+                            cam_T_world: np.ndarray, sizes: np.ndarray, points: np.ndarray | None = None,
+                            observations: list[tuple[np.ndarray, np.ndarray]] | None = None,
+                            colors: np.ndarray | None = None) -> Path:
+    """COLMAP text model: cameras.txt (one PINHOLE camera per image), images.txt, points3D.txt.
 
     K: (N, 3, 3) intrinsics at `sizes` (N, 2) (H, W), (0, 0) pixel-centre convention (COLMAP's
-    is (0.5, 0.5), so cx, cy are shifted by +0.5 here); cam_T_world: (N, 4, 4).
+    is (0.5, 0.5), so cx, cy and keypoints are shifted by +0.5 here); cam_T_world: (N, 4, 4).
+    points: (P, 3) world points; observations: per image (point ids (M,) int, uv (M, 2) pixels);
+    colors: (P, 3) uint8. COLMAP's fusion picks the images to compare from shared points, so a
+    dense workspace needs them. Points observed fewer than twice are dropped.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    n_img = len(names)
+    obs = observations if observations is not None else [(np.zeros(0, np.int64), np.zeros((0, 2)))] * n_img
+    P = 0 if points is None else len(points)
+    tracks: list[list[tuple[int, int]]] = [[] for _ in range(P)]
+    for i, (pid, _) in enumerate(obs):
+        for k, p in enumerate(np.asarray(pid, dtype=np.int64)):
+            tracks[p].append((i + 1, k))
+    keep = np.array([len(t) >= 2 for t in tracks], dtype=bool)
+    new_id = np.cumsum(keep)  # 1-based ids of kept points
     with open(folder / "cameras.txt", "w") as fc, open(folder / "images.txt", "w") as fi:
         fc.write("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
         fi.write("# Image list with two lines of data per image:\n"
@@ -371,7 +385,17 @@ def write_colmap_text_model(folder: str | os.PathLike, names: list[str], K: np.n
             q = _quat_wxyz(cam_T_world[i][:3, :3])
             t = cam_T_world[i][:3, 3]
             fi.write(f"{i + 1} {q[0]:.17g} {q[1]:.17g} {q[2]:.17g} {q[3]:.17g} "
-                     f"{t[0]:.17g} {t[1]:.17g} {t[2]:.17g} {i + 1} {name}\n\n")
-    (folder / "points3D.txt").write_text("# 3D point list (empty: dense maps exported by patchflow)\n")
+                     f"{t[0]:.17g} {t[1]:.17g} {t[2]:.17g} {i + 1} {name}\n")
+            pid, uv = obs[i]
+            items = [f"{u + 0.5:.3f} {v + 0.5:.3f} {int(new_id[p]) if keep[p] else -1}"
+                     for (u, v), p in zip(np.asarray(uv).reshape(-1, 2), np.asarray(pid, dtype=np.int64))]
+            fi.write(" ".join(items) + "\n")
+    with open(folder / "points3D.txt", "w") as fp:
+        fp.write("# 3D point list with one line of data per point:\n"
+                 "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n")
+        for p in np.flatnonzero(keep):
+            x = points[p]
+            c = colors[p] if colors is not None else (128, 128, 128)
+            track = " ".join(f"{i} {k}" for i, k in tracks[p])
+            fp.write(f"{int(new_id[p])} {x[0]:.9g} {x[1]:.9g} {x[2]:.9g} {int(c[0])} {int(c[1])} {int(c[2])} 0 {track}\n")
     return folder
-

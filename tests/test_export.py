@@ -209,6 +209,17 @@ def test_export_cli(job_store, tmp_path, capsys):
     T = np.eye(4)
     T[:3] = img.cam_from_world().matrix()
     np.testing.assert_allclose(T, store.read_scene().cam_T_world[0], atol=1e-9)
+    # COLMAP's own fusion takes over from the exported workspace and lands on our surface
+    opts = pycolmap.StereoFusionOptions()
+    opts.min_num_pixels = 3
+    pycolmap.stereo_fusion(str(tmp_path / "colmap_fused.ply"), str(out / "colmap"), input_type="geometric",
+                           options=opts, output_type="PLY")
+    theirs = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "colmap_fused.ply")).points)
+    assert len(theirs) > 1000
+    from pipeline.evaluation import nearest_distances
+
+    ours = np.concatenate([p for p, _, _ in store.iter_fused()])
+    assert np.median(nearest_distances(theirs, ours)) < 0.03  # pixel footprint here ~0.04
     # only the ply, and bad input
     rc = cli.main(["export", str(store.path), "--out", str(tmp_path / "e2"), "--formats", "ply", "--quiet"])
     assert rc == 0 and (tmp_path / "e2" / "fused.ply").exists() and not (tmp_path / "e2" / "depth").exists()

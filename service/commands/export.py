@@ -109,6 +109,14 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
         return summary
     get_maps = map_getter(store, stage)
     colmap = out / "colmap"
+    if "bin" in formats:
+        from pipeline.camera import scale_intrinsics
+
+        sizes = np.asarray(meta.original_sizes)
+        K_orig = np.stack([scale_intrinsics(meta.K[i], sizes[i][1] / meta.sizes[i][1], sizes[i][0] / meta.sizes[i][0])
+                           for i in range(meta.num_views)])
+        tie_points = _tie_points(store, meta)
+        observations = [(np.zeros(0, np.int64), np.zeros((0, 2)))] * meta.num_views
     iterator = views
     if progress:
         from tqdm import tqdm
@@ -145,6 +153,7 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
                 ex.write_colmap_bin(colmap / "stereo" / "depth_maps" / f"{name}.{suffix}.bin", maps["depth" + sep + kind])
                 ex.write_colmap_bin(colmap / "stereo" / "normal_maps" / f"{name}.{suffix}.bin", maps["normal" + sep + kind])
                 count["bin"] += 2
+            observations[v] = _observe(tie_points, K_orig[v], meta.cam_T_world[v], maps["depth_raw"])
             img = store.read_image(v)
             img = cv2.resize(img, (Wo, Ho), interpolation=cv2.INTER_LINEAR) if img.shape[:2] != (Ho, Wo) else img
             _write_image(colmap / "images" / name, img)
@@ -157,16 +166,45 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
             ex.write_png(prev / f"{stem}_normal.png", ex.normal_preview(maps["normal"]))
             count["png"] += 3
     if "bin" in formats:
-        from pipeline.camera import scale_intrinsics
-
-        sizes = np.asarray(meta.original_sizes)
-        K = np.stack([scale_intrinsics(meta.K[i], sizes[i][1] / meta.sizes[i][1], sizes[i][0] / meta.sizes[i][0])
-                      for i in range(meta.num_views)])
-        ex.write_colmap_text_model(colmap / "sparse", meta.names, K, meta.cam_T_world, sizes)
+        ex.write_colmap_text_model(colmap / "sparse", meta.names, K_orig, meta.cam_T_world, sizes,
+                                   points=tie_points, observations=observations)
         (colmap / "stereo").mkdir(parents=True, exist_ok=True)
         (colmap / "stereo" / "fusion.cfg").write_text("".join(f"{meta.names[v]}\n" for v in views))
     summary["views"] = len(views)
     return summary
+
+
+def _tie_points(store, meta, max_points: int = 20000) -> np.ndarray:
+    """World points (P, 3) for the COLMAP model's tracks: the scene's sparse points, else a
+    regular subsample of the fused cloud (COLMAP's fusion chooses image pairs from them)."""
+    if meta.points3d is not None and len(meta.points3d):
+        pts = np.asarray(meta.points3d, dtype=np.float64)
+        return pts[:: max(1, len(pts) // max_points)]
+    total = store.fused_count() if store.fused_parts() else 0
+    if total == 0:
+        return np.zeros((0, 3))
+    step = max(1, total // max_points)
+    return np.concatenate([np.asarray(p[::step], dtype=np.float64) for p, _, _ in store.iter_fused()])
+
+
+def _observe(points: np.ndarray, K: np.ndarray, cam_T_world: np.ndarray, depth: np.ndarray,
+             max_relative_depth: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Ids (M,) and pixels (M, 2) of the points seen by a view: in front, inside, and within
+    2% of its depth map (H, W) at the nearest pixel (pixel centres at integers)."""
+    if len(points) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 2))
+    x = points @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    z = x[:, 2]
+    zs = np.where(z > 1e-12, z, 1.0)
+    uv = (x @ K.T)[:, :2] / zs[:, None]
+    H, W = depth.shape
+    ui, vi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    ok = (z > 0) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    d = np.zeros(len(points))
+    d[ok] = depth[vi[ok], ui[ok]]
+    ok &= (d > 0) & (np.abs(d - z) < max_relative_depth * np.maximum(d, 1e-12))
+    ids = np.flatnonzero(ok)
+    return ids, uv[ids]
 
 
 def _write_image(path: Path, rgb: np.ndarray) -> None:
