@@ -195,7 +195,8 @@ void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Te
 }
 
 // ---------------------------------------------------------------------------------------------
-// Weighted NCC (formula of `pipeline.scoring.support_ncc`, same accumulation order).
+// Weighted NCC (formula and accumulation order of `pipeline.scoring.support_ncc`; moments in
+// double).
 // ref (H, W); src (S, Hs, Ws); depth, normal, kinv, geo, offsets, weights as above.
 // out (S, N, H, W).
 template <typename T>
@@ -240,7 +241,9 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
       const T* nn = nrm_p + n * 3 * HW + pix;
       PixelPlane<T> pl;
       prepare_plane<T>(Kinv, T(u), T(v), dep_p[n * HW + pix], nn[0], nn[HW], nn[2 * HW], pl);
-      T sa = 0, sx = 0, sy = 0, sxx = 0, syy = 0, sxy = 0;
+      // Moments in double whatever T: with few samples of nearly flat intensities the
+      // single-pass variance E[x^2] - E[x]^2 cancels badly in float32.
+      double sa = 0, sx = 0, sy = 0, sxx = 0, syy = 0, sxy = 0;
       for (int64_t q = 0; q < Q; ++q) {
         const T wq = w_p[q * HW + pix];
         if (wq == T(0)) continue;
@@ -248,27 +251,30 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
         if (qx < 0 || qx >= W || qy < 0 || qy >= H) continue;
         Footprint<T> f;
         if (!warp_sample<T>(g, pl, T(qx), T(qy), T(off.dx[q]), T(off.dy[q]), Hs, Ws, min_z, f)) continue;
-        const T xv = ref_p[qy * W + qx];
-        const T yv = f.w00 * src_s[f.i00] + f.w01 * src_s[f.i01] + f.w10 * src_s[f.i10] + f.w11 * src_s[f.i11];
-        const T ax = wq * xv;
-        const T ay = wq * yv;
-        sa += wq;
+        const double xv = ref_p[qy * W + qx];
+        const double yv =
+            f.w00 * src_s[f.i00] + f.w01 * src_s[f.i01] + f.w10 * src_s[f.i10] + f.w11 * src_s[f.i11];
+        const double a = wq;
+        const double ax = a * xv;
+        const double ay = a * yv;
+        sa += a;
         sx += ax;
         sy += ay;
         sxx += ax * xv;
         syy += ay * yv;
         sxy += ax * yv;
       }
-      const T A = std::max(sa, T(1e-12));
-      const T mx = sx / A, my = sy / A;
-      const T vx = sxx / A - mx * mx;
-      const T vy = syy / A - my * my;
-      const T cxy = sxy / A - mx * my;
-      const bool ok = sa >= min_weight_fraction * total[pix] && sa > T(0) && vx >= min_var && vy >= min_var;
+      const double A = std::max(sa, 1e-12);
+      const double mx = sx / A, my = sy / A;
+      const double vx = sxx / A - mx * mx;
+      const double vy = syy / A - my * my;
+      const double cxy = sxy / A - mx * my;
+      const bool ok = sa >= double(min_weight_fraction) * double(total[pix]) && sa > 0 &&
+                      vx >= double(min_var) && vy >= double(min_var);
       T r = invalid;
       if (ok) {
-        r = cxy / std::sqrt(std::max(vx * vy, T(1e-20)));
-        r = std::min(std::max(r, T(-1)), T(1));
+        const double c = cxy / std::sqrt(std::max(vx * vy, 1e-20));
+        r = static_cast<T>(std::min(std::max(c, -1.0), 1.0));
       }
       out_row[u] = r;
     }

@@ -212,8 +212,9 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
     ref_img: (1, H, W) reference intensity in [0, 1]; src_img: (S, 1, Hs, Ws); depth (N, H, W);
     normal (N, 3, H, W) reference frame; K_ref (3, 3); K_src (S, 3, 3); src_T_ref (S, 4, 4);
     offsets (Q, 2) int64; weights (Q, H, W) >= 0. Returns (S, N, H, W) weighted NCC in [-1, 1],
-    NCC_INVALID where invalid; float32 (float64 when any float input is float64), moments
-    accumulated in that dtype in the plain path's order. Forward only.
+    NCC_INVALID where invalid; float32 (float64 when any float input is float64). Samples are
+    warped in that dtype; the weighted moments are accumulated in float64 in the plain path's
+    order (float32 single-pass variances cancel badly on flat patches). Forward only.
     """
     from pipeline import scoring
 
