@@ -105,8 +105,22 @@ class ViewMaps:
         return d, n
 
 
+def _affine(X: np.ndarray, A: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
+    """A @ X + b for points X (3, M) (rows x, y, z), A (3, 3), b (3,), row by row: contiguous
+    vector operations, no BLAS call (tiny inner dimensions make threaded gemm slow)."""
+    out = np.empty_like(X)
+    for r in range(3):
+        o = out[r]
+        np.multiply(X[0], A[r, 0], out=o)
+        o += A[r, 1] * X[1]
+        o += A[r, 2] * X[2]
+        if b is not None:
+            o += b[r]
+    return out
+
+
 class _Camera:
-    """One view's camera at the fusion resolution (float64)."""
+    """One view's camera at the fusion resolution (float64). Points are (3, M) arrays."""
 
     def __init__(self, meta: SceneMeta, view: int, out_hw: tuple[int, int]):
         H, W = (int(x) for x in meta.sizes[view])
@@ -115,35 +129,47 @@ class _Camera:
         self.K = scale_intrinsics(meta.K[view], out_hw[1] / W, out_hw[0] / H)
         self.K_inv = np.linalg.inv(self.K)
         T = np.asarray(meta.cam_T_world[view], dtype=np.float64)
-        self.R = T[:3, :3]
-        self.t = T[:3, 3]
+        self.R = T[:3, :3].copy()
+        self.t = T[:3, 3].copy()
+        self.Rt = self.R.T.copy()
+        self.C = -self.Rt @ self.t
 
     def to_cam(self, X_world: np.ndarray) -> np.ndarray:
-        """(M, 3) world -> (M, 3) camera."""
-        return X_world @ self.R.T + self.t
+        """(3, M) world -> (3, M) camera."""
+        return _affine(X_world, self.R, self.t)
 
     def to_world(self, X_cam: np.ndarray) -> np.ndarray:
-        return (X_cam - self.t) @ self.R
+        """(3, M) camera -> (3, M) world."""
+        return _affine(X_cam, self.Rt, self.C)
+
+    def dir_to_world(self, n_cam: np.ndarray) -> np.ndarray:
+        """Directions (3, M) camera -> world."""
+        return _affine(n_cam, self.Rt)
 
     def backproject(self, u: np.ndarray, v: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Pixels (M,) and depths (M,) -> camera points (M, 3)."""
-        pix = np.stack([u, v, np.ones_like(u)], axis=1).astype(np.float64)
-        return (pix @ self.K_inv.T) * d[:, None]
+        """Pixels (M,) and depths (M,) -> camera points (3, M)."""
+        Ki = self.K_inv
+        out = np.empty((3, len(d)))
+        for r in range(3):
+            out[r] = (Ki[r, 0] * u + Ki[r, 1] * v + Ki[r, 2]) * d
+        return out
 
     def project(self, X_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Camera points (M, 3) -> (u, v, z), each (M,); u, v undefined where z <= 0."""
-        z = X_cam[:, 2]
+        """Camera points (3, M) -> (u, v, z), each (M,); u, v undefined where z <= 0."""
+        x, y, z = X_cam
         zs = np.where(z > 1e-12, z, 1.0)
-        p = X_cam @ self.K.T
-        return p[:, 0] / zs, p[:, 1] / zs, z
+        K = self.K
+        u = (K[0, 0] * x + K[0, 1] * y + K[0, 2] * z) / zs
+        v = (K[1, 0] * x + K[1, 1] * y + K[1, 2] * z) / zs
+        return u, v, z
 
 
 def _image_colors(get_image: ImageGetter | None, cam: _Camera, view: int, u: np.ndarray,
                   v: np.ndarray) -> np.ndarray:
-    """RGB (M, 3) float64 of integer fusion pixels (u, v) of `view`, read from its working image
+    """RGB (3, M) float64 of integer fusion pixels (u, v) of `view`, read from its working image
     (bounding region only); zeros without an image getter."""
     if get_image is None or len(u) == 0:
-        return np.zeros((len(u), 3))
+        return np.zeros((3, len(u)))
     H, W = cam.work_hw
     Hf, Wf = cam.hw
     if (Hf, Wf) != (H, W):  # fusion pixel centre -> working pixel (nearest)
@@ -152,7 +178,7 @@ def _image_colors(get_image: ImageGetter | None, cam: _Camera, view: int, u: np.
     img = get_image(view)
     r0, r1, c0, c1 = int(v.min()), int(v.max()) + 1, int(u.min()), int(u.max()) + 1
     block = np.asarray(img[r0:r1, c0:c1])
-    return block[v - r0, u - c0].astype(np.float64)
+    return block[v - r0, u - c0].T.astype(np.float64)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -225,7 +251,7 @@ def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: I
         u = uu.astype(np.float64)
         v = (vv + r0).astype(np.float64)
         X_world = ref_cam.to_world(ref_cam.backproject(u, v, d))
-        n_world = N[:, vv, uu].T.astype(np.float64) @ ref_cam.R  # R^T n, (M, 3)
+        n_world = ref_cam.dir_to_world(N[:, vv, uu].astype(np.float64))  # (3, M)
         count = np.zeros(len(d), dtype=np.int32)
         pts_sum = X_world.copy()
         nrm_sum = n_world.copy()
@@ -254,8 +280,8 @@ def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: I
             pu, pv, pz = ref_cam.project(ref_cam.to_cam(Xj_world))
             reproj = np.hypot(pu - u[idx], pv - v[idx])
             rel = np.abs(pz - d[idx]) / d[idx]
-            nj_world = Nj[:, vi - a0, ui - b0].T.astype(np.float64) @ cam_j.R
-            cos = np.sum(nj_world * n_world[idx], axis=1)
+            nj_world = cam_j.dir_to_world(Nj[:, vi - a0, ui - b0].astype(np.float64))
+            cos = np.einsum("km,km->m", nj_world, n_world[:, idx])
             agree = (pz > 0) & (reproj < options.max_reprojection_px) & (rel < options.max_relative_depth) & (
                 cos > cos_max
             )
@@ -263,16 +289,17 @@ def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: I
                 continue
             a = idx[agree]
             count[a] += 1
-            pts_sum[a] += Xj_world[agree]
-            nrm_sum[a] += nj_world[agree]
+            pts_sum[:, a] += Xj_world[:, agree]
+            nrm_sum[:, a] += nj_world[:, agree]
             if get_image is not None:
-                col_sum[a] += _image_colors(get_image, cam_j, j, ui[agree], vi[agree])
+                col_sum[:, a] += _image_colors(get_image, cam_j, j, ui[agree], vi[agree])
         keep_pix = count >= options.min_consistent_views
-        w = (count[keep_pix] + 1).astype(np.float64)[:, None]
-        points = (pts_sum[keep_pix] / w).astype(np.float32)
-        nrm = nrm_sum[keep_pix]
-        nrm = (nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)).astype(np.float32)
-        colors = np.clip(np.rint(col_sum[keep_pix] / w), 0, 255).astype(np.uint8)
+        w = (count[keep_pix] + 1).astype(np.float64)
+        points = np.ascontiguousarray((pts_sum[:, keep_pix] / w).T, dtype=np.float32)
+        nrm = nrm_sum[:, keep_pix]
+        nrm = np.ascontiguousarray((nrm / np.maximum(np.sqrt(np.einsum("km,km->m", nrm, nrm)), 1e-12)).T,
+                                   dtype=np.float32)
+        colors = np.ascontiguousarray(np.clip(np.rint(col_sum[:, keep_pix] / w), 0, 255).T, dtype=np.uint8)
         keep = np.zeros(D.shape, dtype=bool)
         keep[vv[keep_pix], uu[keep_pix]] = True
         yield FusedChunk(r0, r1, D, N, keep, points, nrm, colors)
