@@ -1,0 +1,151 @@
+"""Long-lived job worker process of the REST trigger: keeps one Ray connection warm and runs
+the jobs the server sends it, one at a time, through `service.runner.run_job`.
+
+Protocol (JSON lines). Commands arrive on stdin: {"op": "run", "job_id", "spec": {...}},
+{"op": "cancel", "job_id"}, {"op": "stop"}. Events leave on the file descriptor given by
+--event-fd (stdout/stderr carry Ray's logs and go to a log file): {"event": "ready"},
+{"event": "progress", "job_id", "group", "done", "total"},
+{"event": "result", "job_id", "state", "summary"} or
+{"event": "error", "job_id", "kind": "input"|"internal", "message", "traceback"}.
+When stdin closes (the server died) the running job is cancelled and the worker exits. The
+server runs it in its own session, so killing that process group also stops its Ray.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import threading
+import traceback
+
+
+class _Events:
+    def __init__(self, fd: int):
+        self._f = os.fdopen(fd, "w", buffering=1)
+        self._lock = threading.Lock()
+
+    def send(self, **msg) -> None:
+        line = json.dumps(msg, default=str)
+        with self._lock:
+            try:
+                self._f.write(line + "\n")
+                self._f.flush()
+            except (BrokenPipeError, ValueError, OSError):
+                pass  # server gone; stdin EOF will stop us
+
+
+def _ray_connect(address: str | None, num_cpus: int | None) -> None:
+    import ray
+
+    kwargs = dict(logging_level=logging.WARNING, log_to_driver=True)
+    if address:
+        ray.init(address=address, **kwargs)
+    else:
+        ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
+                 include_dashboard=False, **kwargs)
+
+
+def _import_steps() -> bool:
+    import service.steps  # noqa: F401 - torch, the pipeline and the store, once per Ray worker
+
+    return True
+
+
+def _warm_up() -> None:
+    """Start one Ray worker process and import the step modules in it, so the first job does
+    not pay for it (Ray keeps idle workers for reuse)."""
+    import ray
+
+    try:
+        ray.get(ray.remote(num_cpus=0)(_import_steps).remote(), timeout=300)
+    except Exception as err:  # noqa: BLE001 - warm-up is an optimisation only
+        print(f"warm-up failed: {err}", file=sys.stderr, flush=True)
+
+
+def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event) -> None:
+    from service.errors import PatchflowInputError
+    from service.runner import run_job
+    from service.spec import spec_from_dict
+
+    user_errors: tuple[type[BaseException], ...] = (PatchflowInputError,)
+    try:
+        from storage.store import StoreError
+
+        user_errors += (StoreError,)
+    except Exception:  # noqa: BLE001
+        pass
+    try:
+        spec = spec_from_dict(spec_dict, source=f"<job {job_id}>")
+
+        def on_event(ev: dict) -> None:
+            events.send(event="progress", job_id=job_id, group=ev.get("group"),
+                        done=ev.get("done"), total=ev.get("total"))
+
+        summary = run_job(spec, progress=False, cancel_event=cancel, on_event=on_event)
+        events.send(event="result", job_id=job_id, state=summary.get("state", "done"), summary=summary)
+    except user_errors as err:
+        events.send(event="error", job_id=job_id, kind="input", message=str(err), traceback="")
+    except BaseException as err:  # noqa: BLE001 - report every failure to the server
+        tb = traceback.format_exc()
+        print(tb, file=sys.stderr, flush=True)
+        events.send(event="error", job_id=job_id, kind="internal",
+                    message=f"{type(err).__name__}: {err}", traceback=tb[-4000:])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m service.job_worker")
+    ap.add_argument("--event-fd", type=int, required=True)
+    ap.add_argument("--address", default=None, help="Ray address (default: embedded local Ray)")
+    ap.add_argument("--num-cpus", type=int, default=None)
+    args = ap.parse_args(argv)
+    events = _Events(args.event_fd)
+    try:
+        _ray_connect(args.address, args.num_cpus)
+    except BaseException as err:  # noqa: BLE001
+        events.send(event="fatal", message=f"could not start Ray: {type(err).__name__}: {err}")
+        return 1
+    _warm_up()
+    events.send(event="ready", pid=os.getpid())
+
+    job: dict = {}
+    for line in sys.stdin:
+        try:
+            cmd = json.loads(line)
+        except ValueError:
+            continue
+        op = cmd.get("op")
+        if op == "run":
+            prev = job.get("thread")
+            if prev is not None:
+                prev.join(timeout=60)  # it has sent its result and is returning
+                if prev.is_alive():
+                    events.send(event="error", job_id=cmd.get("job_id"), kind="internal",
+                                message="worker is busy", traceback="")
+                    continue
+            cancel = threading.Event()
+            t = threading.Thread(target=_run, args=(events, cmd["job_id"], cmd["spec"], cancel),
+                                 name=f"job-{cmd['job_id']}", daemon=True)
+            job = {"id": cmd["job_id"], "cancel": cancel, "thread": t}
+            t.start()
+        elif op == "cancel":
+            if job.get("id") == cmd.get("job_id"):
+                job["cancel"].set()
+        elif op == "stop":
+            break
+    # stdin closed or stop: cancel the running job, give it a moment, then leave
+    if job.get("thread") is not None and job["thread"].is_alive():
+        job["cancel"].set()
+        job["thread"].join(timeout=10)
+    try:
+        import ray
+
+        ray.shutdown()
+    except Exception:  # noqa: BLE001
+        pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,329 @@
+"""REST trigger against a real `patchflow serve` (uvicorn subprocess on 127.0.0.1): auth,
+field-level 422s, path confinement, body limit, 50 concurrent submissions of tiny synthetic
+jobs, cancel (queued and running), and no job lost across a server kill and restart."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from pipeline.synthetic import make_scene
+from service.demo_scene import write_colmap_scene
+
+TOKEN = "test-token-0123456789"
+FINAL = {"done", "failed", "cancelled"}
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`patchflow serve` in its own session; restartable on the same state folder."""
+
+    def __init__(self, root: Path, workers: int = 2):
+        self.root = root
+        self.workers = workers
+        self.proc: subprocess.Popen | None = None
+        self.url = ""
+        self.logs: list[Path] = []
+
+    def start(self) -> None:
+        port = _free_port()
+        self.url = f"http://127.0.0.1:{port}"
+        log = self.root / f"server-{len(self.logs)}.log"
+        self.logs.append(log)
+        cmd = [
+            sys.executable, "-m", "service.cli", "serve", "--port", str(port),
+            "--scene-root", str(self.root / "scenes"), "--store-root", str(self.root / "stores"),
+            "--workers", str(self.workers), "--job-cpus", "1", "--max-request-kb", "64",
+            "--cancel-grace-s", "20", "--log-level", "warning",
+        ]
+        env = {**os.environ, "PATCHFLOW_API_TOKEN": TOKEN}
+        with open(log, "wb") as f:
+            self.proc = subprocess.Popen(cmd, cwd=str(REPO), env=env, stdout=f, stderr=subprocess.STDOUT,
+                                         start_new_session=True)
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            assert self.proc.poll() is None, log.read_text()
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise AssertionError("server did not start:\n" + log.read_text())
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def worker_pids(self) -> list[int]:
+        out = []
+        for f in (self.root / "stores" / ".patchflow-server" / "logs").glob("worker-*.pid"):
+            pid = int(f.read_text())
+            try:
+                cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"service.job_worker" in cmdline:
+                out.append(pid)
+        return out
+
+    def stop(self) -> None:
+        self.kill(signal.SIGTERM)
+        deadline = time.time() + 20
+        while self.worker_pids() and time.time() < deadline:
+            time.sleep(0.2)
+        for pid in self.worker_pids():  # only our own workers, by PID
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("api")
+    (root / "stores").mkdir()
+    scenes = root / "scenes"
+    write_colmap_scene(make_scene("demo", num_views=3, height=24, width=32, seed=0), scenes / "tiny")
+    write_colmap_scene(make_scene("demo", num_views=6, height=72, width=96, seed=1), scenes / "slow")
+    srv = Server(root)
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def auth() -> dict:
+    return {"Authorization": f"Bearer {TOKEN}"}
+
+
+def tiny_spec(name: str, store: str | None) -> dict:
+    spec = {
+        "name": name,
+        "scene": {"type": "colmap", "path": "tiny"},
+        "max_image_size_px": 32,
+        "num_source_views": 2,
+        "patchmatch": {"scales": [0.5, 1.0], "iterations_per_scale": [1, 1], "scorer": "ncc"},
+        "compute": {"mode": "local", "num_cpus": 1},
+    }
+    if store is not None:
+        spec["output"] = {"store": store}
+    return spec
+
+
+def slow_spec(store: str) -> dict:
+    return {
+        "name": "slow",
+        "scene": {"type": "colmap", "path": "slow"},
+        "max_image_size_px": 96,
+        "num_source_views": 5,
+        "patchmatch": {"scales": [0.25, 0.5, 1.0], "iterations_per_scale": [16, 16, 16],
+                       "scorer": "ncc"},
+        "output": {"store": store},
+    }
+
+
+def wait_final(client: httpx.Client, ids: list[str], timeout: float) -> dict[str, dict]:
+    deadline = time.time() + timeout
+    seen: dict[str, dict] = {}
+    while time.time() < deadline:
+        r = client.get("/jobs", params={"limit": 1000}, headers=auth())
+        assert r.status_code == 200
+        jobs = {j["id"]: j for j in r.json()["jobs"]}
+        seen = {i: jobs[i] for i in ids if i in jobs}
+        if len(seen) == len(ids) and all(j["state"] in FINAL for j in seen.values()):
+            return seen
+        time.sleep(0.5)
+    states = {i: j["state"] for i, j in seen.items()}
+    raise AssertionError(f"jobs not final after {timeout} s: {states}")
+
+
+def test_auth_and_openapi(server):
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        assert c.get("/healthz").status_code == 200
+        r = c.get("/jobs")
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+        assert c.get("/jobs", headers={"Authorization": "Bearer wrong-token"}).status_code == 401
+        assert c.post("/jobs", json=tiny_spec("x", None)).status_code == 401
+        assert c.delete("/jobs/whatever").status_code == 401
+        assert c.get("/jobs", headers=auth()).status_code == 200
+        assert c.get("/jobs/nope", headers=auth()).status_code == 404
+        api = c.get("/openapi.json").json()
+        assert {"/jobs", "/jobs/{job_id}", "/jobs/{job_id}/artifacts/{name}"} <= set(api["paths"])
+        assert "patchflow" in c.get("/docs").text
+        assert "properties" in c.get("/schema", headers=auth()).json()
+
+
+def test_bad_spec_gets_field_errors(server):
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        bad = tiny_spec("bad", "bad.zarr")
+        bad["patchmatch"]["iterations_per_scale"] = [1]
+        bad["fusion"] = {"max_normal_deg": -3}
+        bad["bogus"] = 1
+        r = c.post("/jobs", json=bad, headers=auth())
+        assert r.status_code == 422
+        fields = {e["field"] for e in r.json()["detail"]}
+        assert {"patchmatch", "fusion.max_normal_deg", "bogus"} <= fields
+        assert all(e["msg"] for e in r.json()["detail"])
+        r = c.post("/jobs", json={"name": "x", "scene": {"type": "nope", "path": "tiny"}}, headers=auth())
+        assert r.status_code == 422 and r.json()["detail"][0]["field"].startswith("scene")
+        r = c.post("/jobs", content=b"{not json", headers={**auth(), "Content-Type": "application/json"})
+        assert r.status_code == 422
+        assert c.post("/jobs", json=[1, 2], headers=auth()).status_code == 422
+        assert c.get("/jobs", params={"state": "weird"}, headers=auth()).status_code == 422
+        # a scene folder that does not exist is a 400, not a queued job that fails later
+        r = c.post("/jobs", json={**tiny_spec("x", None), "scene": {"type": "colmap", "path": "none"}},
+                   headers=auth())
+        assert r.status_code == 400
+        assert c.get("/jobs", headers=auth()).json()["total"] == 0
+
+
+def test_paths_outside_roots_are_refused(server):
+    outside = server.root / "outside"
+    (outside / "images").mkdir(parents=True, exist_ok=True)
+    link = server.root / "scenes" / "escape"
+    if not link.exists():
+        link.symlink_to(outside)
+    cases = [
+        {"scene": {"type": "colmap", "path": "../outside"}},
+        {"scene": {"type": "colmap", "path": str(outside)}},
+        {"scene": {"type": "colmap", "path": "escape"}},  # symlink out of the root
+        {"output": {"store": "../../x.zarr"}},
+        {"output": {"store": "/tmp/patchflow-escape.zarr"}},
+        {"output": {"store": "s3://bucket/x.zarr"}},
+    ]
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        for case in cases:
+            spec = {**tiny_spec("esc", "ok.zarr"), **case}
+            r = c.post("/jobs", json=spec, headers=auth())
+            assert r.status_code == 400, (case, r.text)
+            assert "outside" in r.json()["detail"] or "URL" in r.json()["detail"]
+        assert not Path("/tmp/patchflow-escape.zarr").exists()
+
+
+def test_request_size_limit(server):
+    spec = tiny_spec("big", "big.zarr")
+    spec["ref_views"] = [f"{i:08d}.png" for i in range(20000)]  # ~300 KB > 64 KiB limit
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        r = c.post("/jobs", json=spec, headers=auth())
+        assert r.status_code == 413
+
+        def chunks():  # no Content-Length: the streamed body is counted
+            body = json.dumps(spec).encode()
+            for i in range(0, len(body), 8192):
+                yield body[i:i + 8192]
+
+        r = c.post("/jobs", content=chunks(), headers={**auth(), "Content-Type": "application/json"})
+        assert r.status_code == 413
+
+
+def test_fifty_concurrent_submissions(server):
+    def submit(i: int) -> httpx.Response:
+        with httpx.Client(base_url=server.url, timeout=30) as c:
+            # 5 jobs get a store chosen by the server; 45 share 5 stores (9 submissions each), so
+            # the server must serialise them per store and the repeats resume complete stores
+            store = None if i % 10 == 0 else f"many/job{i % 5}.zarr"
+            return c.post("/jobs", json=tiny_spec(f"many{i:02d}", store), headers=auth())
+
+    with ThreadPoolExecutor(max_workers=25) as pool:
+        responses = list(pool.map(submit, range(50)))
+    assert [r.status_code for r in responses] == [202] * 50
+    ids = [r.json()["id"] for r in responses]
+    assert len(set(ids)) == 50
+    assert all(r.headers["location"] == f"/jobs/{i}" for r, i in zip(responses, ids))
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        final = wait_final(c, ids, timeout=240)
+        bad = {i: (j["state"], j["error"]) for i, j in final.items() if j["state"] != "done"}
+        assert not bad, bad
+        jobs = [c.get(f"/jobs/{i}", headers=auth()).json() for i in ids]
+        by_store: dict[str, list[dict]] = {}
+        for j in jobs:
+            by_store.setdefault(j["store"], []).append(j)
+        assert len(by_store) == 10
+        for group in by_store.values():  # never two jobs on one store at the same time
+            spans = sorted((j["started_at"], j["finished_at"]) for j in group)
+            assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:]))
+            computed = [j for j in group if j["summary"]["computed"]]
+            assert len(computed) == 1  # the first run computed; the others found it complete
+        job = next(j for j in jobs if j["store"].endswith("job3.zarr") and j["summary"]["computed"])
+        assert job["progress"]["stage1"] == {"done": 3, "total": 3, "fraction": 1.0}
+        assert job["timings"]["total"] > 0 and job["summary"]["ply"].endswith("job3.ply")
+        arts = {a["name"]: a for a in c.get(f"/jobs/{job['id']}/artifacts", headers=auth()).json()["artifacts"]}
+        assert {"job3.ply", "depth_00000.png", "depth_00002.png"} <= set(arts)
+        ply = c.get(arts["job3.ply"]["url"], headers=auth())
+        assert ply.status_code == 200 and ply.content.startswith(b"ply\n")
+        png = c.get(arts["depth_00001.png"]["url"], headers=auth())
+        assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+        assert c.get(f"/jobs/{job['id']}/artifacts/..%2F..%2Fetc%2Fpasswd", headers=auth()).status_code == 404
+        assert c.get(f"/jobs/{job['id']}/artifacts/nothing.ply", headers=auth()).status_code == 404
+        listing = c.get("/jobs", params={"state": "done", "limit": 1000}, headers=auth()).json()
+        assert set(ids) <= {j["id"] for j in listing["jobs"]}
+
+
+def test_cancel_running_and_queued(server):
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        a = c.post("/jobs", json=slow_spec("slow.zarr"), headers=auth()).json()["id"]
+        # same store: must wait for `a` (never two writers on one store), so it stays queued
+        b = c.post("/jobs", json=slow_spec("slow.zarr"), headers=auth()).json()["id"]
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            ja = c.get(f"/jobs/{a}", headers=auth()).json()
+            if ja["state"] == "running" and ja["progress"]:
+                break
+            time.sleep(0.2)
+        assert ja["state"] == "running", ja
+        assert c.get(f"/jobs/{b}", headers=auth()).json()["state"] == "queued"
+        r = c.delete(f"/jobs/{b}", headers=auth())
+        assert r.status_code == 202 and r.json()["state"] == "cancelled"
+        t0 = time.time()
+        r = c.delete(f"/jobs/{a}", headers=auth())
+        assert r.status_code == 202 and r.json()["state"] in ("cancelling", "cancelled")
+        final = wait_final(c, [a, b], timeout=30)
+        assert final[a]["state"] == "cancelled" and final[b]["state"] == "cancelled"
+        assert time.time() - t0 < 20  # cooperative cancel, not the kill after the grace period
+        assert c.delete(f"/jobs/{a}", headers=auth()).status_code == 409
+
+
+def test_jobs_survive_a_server_kill_and_restart(server):
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        before = c.get("/jobs", headers=auth()).json()["total"]
+        ids = [c.post("/jobs", json=tiny_spec(f"restart{i}", f"restart/r{i}.zarr"), headers=auth()).json()["id"]
+               for i in range(6)]
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            states = [c.get(f"/jobs/{i}", headers=auth()).json()["state"] for i in ids]
+            if "running" in states:
+                break
+            time.sleep(0.1)
+    assert "running" in states and "queued" in states, states
+    server.kill(signal.SIGKILL)  # no shutdown hook: the database must carry the queue
+    deadline = time.time() + 30
+    while server.worker_pids() and time.time() < deadline:
+        time.sleep(0.2)
+    assert not server.worker_pids(), "workers outlived the server"
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        assert c.get("/jobs", headers=auth()).json()["total"] == before + 6
+        final = wait_final(c, ids, timeout=120)
+        assert {j["state"] for j in final.values()} == {"done"}, final
+        resumed = [j for j in final.values() if j["attempts"] > 1]
+        assert len(resumed) >= 1 and all("restart" in (j["note"] or "") for j in resumed)
