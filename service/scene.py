@@ -171,7 +171,11 @@ def _to_rgb_u8(img: np.ndarray, path: Path) -> np.ndarray:
 
 
 def read_image_rgb(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of an image file at its own resolution."""
+    """(H, W, 3) uint8 RGB of an image file at its own resolution.
+
+    IMREAD_UNCHANGED ignores EXIF orientation, as COLMAP does: cameras describe the stored
+    pixel array.
+    """
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise _err("not a readable image (OpenCV cannot decode it)", path, "image")
@@ -956,6 +960,25 @@ def read_scene(spec: JobSpec) -> LoadedScene:
         sizes[v] = (h, w)
         K_work[v] = scale_intrinsics(raw.K[v], w / w0, h / h0)
 
+    no_src = [v for v in ref_views if pairs[v, 0] < 0]
+    if no_src and spec.ref_views is not None:
+        v = no_src[0]
+        raise _err(
+            f"reference view '{raw.names[v]}' has no usable source view (no other view shares "
+            "enough sparse points with a triangulation angle of at least 1 degree); remove it "
+            "from ref_views",
+            root,
+            f"ref_views[{ref_views.index(v)}]",
+        )
+    if no_src:
+        log.warning(
+            "%d view(s) without a usable source view are not reconstructed: %s",
+            len(no_src),
+            [raw.names[v] for v in no_src[:5]],
+        )
+        ref_views = [v for v in ref_views if v not in set(no_src)]
+        if not ref_views:
+            raise _err("no view has a usable source view: nothing to reconstruct", root, "ref_views")
     meta = SceneMeta(
         names=list(raw.names),
         K=K_work.astype(np.float64),
@@ -968,7 +991,4 @@ def read_scene(spec: JobSpec) -> LoadedScene:
         ref_views=ref_views,
         points3d=raw.points3d,
     )
-    no_src = [raw.names[v] for v in ref_views if pairs[v, 0] < 0]
-    if no_src:
-        log.warning("%d reference view(s) have no usable source view: %s", len(no_src), no_src[:5])
     return LoadedScene(meta=meta, image_paths=list(raw.image_paths), source=src, distortion=list(raw.distortion))

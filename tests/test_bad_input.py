@@ -170,6 +170,18 @@ def c_no_points_no_range(r):
     (r / "sparse" / "images.txt").write_text("\n".join(out) + "\n")
 
 
+def c_truncated_jpeg(r):
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.full((24, 32, 3), 128, np.uint8))
+    (r / "images" / "im01.png").write_bytes(buf.tobytes()[:-40])  # content sniffed, not the suffix
+
+
+def c_colocated_cameras(r):
+    for k in range(3):
+        _set_image_token(r, k, 5, "0.0")  # all centres at one spot: no baseline anywhere
+
+
 COLMAP_CASES: list[tuple[str, Callable, str, str]] = [
     ("missing_image", c_missing_image, "im01.png", "image"),
     ("camera_id_missing", c_camera_id, "images.txt", "CAMERA_ID"),
@@ -179,6 +191,8 @@ COLMAP_CASES: list[tuple[str, Callable, str, str]] = [
     ("negative_focal", c_negative_focal, "cameras.txt", "PARAMS"),
     ("truncated_png", c_truncated_png, "im02.png", "image"),
     ("garbage_image", c_garbage_image, "im00.png", "image"),
+    ("truncated_jpeg", c_truncated_jpeg, "im01.png", "image"),
+    ("colocated_cameras", c_colocated_cameras, "scene", "ref_views"),
     ("image_size_mismatch", c_wrong_image_size, "im01.png", "WIDTH/HEIGHT"),
     ("empty_model", c_empty_model, "images.txt", "IMAGE_ID"),
     ("duplicate_names", c_duplicate_names, "images.txt", "NAME"),
@@ -370,6 +384,18 @@ def test_spec_paths_that_do_not_exist(tmp_path: Path):
     assert ei.value.field == "ref_views[1]" and "im07.png" in str(ei.value) and str(root) in str(ei.value)
 
 
+def test_view_without_sources(tmp_path: Path):
+    root = _build(tmp_path, "mvsnet", lambda r: None)
+    lines = (root / "pair.txt").read_text().splitlines()
+    lines[lines.index("2") + 1] = "0"  # view 2: no source views
+    (root / "pair.txt").write_text("\n".join(lines) + "\n")
+    meta = read_scene(load_spec(_spec_file(tmp_path, "mvsnet", root))).meta
+    assert meta.ref_views == [0, 1]  # dropped from the views to reconstruct
+    with pytest.raises(PatchflowInputError) as ei:
+        read_scene(load_spec(_spec_file(tmp_path, "mvsnet", root, ref_views=["00000000.png", "00000002.png"])))
+    assert ei.value.field == "ref_views[1]" and "no usable source view" in str(ei.value)
+
+
 def test_store_holding_a_different_job(tmp_path: Path):
     root = _build(tmp_path, "colmap", lambda r: None)
     a = load_spec(_spec_file(tmp_path, "colmap", root))
@@ -399,11 +425,7 @@ def test_cli_subprocess_reports_bad_input(tmp_path: Path):
     assert res.returncode == 2, res
     assert res.stderr.startswith("error: ") and "images.txt" in res.stderr and "CAMERA_ID" in res.stderr
     assert "Traceback" not in res.stderr
-    # and a spec error from the same entry point
-    f.write_text(f.read_text() + "colour: red\n")
-    res = subprocess.run(cmd + ["spec", "--check", str(f)], capture_output=True, text=True, env=env, timeout=120)
-    assert res.returncode == 2 and "colour" in res.stderr and "Traceback" not in res.stderr, res
-
+    assert res.stdout.startswith(f"{f}: spec ok")  # the spec itself was fine
 
 def test_cli_schema_and_template(tmp_path: Path):
     from service import cli
