@@ -65,15 +65,17 @@ def _upsample_cat(x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
 
 
 def normalize_groups(feat: torch.Tensor, num_groups: int, eps: float = 1e-6) -> torch.Tensor:
-    """L2-normalise each of `num_groups` channel groups of features.
+    """Scale each of `num_groups` channel groups of features to L2 norm sqrt(C / G).
 
-    feat: (B, C, h, w) float, C divisible by num_groups. Returns the same shape; the group-wise
-    correlation of two such features (mean over a group's channels of the product) then lies in
-    [-1/(C/G), 1/(C/G)]; summed over the channels of a group it is a cosine in [-1, 1].
+    feat: (B, C, h, w) float, C divisible by num_groups. Returns the same shape. The group-wise
+    correlation of two such features (mean over a group's channels of the product, as
+    `pipeline.scoring.support_correlation` computes it) is then their cosine in [-1, 1] at every
+    scale, so one scorer MLP serves all scales.
     """
     b, c, h, w = feat.shape
-    g = feat.view(b, num_groups, c // num_groups, h, w)
-    g = g / (g.norm(dim=2, keepdim=True) + eps)
+    cg = c // num_groups
+    g = feat.view(b, num_groups, cg, h, w)
+    g = g * (math.sqrt(cg) / (g.norm(dim=2, keepdim=True) + eps))
     return g.view(b, c, h, w)
 
 
@@ -198,9 +200,16 @@ def attention_support_weights(feat: torch.Tensor, dilation: int = 3) -> torch.Te
 
 
 class MLP(nn.Module):
-    """Pointwise MLP over the last dimension: (..., cin) -> (..., cout)."""
+    """Pointwise MLP with a linear skip over the last dimension: (..., cin) -> (..., cout).
 
-    def __init__(self, cin: int, hidden: int, cout: int, layers: int = 2):
+    out = mlp(x) + skip(x). The MLP's last layer starts at zero, so an untrained head is the
+    linear skip initialised to `skip_init` on the first `skip_dims` inputs (the correlation
+    groups): a usable "more correlation = better" scorer from the first training step, which
+    gives the policy-gradient training a signal to start from.
+    """
+
+    def __init__(self, cin: int, hidden: int, cout: int, layers: int = 2, skip_init: float = 0.0,
+                 skip_dims: int | None = None):
         super().__init__()
         mods: list[nn.Module] = []
         c = cin
@@ -209,9 +218,17 @@ class MLP(nn.Module):
             c = hidden
         mods.append(nn.Linear(c, cout))
         self.net = nn.Sequential(*mods)
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+        self.skip = nn.Linear(cin, cout)
+        nn.init.zeros_(self.skip.weight)
+        nn.init.zeros_(self.skip.bias)
+        k = cin if skip_dims is None else skip_dims
+        with torch.no_grad():
+            self.skip.weight[:, :k] = skip_init / k
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        return self.net(x) + self.skip(x)
 
 
 class PatchflowModel(nn.Module):
@@ -264,10 +281,9 @@ class PatchflowModel(nn.Module):
         self.support_dilation_px = int(support_dilation_px)
         self.features = UNetFeatures(width) if backbone == "unet" else VGGFPNFeatures(width)
         self.coplanarity = CoplanarityNet(width, support_dilation_px) if support == "coplanarity" else None
-        self.photometric = MLP(num_groups, hidden, 1)
-        self.view_scorer = MLP(num_groups + num_priors, hidden, 1)
-        # Output bias so an untrained scorer sits mid-range, and correlation 1 maps low.
-        nn.init.constant_(self.photometric.net[-1].bias, 0.0)
+        # Untrained: score = S_max * sigmoid(-0.5 * mean_g corr), logits = 0.5 * mean_g corr.
+        self.photometric = MLP(num_groups, hidden, 1, skip_init=-0.5)
+        self.view_scorer = MLP(num_groups + num_priors, hidden, 1, skip_init=0.5, skip_dims=num_groups)
 
     # -- feature and coplanarity extraction -------------------------------------------------
     def extract(self, images: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -276,7 +292,7 @@ class PatchflowModel(nn.Module):
         images: (B, 3, H, W) float RGB in [0, 1].
         Returns (features, coplanarity), lists over scales (1/8, 1/4, 1/2):
         features[s] (B, C_s, h_s, w_s) float32 with C = (64, 32, 16), each channel group
-        L2-normalised; coplanarity[s] (B, 9, h_s, w_s) in [0, 1] (row-major 3x3 supports,
+        scaled to norm sqrt(C_s / G) (group-wise correlation = cosine); coplanarity[s] (B, 9, h_s, w_s) in [0, 1] (row-major 3x3 supports,
         centre at 4); (h_s, w_s) = scaled_size(H, W, NETWORK_SCALES[s]).
         """
         if images.dim() != 4 or images.shape[1] != 3:
