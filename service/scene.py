@@ -470,6 +470,10 @@ def _resolve_dir(root: Path, sub: str) -> Path:
     return p if p.is_absolute() else (root / p)
 
 
+def imgs_file_of(model: Path) -> Path:
+    return model / ("images.bin" if (model / "images.bin").is_file() else "images.txt")
+
+
 def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
     import pycolmap
 
@@ -490,6 +494,12 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
     imgs_file = model / ("images.bin" if has_bin else "images.txt")
 
     images = sorted(rec.images.values(), key=lambda im: im.name)
+    unposed = [im.name for im in images if not im.has_pose]
+    if unposed:
+        log.warning("%d image(s) without a pose (not registered) are ignored: %s", len(unposed), unposed[:5])
+        images = [im for im in images if im.has_pose]
+        if not images:
+            raise _err("no image of the sparse model has a pose (none registered)", imgs_file_of(model), "QVEC")
     names = [im.name for im in images]
     dup = {n for n in names if names.count(n) > 1} if len(set(names)) != len(names) else set()
     if dup:
@@ -510,8 +520,6 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
         if im.camera_id not in cam_cache:
             cam_cache[im.camera_id] = _colmap_camera(cam, cams_file, "PARAMS")
         Kv, dist = cam_cache[im.camera_id]
-        if not im.has_pose:
-            raise _err(f"image '{im.name}' has no pose (not registered)", imgs_file, "QVEC")
         M = np.asarray(im.cam_from_world().matrix(), dtype=np.float64)
         cam_T_world[v, :3, :4] = M
         _check_pose(cam_T_world[v], imgs_file, f"QVEC/TVEC of image '{im.name}'")
