@@ -10,7 +10,10 @@ before submission and get no task. It never computes anything itself (see servic
 from __future__ import annotations
 
 import math
+import os
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from service import steps
@@ -24,6 +27,7 @@ __all__ = [
     "plan_job",
     "task_options",
     "check_resources",
+    "task_deps",
     "submit_plan",
 ]
 
@@ -168,16 +172,46 @@ def _open_store(path: str):
     return JobStore.open(path)
 
 
+def _task_context(label: str) -> dict:
+    """Where this task runs (Ray node id) plus the optional fault-testing hooks.
+
+    PATCHFLOW_TASK_PID_DIR: write '<dir>/<label>.pid' with this worker's pid at task start
+    (tests kill that worker). PATCHFLOW_TASK_DELAY_S: sleep this long before working (widens
+    the window in which a test can interrupt a task). Both unset in normal use.
+    """
+    import ray
+
+    pid_dir = os.environ.get("PATCHFLOW_TASK_PID_DIR")
+    if pid_dir:
+        p = Path(pid_dir) / (label.replace("/", "_") + ".pid")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(str(os.getpid()))
+        os.replace(tmp, p)
+    delay = float(os.environ.get("PATCHFLOW_TASK_DELAY_S", "0") or 0)
+    if delay > 0:
+        time.sleep(delay)
+    try:
+        return {"node_id": ray.get_runtime_context().get_node_id()}
+    except Exception:  # noqa: BLE001 - not inside Ray
+        return {}
+
+
 def _features_task(spec, store_path, view, overwrite, run_id, *deps):
-    return steps.features_step(spec, _open_store(store_path), view, overwrite, run_id=run_id)
+    extra = _task_context(TaskId("features", -1, view).label())
+    return steps.features_step(spec, _open_store(store_path), view, overwrite, run_id=run_id,
+                               extra=extra)
 
 
 def _stage_task(spec, store_path, stage, view, overwrite, run_id, *deps):
-    return steps.stage_step(spec, _open_store(store_path), stage, view, overwrite, run_id=run_id)
+    extra = _task_context(TaskId("stage", stage, view).label())
+    return steps.stage_step(spec, _open_store(store_path), stage, view, overwrite, run_id=run_id,
+                            extra=extra)
 
 
 def _fusion_task(spec, store_path, part, views, overwrite, run_id, *deps):
-    out = steps.fusion_step(spec, _open_store(store_path), part, views, overwrite=overwrite)
+    out = steps.fusion_step(spec, _open_store(store_path), views=list(views), part=int(part),
+                            overwrite=overwrite, run_id=run_id)
     return {"step": "fusion", "part": int(part), "views": list(views),
             **(out if isinstance(out, dict) else {})}
 
@@ -204,6 +238,38 @@ def _remote(name: str):
     return _REMOTE[name]
 
 
+def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
+    """What each task waits for (over all tasks, complete ones included), in submission order.
+
+    features(v): nothing (the scene is imported by the driver first).
+    stage(k, v): features of v and its sources (learned scorer); stage(k-1, v); with
+        geometric consistency also stage(k-1, j) for every source j of v.
+    fusion(p): the finest-stage tasks of its views and of their sources that are computed.
+    ply: every fusion part.
+    """
+    deps: dict[TaskId, list[TaskId]] = {}
+    feats = set(plan.feature_views)
+    for v in plan.feature_views:
+        deps[TaskId("features", -1, v)] = []
+    for k, views in enumerate(plan.stage_views):
+        for v in views:
+            d = [TaskId("features", -1, j) for j in [v] + plan.sources.get(v, []) if j in feats]
+            if k > 0:
+                d.append(TaskId("stage", k - 1, v))
+                if plan.geometric_consistency:
+                    d += [TaskId("stage", k - 1, j) for j in plan.sources.get(v, [])]
+            deps[TaskId("stage", k, v)] = list(dict.fromkeys(d))
+    last = len(plan.stage_views) - 1
+    finest = set(plan.stage_views[-1]) if plan.stage_views else set()
+    for p, views in enumerate(plan.fusion_groups):
+        needed = set(views)
+        for v in views:
+            needed.update(j for j in plan.sources.get(v, []) if j in finest)
+        deps[TaskId("fusion", -1, p)] = [TaskId("stage", last, j) for j in sorted(needed)]
+    deps[TaskId("ply")] = [TaskId("fusion", -1, p) for p in range(len(plan.fusion_groups))]
+    return deps
+
+
 def submit_plan(
     plan: JobPlan,
     spec: JobSpec,
@@ -213,7 +279,11 @@ def submit_plan(
     overwrite: bool,
     options: dict[str, Any],
 ) -> dict[Any, TaskId]:
-    """Submit every incomplete task; returns {ObjectRef: TaskId}. Call inside ray.init()."""
+    """Submit every incomplete task; returns {ObjectRef: TaskId}. Call inside ray.init().
+
+    A task gets the refs of its incomplete dependencies as top-level arguments (Ray resolves
+    them before it starts); complete dependencies are simply read from the store.
+    """
     import ray
 
     base = {"max_retries": int(options.get("max_retries", 3)), "retry_exceptions": [OSError]}
@@ -223,45 +293,23 @@ def submit_plan(
     spec_ref = ray.put(spec)  # one copy in the object store, resolved per task
     refs: dict[TaskId, Any] = {}
     submitted: dict[Any, TaskId] = {}
-
-    def dep(tid: TaskId) -> list:
-        r = refs.get(tid)
-        return [] if r is None else [r]
-
-    def go(tid: TaskId, fn: str, opts: dict, args: tuple, deps: list) -> None:
+    for tid, deps in task_deps(plan).items():
         if tid in plan.complete:
-            return
-        r = _remote(fn).options(name=tid.label(), **opts).remote(spec_ref, store_path, *args, *deps)
+            continue
+        dep_refs = [refs[d] for d in deps if d in refs]
+        if tid.kind == "features":
+            fn, opts, args = "features", image_opts, (tid.index, overwrite, run_id)
+        elif tid.kind == "stage":
+            fn, opts, args = "stage", image_opts, (tid.stage, tid.index, overwrite, run_id)
+        elif tid.kind == "fusion":
+            fn, opts = "fusion", light_opts
+            args = (tid.index, list(plan.fusion_groups[tid.index]), overwrite, run_id)
+        else:
+            fn, opts, args = "ply", light_opts, (overwrite, run_id)
+        r = _remote(fn).options(name=tid.label(), **opts).remote(spec_ref, store_path, *args,
+                                                                   *dep_refs)
         refs[tid] = r
         submitted[r] = tid
-
-    for v in plan.feature_views:
-        go(TaskId("features", -1, v), "features", image_opts, (v, overwrite, run_id), [])
-    for k, views in enumerate(plan.stage_views):
-        for v in views:
-            deps: list = []
-            for j in [v] + plan.sources.get(v, []):
-                deps += dep(TaskId("features", -1, j))
-            if k > 0:
-                deps += dep(TaskId("stage", k - 1, v))
-                if plan.geometric_consistency:
-                    for j in plan.sources.get(v, []):
-                        deps += dep(TaskId("stage", k - 1, j))
-            go(TaskId("stage", k, v), "stage", image_opts, (k, v, overwrite, run_id), deps)
-    last = len(plan.stage_views) - 1
-    finest = set(plan.stage_views[-1]) if plan.stage_views else set()
-    fusion_refs: list = []
-    for p, views in enumerate(plan.fusion_groups):
-        deps = []
-        needed = set(views)
-        for v in views:
-            needed.update(j for j in plan.sources.get(v, []) if j in finest)
-        for j in sorted(needed):
-            deps += dep(TaskId("stage", last, j))
-        tid = TaskId("fusion", -1, p)
-        go(tid, "fusion", light_opts, (p, list(views), overwrite, run_id), deps)
-        fusion_refs += dep(tid)
-    go(TaskId("ply"), "ply", light_opts, (overwrite, run_id), fusion_refs)
     return submitted
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 import time
 import uuid
@@ -64,11 +65,17 @@ def _ray_init(spec: JobSpec, address: str | None) -> bool:
 
 
 class _Progress:
-    """One tqdm bar per group (features, stage0.., fusion), or nothing when disabled."""
+    """One tqdm bar per group (features, stage0.., fusion) on a terminal; on a pipe or log
+    file one line per quarter of each group instead; nothing when disabled."""
 
     def __init__(self, totals: dict[str, int], skipped: dict[str, int], enabled: bool):
         self.bars: dict[str, Any] = {}
-        if not enabled:
+        self.totals = dict(totals)
+        self.done = {k: skipped.get(k, 0) for k in totals}
+        self.enabled = enabled
+        self.tty = enabled and sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        if not self.tty:
             return
         from tqdm import tqdm
 
@@ -79,9 +86,17 @@ class _Progress:
             self.bars[name] = bar
 
     def update(self, name: str) -> None:
+        if name not in self.done:
+            return
+        self.done[name] += 1
         bar = self.bars.get(name)
         if bar is not None:
             bar.update(1)
+        elif self.enabled:
+            n, total = self.done[name], self.totals[name]
+            if n == total or n * 4 // total != (n - 1) * 4 // total:
+                print(f"{name}: {n}/{total} tasks done ({time.perf_counter() - self.t0:.1f} s)",
+                      file=sys.stderr, flush=True)
 
     def close(self) -> None:
         for bar in self.bars.values():
@@ -101,7 +116,7 @@ def run_job(
 
     address: None = the spec's compute mode (local: in-process Ray; ray: its address);
         'local' forces local mode; anything else is a Ray address ('auto', 'ray://h:10001').
-    progress: show tqdm bars on stderr.
+    progress: show progress on stderr (tqdm bars on a terminal, lines otherwise).
     cancel_event: when set, pending tasks are cancelled and the summary says 'cancelled'.
     overwrite: recompute outputs that are already complete.
     on_event: called with {'task', 'group', 'done', 'total'} after each finished task (the
@@ -128,58 +143,67 @@ def run_job(
         meta = store.read_scene()
         if not meta.ref_views:
             raise PatchflowInputError("the job has no reference views to reconstruct", field="ref_views")
-        started = _ray_init(spec, address)
-        opts = dag.task_options(spec, ray.cluster_resources())
-        dag.check_resources(opts, ray.nodes())
         plan = dag.plan_job(spec, meta, store, overwrite=overwrite)
         totals = plan.totals()
         skipped: dict[str, int] = {}
         for tid in plan.complete:
             g = plan.group_name(tid)
             skipped[g] = skipped.get(g, 0) + 1
-        submitted = dag.submit_plan(plan, spec, store_path, run_id=run_id, overwrite=overwrite,
-                                    options=opts)
-        log.info("job %s run %s: %d tasks submitted, %d complete", spec.name, run_id,
-                 len(submitted), len(plan.complete))
-        bars = _Progress(totals, skipped, progress)
         done_count = dict(skipped)
         computed: dict[str, int] = {}
-        group_t0: dict[str, float] = {}
         group_end: dict[str, float] = {}
         results: dict[str, Any] = {}
-        pending = list(submitted)
         t_graph = time.perf_counter()
-        try:
-            while pending:
-                if cancel_event is not None and cancel_event.is_set():
-                    raise JobCancelled()
-                ready, pending = ray.wait(pending, num_returns=1, timeout=0.25)
-                for r in ready:
-                    tid = submitted[r]
-                    res = _get(r)  # re-raises the task's exception
-                    g = plan.group_name(tid)
-                    group_t0.setdefault(g, t_graph)
-                    group_end[g] = time.perf_counter()
-                    done_count[g] = done_count.get(g, 0) + 1
-                    if isinstance(res, dict) and res.get("skipped"):
-                        skipped[g] = skipped.get(g, 0) + 1
-                    else:
-                        computed[g] = computed.get(g, 0) + 1
-                    if tid.kind == "ply":
-                        results["ply"] = res
-                    bars.update(g)
-                    if on_event is not None:
-                        on_event({"task": tid.label(), "group": g, "done": done_count[g],
-                                  "total": totals.get(g, 0)})
-        except BaseException:
-            for r in pending:
-                try:
-                    ray.cancel(r, force=True)
-                except Exception:  # noqa: BLE001 - already finished or gone
-                    pass
-            raise
-        finally:
-            bars.close()
+
+        def finished(tid: dag.TaskId, res: Any, bars: _Progress) -> None:
+            g = plan.group_name(tid)
+            group_end[g] = time.perf_counter()
+            done_count[g] = done_count.get(g, 0) + 1
+            if isinstance(res, dict) and (res.get("skipped") or res.get("computed") is False):
+                skipped[g] = skipped.get(g, 0) + 1
+            else:
+                computed[g] = computed.get(g, 0) + 1
+            if tid.kind == "ply":
+                results["ply"] = res
+            bars.update(g)
+            if on_event is not None:
+                on_event({"task": tid.label(), "group": g, "done": done_count[g],
+                          "total": totals.get(g, 0)})
+
+        todo = [t for t in plan.all_tasks() if t not in plan.complete and t.kind != "ply"]
+        if not todo:
+            # Everything is complete: no Ray needed, only (re)write the PLY if it is stale.
+            from service.fusion_step import write_ply
+
+            bars = _Progress(totals, skipped, False)
+            finished(dag.TaskId("ply"), write_ply(spec, store, overwrite=overwrite), bars)
+        else:
+            started = _ray_init(spec, address)
+            opts = dag.task_options(spec, ray.cluster_resources())
+            dag.check_resources(opts, ray.nodes())
+            t_graph = time.perf_counter()
+            submitted = dag.submit_plan(plan, spec, store_path, run_id=run_id,
+                                        overwrite=overwrite, options=opts)
+            log.info("job %s run %s: %d tasks submitted, %d complete", spec.name, run_id,
+                     len(submitted), len(plan.complete))
+            bars = _Progress(totals, skipped, progress)
+            pending = list(submitted)
+            try:
+                while pending:
+                    if cancel_event is not None and cancel_event.is_set():
+                        raise JobCancelled()
+                    ready, pending = ray.wait(pending, num_returns=1, timeout=0.25)
+                    for r in ready:
+                        finished(submitted[r], _get(r), bars)  # _get re-raises task errors
+            except BaseException:
+                for r in pending:
+                    try:
+                        ray.cancel(r, force=True)
+                    except Exception:  # noqa: BLE001 - already finished or gone
+                        pass
+                raise
+            finally:
+                bars.close()
         state = "done"
         ply = (results.get("ply") or {}).get("ply")
         timings = {g: round(group_end[g] - t_graph, 3) for g in group_end}

@@ -130,7 +130,8 @@ def import_step(spec: JobSpec, store, overwrite: bool = False) -> dict:
 
 
 def features_step(
-    spec: JobSpec, store, view: int, overwrite: bool = False, *, run_id: str | None = None
+    spec: JobSpec, store, view: int, overwrite: bool = False, *, run_id: str | None = None,
+    extra: dict | None = None,
 ) -> dict:
     """Features + coplanarity of one image at the 3 network scales, stored float16.
 
@@ -154,7 +155,7 @@ def features_step(
     x = x.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # 1 x 3 x H x W
     with torch.no_grad():
         feats, cops = model.extract(x)
-    record = task_record(run_id, device=device)
+    record = task_record(run_id, device=device, **(extra or {}))
     for s, (f, c) in enumerate(zip(feats, cops)):
         store.write_features(s, view, f[0].to(torch.float16).cpu().numpy(), attrs=record,
                              overwrite=overwrite)
@@ -218,13 +219,14 @@ def stage_step(
     overwrite: bool = False,
     *,
     run_id: str | None = None,
+    extra: dict | None = None,
 ) -> dict:
     """One PatchMatch stage of one reference view: read inputs, `run_stage`, write StageMaps.
 
     Reads the view's and its sources' images (and features for the learned scorer), their
     cameras, this view's stage-1 maps and (geometric consistency) the sources' stage-1 maps.
-    Writes the maps with a record of who computed them (run id, pid, host, time) and the
-    done-marker last.
+    Writes the maps with a record of who computed them (run id, pid, host, time, plus
+    `extra`, e.g. the Ray node id) and the done-marker last.
     """
     out = {"step": "stage", "stage": int(stage), "view": int(view), "skipped": False,
            "computed": False}
@@ -283,7 +285,7 @@ def stage_step(
     with torch.no_grad():
         maps = run_stage(opts, problem, model=model, generator=generator)
     seconds = time.perf_counter() - t0
-    record = task_record(run_id, seconds=seconds, seed=seed, device=device)
+    record = task_record(run_id, seconds=seconds, seed=seed, device=device, **(extra or {}))
     store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
     out.update(computed=True, seconds=seconds, pid=record["pid"])
     return out

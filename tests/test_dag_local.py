@@ -1,0 +1,209 @@
+"""Local mode end to end (embedded Ray, real Zarr store) on tiny synthetic scenes, plus the
+task graph's structure (closure of views, dependencies without stage barriers)."""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.camera import scaled_size
+from service import dag, steps
+from service.errors import PatchflowInputError
+from service.runner import run_job
+from service.spec import JobSpec, spec_from_dict
+from storage.store import JobStore
+
+
+def write_tiny_scene(root: Path, num_views: int = 4, height: int = 48, width: int = 64,
+                     seed: int = 0) -> Path:
+    """A tiny synthetic COLMAP scene under root/scene (rendered once per folder)."""
+    from pipeline.synthetic import make_scene
+    from service.demo_scene import write_colmap_scene
+
+    scene_dir = root / "scene"
+    if not (scene_dir / "sparse").is_dir():
+        scene = make_scene("demo", num_views=num_views, height=height, width=width, seed=seed)
+        write_colmap_scene(scene, scene_dir)
+    return scene_dir
+
+
+def tiny_spec(scene_dir: Path, store: Path, **over) -> JobSpec:
+    """A job over a tiny scene that runs in seconds (ncc scorer, 2/1/1 iterations)."""
+    d = {
+        "name": "tiny",
+        "scene": {"type": "colmap", "path": str(scene_dir)},
+        "num_source_views": 2,
+        "max_image_size_px": 64,
+        "patchmatch": {"iterations_per_scale": [2, 1, 1], "scorer": "ncc"},
+        "fusion": {"min_consistent_views": 1},
+        "output": {"store": str(store)},
+        "compute": {"mode": "local", "num_cpus": 2},
+    }
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(d.get(k), dict) and k != "compute":
+            d[k] = {**d[k], **v}
+        else:
+            d[k] = v
+    return spec_from_dict(d, source="<test>")
+
+
+def stage_markers(store: JobStore, spec: JobSpec, meta) -> dict[tuple[int, int], dict]:
+    out = {}
+    for k, views in enumerate(steps.needed_views(meta, spec)):
+        for v in views:
+            out[(k, v)] = store.marker("maps", k, v)
+    return out
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory) -> Path:
+    return write_tiny_scene(tmp_path_factory.mktemp("tinyscene"))
+
+
+def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
+    spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
+    first = run_job(spec, progress=False)
+    assert first["state"] == "done"
+    store = JobStore.open(spec.output.store)
+    assert store.get_state() == "done"
+    meta = store.read_scene()
+    n = meta.num_views
+    assert n == 4 and sorted(meta.ref_views) == list(range(n))
+    markers = stage_markers(store, spec, meta)
+    assert len(markers) == 3 * n
+    for (k, v), m in markers.items():
+        assert m is not None, f"stage {k} view {v} not complete"
+        assert m["run_id"] == first["run_id"]
+        maps = store.read_maps(k, v)
+        assert tuple(maps.depth.shape) == scaled_size(48, 64, spec.patchmatch.scales[k])
+        lo, hi = meta.depth_ranges[v]
+        d = maps.depth.numpy()
+        assert np.isfinite(d).all() and (d >= lo * 0.999).all() and (d <= hi * 1.001).all()
+    assert first["computed"] == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
+    ply = Path(first["ply"])
+    assert ply.is_file() and ply.stat().st_size > 200
+    assert store.fused_count() > 0
+    header = ply.read_bytes()[:400].decode("latin-1")
+    assert f"element vertex {store.fused_count()}" in header
+
+    before = {key: (m["run_id"], m["done_at"], m["pid"]) for key, m in markers.items()}
+    ply_mtime = ply.stat().st_mtime_ns
+    second = run_job(spec, progress=False)
+    assert second["state"] == "done" and second["run_id"] != first["run_id"]
+    assert second["computed"] == {}
+    assert second["skipped"] == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
+    after = {key: (m["run_id"], m["done_at"], m["pid"])
+             for key, m in stage_markers(store, spec, meta).items()}
+    assert after == before
+    assert ply.stat().st_mtime_ns == ply_mtime
+
+
+@pytest.fixture(scope="module")
+def shared_ray():
+    """One embedded Ray for the remaining tests (run_job reuses a connection it finds)."""
+    import ray
+
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
+def test_ref_view_subset_computes_geometric_closure(scene_dir, tmp_path, shared_ray):
+    spec0 = tiny_spec(scene_dir, tmp_path / "job.zarr")
+    from service.scene import read_scene
+
+    names = read_scene(spec0).meta.names
+    spec = tiny_spec(scene_dir, tmp_path / "job.zarr", ref_views=[names[0]])
+    summary = run_job(spec, progress=False)
+    assert summary["state"] == "done" and summary["ref_views"] == [0]
+    store = JobStore.open(spec.output.store)
+    meta = store.read_scene()
+    src = meta.sources(0)
+    assert len(src) == 2
+    # finest stage: only the reference view; below it the view and its sources (closure)
+    need = steps.needed_views(meta, spec)
+    assert need[2] == [0]
+    assert set(need[1]) == {0, *src}
+    for k, views in enumerate(need):
+        for v in range(meta.num_views):
+            assert store.maps_done(k, v) == (v in views), (k, v)
+    assert summary["computed"]["stage1"] == len(need[1])
+    assert Path(summary["ply"]).is_file()
+
+
+def test_results_do_not_depend_on_scheduling(scene_dir, tmp_path, shared_ray):
+    """Per-(stage, view) seeds: a second store of the same job gives identical maps."""
+    a = tiny_spec(scene_dir, tmp_path / "a.zarr", ref_views=None)
+    b = tiny_spec(scene_dir, tmp_path / "b.zarr", compute={"mode": "local", "num_cpus": 1})
+    run_job(a, progress=False)
+    run_job(b, progress=False)
+    sa, sb = JobStore.open(a.output.store), JobStore.open(b.output.store)
+    for v in range(4):
+        da, db = sa.read_maps(2, v).depth.numpy(), sb.read_maps(2, v).depth.numpy()
+        np.testing.assert_array_equal(da, db)
+    assert steps.stage_seed(0, 1, 2) == steps.stage_seed(0, 1, 2)
+    assert len({steps.stage_seed(0, k, v) for k in range(3) for v in range(50)}) == 150
+
+
+def test_gpu_request_on_cpu_cluster_fails_clearly(scene_dir, tmp_path, shared_ray):
+    spec = tiny_spec(scene_dir, tmp_path / "job.zarr",
+                     compute={"mode": "ray", "address": "auto", "num_gpus_per_task": 1})
+    done = threading.Event()
+    err: list[BaseException] = []
+
+    def go():
+        try:
+            run_job(spec, progress=False)
+        except BaseException as e:  # noqa: BLE001
+            err.append(e)
+        done.set()
+
+    threading.Thread(target=go, daemon=True).start()
+    assert done.wait(60), "run_job hung instead of refusing a GPU task on a CPU-only cluster"
+    assert err and isinstance(err[0], PatchflowInputError)
+    assert "GPU" in str(err[0]) and "num_gpus_per_task" in str(err[0])
+    assert JobStore.open(spec.output.store).get_state() == "failed"
+
+
+def test_cancel_event_stops_the_job(scene_dir, tmp_path, shared_ray):
+    spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
+    ev = threading.Event()
+    ev.set()
+    summary = run_job(spec, progress=False, cancel_event=ev)
+    assert summary["state"] == "cancelled"
+    assert JobStore.open(spec.output.store).get_state() == "cancelled"
+
+
+def test_task_graph_has_no_stage_barrier():
+    """Stage k of view i waits for stage k-1 of i and of its sources only."""
+    pairs = np.array([[1, -1], [0, 2], [1, 3], [2, -1], [5, -1], [4, -1]])
+    plan = dag.JobPlan(
+        feature_views=[],
+        stage_views=[[0, 1, 2, 3, 4, 5]] * 3,
+        fusion_groups=[[0, 1, 2, 3], [4, 5]],
+        sources={v: [int(j) for j in pairs[v] if j >= 0] for v in range(6)},
+        geometric_consistency=True,
+    )
+    deps = dag.task_deps(plan)
+    T = dag.TaskId
+    assert deps[T("stage", 0, 2)] == []
+    assert set(deps[T("stage", 1, 2)]) == {T("stage", 0, 2), T("stage", 0, 1), T("stage", 0, 3)}
+    assert set(deps[T("stage", 2, 4)]) == {T("stage", 1, 4), T("stage", 1, 5)}
+    assert set(deps[T("fusion", -1, 1)]) == {T("stage", 2, 4), T("stage", 2, 5)}
+    assert set(deps[T("ply")]) == {T("fusion", -1, 0), T("fusion", -1, 1)}
+    # keys come in submission order: every dependency before its dependent
+    order = {t: i for i, t in enumerate(deps)}
+    assert all(order[d] < order[t] for t, ds in deps.items() for d in ds)
+    plan.geometric_consistency = False
+    assert dag.task_deps(plan)[T("stage", 1, 2)] == [T("stage", 0, 2)]
+
+
+def test_check_resources_refuses_impossible_tasks():
+    nodes = [{"Alive": True, "Resources": {"CPU": 2.0}}, {"Alive": False, "Resources": {"GPU": 4.0}}]
+    dag.check_resources({"num_cpus": 1, "num_gpus": 0}, nodes)
+    with pytest.raises(PatchflowInputError, match="GPU"):
+        dag.check_resources({"num_cpus": 1, "num_gpus": 1}, nodes)
+    with pytest.raises(PatchflowInputError, match="CPU"):
+        dag.check_resources({"num_cpus": 4, "num_gpus": 0}, nodes)
