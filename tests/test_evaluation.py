@@ -96,3 +96,44 @@ def test_eval_command_cloud_and_depth(tmp_path, capsys):
     assert d["completeness"] == pytest.approx(43 / 47)
     assert d["abs_rel"] == pytest.approx(0.005, rel=1e-4)
     assert d["within"]["0.02"] == pytest.approx(43 / 47)
+
+
+def test_eval_cli_hololens_depth_gt(shared_data, tmp_path, capsys):
+    """Real HoloLens depth_gt (uint16 mm): predictions 1% too far (metres, .npy) with every
+    second row missing give AbsRel 0.01 and completeness 1/2 through `patchflow eval`."""
+    import shutil
+
+    from service import cli
+    from tests.conftest import require_scene
+
+    scene = require_scene(shared_data, "hololens_000_dev")
+    gt_dir, pred_dir = tmp_path / "gt", tmp_path / "pred"
+    gt_dir.mkdir()
+    pred_dir.mkdir()
+    valid_rows = 0
+    total = 0
+    for stem in ("00003", "00004", "00005"):
+        shutil.copy(scene / "depth_gt" / f"{stem}.png", gt_dir / f"{stem}.png")
+        g = cv2.imread(str(gt_dir / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert g.dtype == np.uint16
+        p = (g.astype(np.float64) * 0.001 * 1.01).astype(np.float32)
+        p[1::2] = 0
+        valid_rows += int((g[0::2] > 0).sum())
+        total += int((g > 0).sum())
+        np.save(pred_dir / f"{stem}.npy", p)
+    out = tmp_path / "d.json"
+    rc = cli.main(["eval", "--depth-dir", str(pred_dir), "--gt-depth-dir", str(gt_dir), "--gt-scale", "0.001",
+                   "--rel-thresholds", "0.005,0.02", "--json", str(out)])
+    assert rc == 0
+    assert "AbsRel" in capsys.readouterr().out
+    d = json.loads(out.read_text())["depth"]
+    assert d["num_views"] == 3 and d["num_gt_pixels"] == total
+    assert d["completeness"] == pytest.approx(valid_rows / total)
+    assert d["abs_rel"] == pytest.approx(0.01, rel=1e-4)
+    assert d["within_rel"]["0.02"] == pytest.approx(valid_rows / total)
+    assert d["within_rel"]["0.005"] == 0.0
+    # user errors exit 2 with a message naming the problem
+    assert cli.main(["eval", "--depth-dir", str(pred_dir)]) == 2
+    assert cli.main(["eval", "--cloud", str(tmp_path / "missing.ply"), "--gt-cloud", str(tmp_path / "x.ply")]) == 2
+    err = capsys.readouterr().err
+    assert "--gt-depth-dir" in err and "missing.ply" in err
