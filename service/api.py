@@ -274,6 +274,9 @@ class Executor:
                 return
             if ev.get("job_id") != job_id:
                 continue
+            with self._cond:
+                if self._stopping:
+                    return  # stop() re-queued the job; a late result must not finish it
             if kind == "progress":
                 self.db.set_progress(job_id, str(ev.get("group")), int(ev.get("done") or 0),
                                      int(ev.get("total") or 0))
@@ -522,6 +525,13 @@ def create_app(settings: ServerSettings) -> FastAPI:
             raise HTTPException(400, detail="compute.mode 'ray': this server runs jobs on its own "
                                 "workers (start it with --ray-address to use a cluster); use "
                                 "compute.mode 'local' or `patchflow submit`")
+        for sub in ("images_dir", "sparse_dir", "cams_dir", "pair_file"):
+            rel = getattr(spec.scene, sub, None)
+            if isinstance(rel, str):
+                inner = (Path(spec.scene.path) / rel).resolve()
+                if not inner.is_relative_to(scene_root):
+                    raise HTTPException(400, detail=f"scene.{sub}: {rel!r} is outside the allowed root "
+                                        f"{scene_root}")
         if not Path(spec.scene.path).is_dir():
             raise HTTPException(400, detail=f"scene.path: {spec.scene.path} is not a folder")
         if Path(spec.output.store).exists():
@@ -584,7 +594,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
 
                 store = JobStore.open(store_path, read_only=True)
                 if store.scene_done():
-                    meta = store.read_scene()
+                    meta = store.read_scene(with_points=False)
                     last = len(((job.get("spec") or {}).get("patchmatch") or {}).get("scales") or [0]) - 1
                     for v in meta.ref_views:
                         if store.maps_done(last, v):
@@ -623,7 +633,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             return FileResponse(cache, media_type="image/png", filename=name)
         store = JobStore.open(job["store"], read_only=True)
         depth = store.map_array(stage, view, "depth")[...]
-        lo, hi = (float(x) for x in store.read_scene().depth_ranges[view])
+        lo, hi = (float(x) for x in store.read_scene(with_points=False).depth_ranges[view])
         png = _preview_png(depth, (lo, hi))
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(".tmp")

@@ -139,12 +139,13 @@ class JobsDB:
             self._exec("UPDATE jobs SET progress_json=? WHERE id=?", (json.dumps(prog), job_id))
 
     def finish(self, job_id: str, state: str, *, summary: dict | None = None, error: str | None = None) -> None:
+        """Record the end of a running job (a job re-queued meanwhile is left alone)."""
         if state not in FINAL_STATES:
             raise ValueError(f"not a final state: {state}")
         with self._lock:
             self._exec(
                 "UPDATE jobs SET state=?, finished_at=?, summary_json=?, error=? WHERE id=? "
-                "AND state NOT IN ('done','failed','cancelled')",
+                "AND state='running'",
                 (state, time.time(), json.dumps(summary) if summary is not None else None, error, job_id),
             )
 

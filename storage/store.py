@@ -363,23 +363,29 @@ class JobStore:
         self._remove(key)  # an incomplete or to-be-overwritten node is rewritten from scratch
         return True
 
-    def _scene_meta_cached(self) -> SceneMeta | None:
-        if not self.scene_done():
+    def _scene_light(self) -> dict | None:
+        """{'names', 'sizes', 'ref_views'} of the complete scene (cached per done-marker), or
+        None; cheap: never reads the sparse points."""
+        attrs = self._node_attrs("scene/cameras")
+        if not attrs.get("done"):
             return None
         cached = getattr(self, "_scene_cache", None)
-        stamp = self._node_attrs("scene/cameras").get("done_at")
-        if cached is not None and cached[0] == stamp:
+        if cached is not None and cached[0] == attrs.get("done_at"):
             return cached[1]
-        meta = self.read_scene()
-        self._scene_cache = (stamp, meta)
-        return meta
+        light = {
+            "names": list(attrs["names"]),
+            "sizes": self._array("scene/cameras/sizes")[...],
+            "ref_views": [int(v) for v in self._array("scene/cameras/ref_views")[...]],
+        }
+        self._scene_cache = (attrs.get("done_at"), light)
+        return light
 
     def _check_view(self, view: int) -> None:
         if not isinstance(view, (int, np.integer)) or isinstance(view, bool) or view < 0:
             raise ValueError(f"view must be a non-negative integer, got {view!r}")
-        meta = self._scene_meta_cached()
-        if meta is not None and view >= meta.num_views:
-            raise ValueError(f"view {view} out of range: the scene has {meta.num_views} views")
+        light = self._scene_light()
+        if light is not None and view >= len(light["names"]):
+            raise ValueError(f"view {view} out of range: the scene has {len(light['names'])} views")
 
     def _spatial_chunks(self, shape: tuple[int, ...]) -> tuple[int, ...]:
         """Chunks for (..., H, W): leading axes whole, H and W split into <= 256 tiles."""
@@ -515,14 +521,17 @@ class JobStore:
     def scene_done(self) -> bool:
         return self._is_done("scene/cameras")
 
-    def read_scene(self) -> SceneMeta:
-        """The SceneMeta written by `write_scene` (exact round trip); KeyError if incomplete."""
+    def read_scene(self, with_points: bool = True) -> SceneMeta:
+        """The SceneMeta written by `write_scene` (exact round trip); KeyError if incomplete.
+
+        with_points=False leaves `points3d` None without reading it (it can be large).
+        """
         key = "scene/cameras"
         if not self.scene_done():
             raise KeyError(f"{self.path}: the scene (cameras) is not written yet")
         attrs = self._node_attrs(key)
         vals = {name: self._array(f"{key}/{name}")[...] for name in _CAMERA_ARRAYS}
-        points = self._array(f"{key}/points3d")[...] if attrs.get("has_points3d") else None
+        points = self._array(f"{key}/points3d")[...] if attrs.get("has_points3d") and with_points else None
         return SceneMeta(
             names=list(attrs["names"]),
             K=vals["K"],
@@ -546,9 +555,9 @@ class JobStore:
         rgb = _to_numpy(rgb, "image")
         if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
             raise ValueError(f"image of view {view}: expected (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        meta = self._scene_meta_cached()
-        if meta is not None:
-            want = tuple(int(s) for s in meta.sizes[view])
+        light = self._scene_light()
+        if light is not None:
+            want = tuple(int(s) for s in light["sizes"][view])
             if rgb.shape[:2] != want:
                 raise ValueError(f"image of view {view}: shape {rgb.shape[:2]} != working size {want}")
         key = f"scene/images/{_vkey(view)}"
@@ -556,7 +565,7 @@ class JobStore:
             return False
         h, w = rgb.shape[:2]
         chunks = (_chunk_len(h, IMAGE_CHUNK_PX), _chunk_len(w, IMAGE_CHUNK_PX), 3)
-        extra = {"name": meta.names[view]} if meta is not None else {}
+        extra = {"name": light["names"][view]} if light is not None else {}
         arr = self._new_array(key, np.ascontiguousarray(rgb), chunks, attrs=extra)
         self._mark_done(arr, attrs)
         return True
@@ -762,12 +771,12 @@ class JobStore:
         "features": {scale_idx: [views]}, "coplanarity": {scale_idx: [views]},
         "stages": {stage: [views]}, "fused_parts": [parts], "fused_points": int}.
         """
-        meta = self._scene_meta_cached()
+        light = self._scene_light()
         out: dict[str, Any] = {
             "state": self.get_state(),
-            "scene": meta is not None,
-            "num_views": meta.num_views if meta is not None else None,
-            "num_ref_views": len(meta.ref_views) if meta is not None else None,
+            "scene": light is not None,
+            "num_views": len(light["names"]) if light is not None else None,
+            "num_ref_views": len(light["ref_views"]) if light is not None else None,
             "images": [v for v in self._list("scene/images", "v") if self.image_done(v)],
         }
         for kind in ("features", "coplanarity"):

@@ -207,6 +207,8 @@ def test_paths_outside_roots_are_refused(server):
         {"scene": {"type": "colmap", "path": "../outside"}},
         {"scene": {"type": "colmap", "path": str(outside)}},
         {"scene": {"type": "colmap", "path": "escape"}},  # symlink out of the root
+        {"scene": {"type": "colmap", "path": "tiny", "images_dir": "../../outside/images"}},
+        {"scene": {"type": "mvsnet", "path": "tiny", "images_dir": "images", "pair_file": "/etc/hosts"}},
         {"output": {"store": "../../x.zarr"}},
         {"output": {"store": "/tmp/patchflow-escape.zarr"}},
         {"output": {"store": "s3://bucket/x.zarr"}},

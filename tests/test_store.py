@@ -97,6 +97,8 @@ def test_scene_round_trip(tmp_path, points):
     got = JobStore.open(tmp_path / "j.zarr").read_scene()
     assert_meta_equal(meta, got)
     assert got.sources(0) == meta.sources(0)
+    assert got.K.dtype == np.float64 and got.pairs.dtype == np.int64
+    assert s.read_scene(with_points=False).points3d is None
     # complete scene is kept unless overwrite
     assert s.write_scene(make_meta(n=2)) is False
     assert JobStore.open(tmp_path / "j.zarr").read_scene().num_views == 4
