@@ -470,6 +470,73 @@ def _resolve_dir(root: Path, sub: str) -> Path:
     return p if p.is_absolute() else (root / p)
 
 
+def _points_from_reconstruction(rec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz (P,3) float64, track image ids (O,), track point indices (O,)) from pycolmap, by point id."""
+    P = rec.num_points3D()
+    pts = np.zeros((P, 3))
+    ti: list[int] = []
+    tp: list[int] = []
+    for k, (_, pt) in enumerate(sorted(rec.points3D.items(), key=lambda kv: kv[0])):
+        pts[k] = pt.xyz
+        for el in pt.track.elements:
+            ti.append(el.image_id)
+            tp.append(k)
+    return pts, np.asarray(ti, dtype=np.int64), np.asarray(tp, dtype=np.int64)
+
+
+def _gather(buf: np.ndarray, offsets: np.ndarray, nbytes: int, chunk: int = 1 << 20) -> np.ndarray:
+    """(len(offsets), nbytes) uint8 rows buf[o : o + nbytes], in bounded-memory chunks."""
+    out = np.empty((len(offsets), nbytes), dtype=np.uint8)
+    ar = np.arange(nbytes)
+    for a in range(0, len(offsets), chunk):
+        out[a : a + chunk] = buf[offsets[a : a + chunk, None] + ar]
+    return out
+
+
+def read_points3d_bin(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fast reader of COLMAP points3D.bin (pycolmap's per-point access is ~4 us an observation).
+
+    Returns xyz (P,3) float64 ordered by point id, track image ids (O,) int64, track point
+    indices (O,) int64 (into xyz). Record: id u64, xyz 3 f64, rgb 3 u8, error f64, track length u64, (image id u32,
+    point2D idx u32) per element.
+    """
+    data = path.read_bytes()
+    buf = np.frombuffer(data, dtype=np.uint8)
+    if len(data) < 8:
+        raise _err("file is truncated", path, "POINT3D_ID")
+    n = int.from_bytes(data[:8], "little")
+    starts = np.empty(n, dtype=np.int64)
+    lengths = np.empty(n, dtype=np.int64)
+    off = 8
+    from_bytes = int.from_bytes
+    size = len(data)
+    for i in range(n):
+        if off + 51 > size:
+            raise _err(f"file is truncated at point {i} of {n}", path, "TRACK")
+        L = from_bytes(data[off + 43 : off + 51], "little")
+        starts[i] = off
+        lengths[i] = L
+        off += 51 + 8 * L
+    if off > size:
+        raise _err(f"file is truncated (tracks of {n} points need {off} bytes, file has {size})", path, "TRACK")
+    ids = _gather(buf, starts, 8).view("<u8").reshape(-1)
+    rank = np.empty(n, dtype=np.int64)
+    order = np.argsort(ids, kind="stable")
+    rank[order] = np.arange(n)
+    xyz = _gather(buf, starts[order] + 8, 24).view("<f8").reshape(n, 3).astype(np.float64)
+    total = int(lengths.sum())
+    if total:
+        point_of = np.repeat(np.arange(n, dtype=np.int64), lengths)
+        first = np.repeat(starts + 51, lengths)
+        k_in = np.arange(total) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+        el = first + 8 * k_in
+        img = _gather(buf, el, 4).view("<u4").reshape(-1).astype(np.int64)
+    else:
+        point_of = np.zeros(0, np.int64)
+        img = np.zeros(0, np.int64)
+    return xyz, img, rank[point_of]
+
+
 def imgs_file_of(model: Path) -> Path:
     return model / ("images.bin" if (model / "images.bin").is_file() else "images.txt")
 
@@ -536,16 +603,21 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
         sizes[v] = hw
         paths.append(path)
 
-    P = rec.num_points3D()
-    pts = np.zeros((P, 3))
-    ov: list[int] = []
-    op: list[int] = []
-    for k, (pid, pt) in enumerate(rec.points3D.items()):
-        pts[k] = pt.xyz
-        for el in pt.track.elements:
-            if el.image_id in view_of_image:
-                ov.append(view_of_image[el.image_id])
-                op.append(k)
+    pts_bin = model / "points3D.bin"
+    if has_bin:
+        pts, track_img, track_pt = read_points3d_bin(pts_bin)
+    else:
+        pts, track_img, track_pt = _points_from_reconstruction(rec)
+    P = len(pts)
+    lut = {iid: v for iid, v in view_of_image.items()}
+    max_id = max(lut) if lut else 0
+    view_lut = np.full(max(max_id, int(track_img.max()) if track_img.size else 0) + 1, -1, dtype=np.int64)
+    for iid, v in lut.items():
+        view_lut[iid] = v
+    ov_all = view_lut[track_img] if track_img.size else np.zeros(0, np.int64)
+    keep = ov_all >= 0
+    ov = ov_all[keep]
+    op = track_pt[keep]
     if P and not np.all(np.isfinite(pts)):
         raise _err("sparse points contain NaN or infinite coordinates", model / "points3D", "XYZ")
     return _RawScene(

@@ -292,6 +292,8 @@ def test_synthetic_colmap_text_bin_and_subfolder(tmp_path: Path):
     np.testing.assert_allclose(meta2.K, meta.K, atol=1e-12)
     np.testing.assert_allclose(meta2.cam_T_world, meta.cam_T_world, atol=1e-12)
     np.testing.assert_array_equal(meta2.pairs, meta.pairs)
+    np.testing.assert_allclose(meta2.depth_ranges, meta.depth_ranges, rtol=1e-12)
+    np.testing.assert_allclose(meta2.points3d, meta.points3d, atol=1e-12)
 
 
 def test_no_points_uses_geometry_and_spec_range(tmp_path: Path):
