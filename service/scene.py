@@ -819,12 +819,16 @@ def _read_mvsnet(src: MvsnetSource, root: Path) -> _RawScene:
 
 
 # ------------------------------------------------------------------------------ view graph
-def _pair_stats(obs_view, obs_point, points, centers, N):
-    """Shared-point counts (N,N) and 75th-percentile triangulation angle (N,N), degrees."""
-    counts = np.zeros((N, N))
-    p75 = np.zeros((N, N))
+def _pair_stats(obs_view, obs_point, points, centers):
+    """Per co-visible view pair (a < b): shared sparse points and the 75th percentile of their
+    triangulation angles (degrees). Sparse: memory grows with the pairs, not with N^2.
+
+    Returns ia (M,) int64, ib (M,) int64, count (M,) float64, p75_deg (M,) float64.
+    """
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
     if obs_view.size == 0:
-        return counts, p75
+        return empty
+    N = int(obs_view.max()) + 1
     order = np.lexsort((obs_view, obs_point))
     ov, op = obs_view[order], obs_point[order]
     # Drop duplicate observations of one point in one view.
@@ -838,66 +842,87 @@ def _pair_stats(obs_view, obs_point, points, centers, N):
         if L < 2:
             continue
         s = starts[lengths == L]
-        views = ov[s[:, None] + np.arange(L)[None, :]]  # P_L x L
-        pid = op[s]
         a, b = np.triu_indices(L, 1)
-        va, vb = views[:, a], views[:, b]  # P_L x pairs
-        X = points[pid][:, None, :]
-        ra = X - centers[va]
-        rb = X - centers[vb]
-        cosang = (ra * rb).sum(-1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-30)
-        ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-        keys_all.append((va * N + vb).ravel())
-        ang_all.append(ang.ravel())
+        # Bounded memory: points with this track length in blocks of ~4M pairs.
+        step = max(1, (1 << 22) // len(a))
+        for c0 in range(0, len(s), step):
+            sc = s[c0 : c0 + step]
+            views = ov[sc[:, None] + np.arange(L)[None, :]]  # P_L x L, sorted per point
+            X = points[op[sc]][:, None, :]
+            va, vb = views[:, a], views[:, b]  # P_L x pairs
+            ra = X - centers[va]
+            rb = X - centers[vb]
+            cosang = (ra * rb).sum(-1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-30)
+            keys_all.append((va * N + vb).ravel())
+            ang_all.append(np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))).ravel())
     if not keys_all:
-        return counts, p75
+        return empty
     keys = np.concatenate(keys_all)
     ang = np.concatenate(ang_all)
     o = np.lexsort((ang, keys))
     keys, ang = keys[o], ang[o]
     gs = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
     gc = np.diff(np.r_[gs, keys.size])
-    pos = gs + 0.75 * (gc - 1)
+    pos = gs + 0.75 * (gc - 1)  # linear interpolation, as numpy.percentile
     lo = np.floor(pos).astype(np.int64)
     hi = np.minimum(lo + 1, gs + gc - 1)
     frac = pos - lo
     q = ang[lo] * (1 - frac) + ang[hi] * frac
     k = keys[gs]
-    ia, ib = k // N, k % N
-    counts[ia, ib] = gc
-    counts[ib, ia] = gc
-    p75[ia, ib] = q
-    p75[ib, ia] = q
-    return counts, p75
+    return k // N, k % N, gc.astype(np.float64), q
 
 
-def _geometric_scores(cam_T_world: np.ndarray, depth_ranges: np.ndarray | None) -> np.ndarray:
-    """(N,N) view-selection scores from camera geometry alone (no sparse points).
+def _geometric_scores(
+    cam_T_world: np.ndarray, depth_ranges: np.ndarray | None, rows: np.ndarray | None = None
+) -> np.ndarray:
+    """(R,N) view-selection scores from camera geometry alone (no sparse points), R = len(rows)
+    (all views by default).
 
     score = overlap * exp(-(theta - 10 deg)^2 / (2 sigma^2)) with theta the triangulation
-    angle at the reference view's scene depth (baseline / depth), overlap = cos of the angle
-    between the optical axes (0 beyond 90 degrees), sigma 5 deg below 10, 15 above; 0 when
-    theta < 1 degree.
+    angle at a point on the reference view's optical axis at its mean scene depth, overlap =
+    cos of the angle between the optical axes (0 beyond 90 degrees), sigma 5 deg below 10,
+    15 above; 0 when theta < 1 degree and for the view itself.
     """
     N = cam_T_world.shape[0]
-    C = np.stack([camera_center(T) for T in cam_T_world])
-    z = cam_T_world[:, 2, :3]  # optical axis in world
+    rows = np.arange(N) if rows is None else np.asarray(rows, dtype=np.int64)
+    R = cam_T_world[:, :3, :3]
+    C = -np.einsum("nji,nj->ni", R, cam_T_world[:, :3, 3])  # camera centres (N,3)
+    z = cam_T_world[:, 2, :3]  # optical axes in world (N,3)
     if depth_ranges is not None:
         depth = depth_ranges.mean(axis=1)
     else:
-        dists = np.linalg.norm(C[:, None] - C[None], axis=-1)
+        sub = C[:: max(1, N // 256)]
+        dists = np.linalg.norm(sub[:, None] - sub[None], axis=-1)
         depth = np.full(N, np.median(dists[dists > 0]) if np.any(dists > 0) else 1.0)
-    target = C + z * depth[:, None]  # a scene point ahead of each reference camera
-    ra = target[:, None, :] - C[:, None, :]
+    target = C[rows] + z[rows] * depth[rows, None]  # a scene point ahead of each reference camera
+    ra = (target - C[rows])[:, None, :]
     rb = target[:, None, :] - C[None, :, :]
     cosang = (ra * rb).sum(-1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-30)
     theta = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
-    overlap = np.clip(z @ z.T, 0.0, 1.0)
+    overlap = np.clip(z[rows] @ z.T, 0.0, 1.0)
     sigma = np.where(theta < 10.0, 5.0, 15.0)
     score = overlap * np.exp(-((theta - 10.0) ** 2) / (2 * sigma**2))
     score[theta < MIN_TRIANGULATION_DEG] = 0.0
-    np.fill_diagonal(score, 0.0)
+    score[np.arange(len(rows)), rows] = 0.0
     return score
+
+
+def _top_per_row(rows, cols, vals, N: int, S: int):
+    """(pairs (N,S) -1 padded, scores (N,S)): the S largest positive vals of each row."""
+    pairs = np.full((N, S), -1, dtype=np.int64)
+    scores = np.zeros((N, S))
+    ok = (vals > 0) & (rows != cols)
+    rows, cols, vals = rows[ok], cols[ok], vals[ok]
+    if rows.size == 0:
+        return pairs, scores
+    o = np.lexsort((cols, -vals, rows))  # by row, best first, ties by index
+    rows, cols, vals = rows[o], cols[o], vals[o]
+    first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    rank = np.arange(rows.size) - np.repeat(first, np.diff(np.r_[first, rows.size]))
+    m = rank < S
+    pairs[rows[m], rank[m]] = cols[m]
+    scores[rows[m], rank[m]] = vals[m]
+    return pairs, scores
 
 
 def select_views(raw: _RawScene, num_sources: int, depth_ranges: np.ndarray):
@@ -905,13 +930,14 @@ def select_views(raw: _RawScene, num_sources: int, depth_ranges: np.ndarray):
 
     With sparse points: score = shared points, 0 (dropped) when the 75th percentile of their
     triangulation angles is below 1 degree. Views left with no scored source (or a model with
-    no points) fall back to `_geometric_scores`. MVSNet uses its pair.txt.
+    no points) fall back to `_geometric_scores`. MVSNet uses its pair.txt (zero scores are
+    used only when a view has no positive one).
     """
     N = len(raw.names)
     S = num_sources
-    pairs = np.full((N, S), -1, dtype=np.int64)
-    scores = np.zeros((N, S))
     if raw.pairs is not None:
+        pairs = np.full((N, S), -1, dtype=np.int64)
+        scores = np.zeros((N, S))
         for v, lst in enumerate(raw.pairs):
             lst = [(j, s) for j, s in lst if s > 0] or lst
             lst = sorted(lst, key=lambda t: -t[1])[:S]
@@ -921,43 +947,44 @@ def select_views(raw: _RawScene, num_sources: int, depth_ranges: np.ndarray):
         return pairs, scores
     centers = np.stack([camera_center(T) for T in raw.cam_T_world])
     if raw.points3d is not None and raw.obs_view.size:
-        counts, p75 = _pair_stats(raw.obs_view, raw.obs_point, raw.points3d, centers, N)
-        sc = np.where(p75 >= MIN_TRIANGULATION_DEG, counts, 0.0)
+        ia, ib, cnt, p75 = _pair_stats(raw.obs_view, raw.obs_point, raw.points3d, centers)
+        sc = np.where(p75 >= MIN_TRIANGULATION_DEG, cnt, 0.0)
+        pairs, scores = _top_per_row(np.r_[ia, ib], np.r_[ib, ia], np.r_[sc, sc], N, S)
     else:
-        sc = np.zeros((N, N))
-    geo = None
-    for v in range(N):
-        row = sc[v].copy()
-        row[v] = 0
-        if not np.any(row > 0):
-            if geo is None:
-                geo = _geometric_scores(raw.cam_T_world, depth_ranges)
-            row = geo[v].copy()
-        order = np.argsort(-row, kind="stable")
-        order = [j for j in order if row[j] > 0 and j != v][:S]
-        pairs[v, : len(order)] = order
-        scores[v, : len(order)] = row[order]
+        pairs, scores = _top_per_row(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), N, S)
+    lonely = np.flatnonzero(pairs[:, 0] < 0)
+    for c0 in range(0, lonely.size, 1024):
+        rows = lonely[c0 : c0 + 1024]
+        geo = _geometric_scores(raw.cam_T_world, depth_ranges, rows)
+        rr = np.repeat(rows, N)
+        cc = np.tile(np.arange(N), rows.size)
+        p2, s2 = _top_per_row(rr, cc, geo.ravel(), N, S)
+        pairs[rows], scores[rows] = p2[rows], s2[rows]
     return pairs, scores
 
 
 def _sparse_depth_ranges(raw: _RawScene, ref_path: Path) -> np.ndarray:
+    """(N,2) per-view 1st/99th percentile of observed sparse point depths, times 0.75/1.25."""
     N = len(raw.names)
     out = np.zeros((N, 2))
     pts = raw.points3d
+    order = np.argsort(raw.obs_view, kind="stable")
+    ov, op = raw.obs_view[order], raw.obs_point[order]
+    bounds = np.searchsorted(ov, np.arange(N + 1))
     for v in range(N):
         T = raw.cam_T_world[v]
         d = np.zeros(0)
         if pts is not None:
-            sel = raw.obs_point[raw.obs_view == v]
+            sel = op[bounds[v] : bounds[v + 1]]
             if sel.size:
-                d = (pts[sel] @ T[2, :3] + T[2, 3])
+                d = pts[sel] @ T[2, :3] + T[2, 3]
                 d = d[d > 0]
             if d.size < MIN_POINTS_FOR_RANGE:
                 # Fallback: every sparse point in front of the camera that projects into the image.
                 Xc = pts @ T[:3, :3].T + T[:3, 3]
                 z = Xc[:, 2]
                 ok = z > 0
-                uv = (Xc[ok] @ raw.K[v].T)
+                uv = Xc[ok] @ raw.K[v].T
                 uv = uv[:, :2] / uv[:, 2:3]
                 h, w = raw.original_sizes[v]
                 inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
@@ -970,8 +997,7 @@ def _sparse_depth_ranges(raw: _RawScene, ref_path: Path) -> np.ndarray:
                 "depth_range",
             )
         lo, hi = np.percentile(d, [1.0, 99.0])
-        lo, hi = lo * DEPTH_WIDEN[0], hi * DEPTH_WIDEN[1]
-        out[v] = (lo, hi)
+        out[v] = (lo * DEPTH_WIDEN[0], hi * DEPTH_WIDEN[1])
     return out
 
 
