@@ -71,7 +71,9 @@ class Profile:
     name: str
     repeats: int
     warmup: int
-    isolate: bool  # one process per configuration (else one per section, peak reset between)
+    # 'process': a fresh process per configuration; 'section': one process per section with the
+    # peak RSS reset between configurations; 'inline': in the report process (tiny/test mode)
+    isolate: str
     quality_start: int  # index into the sorted image names of the quality scene
     quality_count: int
     quality_size_px: int
@@ -93,14 +95,14 @@ class Profile:
 
 PROFILES: dict[str, Profile] = {
     "full": Profile(
-        name="full", repeats=3, warmup=1, isolate=True,
+        name="full", repeats=3, warmup=1, isolate="process",
         quality_start=37, quality_count=10, quality_size_px=540,
         ablation_start=40, ablation_count=4, ablation_size_px=540,
         num_sources=4, size_scale=1.0, sources_counts=(2, 4, 8), sources_size_px=800,
         scaling_job_views=10, scaling_views=(10, 20, 40), scaling_size_px=400,
     ),
     "quick": Profile(
-        name="quick", repeats=3, warmup=1, isolate=False,
+        name="quick", repeats=3, warmup=1, isolate="section",
         quality_start=37, quality_count=5, quality_size_px=270,
         ablation_start=40, ablation_count=3, ablation_size_px=135,
         num_sources=3, size_scale=0.125, sources_counts=(2, 4, 8), sources_size_px=200,
@@ -110,7 +112,7 @@ PROFILES: dict[str, Profile] = {
     ),
     # for tests/test_report.py on tiny synthetic scenes: single runs, tiny images
     "tiny": Profile(
-        name="tiny", repeats=1, warmup=0, isolate=False,
+        name="tiny", repeats=1, warmup=0, isolate="inline",
         quality_start=0, quality_count=3, quality_size_px=64,
         ablation_start=0, ablation_count=3, ablation_size_px=48,
         num_sources=2, size_scale=0.5, sources_counts=(1, 2), sources_size_px=48,
@@ -389,13 +391,21 @@ class Runner:
         p = self.profile
         reps = p.repeats if repeats is None else repeats
         warm = p.warmup if warmup is None else warmup
-        if p.isolate or len(items) == 1:
+        if p.isolate == "process":
             return [self.measure(section, lab, f, kw, reps, warm) for lab, f, kw in items]
+        batch = [{"func": f, "kwargs": {**kw, "device": self.device}} for _, f, kw in items]
+        if p.isolate == "inline":
+            self.log(f"  [{section}] {len(items)} configurations in the report process")
+            res = batch_child(batch, reps, warm)()
+            ms = common.Measured(True, common.Timing([]), res)
+            return self._unpack(section, items, ms)
         self.log(f"  [{section}] {len(items)} configurations in one process: "
                  + ", ".join(lab for lab, _, _ in items))
-        batch = [{"func": f, "kwargs": {**kw, "device": self.device}} for _, f, kw in items]
         ms = common.run_measured(THIS, "batch_child", {"items": batch, "repeats": reps, "warmup": warm},
                                  repeats=1, warmup=0, timeout_s=p.child_timeout_s * max(1, len(items)))
+        return self._unpack(section, items, ms)
+
+    def _unpack(self, section: int, items: list, ms: common.Measured) -> list[common.Measured]:
         out = []
         if not ms.ok:
             for lab, _, _ in items:
@@ -870,16 +880,18 @@ def section_scaling(ctx: Context) -> str:
         # the warm-up jobs, not in the timed runs.
         ray.init(address=addr, logging_level="WARNING", log_to_driver=False)
         warm_views = min(p.scaling_views + (p.scaling_job_views,))
-        t_warm, _ = common.time_call(job(warm_views, addr), 1, 0)
-        ctx.log(f"    warm-up job {t_warm.median:.1f} s")
+        if p.warmup:
+            t_warm, _ = common.time_call(job(warm_views, addr), 1, 0)
+            ctx.log(f"    warm-up job {t_warm.median:.1f} s")
         t1, s1 = common.time_call(job(p.scaling_job_views, addr), p.repeats, 0)
         results["1 node"] = (t1, s1)
         ctx.log(f"    1 node: {t1.fmt()} s")
         ctx.log("  [4] adding a second node (1 CPU)")
         cluster.add_node(num_cpus=1, num_gpus=0)
         cluster.wait_for_nodes()
-        t_warm2, _ = common.time_call(job(p.scaling_job_views, addr), 1, 0)  # warms the new node
-        ctx.log(f"    warm-up job {t_warm2.median:.1f} s")
+        if p.warmup:
+            t_warm2, _ = common.time_call(job(p.scaling_job_views, addr), 1, 0)  # warms the new node
+            ctx.log(f"    warm-up job {t_warm2.median:.1f} s")
         t2, s2 = common.time_call(job(p.scaling_job_views, addr), p.repeats, 0)
         results["2 nodes"] = (t2, s2)
         ctx.log(f"    2 nodes: {t2.fmt()} s")
@@ -908,9 +920,10 @@ def section_scaling(ctx: Context) -> str:
            f"{p.num_sources} sources, options {_opts_text(pm)}) against a Ray cluster started "
            f"with `ray.cluster_utils.Cluster` on this machine: one node, then two nodes, each "
            f"with 1 CPU (every task asks for 1 CPU). Wall time of the whole job (scene import, "
-           f"all tasks, fusion, PLY), median [min-max] of {p.repeats} runs after a warm-up job "
-           f"(one per cluster shape, so every node has warm workers); one driver stays "
-           f"connected, each run writes a fresh store.\n",
+           f"all tasks, fusion, PLY), median [min-max] of {p.repeats} runs "
+           + ("after a warm-up job (one per cluster shape, so every node has warm workers)"
+              if p.warmup else "without warm-up")
+           + "; one driver stays connected, each run writes a fresh store.\n",
            table(["cluster", "views", "wall s", "s/view", "task groups (s from graph start)"], rows),
            f"\nSpeed-up of 2 nodes over 1 node in this run: {sp:.2f}x.\n",
            "Total time vs number of reconstructed views (2 nodes):\n"]
@@ -959,11 +972,13 @@ def section_method(ctx: Context) -> str:
     p = ctx.profile
     out = [
         f"Mode `{p.name}`: {p.repeats} timed run(s) per configuration after {p.warmup} warm-up "
-        f"run(s) (section 4: one warm-up job for the section); figures are the median with "
+        f"run(s) (section 4: one warm-up job per cluster shape); figures are the median with "
         f"[min-max]. Configurations are measured "
-        + ("each in a fresh Python process" if p.isolate else
-           "one section per Python process with the peak RSS reset (/proc/self/clear_refs) "
-           "before each configuration")
+        + {"process": "each in a fresh Python process",
+           "section": "one section per Python process with the peak RSS reset "
+           "(/proc/self/clear_refs) before each configuration",
+           "inline": "inside the report process with the peak RSS reset "
+           "(/proc/self/clear_refs) before each configuration"}[p.isolate]
         + "; peak memory is VmHWM of that process (it includes the Python/torch runtime, "
         "given as baseline below), or torch's CUDA allocator peak on a GPU. Quality figures "
         "(section 1) are deterministic (seeded) single runs. Ratios are between figures "

@@ -1,0 +1,132 @@
+"""The benchmark report machinery on tiny synthetic scenes: all sections, tables, plots.
+
+Runs benchmarks/report.py's `build_report` in its tiny mode (single runs, 48-64 px images) on
+synthetic stand-ins for the three real scenes, written as COLMAP workspaces in tmp_path (the
+quality scene with a depth_gt/ folder of uint16 millimetres, like hololens_000_dev), with a real
+two-node Ray cluster for the scaling section.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.synthetic import make_scene
+from service.demo_scene import write_colmap_scene
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _load(name: str):
+    path = REPO / "benchmarks" / f"{name}.py"
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _tiny_root(root: Path) -> Path:
+    for name, kind, seed in [("hololens_000_dev", "demo", 0), ("dtu_scan24", "training", 1),
+                             ("strecha_fountain_p11", "steps", 2)]:
+        s = make_scene(kind, num_views=5, height=48, width=64, seed=seed)
+        names = [f"{i:05d}.png" for i in range(s.num_views)]
+        write_colmap_scene(s, root / name, image_names=names)
+        if name == "hololens_000_dev":
+            (root / name / "depth_gt").mkdir()
+            for n, d in zip(names, s.depth):
+                cv2.imwrite(str(root / name / "depth_gt" / n), np.round(d * 1000).astype(np.uint16))
+    return root
+
+
+def test_common_helpers():
+    common = _load("common")
+    t, out = common.time_call(lambda: 7, repeats=3, warmup=1)
+    assert out == 7 and len(t.values) == 3 and len(t.warmup) == 1
+    assert t.min <= t.median <= t.max
+    assert re.fullmatch(r"\d+\.\d\d \[\d+\.\d\d-\d+\.\d\d\]", t.fmt())
+    assert common.peak_rss_mb() > 10
+    info = common.machine_info()
+    assert info["logical_cores"] >= 1 and info["cpu"]
+    assert "CPU:" in common.machine_header(info)
+
+
+def test_measured_child_reports_peak_memory(tmp_path):
+    """A child that allocates 200 MiB reports a peak at least that far above its baseline."""
+    common = _load("common")
+    f = tmp_path / "work.py"
+    f.write_text(
+        "import numpy as np\n"
+        "def prepare(mib):\n"
+        "    def run():\n"
+        "        a = np.ones(mib * 2**20 // 8)\n"
+        "        return {'sum': float(a[:10].sum())}\n"
+        "    return run\n"
+        "def broken():\n"
+        "    raise ValueError('nope')\n")
+    m = common.run_measured(f, "prepare", {"mib": 200}, repeats=3, warmup=1, timeout_s=120)
+    assert m.ok, m.error
+    assert len(m.timing.values) == 3 and len(m.timing.warmup) == 1
+    assert m.result == {"sum": 10.0}
+    assert m.peak_rss_mb - m.baseline_rss_mb > 190
+    bad = common.run_measured(f, "broken", {}, timeout_s=120)
+    assert not bad.ok and "ValueError: nope" in bad.error
+
+
+def test_tiny_report_is_well_formed(tmp_path):
+    report = _load("report")
+    root = _tiny_root(tmp_path / "scenes")
+    out = tmp_path / "out"
+    path = report.build_report(report.PROFILES["tiny"], root, out, log=lambda s: None)
+    text = path.read_text()
+    # all five sections, none failed
+    for k, title in report.SECTION_TITLES.items():
+        assert f"## {title}" in text, title
+    assert "This section failed" not in text, text
+    # machine header
+    assert "- CPU:" in text and "- GPU:" in text
+    # tables with numbers in every section 1-4
+    sections = re.split(r"^## ", text, flags=re.M)[2:]
+    assert len(sections) == 5
+    for body in sections[:4]:
+        rows = [ln for ln in body.splitlines() if ln.startswith("| ") and not ln.startswith("| ---")]
+        numeric = [ln for ln in rows if re.search(r"\|\s*\d+(\.\d+)?( \[\d+\.\d+-\d+\.\d+\])?\s*\|", ln)]
+        assert len(numeric) >= 2, body[:400]
+    # plots exist, are referenced, and are valid PNGs
+    figs = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", text)
+    assert len(figs) >= 5
+    for rel in figs:
+        p = out / rel
+        assert p.is_file(), rel
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        img = cv2.imread(str(p))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    # raw runs recorded, with timings and (for measured sections) peak memory
+    data = json.loads((out / "report.json").read_text())
+    runs = data["runs"]
+    assert {r["section"] for r in runs} >= {1, 2, 3, 4}
+    assert all(r["ok"] for r in runs if r["section"] in (1, 3, 4)), [r["error"] for r in runs]
+    assert all(r["timing"]["values"] for r in runs if r["ok"])
+    assert all(r["peak_rss_mb"] > 50 for r in runs if r["ok"] and r["section"] in (1, 2, 3))
+    # quality figures are fractions in [0, 100] percent
+    q = next(r for r in runs if r["section"] == 1)["result"]
+    assert 0.0 <= q["depth"]["within"]["0.05"] <= 1.0
+    assert q["num_gt_points"] > 100
+    # the 2-node run used two Ray nodes: two distinct scaling rows with positive times
+    s4 = {r["label"]: r for r in runs if r["section"] == 4}
+    assert {"1 node", "2 nodes"} <= set(s4)
+    assert s4["2 nodes"]["timing"]["median"] > 0
+
+
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
+    report = _load("report")
+    assert report.main(["--scene-root", str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert report.main(["--scene-root", str(tmp_path), "--sections", "9"]) == 2
