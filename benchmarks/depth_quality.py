@@ -37,13 +37,14 @@ FRAMES = (19, 34, 49, 68, 84, 109, 132, 159, 174)
 REFERENCE = {"name": "PatchmatchNet", "within_5cm": 0.360, "within_10cm": 0.585, "abs_rel": 0.077}
 
 
-def read_colmap(scene: Path):
-    """names, K (N,3,3) (0,0)-centre, cam_T_world (N,4,4), per-image sparse depths, size (H, W)."""
+def read_colmap(scene: Path, with_ids: bool = False):
+    """names, K (N,3,3) (0,0)-centre, cam_T_world (N,4,4), per-image sparse depths, size (H, W)
+    (of the last camera); with_ids also returns per-image sets of observed 3D point ids."""
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(scene / "sparse"))
     images = sorted(rec.images.values(), key=lambda im: im.name)
-    names, Ks, Ts, sparse = [], [], [], []
+    names, Ks, Ts, sparse, idsets = [], [], [], [], []
     size = None
     for im in images:
         cam = rec.cameras[im.camera_id]
@@ -59,8 +60,17 @@ def read_colmap(scene: Path):
         Ks.append(K)
         Ts.append(T)
         sparse.append(z[z > 0])
+        idsets.append(set(ids))
         size = (cam.height, cam.width)
+    if with_ids:
+        return names, np.stack(Ks), np.stack(Ts), sparse, size, idsets
     return names, np.stack(Ks), np.stack(Ts), sparse, size
+
+
+def best_sources(idsets: list[set], view: int, num: int) -> list[int]:
+    """The `num` views sharing the most sparse points with `view`, best first."""
+    counts = [(len(idsets[view] & s) if j != view else -1, j) for j, s in enumerate(idsets)]
+    return [j for c, j in sorted(counts, reverse=True)[:num]]
 
 
 def depth_range(z: np.ndarray) -> tuple[float, float]:

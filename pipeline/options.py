@@ -69,6 +69,13 @@ class PatchMatchOptions(_Frozen):
     perturbation_decay: float = Field(
         0.5, gt=0, le=1, description="Factor applied to both perturbations after each iteration."
     )
+    perturbation_stage_decay: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="Factor applied to the initial perturbations once per stage (stage s starts at "
+        "depth_perturbation * factor^s), so finer stages refine instead of re-exploring.",
+    )
     score_max: float = Field(
         4.0, gt=0, le=100, description="S_max: upper end of the photometric log-disbelief range."
     )

@@ -129,6 +129,7 @@ class StageContext:
     """
 
     options: PatchMatchOptions
+    stage: int
     H: int
     W: int
     rays: Tensor
@@ -214,6 +215,7 @@ def build_context(options: PatchMatchOptions, problem: StageProblem, model=None)
         raise ValueError(f"depth_range must satisfy 0 < min < max, got {problem.depth_range}")
     return StageContext(
         options=options,
+        stage=int(problem.stage),
         H=H,
         W=W,
         rays=pixel_rays(K_ref, H, W),
@@ -297,7 +299,7 @@ def propose_candidates(
         nn_ = _gather_shift(normal, dx, dy)
         ds.append(propagate_plane_depth(dn, nn_, _gather_rays(rays, dx, dy), rays))
         ns.append(nn_)
-    f = o.perturbation_decay**iteration
+    f = o.perturbation_decay**iteration * o.perturbation_stage_decay**ctx.stage
     dmin, dmax = ctx.depth_range
     span = 1.0 / dmin - 1.0 / dmax
     dev = depth.device
@@ -446,6 +448,21 @@ def select_views(
     return ViewSelection(visibility=vis, selected=selected, log_prob=log_prob)
 
 
+def geometric_weight(options: PatchMatchOptions) -> float:
+    """Weight w of min(E, G_max) in the candidate score. learned: options.resolved_geometric_weight().
+    ncc: the resolved weight is relative to the ACMM cost 1 - NCC in [0, 2] (ACMM: 0.2), so it is
+    scaled by S_max / 2 like the photometric score."""
+    w = options.resolved_geometric_weight()
+    if options.scorer == "ncc" and _NCC_GEO_SCALED:
+        w = w * options.score_max / 2.0
+    return w
+
+
+import os as _os  # noqa: E402
+
+_NCC_GEO_SCALED = _os.environ.get("PF_NCC_GEO_SCALED", "1") == "1"
+
+
 @dataclass
 class IterationResult:
     """One PatchMatch iteration's output.
@@ -499,7 +516,7 @@ def patchmatch_iteration(
     total = pho
     geo = geometric_errors(ctx, cd)
     if geo is not None:
-        total = total + o.resolved_geometric_weight() * geo
+        total = total + geometric_weight(o) * geo
     score = (sel.visibility[:, None] * total).sum(dim=0)  # N x H x W
     cand_lp = None
     if sample:

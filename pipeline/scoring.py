@@ -30,7 +30,7 @@ from torch import Tensor
 from .geometry import MIN_Z, pixel_rays, support_depths
 
 #: per-chunk budget of S x C x N_chunk x rows x W elements of one supporting-pixel sample
-CHUNK_ELEMENTS = 1 << 23
+CHUNK_ELEMENTS = 1 << 20
 #: support_ncc: a variance (intensities in [0, 1]) below this makes the NCC invalid
 NCC_MIN_VAR = 1e-6
 #: support_ncc: valid samples must carry at least this fraction of the pixel's total weight
@@ -137,21 +137,20 @@ def iter_support_samples(
                 rays_q = rays_p + (Kinv[:, 0] * dx + Kinv[:, 1] * dy)[:, None, None]
                 d_q = support_depths(d, m, rays_p, rays_q)  # n x h x W
                 proj = torch.einsum("sij,jhw->sihw", KR, rays_q)  # S x 3 x h x W
-                x = d_q[None, :, None] * proj[:, None] + Kt[:, None, :, None, None]  # S x n x 3 x h x W
-                z = x[:, :, 2]
+                dq = d_q[None]  # 1 x n x h x W
+                z = torch.addcmul(Kt[:, 2, None, None, None], dq, proj[:, None, 2])  # S x n x h x W
                 zc = z.clamp_min(MIN_Z)
-                u = x[:, :, 0] / zc
-                v = x[:, :, 1] / zc
-                valid = (
-                    (d_q > 0)[None]
-                    & (z > MIN_Z)
-                    & (u >= 0)
-                    & (u <= Ws - 1)
-                    & (v >= 0)
-                    & (v <= Hs - 1)
-                    & inside_r[None, None]
-                )
-                grid = torch.stack([u * sx - 1.0, v * sy - 1.0], dim=-1).reshape(S, n * h, W, 2)
+                u = torch.addcmul(Kt[:, 0, None, None, None], dq, proj[:, None, 0]).div_(zc)
+                v = torch.addcmul(Kt[:, 1, None, None, None], dq, proj[:, None, 1]).div_(zc)
+                valid = (z > MIN_Z) & (d_q > 0)[None] & inside_r[None, None]
+                valid &= (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+                if u.requires_grad:
+                    grid = torch.stack([u * sx - 1.0, v * sy - 1.0], dim=-1)
+                else:
+                    grid = torch.empty(S, n, h, W, 2, dtype=dt, device=ref.device)
+                    torch.mul(u, sx, out=grid[..., 0]).sub_(1.0)
+                    torch.mul(v, sy, out=grid[..., 1]).sub_(1.0)
+                grid = grid.reshape(S, n * h, W, 2)
                 src_q = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)
                 samples.append((q, ref_q, src_q.reshape(S, C, n, h, W), valid.to(dt)))
             yield y0, y1, n0, n1, samples

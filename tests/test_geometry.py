@@ -307,3 +307,16 @@ def test_bilateral_weights_and_adaptive_mask(device):
     m = sample_support_mask(p, 3, g)
     assert torch.all(m[:4] == 0)
     assert torch.all(sample_support_mask(p, 8, g) == 1)
+
+
+def test_support_correlation_grad_through_depth(device):
+    K = _K(8.0, 2.5, 2.0, device=device)
+    T = _translation(-0.15, 0.05, device=device)[None]
+    torch.manual_seed(1)
+    ref = torch.randn(2, 5, 6, dtype=F64, device=device)
+    src = torch.randn(1, 2, 5, 6, dtype=F64, device=device)
+    depth = torch.full((1, 5, 6), 2.1, dtype=F64, device=device, requires_grad=True)
+    nrm = _fronto(1, 5, 6).to(device)
+    out = support_correlation(ref, src, depth, nrm, K, K[None], T, support_offsets(1, device=device), torch.ones(9, 5, 6, dtype=F64, device=device), 1)
+    out.sum().backward()
+    assert depth.grad is not None and torch.isfinite(depth.grad).all() and depth.grad.abs().sum() > 0

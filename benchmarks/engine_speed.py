@@ -1,0 +1,143 @@
+"""Per-view wall time and peak memory of the PatchMatch engine (all stages of one reference view).
+
+Scenes: hololens_000_dev at 540x360 (reference 00084.png, sources 3 previous + next) and
+dtu_scan24 at 1600x1200 (reference view 24, the 4 views sharing most sparse points), 4 sources.
+Configurations: scorer ncc / learned, geometric consistency on / off, adaptive_sampling_k 3/5/8,
+fused kernel auto / off. Each configuration runs in a fresh subprocess so its peak RSS
+(ru_maxrss) is its own. With geometric consistency every stage > 0 uses the reference's own
+previous-stage maps as the sources' maps (same shapes and cost as real source maps).
+Anchor: PatchmatchNet 0.97 s/view and 608 MiB peak RSS at 540x360 with 4 sources on this CPU.
+
+Usage: .venv/bin/python benchmarks/engine_speed.py [--scenes hololens,dtu] [--scorers ncc,learned]
+       [--k 3,5,8] [--gc on,off] [--kernel auto,off] [--threads N] [--set key=json ...]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data"))
+ANCHOR = {"seconds_per_view": 0.97, "peak_rss_mib": 608}
+
+
+def _child(cfg: dict) -> dict:
+    """Run one configuration in this process; returns timing and memory figures."""
+    import cv2
+    import numpy as np
+    import torch
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    sys.path.insert(0, str(REPO))
+    from depth_quality import best_sources, depth_range, read_colmap
+
+    from pipeline.options import PatchMatchOptions
+    from pipeline.patchmatch import make_view_tensors, run_stage
+    from pipeline.types import StageProblem
+
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg["threads"]))
+    scene = DATA / ("hololens_000_dev" if cfg["scene"] == "hololens" else "dtu_scan24")
+    names, K, T, sparse, size, ids = read_colmap(scene, with_ids=True)
+    if cfg["scene"] == "hololens":
+        index = {n: i for i, n in enumerate(names)}
+        ref = index["00084.png"]
+        srcs = [index[f"{84 + d:05d}.png"] for d in (-1, -2, -3, 1)]
+    else:
+        ref = 24
+        srcs = best_sources(ids, ref, 4)
+    imgs = {v: cv2.cvtColor(cv2.imread(str(scene / "images" / names[v])), cv2.COLOR_BGR2RGB) for v in [ref, *srcs]}
+    opts = PatchMatchOptions(
+        scorer=cfg["scorer"], geometric_consistency=cfg["gc"], adaptive_sampling_k=cfg["k"],
+        fused_kernel=cfg["kernel"], **cfg.get("overrides", {}),
+    )
+    model = None
+    feats = {}
+    t0 = time.perf_counter()
+    if opts.scorer == "learned":
+        from pipeline.networks import load_pretrained
+
+        model = load_pretrained("cpu")
+        with torch.no_grad():
+            for v, im in imgs.items():
+                x = torch.from_numpy(im).permute(2, 0, 1).float()[None] / 255
+                f, c = model.extract(x)
+                feats[v] = ([a[0] for a in f], [a[0] for a in c])
+    t_feat = time.perf_counter() - t0
+    dr = depth_range(sparse[ref])
+    prev = None
+    stage_s = []
+    for stage, scale in enumerate(opts.scales):
+        si = stage if opts.scorer == "learned" else None
+
+        def vt(v):
+            f = c = None
+            if si is not None:
+                f, c = feats[v][0][si], feats[v][1][si]
+            return make_view_tensors(imgs[v], K[v], T[v], scale, f, c)
+
+        ts = time.perf_counter()
+        pb = StageProblem(
+            stage=stage, ref=vt(ref), sources=[vt(v) for v in srcs], depth_range=dr, prev_ref=prev,
+            prev_sources=[prev] * len(srcs) if (prev is not None and opts.geometric_consistency) else None,
+        )
+        prev = run_stage(opts, pb, model)
+        stage_s.append(time.perf_counter() - ts)
+    total = time.perf_counter() - t0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {
+        "seconds_per_view": total, "feature_seconds": t_feat, "stage_seconds": stage_s,
+        "peak_rss_mib": rss, "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads(),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", default="hololens,dtu")
+    ap.add_argument("--scorers", default="ncc,learned")
+    ap.add_argument("--k", default="8,5,3")
+    ap.add_argument("--gc", default="on,off")
+    ap.add_argument("--kernel", default="auto")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
+    ap.add_argument("--child", default="", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        print("RESULT " + json.dumps(_child(json.loads(args.child))), flush=True)
+        return 0
+    overrides = {}
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        overrides[k] = json.loads(v)
+    rows = []
+    print(f"{'scene':<9} {'scorer':<8} {'gc':<4} {'k':>2} {'kernel':<6} {'s/view':>8} {'peak MiB':>9} stages [s]", flush=True)
+    for scene in args.scenes.split(","):
+        for scorer in args.scorers.split(","):
+            for gc in args.gc.split(","):
+                for k in [int(x) for x in args.k.split(",")]:
+                    for kernel in args.kernel.split(","):
+                        cfg = dict(scene=scene, scorer=scorer, gc=gc == "on", k=k, kernel=kernel,
+                                   threads=args.threads, overrides=overrides)
+                        p = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)],
+                                           capture_output=True, text=True)
+                        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+                        if p.returncode != 0 or not line:
+                            print(f"{scene:<9} {scorer:<8} {gc:<4} {k:>2} {kernel:<6} failed: "
+                                  f"{(p.stderr.strip().splitlines() or ['?'])[-1]}", flush=True)
+                            continue
+                        r = json.loads(line[0][7:])
+                        rows.append({**cfg, **r})
+                        print(f"{scene:<9} {scorer:<8} {gc:<4} {k:>2} {kernel:<6} {r['seconds_per_view']:8.2f} "
+                              f"{r['peak_rss_mib']:9.0f} " + " ".join(f"{s:.2f}" for s in r["stage_seconds"]), flush=True)
+    print(f"anchor: PatchmatchNet {ANCHOR['seconds_per_view']} s/view, {ANCHOR['peak_rss_mib']} MiB at 540x360, 4 sources")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
