@@ -755,6 +755,11 @@ def read_pair_file(path: Path, num_views: int) -> list[list[tuple[int, float]]]:
     return [o if o is not None else [] for o in out]
 
 
+def _ext_rank(f: Path) -> int:
+    ext = f.suffix.lower()
+    return IMAGE_EXTS.index(ext) if ext in IMAGE_EXTS else len(IMAGE_EXTS)
+
+
 def _read_mvsnet(src: MvsnetSource, root: Path) -> _RawScene:
     cams_dir = _resolve_dir(root, src.cams_dir)
     if not cams_dir.is_dir():
@@ -770,7 +775,8 @@ def _read_mvsnet(src: MvsnetSource, root: Path) -> _RawScene:
         raise _err(f"camera files must be numbered 0..N-1; missing {missing[:5]}", cams_dir, "scene.cams_dir")
     N = len(ids)
     by_stem: dict[str, Path] = {}
-    for f in images_dir.iterdir():
+    # Deterministic when one view has several files: the first extension of IMAGE_EXTS wins.
+    for f in sorted(images_dir.iterdir(), key=lambda f: (f.stem, _ext_rank(f))):
         if f.suffix.lower() in IMAGE_EXTS:
             by_stem.setdefault(f.stem, f)
     K = np.zeros((N, 3, 3))
