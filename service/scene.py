@@ -553,7 +553,7 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
     except Exception as e:  # noqa: BLE001 - pycolmap raises assorted types
         raise _err(f"pycolmap cannot read the sparse model: {e}", model, "scene.sparse_dir") from None
     if rec.num_images() == 0:
-        raise _err("the sparse model has no images (empty sparse model)", model, "images")
+        raise _err("the sparse model has no images (empty sparse model)", imgs_file_of(model), "IMAGE_ID")
     images_dir = _resolve_dir(root, src.images_dir)
     if not images_dir.is_dir():
         raise _err("image folder does not exist", images_dir, "scene.images_dir")
@@ -609,10 +609,10 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
     else:
         pts, track_img, track_pt = _points_from_reconstruction(rec)
     P = len(pts)
-    lut = {iid: v for iid, v in view_of_image.items()}
-    max_id = max(lut) if lut else 0
-    view_lut = np.full(max(max_id, int(track_img.max()) if track_img.size else 0) + 1, -1, dtype=np.int64)
-    for iid, v in lut.items():
+    # image id -> view index (-1: not a view, e.g. unregistered), as a lookup table
+    max_id = max(max(view_of_image), int(track_img.max()) if track_img.size else 0)
+    view_lut = np.full(max_id + 1, -1, dtype=np.int64)
+    for iid, v in view_of_image.items():
         view_lut[iid] = v
     ov_all = view_lut[track_img] if track_img.size else np.zeros(0, np.int64)
     keep = ov_all >= 0
