@@ -415,17 +415,22 @@ def test_store_holding_a_different_job(tmp_path: Path):
 
 
 def test_cli_subprocess_reports_bad_input(tmp_path: Path):
-    """The real console entry point: exit code 2, one `error:` line, no traceback."""
+    """The real console script on a broken scene: `patchflow run` exits 2 with one `error:`
+    line naming file and field, no traceback, and the store has nothing marked complete."""
     root = _build(tmp_path, "colmap", c_camera_id)
     f = _spec_file(tmp_path, "colmap", root)
     exe = REPO / ".venv" / "bin" / "patchflow"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    res = subprocess.run(cmd + ["spec", "--check", str(f)], capture_output=True, text=True, env=env, timeout=120)
+    res = subprocess.run(cmd + ["run", str(f)], capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
     assert res.returncode == 2, res
-    assert res.stderr.startswith("error: ") and "images.txt" in res.stderr and "CAMERA_ID" in res.stderr
+    err = res.stderr.strip().splitlines()
+    assert err[-1].startswith("error: ") and "images.txt" in err[-1] and "field 'CAMERA_ID'" in err[-1], res.stderr
     assert "Traceback" not in res.stderr
-    assert res.stdout.startswith(f"{f}: spec ok")  # the spec itself was fine
+    store_path = tmp_path / "out" / "job.zarr"
+    if store_path.exists():
+        done = JobStore.open(store_path).completed()
+        assert not done["scene"] and done["images"] == [], done
 
 def test_cli_schema_and_template(tmp_path: Path):
     from service import cli
