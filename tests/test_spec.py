@@ -241,3 +241,41 @@ def test_spec_hash_tracks_results_only():
     ):
         assert spec_hash(spec_from_dict(_d(**upd))) != spec_hash(a), upd
     assert spec_hash(apply_preset(a, "fast")) != spec_hash(a)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_run_on_a_reduced_scene(name: str, tmp_path: Path):
+    """Each preset's options drive the real engine on a 3-view 32x24 copy of a scene.
+
+    Reduced copy: tiny images, one reference view, plain-PyTorch path (fused_kernel 'off', so
+    no JIT build). The learned scorer uses the shipped weights, or a seeded untrained model
+    where a checkout has none (this checks that the options run, not their quality).
+    """
+    import torch
+
+    from pipeline import networks
+    from pipeline.camera import scaled_size
+    from pipeline.patchmatch import reconstruct_views
+    from service.scene import load_working_image, read_scene
+    from tests.test_scene import colmap_spec, make_colmap_scene
+
+    root = make_colmap_scene(tmp_path / "s", n=3, h=24, w=32)
+    spec = apply_preset(colmap_spec(root), name)
+    spec = spec.model_copy(update={"patchmatch": spec.patchmatch.model_copy(update={"fused_kernel": "off"})})
+    scene = read_scene(spec)
+    images = [load_working_image(scene, v) for v in range(scene.meta.num_views)]
+    model = None
+    if spec.patchmatch.scorer == "learned":
+        try:
+            model = networks.load_pretrained()
+        except FileNotFoundError:
+            torch.manual_seed(0)
+            model = networks.PatchflowModel().eval()
+    out = reconstruct_views(spec.patchmatch, scene.meta, images, model=model, views=[1])
+    maps = out[1]
+    h, w = scaled_size(24, 32, spec.patchmatch.scales[-1])
+    assert tuple(maps.depth.shape) == (h, w) and tuple(maps.normal.shape) == (3, h, w)
+    lo, hi = scene.meta.depth_ranges[1]
+    d = maps.depth[maps.depth > 0]
+    assert d.numel() > 0 and torch.isfinite(d).all()
+    assert float(d.min()) >= lo * 0.99 and float(d.max()) <= hi * 1.01
