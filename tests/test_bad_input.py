@@ -20,7 +20,7 @@ import yaml
 from service.errors import PatchflowInputError
 from service.importer import import_scene
 from service.scene import read_scene
-from service.spec import load_spec, spec_hash, spec_from_dict
+from service.spec import load_spec, spec_hash
 from storage.store import JobStore, StoreMismatchError
 from tests.test_scene import make_colmap_scene, make_mvsnet_scene
 
@@ -163,7 +163,7 @@ def c_truncated_bin(r):
 def c_no_points_no_range(r):
     (r / "sparse" / "points3D.txt").write_text("")
     lines = (r / "sparse" / "images.txt").read_text().splitlines()
-    out, i = [], 0
+    out = []
     data = [ln for ln in lines if not ln.startswith("#")]
     for k in range(0, len(data), 2):
         out += [data[k], ""]
