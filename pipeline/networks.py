@@ -64,6 +64,22 @@ def _upsample_cat(x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
     return torch.cat([_resize_to(x, tuple(skip.shape[-2:])), skip], dim=1)
 
 
+def input_planes(images: torch.Tensor) -> torch.Tensor:
+    """Network input (B, 6, H, W) of images (B, 3, H, W) in [0, 1]: the image mapped to [-1, 1]
+    and its local contrast (image minus its 5x5 box mean, x4). The contrast planes carry no
+    brightness offset, so even an untrained network gives features whose correlation reacts to
+    texture rather than to mean intensity (as NCC removes the mean)."""
+    local = F.avg_pool2d(F.pad(images, (2, 2, 2, 2), mode="replicate"), 5, stride=1)
+    return torch.cat([images * 2.0 - 1.0, (images - local) * 4.0], dim=1)
+
+
+def _centre(feat: torch.Tensor) -> torch.Tensor:
+    """Subtract each image's per-channel spatial mean: (B, C, h, w) -> same. Removes the
+    feature direction shared by all pixels (biases, global colour), which would otherwise make
+    every pair of pixels correlate (the feature analogue of NCC's mean removal)."""
+    return feat - feat.mean(dim=(-2, -1), keepdim=True)
+
+
 def normalize_groups(feat: torch.Tensor, num_groups: int, eps: float = 1e-6) -> torch.Tensor:
     """Scale each of `num_groups` channel groups of features to L2 norm sqrt(C / G).
 
@@ -89,7 +105,7 @@ class UNetFeatures(nn.Module):
     def __init__(self, width: int = 8):
         super().__init__()
         w = width
-        self.enc0 = nn.Sequential(_conv(3, w), _conv(w, w))  # 1
+        self.enc0 = nn.Sequential(_conv(6, w), _conv(w, w))  # 1
         self.enc1 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))  # 1/2
         self.enc2 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w))  # 1/4
         self.enc3 = nn.Sequential(_conv(4 * w, 8 * w, 2), _conv(8 * w, 8 * w))  # 1/8
@@ -100,7 +116,7 @@ class UNetFeatures(nn.Module):
         self.out1 = nn.Conv2d(2 * w, FEATURE_CHANNELS[2], 1)
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        x = images * 2.0 - 1.0
+        x = input_planes(images)
         e0 = self.enc0(x)
         e1 = self.enc1(e0)
         e2 = self.enc2(e1)
@@ -120,7 +136,7 @@ class VGGFPNFeatures(nn.Module):
     def __init__(self, width: int = 8):
         super().__init__()
         w = width
-        self.c1 = nn.Sequential(_conv(3, 2 * w, 2), _conv(2 * w, 2 * w))  # 1/2
+        self.c1 = nn.Sequential(_conv(6, 2 * w, 2), _conv(2 * w, 2 * w))  # 1/2
         self.c2 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w))  # 1/4
         self.c3 = nn.Sequential(_conv(4 * w, 8 * w, 2), _conv(8 * w, 8 * w))  # 1/8
         self.lat3 = nn.Conv2d(8 * w, 8 * w, 1)
@@ -131,7 +147,7 @@ class VGGFPNFeatures(nn.Module):
         self.out1 = nn.Conv2d(8 * w, FEATURE_CHANNELS[2], 3, padding=1)
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        x = images * 2.0 - 1.0
+        x = input_planes(images)
         c1 = self.c1(x)
         c2 = self.c2(c1)
         c3 = self.c3(c2)
@@ -155,7 +171,7 @@ class CoplanarityNet(nn.Module):
     def __init__(self, width: int = 8, dilation: int = 3):
         super().__init__()
         w = width
-        self.e1 = nn.Sequential(_conv(3, 2 * w, 2), _conv(2 * w, 2 * w))  # 1/2
+        self.e1 = nn.Sequential(_conv(6, 2 * w, 2), _conv(2 * w, 2 * w))  # 1/2
         self.e2 = nn.Sequential(_conv(2 * w, 3 * w, 2), _conv(3 * w, 3 * w))  # 1/4
         self.e3 = nn.Sequential(_conv(3 * w, 4 * w, 2), _conv(4 * w, 4 * w))  # 1/8
         self.d2 = _conv(4 * w + 3 * w, 3 * w)
@@ -175,7 +191,7 @@ class CoplanarityNet(nn.Module):
         return w * (1 - self._centre) + self._centre
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        x = images * 2.0 - 1.0
+        x = input_planes(images)
         e1 = self.e1(x)
         e2 = self.e2(e1)
         e3 = self.e3(e2)
@@ -281,8 +297,10 @@ class PatchflowModel(nn.Module):
         self.support_dilation_px = int(support_dilation_px)
         self.features = UNetFeatures(width) if backbone == "unet" else VGGFPNFeatures(width)
         self.coplanarity = CoplanarityNet(width, support_dilation_px) if support == "coplanarity" else None
-        # Untrained: score = S_max * sigmoid(-0.5 * mean_g corr), logits = 0.5 * mean_g corr.
-        self.photometric = MLP(num_groups, hidden, 1, skip_init=-0.5)
+        # Untrained: score = S_max * sigmoid(2 (4 - mean_g corr)) (corr sums over up to 9 supports,
+        # ~4-7 for good matches), logits = 0.5 * mean_g corr.
+        self.photometric = MLP(num_groups, hidden, 1, skip_init=-2.0)
+        nn.init.constant_(self.photometric.skip.bias, 8.0)
         self.view_scorer = MLP(num_groups + num_priors, hidden, 1, skip_init=0.5, skip_dims=num_groups)
 
     # -- feature and coplanarity extraction -------------------------------------------------
@@ -300,7 +318,7 @@ class PatchflowModel(nn.Module):
         H, W = int(images.shape[-2]), int(images.shape[-1])
         sizes = [scaled_size(H, W, s) for s in NETWORK_SCALES]
         feats = [
-            normalize_groups(_resize_to(f, hw), self.num_groups)
+            normalize_groups(_centre(_resize_to(f, hw)), self.num_groups)
             for f, hw in zip(self.features(images), sizes)
         ]
         if self.coplanarity is not None:

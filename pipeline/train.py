@@ -540,3 +540,37 @@ def restore_state(state: dict, device="cpu") -> tuple[PatchflowModel, torch.opti
     opt.load_state_dict(state["optimizer"])
     return model, opt, int(state["step"]), options
 
+
+
+def engine_depth_metrics(samples: list[TrainSample], options, model: PatchflowModel | None = None,
+                         device="cpu") -> dict:
+    """Depth metrics of the inference engine (`pipeline.patchmatch.reconstruct_views`) on samples.
+
+    Each sample's reference view (index 0) is reconstructed from its sources with `options`
+    (a PatchMatchOptions; scorer 'ncc' or 'learned' with `model`), and its finest-stage depth
+    is compared with the ground truth brought to that resolution (`downsample_ground_truth`).
+    This is the like-for-like comparison of the shipped learned scorer with ncc. Returns the
+    pooled `pipeline.evaluation.DepthMetrics` result (rel thresholds 1%, 2%, 5%).
+    """
+    from pipeline.evaluation import DepthMetrics
+    from pipeline.patchmatch import reconstruct_views
+    from pipeline.types import SceneMeta
+
+    acc = DepthMetrics(rel_thresholds=(0.01, 0.02, 0.05))
+    for smp in samples:
+        V, _, H, W = smp.images.shape
+        imgs = [(smp.images[i].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8) for i in range(V)]
+        pairs = np.full((V, V - 1), -1, np.int64)
+        pairs[0] = np.arange(1, V)
+        meta = SceneMeta(
+            names=[f"{i:08d}.png" for i in range(V)], K=smp.K.cpu().double().numpy(),
+            cam_T_world=smp.cam_T_world.cpu().double().numpy(), sizes=np.tile([H, W], (V, 1)),
+            original_sizes=np.tile([H, W], (V, 1)), depth_ranges=np.tile(smp.depth_range, (V, 1)),
+            pairs=pairs, pair_scores=np.zeros((V, V - 1)), ref_views=[0],
+        )
+        with torch.no_grad():
+            maps = reconstruct_views(options, meta, imgs, model=model, views=[0], device=device)[0]
+        h, w = maps.depth.shape
+        gt, _, _ = downsample_ground_truth(smp.depth.cpu(), smp.normal.cpu(), smp.K[0].cpu(), h, w)
+        acc.add(maps.depth.cpu().numpy(), gt.numpy())
+    return acc.result()

@@ -57,8 +57,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=400, help="train until this many steps in total (default 400)")
     parser.add_argument("--max-minutes", type=float, default=None,
                         help="stop (resumably) after this much wall time in this invocation")
-    parser.add_argument("--height", type=int, default=64, help="training input height (default 64)")
-    parser.add_argument("--width", type=int, default=96, help="training input width (default 96)")
+    parser.add_argument("--height", type=int, default=96, help="training input height (default 96)")
+    parser.add_argument("--width", type=int, default=128, help="training input width (default 128)")
     parser.add_argument("--iterations", default="8,2,1", help="PatchMatch iterations at 1/8,1/4,1/2 (paper 8,2,1)")
     parser.add_argument("--adaptive-k", type=int, default=3, help="supporting pixels sampled of 8 (paper 3; 8 = all)")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
