@@ -32,62 +32,6 @@ struct SourceGeo {
   T b[3];
 };
 
-// One pixel's candidate plane, prepared for its supporting samples.
-template <typename T>
-struct PixelPlane {
-  T dnum;        // d * (m . r_p)
-  T mp, m0, m1;  // m . r_p and the change of m . r_q per unit dx, dy (m . K^-1 columns 0, 1)
-};
-
-template <typename T>
-inline void prepare_plane(const T* Kinv, T u, T v, T d, T nx, T ny, T nz, PixelPlane<T>& pl) {
-  const T rx = Kinv[0] * u + Kinv[1] * v + Kinv[2];
-  const T ry = Kinv[3] * u + Kinv[4] * v + Kinv[5];
-  const T rz = Kinv[6] * u + Kinv[7] * v + Kinv[8];
-  pl.mp = nx * rx + ny * ry + nz * rz;
-  pl.dnum = d * pl.mp;
-  pl.m0 = nx * Kinv[0] + ny * Kinv[3] + nz * Kinv[6];
-  pl.m1 = nx * Kinv[1] + ny * Kinv[4] + nz * Kinv[7];
-}
-
-// Bilinear footprint of a source sample: 4 flat pixel indices and weights.
-template <typename T>
-struct Footprint {
-  int64_t i00, i01, i10, i11;
-  T w00, w01, w10, w11;
-};
-
-// Warps supporting pixel (qx, qy) = p + (dx, dy) of plane `pl` into source `g`.
-// Returns false when the sample is invalid (see the file comment).
-template <typename T>
-inline bool warp_sample(const SourceGeo<T>& g, const PixelPlane<T>& pl, T qx, T qy, T dx, T dy,
-                        int64_t Hs, int64_t Ws, T min_z, Footprint<T>& f) {
-  T den = pl.mp + pl.m0 * dx + pl.m1 * dy;
-  if (std::abs(den) < T(1e-8)) den = T(-1e-8);
-  const T dq = pl.dnum / den;
-  if (!(dq > T(0))) return false;
-  const T z = dq * (g.A[6] * qx + g.A[7] * qy + g.A[8]) + g.b[2];
-  if (!(z > min_z)) return false;
-  const T x = (dq * (g.A[0] * qx + g.A[1] * qy + g.A[2]) + g.b[0]) / z;
-  const T y = (dq * (g.A[3] * qx + g.A[4] * qy + g.A[5]) + g.b[1]) / z;
-  if (!(x >= T(0) && x <= T(Ws - 1) && y >= T(0) && y <= T(Hs - 1))) return false;
-  const int64_t x0 = static_cast<int64_t>(x);  // x >= 0: truncation is floor
-  const int64_t y0 = static_cast<int64_t>(y);
-  const T fx = x - T(x0);
-  const T fy = y - T(y0);
-  const int64_t x1 = std::min<int64_t>(x0 + 1, Ws - 1);
-  const int64_t y1 = std::min<int64_t>(y0 + 1, Hs - 1);
-  f.i00 = y0 * Ws + x0;
-  f.i01 = y0 * Ws + x1;
-  f.i10 = y1 * Ws + x0;
-  f.i11 = y1 * Ws + x1;
-  f.w00 = (T(1) - fx) * (T(1) - fy);
-  f.w01 = fx * (T(1) - fy);
-  f.w10 = (T(1) - fx) * fy;
-  f.w11 = fx * fy;
-  return true;
-}
-
 template <typename T>
 std::vector<SourceGeo<T>> unpack_geo(const at::Tensor& geo) {
   // geo: (S, 12) [A row-major (9), b (3)]
@@ -115,169 +59,354 @@ struct Offsets {
   }
 };
 
-// ---------------------------------------------------------------------------------------------
-// Group-wise correlation.
-// ref (H, W, C) channel-last; src (S, Hs, Ws, C) channel-last; depth (N, H, W); normal (N, 3, H, W);
-// kinv (9); geo (S, 12); offsets (Q, 2) int64 (dx, dy); weights (Q, H, W).
-// out (S, N, G, H, W) = sum_q w_q(p) valid mean_{c in g} ref[c](p + o_q) src[s, c](q').
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+// One AVX2 and one baseline build of each row function, picked at load time by the CPU.
+#define PF_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define PF_CLONES
+#endif
+
+// Everything one row (source s, candidate n, reference row v) needs.
 template <typename T>
-void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
-                      const at::Tensor& normal, const at::Tensor& kinv, const at::Tensor& geo,
-                      const at::Tensor& offsets, const at::Tensor& weights, int64_t G, T min_z,
-                      at::Tensor& out) {
-  const int64_t H = ref.size(0), W = ref.size(1), C = ref.size(2);
-  const int64_t S = src.size(0), Hs = src.size(1), Ws = src.size(2);
-  const int64_t N = depth.size(0);
-  const int64_t Q = offsets.size(0);
-  const int64_t Cg = C / G;
-  const int64_t HW = H * W;
-  const T inv_cg = T(1) / T(Cg);
-
-  const T* ref_p = ref.data_ptr<T>();
-  const T* src_p = src.data_ptr<T>();
-  const T* dep_p = depth.data_ptr<T>();
-  const T* nrm_p = normal.data_ptr<T>();
-  const T* w_p = weights.data_ptr<T>();
-  T* out_p = out.data_ptr<T>();
+struct Problem {
+  const T* ref;     // correlation: H x W x C; ncc: H x W
+  const T* src;     // correlation: S x Hs x Ws x C; ncc: S x Hs x Ws
+  const T* depth;   // N x H x W
+  const T* normal;  // N x 3 x H x W
+  const T* weights; // Q x H x W
+  const T* total;   // ncc: H x W sum of the weights
+  T* out;
   T Kinv[9];
-  for (int i = 0; i < 9; ++i) Kinv[i] = kinv.data_ptr<T>()[i];
-  const auto sgeo = unpack_geo<T>(geo);
-  const Offsets off(offsets);
+  const SourceGeo<T>* geo;
+  const int64_t* dx;
+  const int64_t* dy;
+  int64_t S, N, H, W, Hs, Ws, C, G, Q;
+  T min_z, min_var, min_weight_fraction, invalid;
+};
 
-  const int64_t rows = S * N * H;
-  const int nthreads = std::max(1, at::get_num_threads());
-#pragma omp parallel num_threads(nthreads)
-  {
-    std::vector<T> acc(G), prod(C);
-#pragma omp for schedule(dynamic, 2)
-    for (int64_t row = 0; row < rows; ++row) {
-      const int64_t s = row / (N * H);
-      const int64_t n = (row / H) % N;
-      const int64_t v = row % H;
-      const T* src_s = src_p + s * Hs * Ws * C;
-      const SourceGeo<T>& g = sgeo[s];
-      T* out_row = out_p + ((s * N + n) * G) * HW + v * W;
-      for (int64_t u = 0; u < W; ++u) {
-        const int64_t pix = v * W + u;
-        std::fill(acc.begin(), acc.end(), T(0));
-        const T* nn = nrm_p + n * 3 * HW + pix;
-        PixelPlane<T> pl;
-        prepare_plane<T>(Kinv, T(u), T(v), dep_p[n * HW + pix], nn[0], nn[HW], nn[2 * HW], pl);
-        for (int64_t q = 0; q < Q; ++q) {
-          const T wq = w_p[q * HW + pix];
-          if (wq == T(0)) continue;
-          const int64_t qx = u + off.dx[q], qy = v + off.dy[q];
-          if (qx < 0 || qx >= W || qy < 0 || qy >= H) continue;
-          Footprint<T> f;
-          if (!warp_sample<T>(g, pl, T(qx), T(qy), T(off.dx[q]), T(off.dy[q]), Hs, Ws, min_z, f)) continue;
-          const T* r = ref_p + (qy * W + qx) * C;
-          const T* p00 = src_s + f.i00 * C;
-          const T* p01 = src_s + f.i01 * C;
-          const T* p10 = src_s + f.i10 * C;
-          const T* p11 = src_s + f.i11 * C;
-          T* pr = prod.data();
-#pragma omp simd
-          for (int64_t c = 0; c < C; ++c) {
-            pr[c] = r[c] * (f.w00 * p00[c] + f.w01 * p01[c] + f.w10 * p10[c] + f.w11 * p11[c]);
-          }
-          const T scale = wq * inv_cg;
-          for (int64_t k = 0; k < G; ++k) {
-            T sum = T(0);
-            const T* pg = pr + k * Cg;
-            for (int64_t j = 0; j < Cg; ++j) sum += pg[j];
-            acc[k] += scale * sum;
-          }
-        }
-        for (int64_t k = 0; k < G; ++k) out_row[k * HW + u] = acc[k];
-      }
+// Per-thread row buffers (length W unless noted).
+template <typename T>
+struct Scratch {
+  std::vector<T> dnum, mp, m0, m1;  // plane terms of each pixel
+  std::vector<T> a, fx, fy;         // one supporting offset: weight (0 if invalid), bilinear fractions
+  std::vector<int32_t> i00, ox, oy; // top-left source pixel index, steps to the right / lower corner
+  std::vector<T> xv, yv;            // ncc: reference and source intensities of the samples
+  std::vector<T> acc;               // correlation: W x C per-channel sums
+  std::vector<double> mom;          // ncc: 6 x W moments
+  explicit Scratch(int64_t W, int64_t C, bool ncc)
+      : dnum(W), mp(W), m0(W), m1(W), a(W), fx(W), fy(W), i00(W), ox(W), oy(W), xv(ncc ? W : 0),
+        yv(ncc ? W : 0), acc(ncc ? 0 : W * C), mom(ncc ? 6 * W : 0) {}
+};
+
+// Plane terms of every pixel of row v for candidate n (SIMD).
+template <typename T>
+__attribute__((always_inline)) inline void row_planes(const Problem<T>& P, int64_t n, int64_t v, Scratch<T>& sc) {
+  const int64_t W = P.W, HW = P.H * P.W;
+  const T* d = P.depth + n * HW + v * W;
+  const T* nx = P.normal + n * 3 * HW + v * W;
+  const T* ny = nx + HW;
+  const T* nz = ny + HW;
+  const T k0 = P.Kinv[0], k1 = P.Kinv[1], k2 = P.Kinv[2], k3 = P.Kinv[3], k4 = P.Kinv[4], k5 = P.Kinv[5];
+  const T k6 = P.Kinv[6], k7 = P.Kinv[7], k8 = P.Kinv[8];
+  const T vf = T(v);
+  T* dnum = sc.dnum.data();
+  T* mp = sc.mp.data();
+  T* m0 = sc.m0.data();
+  T* m1 = sc.m1.data();
+  const int Wi = static_cast<int>(W);
+  // int index: int32 -> float converts in SIMD, int64 does not; ivdep: the buffers are distinct
+#pragma GCC ivdep
+  for (int u = 0; u < Wi; ++u) {
+    const T uf = T(u);
+    const T rx = k0 * uf + k1 * vf + k2;
+    const T ry = k3 * uf + k4 * vf + k5;
+    const T rz = k6 * uf + k7 * vf + k8;
+    const T nxu = nx[u], nyu = ny[u], nzu = nz[u];
+    const T p = nxu * rx + nyu * ry + nzu * rz;
+    mp[u] = p;
+    dnum[u] = d[u] * p;
+    m0[u] = nxu * k0 + nyu * k3 + nzu * k6;
+    m1[u] = nxu * k1 + nyu * k4 + nzu * k7;
+  }
+}
+
+// Warp of supporting offset q for every pixel of row v (SIMD, branch-free): a = weight where the
+// sample is valid else 0, and its bilinear footprint (clamped into the source image where
+// invalid, so every index is safe to read). Returns false when the whole row
+// v + dy lies outside the reference image.
+template <typename T>
+__attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const SourceGeo<T>& g, int64_t q,
+                                                    int64_t v, Scratch<T>& sc) {
+  const int64_t W = P.W, H = P.H;
+  const int64_t dxi = P.dx[q], dyi = P.dy[q];
+  const int64_t qy = v + dyi;
+  if (qy < 0 || qy >= H) return false;
+  const T* w = P.weights + q * H * W + v * W;
+  const T dx = T(dxi), dy = T(dyi), qyf = T(qy);
+  const T xmax = T(P.Ws - 1), ymax = T(P.Hs - 1), min_z = P.min_z, wmax = T(W - 1);
+  const int32_t Wsi = static_cast<int32_t>(P.Ws), Hsi = static_cast<int32_t>(P.Hs);
+  const T a0 = g.A[0], a1 = g.A[1], a2 = g.A[2], a3 = g.A[3], a4 = g.A[4], a5 = g.A[5];
+  const T a6 = g.A[6], a7 = g.A[7], a8 = g.A[8], b0 = g.b[0], b1 = g.b[1], b2 = g.b[2];
+  const T* dnum = sc.dnum.data();
+  const T* mp = sc.mp.data();
+  const T* m0 = sc.m0.data();
+  const T* m1 = sc.m1.data();
+  T* a = sc.a.data();
+  T* fxs = sc.fx.data();
+  T* fys = sc.fy.data();
+  int32_t* i00 = sc.i00.data();
+  int32_t* oxs = sc.ox.data();
+  int32_t* oys = sc.oy.data();
+  const int Wi = static_cast<int>(W), dxs = static_cast<int>(dxi);
+#pragma GCC ivdep
+  for (int u = 0; u < Wi; ++u) {
+    const T qx = T(u + dxs);
+    T den = mp[u] + m0[u] * dx + m1[u] * dy;
+    den = std::abs(den) < T(1e-8) ? T(-1e-8) : den;
+    const T dq = dnum[u] / den;
+    const T z = dq * (a6 * qx + a7 * qyf + a8) + b2;
+    const T x = (dq * (a0 * qx + a1 * qyf + a2) + b0) / z;
+    const T y = (dq * (a3 * qx + a4 * qyf + a5) + b1) / z;
+    const T wu = w[u];
+    const bool ok = (qx >= T(0)) & (qx <= wmax) & (dq > T(0)) & (z > min_z) & (x >= T(0)) & (x <= xmax) &
+                    (y >= T(0)) & (y <= ymax) & (wu != T(0));
+    a[u] = ok ? wu : T(0);
+    // clamped into the image (NaN -> 0) so that invalid samples still index real pixels
+    const T xc = std::min(xmax, std::max(T(0), x));
+    const T yc = std::min(ymax, std::max(T(0), y));
+    const int32_t x0 = static_cast<int32_t>(xc);  // xc >= 0: truncation is floor
+    const int32_t y0 = static_cast<int32_t>(yc);
+    fxs[u] = xc - T(x0);
+    fys[u] = yc - T(y0);
+    i00[u] = y0 * Wsi + x0;
+    oxs[u] = x0 + 1 < Wsi ? 1 : 0;  // border clamp of the right / lower corner
+    oys[u] = y0 + 1 < Hsi ? Wsi : 0;
+  }
+  return true;
+}
+
+// acc[c] += r[c] * (w00 p00[c] + w01 p01[c] + w10 p10[c] + w11 p11[c]) for c < C (CC = C when
+// known at compile time, else 0 and the runtime C).
+template <typename T, int CC>
+__attribute__((always_inline)) inline void channel_madd(T* __restrict acc, const T* __restrict r,
+                                                        const T* __restrict p00, const T* __restrict p01,
+                                                        const T* __restrict p10, const T* __restrict p11, T w00,
+                                                        T w01, T w10, T w11, int64_t C) {
+  const int64_t n = CC > 0 ? CC : C;
+#pragma GCC ivdep
+  for (int64_t c = 0; c < n; ++c) {
+    acc[c] += r[c] * (w00 * p00[c] + w01 * p01[c] + w10 * p10[c] + w11 * p11[c]);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Group-wise correlation of one row:
+// out[s, n, g, v, u] = sum_q a_q(u) mean_{c in g} ref[c](q) src[s, c](q'), accumulated per
+// channel and reduced to groups once per pixel.
+template <typename T, int CC>
+__attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
+  const int64_t N = P.N, H = P.H, W = P.W, C = P.C, G = P.G, HW = H * W;
+  const int64_t s = row / (N * H);
+  const int64_t n = (row / H) % N;
+  const int64_t v = row % H;
+  const SourceGeo<T>& g = P.geo[s];
+  const T* src_s = P.src + s * P.Hs * P.Ws * C;
+  row_planes(P, n, v, sc);
+  T* acc = sc.acc.data();
+  std::fill(sc.acc.begin(), sc.acc.end(), T(0));
+  for (int64_t q = 0; q < P.Q; ++q) {
+    if (!row_warp(P, g, q, v, sc)) continue;
+    const int64_t qy = v + P.dy[q], dx = P.dx[q];
+    const T* ref_row = P.ref + qy * W * C;
+    for (int64_t u = 0; u < W; ++u) {
+      const T wq = sc.a[u];
+      if (wq == T(0)) continue;
+      const T fx = sc.fx[u], fy = sc.fy[u];
+      const T* p00 = src_s + int64_t(sc.i00[u]) * C;
+      const T* p01 = p00 + int64_t(sc.ox[u]) * C;
+      const T* p10 = p00 + int64_t(sc.oy[u]) * C;
+      const T* p11 = p10 + int64_t(sc.ox[u]) * C;
+      channel_madd<T, CC>(acc + u * C, ref_row + (u + dx) * C, p00, p01, p10, p11, wq * ((T(1) - fx) * (T(1) - fy)),
+                          wq * (fx * (T(1) - fy)), wq * ((T(1) - fx) * fy), wq * (fx * fy), C);
+    }
+  }
+  const int64_t Cg = C / G;
+  const T inv_cg = T(1) / T(Cg);
+  T* o = P.out + ((s * N + n) * G) * HW + v * W;
+  for (int64_t u = 0; u < W; ++u) {
+    const T* ac = acc + u * C;
+    for (int64_t k = 0; k < G; ++k) {
+      T sum = T(0);
+      for (int64_t j = 0; j < Cg; ++j) sum += ac[k * Cg + j];
+      o[k * HW + u] = sum * inv_cg;
     }
   }
 }
 
 // ---------------------------------------------------------------------------------------------
-// Weighted NCC (formula and accumulation order of `pipeline.scoring.support_ncc`; moments in
-// double).
-// ref (H, W); src (S, Hs, Ws); depth, normal, kinv, geo, offsets, weights as above.
-// out (S, N, H, W).
+// Weighted NCC of one row (formula and accumulation order of `pipeline.scoring.support_ncc`;
+// moments in double: the single-pass variance E[x^2] - E[x]^2 cancels badly in float32).
 template <typename T>
-void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
-              const at::Tensor& normal, const at::Tensor& kinv, const at::Tensor& geo,
-              const at::Tensor& offsets, const at::Tensor& weights, T min_z, T min_var,
-              T min_weight_fraction, T invalid, at::Tensor& out) {
-  const int64_t H = ref.size(0), W = ref.size(1);
-  const int64_t S = src.size(0), Hs = src.size(1), Ws = src.size(2);
-  const int64_t N = depth.size(0);
-  const int64_t Q = offsets.size(0);
-  const int64_t HW = H * W;
+__attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
+  const int64_t N = P.N, H = P.H, W = P.W, HW = H * W;
+  const int64_t s = row / (N * H);
+  const int64_t n = (row / H) % N;
+  const int64_t v = row % H;
+  const SourceGeo<T>& g = P.geo[s];
+  const T* src_s = P.src + s * P.Hs * P.Ws;
+  row_planes(P, n, v, sc);
+  double* sa = sc.mom.data();
+  double* sx = sa + W;
+  double* sy = sx + W;
+  double* sxx = sy + W;
+  double* syy = sxx + W;
+  double* sxy = syy + W;
+  std::fill(sc.mom.begin(), sc.mom.end(), 0.0);
+  const T* a = sc.a.data();
+  T* xv = sc.xv.data();
+  T* yv = sc.yv.data();
+  const int Wi = static_cast<int>(W);
+  for (int64_t q = 0; q < P.Q; ++q) {
+    if (!row_warp(P, g, q, v, sc)) continue;
+    const int64_t qy = v + P.dy[q];
+    const int dx = static_cast<int>(P.dx[q]);
+    const T* ref_row = P.ref + qy * W;
+    // gather (invalid samples are zeroed)
+    for (int u = 0; u < Wi; ++u) {
+      if (a[u] == T(0)) {
+        yv[u] = T(0);
+        xv[u] = T(0);
+        continue;
+      }
+      const T fx = sc.fx[u], fy = sc.fy[u];
+      const T* p = src_s + sc.i00[u];
+      const int32_t ox = sc.ox[u], oy = sc.oy[u];
+      const T y = ((T(1) - fx) * (T(1) - fy)) * p[0] + (fx * (T(1) - fy)) * p[ox] + ((T(1) - fx) * fy) * p[oy] +
+                  (fx * fy) * p[oy + ox];
+      yv[u] = y;
+      xv[u] = ref_row[u + dx];
+    }
+    // moments (SIMD; invalid samples add exact zeros)
+#pragma GCC ivdep
+    for (int u = 0; u < Wi; ++u) {
+      const double au = a[u], x = xv[u], y = yv[u];
+      const double ax = au * x;
+      const double ay = au * y;
+      sa[u] += au;
+      sx[u] += ax;
+      sy[u] += ay;
+      sxx[u] += ax * x;
+      syy[u] += ay * y;
+      sxy[u] += ax * y;
+    }
+  }
+  const T* total = P.total + v * W;
+  T* o = P.out + (s * N + n) * HW + v * W;
+  const double mvar = double(P.min_var), mfrac = double(P.min_weight_fraction);
+  for (int64_t u = 0; u < W; ++u) {
+    const double A = std::max(sa[u], 1e-12);
+    const double mx = sx[u] / A, my = sy[u] / A;
+    const double vx = sxx[u] / A - mx * mx;
+    const double vy = syy[u] / A - my * my;
+    const double cxy = sxy[u] / A - mx * my;
+    const bool ok = sa[u] >= mfrac * double(total[u]) && sa[u] > 0 && vx >= mvar && vy >= mvar;
+    const double c = std::min(std::max(cxy / std::sqrt(std::max(vx * vy, 1e-20)), -1.0), 1.0);
+    o[u] = ok ? static_cast<T>(c) : P.invalid;
+  }
+}
 
-  const T* ref_p = ref.data_ptr<T>();
-  const T* src_p = src.data_ptr<T>();
-  const T* dep_p = depth.data_ptr<T>();
-  const T* nrm_p = normal.data_ptr<T>();
-  const T* w_p = weights.data_ptr<T>();
-  T* out_p = out.data_ptr<T>();
-  T Kinv[9];
-  for (int i = 0; i < 9; ++i) Kinv[i] = kinv.data_ptr<T>()[i];
+template <typename T>
+__attribute__((always_inline)) inline void correlation_row_any(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
+  switch (P.C) {
+    case 8: return correlation_row_impl<T, 8>(P, row, sc);
+    case 16: return correlation_row_impl<T, 16>(P, row, sc);
+    case 32: return correlation_row_impl<T, 32>(P, row, sc);
+    case 64: return correlation_row_impl<T, 64>(P, row, sc);
+    default: return correlation_row_impl<T, 0>(P, row, sc);
+  }
+}
+
+PF_CLONES void correlation_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
+  correlation_row_any(P, row, sc);
+}
+PF_CLONES void correlation_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
+  correlation_row_any(P, row, sc);
+}
+PF_CLONES void ncc_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) { ncc_row_impl(P, row, sc); }
+PF_CLONES void ncc_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) { ncc_row_impl(P, row, sc); }
+
+template <typename T>
+Problem<T> make_problem(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
+                        const at::Tensor& normal, const at::Tensor& kinv, const std::vector<SourceGeo<T>>& geo,
+                        const Offsets& off, const at::Tensor& weights, at::Tensor& out) {
+  Problem<T> P{};
+  P.ref = ref.data_ptr<T>();
+  P.src = src.data_ptr<T>();
+  P.depth = depth.data_ptr<T>();
+  P.normal = normal.data_ptr<T>();
+  P.weights = weights.data_ptr<T>();
+  P.out = out.data_ptr<T>();
+  for (int i = 0; i < 9; ++i) P.Kinv[i] = kinv.data_ptr<T>()[i];
+  P.geo = geo.data();
+  P.dx = off.dx.data();
+  P.dy = off.dy.data();
+  P.S = src.size(0);
+  P.N = depth.size(0);
+  P.H = depth.size(1);
+  P.W = depth.size(2);
+  P.Hs = src.size(1);
+  P.Ws = src.size(2);
+  P.Q = static_cast<int64_t>(off.dx.size());
+  return P;
+}
+
+template <typename T>
+void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
+                      const at::Tensor& normal, const at::Tensor& kinv, const at::Tensor& geo,
+                      const at::Tensor& offsets, const at::Tensor& weights, int64_t G, T min_z,
+                      at::Tensor& out) {
   const auto sgeo = unpack_geo<T>(geo);
   const Offsets off(offsets);
-
-  // Total support weight per pixel (the plain path's weights.sum(0), summed in q order).
-  std::vector<T> total(HW, T(0));
-  for (int64_t q = 0; q < Q; ++q)
-    for (int64_t i = 0; i < HW; ++i) total[i] += w_p[q * HW + i];
-
-  const int64_t rows = S * N * H;
+  Problem<T> P = make_problem<T>(ref, src, depth, normal, kinv, sgeo, off, weights, out);
+  P.C = ref.size(2);
+  P.G = G;
+  P.min_z = min_z;
+  const int64_t rows = P.S * P.N * P.H;
   const int nthreads = std::max(1, at::get_num_threads());
-#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 2)
-  for (int64_t row = 0; row < rows; ++row) {
-    const int64_t s = row / (N * H);
-    const int64_t n = (row / H) % N;
-    const int64_t v = row % H;
-    const T* src_s = src_p + s * Hs * Ws;
-    const SourceGeo<T>& g = sgeo[s];
-    T* out_row = out_p + (s * N + n) * HW + v * W;
-    for (int64_t u = 0; u < W; ++u) {
-      const int64_t pix = v * W + u;
-      const T* nn = nrm_p + n * 3 * HW + pix;
-      PixelPlane<T> pl;
-      prepare_plane<T>(Kinv, T(u), T(v), dep_p[n * HW + pix], nn[0], nn[HW], nn[2 * HW], pl);
-      // Moments in double whatever T: with few samples of nearly flat intensities the
-      // single-pass variance E[x^2] - E[x]^2 cancels badly in float32.
-      double sa = 0, sx = 0, sy = 0, sxx = 0, syy = 0, sxy = 0;
-      for (int64_t q = 0; q < Q; ++q) {
-        const T wq = w_p[q * HW + pix];
-        if (wq == T(0)) continue;
-        const int64_t qx = u + off.dx[q], qy = v + off.dy[q];
-        if (qx < 0 || qx >= W || qy < 0 || qy >= H) continue;
-        Footprint<T> f;
-        if (!warp_sample<T>(g, pl, T(qx), T(qy), T(off.dx[q]), T(off.dy[q]), Hs, Ws, min_z, f)) continue;
-        const double xv = ref_p[qy * W + qx];
-        const double yv =
-            f.w00 * src_s[f.i00] + f.w01 * src_s[f.i01] + f.w10 * src_s[f.i10] + f.w11 * src_s[f.i11];
-        const double a = wq;
-        const double ax = a * xv;
-        const double ay = a * yv;
-        sa += a;
-        sx += ax;
-        sy += ay;
-        sxx += ax * xv;
-        syy += ay * yv;
-        sxy += ax * yv;
-      }
-      const double A = std::max(sa, 1e-12);
-      const double mx = sx / A, my = sy / A;
-      const double vx = sxx / A - mx * mx;
-      const double vy = syy / A - my * my;
-      const double cxy = sxy / A - mx * my;
-      const bool ok = sa >= double(min_weight_fraction) * double(total[pix]) && sa > 0 &&
-                      vx >= double(min_var) && vy >= double(min_var);
-      T r = invalid;
-      if (ok) {
-        const double c = cxy / std::sqrt(std::max(vx * vy, 1e-20));
-        r = static_cast<T>(std::min(std::max(c, -1.0), 1.0));
-      }
-      out_row[u] = r;
-    }
+#pragma omp parallel num_threads(nthreads)
+  {
+    Scratch<T> sc(P.W, P.C, false);
+#pragma omp for schedule(dynamic, 2)
+    for (int64_t row = 0; row < rows; ++row) correlation_row(P, row, sc);
+  }
+}
+
+template <typename T>
+void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth, const at::Tensor& normal,
+              const at::Tensor& kinv, const at::Tensor& geo, const at::Tensor& offsets, const at::Tensor& weights,
+              T min_z, T min_var, T min_weight_fraction, T invalid, at::Tensor& out) {
+  const auto sgeo = unpack_geo<T>(geo);
+  const Offsets off(offsets);
+  Problem<T> P = make_problem<T>(ref, src, depth, normal, kinv, sgeo, off, weights, out);
+  P.C = 1;
+  P.G = 1;
+  P.min_z = min_z;
+  P.min_var = min_var;
+  P.min_weight_fraction = min_weight_fraction;
+  P.invalid = invalid;
+  // Total support weight per pixel (the plain path's weights.sum(0), summed in q order).
+  const int64_t HW = P.H * P.W;
+  std::vector<T> total(HW, T(0));
+  for (int64_t q = 0; q < P.Q; ++q)
+    for (int64_t i = 0; i < HW; ++i) total[i] += P.weights[q * HW + i];
+  P.total = total.data();
+  const int64_t rows = P.S * P.N * P.H;
+  const int nthreads = std::max(1, at::get_num_threads());
+#pragma omp parallel num_threads(nthreads)
+  {
+    Scratch<T> sc(P.W, 1, true);
+#pragma omp for schedule(dynamic, 2)
+    for (int64_t row = 0; row < rows; ++row) ncc_row(P, row, sc);
   }
 }
 
