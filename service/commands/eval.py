@@ -194,10 +194,10 @@ def main(args: argparse.Namespace) -> int:
     out: dict = {}
     if want_cloud:
         out["cloud"] = eval_cloud(args)
-        print(format_cloud_table(out["cloud"]))
+        print(format_cloud_table(out["cloud"]), flush=True)
     if want_depth:
         out["depth"] = eval_depth(args)
-        print(format_depth_table(out["depth"]))
+        print(format_depth_table(out["depth"]), flush=True)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))
