@@ -41,15 +41,14 @@ work whose outputs are complete. Exit codes: 0 ok, 1 failure, 2 bad input.
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
+    """PatchflowInputError plus the store's StoreError when the store module is loaded (a
+    StoreError can only come from it, and importing it here would cost a torch import)."""
     from service.errors import PatchflowInputError
 
     types: list[type[BaseException]] = [PatchflowInputError]
-    try:
-        from storage.store import StoreError  # store engineer's
-
-        types.append(StoreError)
-    except Exception:  # store module not there yet, or it does not define StoreError
-        pass
+    store_mod = sys.modules.get("storage.store")
+    if store_mod is not None and hasattr(store_mod, "StoreError"):
+        types.append(store_mod.StoreError)
     return tuple(types)
 
 
@@ -97,8 +96,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
         if module is None:
-            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-            p.set_defaults(_main=_unavailable(name, reason))
+            p.set_defaults(_main=_unavailable(name, reason), _unavailable=True)
             continue
         module.configure(p)
         p.set_defaults(_main=module.main)
@@ -121,16 +119,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     chosen = next((a for a in argv if not a.startswith("-")), None)
     only = chosen if chosen in COMMANDS else None
     parser = build_parser(only=only)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra and not getattr(args, "_unavailable", False):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "_main", None) is None:
         parser.print_help()
         return 0 if not argv else 2
-    user_errors = _user_error_types()
     try:
         code = args._main(args)
-    except user_errors as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except Exception as err:
+        if isinstance(err, _user_error_types()):
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        raise
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -64,7 +64,7 @@ def main(args: argparse.Namespace) -> int:
     client = jobs_client(args.address)
     with tempfile.TemporaryDirectory(prefix="patchflow-submit-") as tmp:
         (Path(tmp) / "job.json").write_text(spec.model_dump_json(indent=2))
-        cmd = f"{args.entrypoint_command} run job.json --address auto --no-progress"
+        cmd = f"{args.entrypoint_command} run job.json --address auto"
         if args.overwrite:
             cmd += " --overwrite"
         kwargs = {}
