@@ -58,6 +58,7 @@ class ServerSettings(BaseModel):
     max_request_bytes: int = Field(1 << 20, ge=1024, description="Largest accepted request body.")
     cancel_grace_s: float = Field(15.0, gt=0, description="Wait for a cooperative cancel, then kill.")
     max_attempts: int = Field(3, ge=1, le=100, description="Runs of a job interrupted by restarts.")
+    worker_start_timeout_s: float = Field(600.0, gt=0, description="Time a worker gets to start Ray.")
 
 
 # ----------------------------------------------------------------------------- executor
@@ -89,6 +90,7 @@ class _Worker:
         self.events = os.fdopen(r, "r")
         (log_dir / f"worker-{slot}.pid").write_text(str(self.proc.pid))
         self._wlock = threading.Lock()
+        self.ready = False
 
     def send(self, **cmd) -> bool:
         with self._wlock:
@@ -98,6 +100,29 @@ class _Worker:
                 return True
             except (BrokenPipeError, OSError, ValueError):
                 return False
+
+    def wait_ready(self, timeout: float, stopping) -> tuple[bool, str]:
+        """Wait for the worker's 'ready' event (Ray started and warm)."""
+        import select
+
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            if stopping():
+                return False, "server stopping"
+            readable, _, _ = select.select([self.events], [], [], 0.5)
+            if not readable:
+                if not self.alive():
+                    return False, f"exited with code {self.proc.returncode}"
+                continue
+            ev = self.read()
+            if ev is None:
+                return False, "exited before it was ready"
+            if ev.get("event") == "ready":
+                self.ready = True
+                return True, ""
+            if ev.get("event") == "fatal":
+                return False, str(ev.get("message"))
+        return False, f"not ready after {timeout:.0f} s"
 
     def read(self) -> dict | None:
         """Next event, or None when the worker is gone."""
@@ -167,6 +192,7 @@ class Executor:
         self._running: dict[int, dict] = {}  # slot -> {"id", "store", "cancel_at"}
         self._workers: dict[int, _Worker | None] = {i: None for i in range(settings.workers)}
         self._threads: list[threading.Thread] = []
+        self._start_lock = threading.Lock()
 
     def start(self) -> None:
         for i in range(self.settings.workers):
@@ -194,6 +220,9 @@ class Executor:
     def busy(self) -> int:
         with self._cond:
             return len(self._running)
+
+    def ready(self) -> int:
+        return sum(1 for w in list(self._workers.values()) if w is not None and w.ready and w.alive())
 
     def cancel(self, job_id: str) -> None:
         """Ask the worker running `job_id` to stop; kill it after the grace period."""
@@ -227,17 +256,43 @@ class Executor:
                 self._cond.wait(timeout=1.0)
             return None
 
-    def _worker(self, slot: int) -> _Worker:
-        w = self._workers.get(slot)
-        if w is None or not w.alive():
+    def _ready_worker(self, slot: int) -> _Worker | None:
+        """This slot's worker, started and warm (Ray up) before any job is handed to it.
+
+        Starts are serialised across slots (concurrent Ray start-ups on a busy machine are
+        slow), so a warm worker takes the queue while another one is still starting. Returns
+        None when the executor stops first.
+        """
+        backoff = 2.0
+        while True:
+            w = self._workers.get(slot)
+            if w is not None and w.alive():
+                return w
             if w is not None:
                 w.kill()
-            w = _Worker(slot, self.settings)
-            self._workers[slot] = w
-        return w
+                self._workers[slot] = None
+            with self._start_lock:
+                with self._cond:
+                    if self._stopping:
+                        return None
+                w = _Worker(slot, self.settings)
+                self._workers[slot] = w
+                ok, why = w.wait_ready(self.settings.worker_start_timeout_s, lambda: self._stopping)
+            if ok:
+                return w
+            log.error("slot %d: worker did not start (%s); see %s", slot, why, w.log_path)
+            w.kill()
+            self._workers[slot] = None
+            with self._cond:
+                if self._stopping:
+                    return None
+                self._cond.wait(timeout=backoff)
+            backoff = min(60.0, backoff * 2)
 
     def _slot_loop(self, slot: int) -> None:
         while True:
+            if self._ready_worker(slot) is None:
+                return
             job = self._claim(slot)
             if job is None:
                 return
@@ -253,7 +308,7 @@ class Executor:
 
     def _run(self, slot: int, job: dict) -> None:
         job_id = job["id"]
-        worker = self._worker(slot)
+        worker = self._workers[slot]
         if job.get("cancel_requested"):
             self.db.finish(job_id, "cancelled", error="cancelled before it started")
             return
@@ -469,7 +524,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     def healthz() -> dict:
         """Liveness (no auth): job counts per state and busy workers."""
         return {"status": "ok", "jobs": db.counts(), "workers": settings.workers,
-                "busy_workers": executor.busy()}
+                "ready_workers": executor.ready(), "busy_workers": executor.busy()}
 
     @app.get("/schema", tags=["jobs"], dependencies=[Depends(auth)])
     def schema() -> dict:
@@ -517,6 +572,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
             body["output"] = {"store": str(store_root / f"{name}-{job_id}.zarr")}
         elif isinstance(output, dict) and "store" in output:
             body["output"] = {**output, "store": _confine(output["store"], store_root, "output.store")}
+        store_path = body.get("output", {}).get("store") if isinstance(body.get("output"), dict) else None
+        if isinstance(store_path, str) and Path(store_path).is_relative_to(state_dir):
+            raise HTTPException(400, detail="output.store: the server's state folder cannot hold a store")
         try:
             spec = JobSpec.model_validate(body)
         except ValidationError as err:

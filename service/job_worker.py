@@ -13,12 +13,18 @@ server runs it in its own session, so killing that process group also stops its 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import logging
 import os
+import queue
+import signal
 import sys
 import threading
+import time
 import traceback
+
+HARD_EXIT_S = 20.0
 
 
 class _Events:
@@ -34,6 +40,17 @@ class _Events:
                 self._f.flush()
             except (BrokenPipeError, ValueError, OSError):
                 pass  # server gone; stdin EOF will stop us
+
+
+def _read_commands(cmds: queue.Queue) -> None:
+    """Feed stdin lines to the main loop; at EOF (the server is gone) queue None and make sure
+    the whole process group (this worker and its Ray) is gone within HARD_EXIT_S, even when
+    the main thread is stuck in Ray start-up."""
+    for line in sys.stdin:
+        cmds.put(line)
+    cmds.put(None)
+    time.sleep(HARD_EXIT_S)
+    os.killpg(os.getpgrp(), signal.SIGKILL)
 
 
 def _ray_connect(address: str | None, num_cpus: int | None) -> None:
@@ -100,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--address", default=None, help="Ray address (default: embedded local Ray)")
     ap.add_argument("--num-cpus", type=int, default=None)
     args = ap.parse_args(argv)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 PID`: stacks to the log
     events = _Events(args.event_fd)
+    cmds: queue.Queue = queue.Queue()
+    threading.Thread(target=_read_commands, args=(cmds,), name="stdin", daemon=True).start()
     try:
         _ray_connect(args.address, args.num_cpus)
     except BaseException as err:  # noqa: BLE001
@@ -110,7 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     events.send(event="ready", pid=os.getpid())
 
     job: dict = {}
-    for line in sys.stdin:
+    while True:
+        line = cmds.get()
+        if line is None:
+            break
         try:
             cmd = json.loads(line)
         except ValueError:

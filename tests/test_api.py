@@ -122,7 +122,8 @@ def tiny_spec(name: str, store: str | None) -> dict:
         "scene": {"type": "colmap", "path": "tiny"},
         "max_image_size_px": 32,
         "num_source_views": 2,
-        "patchmatch": {"scales": [0.5, 1.0], "iterations_per_scale": [1, 1], "scorer": "ncc"},
+        "patchmatch": {"scales": [0.5, 1.0], "iterations_per_scale": [1, 1], "scorer": "ncc",
+                       "fused_kernel": "off"},  # no JIT build inside the test
         "compute": {"mode": "local", "num_cpus": 1},
     }
     if store is not None:
@@ -137,7 +138,7 @@ def slow_spec(store: str) -> dict:
         "max_image_size_px": 96,
         "num_source_views": 5,
         "patchmatch": {"scales": [0.25, 0.5, 1.0], "iterations_per_scale": [16, 16, 16],
-                       "scorer": "ncc"},
+                       "scorer": "ncc", "fused_kernel": "off"},
         "output": {"store": store},
     }
 
@@ -212,13 +213,14 @@ def test_paths_outside_roots_are_refused(server):
         {"output": {"store": "../../x.zarr"}},
         {"output": {"store": "/tmp/patchflow-escape.zarr"}},
         {"output": {"store": "s3://bucket/x.zarr"}},
+        {"output": {"store": ".patchflow-server/x.zarr"}},
     ]
     with httpx.Client(base_url=server.url, timeout=10) as c:
         for case in cases:
             spec = {**tiny_spec("esc", "ok.zarr"), **case}
             r = c.post("/jobs", json=spec, headers=auth())
             assert r.status_code == 400, (case, r.text)
-            assert "outside" in r.json()["detail"] or "URL" in r.json()["detail"]
+            assert any(w in r.json()["detail"] for w in ("outside", "URL", "state folder"))
         assert not Path("/tmp/patchflow-escape.zarr").exists()
 
 
@@ -241,10 +243,9 @@ def test_request_size_limit(server):
 def test_fifty_concurrent_submissions(server):
     def submit(i: int) -> httpx.Response:
         with httpx.Client(base_url=server.url, timeout=30) as c:
-            # 5 jobs get a store chosen by the server; 45 share 5 stores (9 submissions each), so
-            # the server must serialise them per store and the repeats resume complete stores
-            store = None if i % 10 == 0 else f"many/job{i % 5}.zarr"
-            return c.post("/jobs", json=tiny_spec(f"many{i:02d}", store), headers=auth())
+            # 5 stores, 10 submissions each: the server must serialise them per store, and the
+            # repeats find their store complete (keeps the test short on 2 cores)
+            return c.post("/jobs", json=tiny_spec(f"many{i:02d}", f"many/job{i % 5}.zarr"), headers=auth())
 
     with ThreadPoolExecutor(max_workers=25) as pool:
         responses = list(pool.map(submit, range(50)))
@@ -260,7 +261,7 @@ def test_fifty_concurrent_submissions(server):
         by_store: dict[str, list[dict]] = {}
         for j in jobs:
             by_store.setdefault(j["store"], []).append(j)
-        assert len(by_store) == 10
+        assert len(by_store) == 5
         for group in by_store.values():  # never two jobs on one store at the same time
             spans = sorted((j["started_at"], j["finished_at"]) for j in group)
             assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:]))
@@ -308,8 +309,8 @@ def test_cancel_running_and_queued(server):
 def test_jobs_survive_a_server_kill_and_restart(server):
     with httpx.Client(base_url=server.url, timeout=30) as c:
         before = c.get("/jobs", headers=auth()).json()["total"]
-        ids = [c.post("/jobs", json=tiny_spec(f"restart{i}", f"restart/r{i}.zarr"), headers=auth()).json()["id"]
-               for i in range(6)]
+        specs = [tiny_spec(f"restart{i}", None if i % 3 == 0 else f"restart/r{i}.zarr") for i in range(6)]
+        ids = [c.post("/jobs", json=s, headers=auth()).json()["id"] for s in specs]
         deadline = time.time() + 60
         while time.time() < deadline:
             states = [c.get(f"/jobs/{i}", headers=auth()).json()["state"] for i in ids]
@@ -322,10 +323,13 @@ def test_jobs_survive_a_server_kill_and_restart(server):
     while server.worker_pids() and time.time() < deadline:
         time.sleep(0.2)
     assert not server.worker_pids(), "workers outlived the server"
+    server.workers = 1  # one cold Ray start instead of two keeps the test short
     server.start()
     with httpx.Client(base_url=server.url, timeout=30) as c:
         assert c.get("/jobs", headers=auth()).json()["total"] == before + 6
         final = wait_final(c, ids, timeout=120)
         assert {j["state"] for j in final.values()} == {"done"}, final
+        chosen = [final[ids[i]]["store"] for i in (0, 3)]  # left to the server: one per job
+        assert len(set(chosen)) == 2 and all(Path(p).parent == server.root / "stores" for p in chosen)
         resumed = [j for j in final.values() if j["attempts"] > 1]
         assert len(resumed) >= 1 and all("restart" in (j["note"] or "") for j in resumed)
