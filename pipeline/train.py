@@ -46,7 +46,9 @@ class TrainOptions(BaseModel):
     num_sources: int = Field(6, ge=1, le=16, description="Source views per sample (paper: 6).")
     best_pool: int = Field(10, ge=1, le=64, description="Best-matching views the 'best' sources are drawn from.")
     num_best: int = Field(3, ge=0, le=16, description="Sources drawn from the best pool (paper: 3); the rest random.")
-    iterations: tuple[int, int, int] = Field((8, 2, 1), description="PatchMatch iterations at 1/8, 1/4, 1/2.")
+    iterations: tuple[int, int, int] = Field(
+        (8, 2, 1), description="PatchMatch iterations at 1/8, 1/4, 1/2 (0 = upsample only, coplanarity loss only)."
+    )
     num_selected_views: int = Field(3, ge=1, le=16, description="Views kept per pixel by view selection.")
     adaptive_k: int = Field(3, ge=1, le=8, description="Supporting pixels sampled of the 8 non-centre ones (8 = all).")
     support_dilation_px: int = Field(3, ge=1, le=8, description="Dilation of the 3x3 supporting pattern.")
@@ -452,6 +454,13 @@ def run_episode(
             ces.append(candidate_cross_entropy(score_all / CANDIDATE_TEMPERATURE, lik_c, dim=0))
             lps.append(lp)
             rews.append(reward)
+        if n_iter == 0:  # no PatchMatch at this stage: coplanarity supervision only
+            total = total + o.weight_coplanarity * l_cop
+            losses["coplanarity"] += float(l_cop.detach())
+            with torch.no_grad():
+                r = plane_likelihood(depth, normal, gt_d, gt_n, o.sigma_depth_rel[s], o.sigma_normal_deg[s])
+            reward_last.append(float(r[valid_gt].mean()) if valid_gt.any() else 0.0)
+            continue
         l_rl = reinforce_loss(torch.stack(lps), torch.stack(rews), o.gamma, valid_gt)
         l_ce = torch.stack(ces).mean()
         total = total + o.weight_reinforce * l_rl + o.weight_candidate_ce * l_ce + o.weight_coplanarity * l_cop

@@ -162,8 +162,11 @@ def tiny_data():
 
 
 def test_one_step_lowers_loss_on_fixed_batch(tiny_data):
+    """One Adam step on a fixed batch lowers its loss. One greedy iteration at the coarsest
+    stage from a fixed initialisation keeps the candidates fixed, so the loss (candidate CE +
+    coplanarity at all scales + REINFORCE) is a deterministic function of the weights."""
     opts, data = tiny_data
-    opts = opts.model_copy(update={"learning_rate": 3e-3})
+    opts = opts.model_copy(update={"learning_rate": 1e-3, "iterations": (1, 0, 0)})
     torch.manual_seed(0)
     model = PatchflowModel()
     opt = make_optimizer(model, opts)
@@ -262,8 +265,11 @@ def test_mvsnet_training_set(tmp_path):
     (bmvs_root / "5a3ca9cb" / "rendered_depth_maps" / "00000002.pfm").unlink()
     with pytest.raises(PatchflowInputError, match="00000002.pfm"):
         MvsnetTrainingSet(bmvs_root, opts)
+    (tmp_path / "empty" / "scan1").mkdir(parents=True)
     with pytest.raises(PatchflowInputError, match="cams"):
-        MvsnetTrainingSet(tmp_path, opts)
+        MvsnetTrainingSet(tmp_path / "empty", opts)
+    with pytest.raises(PatchflowInputError, match="does not exist"):
+        MvsnetTrainingSet(tmp_path / "missing", opts)
 
 
 def test_sample_from_arrays_derives_normals():

@@ -74,6 +74,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     parser.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     parser.add_argument("--export", default=None, help="also write the final weights to this path")
+    parser.add_argument("--compare-ncc", default=None, metavar="WEIGHTS",
+                        help="no training: run the inference engine with these weights ('learned') and with "
+                        "'ncc' on the held-out synthetic validation samples (--val-seeds, --val-samples, "
+                        "--height, --width) and print both; writes OUT/compare_ncc.json")
 
 
 def _atomic_save(obj, path: Path) -> None:
@@ -90,6 +94,43 @@ def _fmt_val(m: dict) -> str:
             f"<5% {wr.get('0.05', 0):.3f}  reward {m['reward']:.3f}  ({m['num_gt_pixels']} px)")
 
 
+def _compare_ncc(args: argparse.Namespace, out: Path) -> int:
+    """Held-out comparison of the learned scorer with ncc through the inference engine."""
+    import torch
+
+    from pipeline.networks import model_from_file
+    from pipeline.options import PatchMatchOptions
+    from pipeline.train import SyntheticTrainingData, TrainOptions, engine_depth_metrics
+
+    path = Path(args.compare_ncc)
+    if not path.is_file():
+        raise PatchflowInputError("weights file does not exist", path=str(path), field="--compare-ncc")
+    try:
+        model = model_from_file(path, args.device)
+    except (ValueError, RuntimeError) as e:
+        raise PatchflowInputError(str(e), path=str(path), field="--compare-ncc") from None
+    val_seeds = _int_list(args.val_seeds, "--val-seeds")
+    opts = TrainOptions(height=args.height, width=args.width, seed=args.seed + 7777)
+    data = SyntheticTrainingData(opts, val_seeds)
+    samples = [data.sample(i, ref=i % 3, scene_index=i % len(val_seeds)) for i in range(args.val_samples)]
+    rows = {}
+    for name, pm, m in (("ncc", PatchMatchOptions(scorer="ncc"), None),
+                        ("learned", PatchMatchOptions(scorer="learned"), model)):
+        t0 = time.time()
+        with torch.no_grad():
+            r = engine_depth_metrics(samples, pm, m, args.device)
+        r["seconds"] = round(time.time() - t0, 1)
+        rows[name] = r
+        wr = r["within_rel"]
+        print(f"{name:8s} abs_rel {r['abs_rel']:.4f}  <1% {wr['0.01']:.3f}  <2% {wr['0.02']:.3f}  "
+              f"<5% {wr['0.05']:.3f}  ({r['num_gt_pixels']} px, {r['seconds']} s)")
+    rows["setup"] = {"weights": str(path), "val_seeds": args.val_seeds, "samples": args.val_samples,
+                     "height": args.height, "width": args.width,
+                     "patchmatch": "PatchMatchOptions defaults (scales 1/8,1/4,1/2; iterations 8,3,3), ref view only"}
+    (out / "compare_ncc.json").write_text(json.dumps(rows, indent=2))
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
@@ -103,6 +144,8 @@ def main(args: argparse.Namespace) -> int:
         torch.set_num_threads(int(args.threads))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.compare_ncc:
+        return _compare_ncc(args, out)
     ckpt_path = out / "checkpoint.pt"
     try:
         iters = tuple(int(x) for x in args.iterations.split(","))
