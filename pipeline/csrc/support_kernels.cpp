@@ -303,15 +303,18 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
   const T* total = P.total + v * W;
   T* o = P.out + (s * N + n) * HW + v * W;
   const double mvar = double(P.min_var), mfrac = double(P.min_weight_fraction);
-  for (int64_t u = 0; u < W; ++u) {
+  const T invalid = P.invalid;
+#pragma GCC ivdep
+  for (int u = 0; u < Wi; ++u) {  // SIMD: one reciprocal, no short-circuit
     const double A = std::max(sa[u], 1e-12);
-    const double mx = sx[u] / A, my = sy[u] / A;
-    const double vx = sxx[u] / A - mx * mx;
-    const double vy = syy[u] / A - my * my;
-    const double cxy = sxy[u] / A - mx * my;
-    const bool ok = sa[u] >= mfrac * double(total[u]) && sa[u] > 0 && vx >= mvar && vy >= mvar;
-    const double c = std::min(std::max(cxy / std::sqrt(std::max(vx * vy, 1e-20)), -1.0), 1.0);
-    o[u] = ok ? static_cast<T>(c) : P.invalid;
+    const double iA = 1.0 / A;
+    const double mx = sx[u] * iA, my = sy[u] * iA;
+    const double vx = sxx[u] * iA - mx * mx;
+    const double vy = syy[u] * iA - my * my;
+    const double cxy = sxy[u] * iA - mx * my;
+    const bool ok = (sa[u] >= mfrac * double(total[u])) & (sa[u] > 0) & (vx >= mvar) & (vy >= mvar);
+    const double c = std::min(1.0, std::max(-1.0, cxy / std::sqrt(std::max(vx * vy, 1e-20))));
+    o[u] = ok ? static_cast<T>(c) : invalid;
   }
 }
 

@@ -85,7 +85,7 @@ def load_extension():
             _ext = load(
                 name=EXT_NAME,
                 sources=[str(s) for s in SOURCES],
-                extra_cflags=["-O3", "-fopenmp", "-ffp-contract=off"],
+                extra_cflags=["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno"],
                 extra_ldflags=["-fopenmp"],
                 build_directory=str(build_dir()),
                 verbose=False,

@@ -1,0 +1,202 @@
+"""Time and peak memory of the fused supporting-pixel kernels against the plain PyTorch path.
+
+Measures `pipeline.scoring.support_correlation` / `support_ncc` (plain) and the kernels of
+`pipeline/kernels/` (fused: C++/OpenMP on cpu, Triton on cuda) on random plane-sweep problems:
+270x180 with S=4 sources, N=16 candidates, Q=9 supporting pixels (dilation 3), C=16 channels,
+G=4 groups (the finest stage of a 540x360 job), and 800x600 (N=4 by default so the plain path
+finishes in minutes on 2 cores). Every (size, primitive, implementation) runs in its own
+subprocess: one warm-up call, then `--repeats` timed calls (median wall time); peak memory is
+the rise of the peak RSS (/proc/self/status VmHWM) over the RSS before the first call (inputs
+excluded), or the CUDA allocator's peak over its level before the first call. Prints a table
+and the plain / fused ratios. It is a benchmark, not a test.
+
+Usage: .venv/bin/python benchmarks/kernel_speed.py [--sizes 270x180,800x600] [--kinds corr,ncc]
+       [--repeats 3] [--threads N] [--device cpu|cuda] [--n-large 4]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+MARK = "@@KERNEL_SPEED@@"
+
+
+def _status_kb(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"{key} not in /proc/self/status")
+
+
+def make_inputs(H: int, W: int, S: int, N: int, C: int, G: int, dilation: int, device: str, seed: int = 0):
+    """Random plane-sweep problem around a slanted plane seen by S sources with ~10% baseline."""
+    import torch
+
+    from pipeline.scoring import support_offsets
+
+    g = torch.Generator().manual_seed(seed)
+    f = 0.9 * W
+    K = torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    K_src = K.expand(S, 3, 3).clone()
+    T = torch.eye(4).repeat(S, 1, 1)
+    for s in range(S):
+        a = torch.randn(3, generator=g) * 0.05
+        k = torch.tensor([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        T[s, :3, :3] = torch.linalg.matrix_exp(k)
+        T[s, :3, 3] = torch.randn(3, generator=g) * 0.3
+    depth = 3.0 + torch.rand(N, H, W, generator=g) * 2.0
+    nrm = torch.randn(N, 3, H, W, generator=g) * 0.3
+    nrm[:, 2] = -1.0
+    nrm = nrm / nrm.norm(dim=1, keepdim=True)
+    offsets = support_offsets(dilation)
+    weights = torch.rand(offsets.shape[0], H, W, generator=g)
+    ref_feat = torch.randn(C, H, W, generator=g)
+    src_feat = torch.randn(S, C, H, W, generator=g)
+    ref_img = torch.rand(1, H, W, generator=g)
+    src_img = torch.rand(S, 1, H, W, generator=g)
+    geo = [depth, nrm, K, K_src, T, offsets, weights]
+    dev = torch.device(device)
+    corr = [t.to(dev) for t in [ref_feat, src_feat, *geo]] + [G]
+    ncc = [t.to(dev) for t in [ref_img, src_img, *geo]]
+    return corr, ncc
+
+
+def child(cfg: dict) -> dict:
+    import torch
+
+    sys.path.insert(0, str(REPO))
+    from pipeline import scoring
+    from pipeline.kernels import get_support_correlation, get_support_ncc, unavailable_reason
+
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg["threads"]))
+    dev = cfg["device"]
+    corr_args, ncc_args = make_inputs(
+        cfg["H"], cfg["W"], cfg["S"], cfg["N"], cfg["C"], cfg["G"], cfg["dilation"], dev
+    )
+    args = corr_args if cfg["kind"] == "corr" else ncc_args
+    load_s = None
+    if cfg["impl"] == "plain":
+        fn = scoring.support_correlation if cfg["kind"] == "corr" else scoring.support_ncc
+    else:
+        t0 = time.perf_counter()
+        fn = (get_support_correlation if cfg["kind"] == "corr" else get_support_ncc)(dev)
+        load_s = time.perf_counter() - t0
+        if fn is None:
+            return {"error": f"fused kernel unavailable: {unavailable_reason(dev)}"}
+    cuda = torch.device(dev).type == "cuda"
+
+    def sync():
+        if cuda:
+            torch.cuda.synchronize()
+
+    with torch.no_grad():
+        sync()
+        rss0 = _status_kb("VmRSS")
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+            cuda0 = torch.cuda.memory_allocated()
+        t0 = time.perf_counter()
+        out = fn(*args)
+        sync()
+        warm = time.perf_counter() - t0
+        del out
+        times = []
+        for _ in range(int(cfg["repeats"])):
+            t0 = time.perf_counter()
+            out = fn(*args)
+            sync()
+            times.append(time.perf_counter() - t0)
+            del out
+    res = {
+        "warmup_s": warm,
+        "median_s": sorted(times)[len(times) // 2] if times else warm,
+        "min_s": min(times) if times else warm,
+        "peak_extra_mib": (_status_kb("VmHWM") - rss0) / 1024.0,
+        "load_s": load_s,
+        "threads": torch.get_num_threads(),
+    }
+    if cuda:
+        res["cuda_peak_extra_mib"] = (torch.cuda.max_memory_allocated() - cuda0) / 2**20
+    return res
+
+
+def run_child(cfg: dict, timeout: float) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run(
+        [sys.executable, __file__, "--child", json.dumps(cfg)],
+        capture_output=True, text=True, env=env, timeout=timeout, cwd=REPO,
+    )
+    for line in proc.stdout.splitlines():
+        if line.startswith(MARK):
+            return json.loads(line[len(MARK):])
+    return {"error": (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="270x180,800x600", help="WxH list")
+    ap.add_argument("--kinds", default="corr,ncc", help="corr (support_correlation), ncc (support_ncc)")
+    ap.add_argument("--S", type=int, default=4)
+    ap.add_argument("--N", type=int, default=16, help="candidates at the sizes below 500k pixels")
+    ap.add_argument("--n-large", type=int, default=4, help="candidates at sizes of 500k pixels or more")
+    ap.add_argument("--C", type=int, default=16)
+    ap.add_argument("--G", type=int, default=4)
+    ap.add_argument("--dilation", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per subprocess")
+    ap.add_argument("--json", default=None, help="also write the results to this file")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        try:
+            res = child(json.loads(a.child))
+        except Exception as exc:  # noqa: BLE001 - reported to the parent
+            res = {"error": f"{type(exc).__name__}: {exc}"}
+        print(MARK + json.dumps(res), flush=True)
+        return 0
+
+    rows = []
+    print(f"# kernel_speed: device={a.device} S={a.S} C={a.C} G={a.G} Q=9 (dilation {a.dilation}) "
+          f"threads={a.threads or 'default'} repeats={a.repeats} cpus={os.cpu_count()}")
+    hdr = f"{'size':>9} {'kind':>4} {'N':>3} {'impl':>5} {'median s':>9} {'warm-up s':>9} {'peak+ MiB':>9}"
+    print(hdr)
+    for size in a.sizes.split(","):
+        W, H = (int(x) for x in size.lower().split("x"))
+        N = a.N if W * H < 500_000 else a.n_large
+        for kind in a.kinds.split(","):
+            res = {}
+            for impl in ("fused", "plain"):
+                cfg = dict(H=H, W=W, S=a.S, N=N, C=a.C, G=a.G, dilation=a.dilation, kind=kind, impl=impl,
+                           repeats=a.repeats, threads=a.threads, device=a.device)
+                r = run_child(cfg, a.timeout)
+                res[impl] = r
+                rows.append({**cfg, **r})
+                if "error" in r:
+                    print(f"{size:>9} {kind:>4} {N:>3} {impl:>5} error: {r['error']}")
+                    continue
+                mem = r.get("cuda_peak_extra_mib", r["peak_extra_mib"])
+                print(f"{size:>9} {kind:>4} {N:>3} {impl:>5} {r['median_s']:9.3f} {r['warmup_s']:9.3f} {mem:9.1f}",
+                      flush=True)
+            if all("error" not in res[i] for i in res):
+                p, f = res["plain"], res["fused"]
+                key = "cuda_peak_extra_mib" if "cuda_peak_extra_mib" in p else "peak_extra_mib"
+                mem_ratio = p[key] / max(f[key], 0.1)
+                print(f"{size:>9} {kind:>4} ratio plain/fused: time {p['median_s'] / f['median_s']:.1f}x, "
+                      f"peak memory {mem_ratio:.1f}x ({p[key]:.0f} vs {f[key]:.1f} MiB)", flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
