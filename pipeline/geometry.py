@@ -17,6 +17,12 @@ from torch import Tensor
 MIN_Z = 1e-6
 
 
+def vec_norm(x: Tensor, dim: int) -> Tensor:
+    """Euclidean norm over a 3-vector axis `dim` (keepdim); sqrt of summed squares, which is much
+    faster on CPU than linalg.vector_norm over a strided axis."""
+    return (x * x).sum(dim=dim, keepdim=True).sqrt()
+
+
 def pixel_grid(h: int, w: int, device=None, dtype=torch.float32) -> Tensor:
     """Homogeneous pixel centres (3, H, W): rows (u, v, 1), u = column, v = row."""
     v, u = torch.meshgrid(
@@ -196,30 +202,43 @@ def reprojection_error(
     """
     S = K_src.shape[0]
     N, h, w = depth.shape
-    X = backproject(depth, K_ref)  # N x 3 x H x W
-    Xs = transform_points(src_T_ref[:, None], X.unsqueeze(0))  # S x N x 3 x H x W
-    uv_s, z_s = project(Xs, K_src[:, None])  # S x N x 2 x H x W
-    if K_src_map is None:
-        uv_m = uv_s
-    else:
-        A = K_src_map @ torch.linalg.inv(K_src)  # S x 3 x 3 (affine)
-        uv_m = torch.einsum("sij,snjhw->snihw", A[:, :2, :2], uv_s) + A[:, :2, 2][:, None, :, None, None]
-    vals, inside = sample_map(
-        src_depth[:, None], uv_m.reshape(S, N, 2, h, w).permute(0, 2, 1, 3, 4).reshape(S, 2, N * h, w), mode
-    )
-    d_s = vals[:, 0].reshape(S, N, h, w)
-    inside = inside.reshape(S, N, h, w)
-    rays_s = torch.einsum(
-        "sij,snjhw->snihw", torch.linalg.inv(K_src), torch.cat([uv_s, torch.ones_like(uv_s[:, :, :1])], dim=2)
-    )
-    Y = d_s.unsqueeze(2) * rays_s  # S x N x 3 x H x W, source frame
-    ref_T_src = torch.linalg.inv(src_T_ref)
-    Yr = transform_points(ref_T_src[:, None], Y)
-    uv_r, z_r = project(Yr, K_ref)
-    pix = pixel_grid(h, w, device=depth.device, dtype=depth.dtype)[:2]
-    err = torch.linalg.vector_norm(uv_r - pix, dim=2)
-    valid = (z_s > MIN_Z) & inside & (d_s > 0) & (z_r > MIN_Z)
-    return torch.where(valid, err, torch.full_like(err, invalid_value))
+    dt = depth.dtype
+    rays = pixel_rays(K_ref.to(dt), h, w)  # 3 x H x W
+    pix = pixel_grid(h, w, device=depth.device, dtype=dt)
+    outs = []
+    for s in range(S):
+        Ks = K_src[s].to(dt)
+        R = src_T_ref[s, :3, :3].to(dt)
+        t = src_T_ref[s, :3, 3].to(dt)
+        A = torch.einsum("ij,jhw->ihw", Ks @ R, rays)  # 3 x H x W: K_s R r_p
+        b = Ks @ t  # K_s t
+        # source pixel of X = d r_p: x_s = d A + b (homogeneous)
+        zs = torch.addcmul(b[2].expand(N, h, w), depth, A[2].expand(N, h, w))
+        zc = zs.clamp_min(MIN_Z)
+        us = torch.addcmul(b[0].expand(N, h, w), depth, A[0].expand(N, h, w)) / zc
+        vs = torch.addcmul(b[1].expand(N, h, w), depth, A[1].expand(N, h, w)) / zc
+        if K_src_map is None:
+            um, vm = us, vs
+        else:
+            Am = K_src_map[s].to(dt) @ torch.linalg.inv(Ks)  # affine for rescaled intrinsics
+            um = Am[0, 0] * us + Am[0, 1] * vs + Am[0, 2]
+            vm = Am[1, 0] * us + Am[1, 1] * vs + Am[1, 2]
+        vals, inside = sample_map(src_depth[s][None, None].to(dt), torch.stack([um, vm], 0).reshape(1, 2, N * h, w), mode)
+        d_s = vals[0, 0].reshape(N, h, w)
+        inside = inside[0].reshape(N, h, w)
+        # back to the reference: p' ~ D (K_ref R^T K_s^-1) [u, v, 1] - K_ref R^T t
+        M = K_ref.to(dt) @ R.T @ torch.linalg.inv(Ks)
+        c = K_ref.to(dt) @ R.T @ t
+        xr = d_s * (M[0, 0] * us + M[0, 1] * vs + M[0, 2]) - c[0]
+        yr = d_s * (M[1, 0] * us + M[1, 1] * vs + M[1, 2]) - c[1]
+        zr = d_s * (M[2, 0] * us + M[2, 1] * vs + M[2, 2]) - c[2]
+        zrc = zr.clamp_min(MIN_Z)
+        ex = xr / zrc - pix[0]
+        ey = yr / zrc - pix[1]
+        err = torch.sqrt(ex * ex + ey * ey)
+        valid = (zs > MIN_Z) & inside & (d_s > 0) & (zr > MIN_Z)
+        outs.append(torch.where(valid, err, torch.full_like(err, invalid_value)))
+    return torch.stack(outs, 0)
 
 
 def random_normals(n: int, rays: Tensor, generator: torch.Generator | None = None, max_angle_deg: float = 80.0) -> Tensor:
@@ -227,7 +246,7 @@ def random_normals(n: int, rays: Tensor, generator: torch.Generator | None = Non
     max_angle_deg of -ray (rays (3, H, W), any length)."""
     _, h, w = rays.shape
     dev, dt = rays.device, rays.dtype
-    axis = -rays / torch.linalg.vector_norm(rays, dim=0, keepdim=True)
+    axis = -rays / vec_norm(rays, 0)
     cos_max = torch.cos(torch.deg2rad(torch.tensor(max_angle_deg, dtype=dt)))
     z = 1.0 - torch.rand(n, h, w, generator=generator, device=dev, dtype=dt) * (1.0 - cos_max)
     phi = torch.rand(n, h, w, generator=generator, device=dev, dtype=dt) * (2 * torch.pi)
@@ -245,7 +264,7 @@ def _rotate_z_to(axis: Tensor, local: Tensor) -> Tensor:
     use_alt = axis[0].abs() > 0.9
     helper = torch.where(use_alt.unsqueeze(0), alt, helper)
     e1 = torch.linalg.cross(helper, axis, dim=0)
-    e1 = e1 / torch.linalg.vector_norm(e1, dim=0, keepdim=True)
+    e1 = e1 / vec_norm(e1, 0)
     e2 = torch.linalg.cross(axis, e1, dim=0)
     return local[:, 0:1] * e1 + local[:, 1:2] * e2 + local[:, 2:3] * axis
 
@@ -274,9 +293,9 @@ def face_camera(normal: Tensor, rays: Tensor, min_cos: float = 0.05) -> Tensor:
     Normals pointing away are mirrored through the plane orthogonal to the ray; grazing normals
     are tilted towards -r_hat just enough. Returns unit normals.
     """
-    r = rays / torch.linalg.vector_norm(rays, dim=0, keepdim=True)
+    r = rays / vec_norm(rays, 0)
     c = (normal * r).sum(dim=-3, keepdim=True)
     n = torch.where(c > 0, normal - 2 * c * r, normal)
     c = (n * r).sum(dim=-3, keepdim=True)
     n = torch.where(c > -min_cos, n - (c + min_cos) * r, n)
-    return n / torch.linalg.vector_norm(n, dim=-3, keepdim=True).clamp_min(1e-12)
+    return n / vec_norm(n, -3).clamp_min(1e-12)

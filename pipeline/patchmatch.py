@@ -28,6 +28,7 @@ from .geometry import (
     propagate_plane_depth,
     random_normals,
     reprojection_error,
+    vec_norm,
 )
 from .options import PatchMatchOptions
 from .scoring import (
@@ -264,7 +265,7 @@ def upsample_planes(prev: StageMaps, ctx: StageContext, generator=None) -> tuple
     bad = ~(d > 0) | ~torch.isfinite(d)
     d = torch.where(bad, dr, d).clamp(*ctx.depth_range)
     n = torch.where(bad[None], nr, n)
-    n = n / torch.linalg.vector_norm(n, dim=0, keepdim=True).clamp_min(1e-12)
+    n = n / vec_norm(n, 0).clamp_min(1e-12)
     return d, face_camera(n, ctx.rays)
 
 
@@ -371,9 +372,9 @@ def geometric_priors(ctx: StageContext, depth: Tensor, normal: Tensor) -> Tensor
     3D point X, incidence angle (rad) between the normal and the direction X -> source centre,
     and log(z_src / d_ref) (depth ratio)."""
     X = depth[None] * ctx.rays  # 3 x H x W
-    to_ref = -X / torch.linalg.vector_norm(X, dim=0, keepdim=True).clamp_min(1e-12)
+    to_ref = -X / vec_norm(X, 0).clamp_min(1e-12)
     to_src = ctx.src_centres[:, :, None, None] - X[None]
-    to_src = to_src / torch.linalg.vector_norm(to_src, dim=1, keepdim=True).clamp_min(1e-12)
+    to_src = to_src / vec_norm(to_src, 1).clamp_min(1e-12)
     tri = torch.acos((to_src * to_ref[None]).sum(1).clamp(-1, 1))
     inc = torch.acos((to_src * normal[None]).sum(1).clamp(-1, 1))
     R = ctx.src_T_ref[:, :3, :3]
@@ -453,14 +454,9 @@ def geometric_weight(options: PatchMatchOptions) -> float:
     ncc: the resolved weight is relative to the ACMM cost 1 - NCC in [0, 2] (ACMM: 0.2), so it is
     scaled by S_max / 2 like the photometric score."""
     w = options.resolved_geometric_weight()
-    if options.scorer == "ncc" and _NCC_GEO_SCALED:
+    if options.scorer == "ncc":
         w = w * options.score_max / 2.0
     return w
-
-
-import os as _os  # noqa: E402
-
-_NCC_GEO_SCALED = _os.environ.get("PF_NCC_GEO_SCALED", "1") == "1"
 
 
 @dataclass
