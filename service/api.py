@@ -127,7 +127,10 @@ class _Worker:
     def read(self) -> dict | None:
         """Next event, or None when the worker is gone."""
         while True:
-            line = self.events.readline()
+            try:
+                line = self.events.readline()
+            except (ValueError, OSError):  # closed by kill() from another thread
+                return None
             if not line:
                 return None
             try:
@@ -189,7 +192,7 @@ class Executor:
         self.settings = settings
         self._cond = threading.Condition()
         self._stopping = False
-        self._running: dict[int, dict] = {}  # slot -> {"id", "store", "cancel_at"}
+        self._running: dict[int, dict] = {}  # slot -> {"id", "store"} of the job it runs
         self._workers: dict[int, _Worker | None] = {i: None for i in range(settings.workers)}
         self._threads: list[threading.Thread] = []
         self._start_lock = threading.Lock()
@@ -309,7 +312,7 @@ class Executor:
     def _run(self, slot: int, job: dict) -> None:
         job_id = job["id"]
         worker = self._workers[slot]
-        if job.get("cancel_requested"):
+        if job.get("cancel_requested") or self.db.row_field(job_id, "cancel_requested"):
             self.db.finish(job_id, "cancelled", error="cancelled before it started")
             return
         if not worker.send(op="run", job_id=job_id, spec=job["spec"]):
