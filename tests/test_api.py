@@ -333,3 +333,62 @@ def test_jobs_survive_a_server_kill_and_restart(server):
         assert len(set(chosen)) == 2 and all(Path(p).parent == server.root / "stores" for p in chosen)
         resumed = [j for j in final.values() if j["attempts"] > 1]
         assert len(resumed) >= 1 and all("restart" in (j["note"] or "") for j in resumed)
+
+
+def test_jobs_db_transitions(tmp_path):
+    from service.jobs_db import JobsDB
+
+    db = JobsDB(tmp_path / "jobs.sqlite")
+    for i, store in enumerate(["/s/a", "/s/a", "/s/b", "/s/c"]):
+        db.add(f"j{i}", f"n{i}", store, json.dumps({"i": i}))
+    first = db.claim_next(set())
+    assert first["id"] == "j0" and first["state"] == "running" and first["attempts"] == 1
+    assert first["spec"] == {"i": 0}
+    # j1 shares j0's store: skipped while that store is busy
+    assert db.claim_next({"/s/a"})["id"] == "j2"
+    db.set_progress("j0", "stage0", 2, 3)
+    assert db.get("j0")["progress"] == {"stage0": {"done": 2, "total": 3}}
+    db.finish("j0", "done", summary={"ok": 1})
+    assert db.get("j0")["state"] == "done" and db.get("j0")["summary"] == {"ok": 1}
+    db.finish("j0", "failed")  # a finished job stays finished
+    assert db.get("j0")["state"] == "done"
+    assert db.request_cancel("j3") == "cancelled"  # queued: at once
+    assert db.request_cancel("j2") == "running" and db.get("j2")["cancel_requested"]
+    assert db.request_cancel("missing") is None
+    db.close()
+    # a "restart": j2 (running, cancel requested) -> cancelled; j1 stays queued
+    db = JobsDB(tmp_path / "jobs.sqlite")
+    j1 = db.claim_next(set())
+    assert j1["id"] == "j1"
+    assert db.recover(max_attempts=3) == {"requeued": 1, "failed": 0, "cancelled": 1}
+    assert db.get("j1")["state"] == "queued" and "restart" in db.get("j1")["note"]
+    for _ in range(2):
+        assert db.claim_next(set())["id"] == "j1"
+        db.recover(max_attempts=3)
+    assert db.get("j1")["state"] == "failed" and "resume" in db.get("j1")["error"]
+    jobs, total = db.list()
+    assert total == 4 and [j["id"] for j in jobs] == ["j3", "j2", "j1", "j0"]
+    assert db.counts() == {"done": 1, "failed": 1, "cancelled": 2}
+
+
+def test_serve_needs_a_token(tmp_path, monkeypatch):
+    from service.commands.serve import read_token
+    from service.errors import PatchflowInputError
+
+    monkeypatch.delenv("PATCHFLOW_API_TOKEN", raising=False)
+    with pytest.raises(PatchflowInputError, match="PATCHFLOW_API_TOKEN"):
+        read_token(None)
+    monkeypatch.setenv("PATCHFLOW_API_TOKEN", "short")
+    with pytest.raises(PatchflowInputError, match="8 characters"):
+        read_token(None)
+    monkeypatch.setenv("PATCHFLOW_API_TOKEN", " from-the-environment ")
+    assert read_token(None) == "from-the-environment"
+    f = tmp_path / "token"
+    f.write_text("from-a-file-123\n")
+    assert read_token(str(f)) == "from-a-file-123"
+    with pytest.raises(PatchflowInputError, match="cannot read"):
+        read_token(str(tmp_path / "missing"))
+    r = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--port", "1"], cwd=str(REPO),
+                       env={k: v for k, v in os.environ.items() if k != "PATCHFLOW_API_TOKEN"},
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "error:" in r.stderr and "Traceback" not in r.stderr
