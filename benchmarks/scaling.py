@@ -53,6 +53,7 @@ def write_job(root: Path, views: int, width: int, height: int, preset: str, scor
 def run_once(job: Path, cluster: LocalCluster) -> dict:
     store = job.parent / "job.zarr"
     shutil.rmtree(store, ignore_errors=True)
+    (job.parent / "job.ply").unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "service.cli", "run", str(job), "--address",
            cluster.gcs_address, "--no-progress", "--json"]
     t0 = time.perf_counter()

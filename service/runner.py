@@ -141,6 +141,7 @@ def run_job(
         imported = steps.import_step(spec, store, overwrite=overwrite)
         t_import = time.perf_counter() - t0
         meta = store.read_scene()
+        _check_weights(spec)
         if not meta.ref_views:
             raise PatchflowInputError("the job has no reference views to reconstruct", field="ref_views")
         plan = dag.plan_job(spec, meta, store, overwrite=overwrite)
@@ -234,6 +235,21 @@ def run_job(
             log.exception("could not record job state %s", state)
         if started:
             ray.shutdown()
+
+
+def _check_weights(spec: JobSpec) -> None:
+    """The learned scorer needs the shipped weights; say so before any task starts."""
+    if spec.patchmatch.scorer != "learned":
+        return
+    from pipeline import networks
+
+    path = networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS
+    if not path.is_file():
+        raise PatchflowInputError(
+            f"scorer 'learned' needs the model weights at {path}, which are missing; reinstall "
+            "patchflow with its package data, train them (`patchflow train`), or use scorer 'ncc'",
+            field="patchmatch.scorer",
+        )
 
 
 def _get(ref):
