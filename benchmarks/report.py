@@ -435,44 +435,83 @@ class Runner:
 
 
 def batch_child(items: list[dict], repeats: int, warmup: int, device: str = "cpu"):
-    """Child-side batch: measure each item in turn in this process, resetting the peak RSS."""
+    """Child-side batch: prepare every item, then run them round-robin in this process.
+
+    Round k runs every configuration once, so a change of machine load hits all of them alike
+    and their ratios stay fair. Before each timed call the peak RSS (and CUDA peak) is reset;
+    an item's peak memory is the largest peak over its calls (it includes the small prepared
+    inputs of the other items, the same for every item).
+    """
+
+    def _fail(e: BaseException) -> dict:
+        return {"ok": False, "error": f"{type(e).__name__}: {e}\n"
+                + "".join(traceback.format_exc().splitlines(keepends=True)[-4:])}
+
+    def _cuda_reset() -> None:
+        try:
+            import torch
+
+            if torch.cuda.is_available() and torch.cuda.is_initialized():
+                torch.cuda.empty_cache()
+                torch.cuda.reset_peak_memory_stats()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _cuda_peak() -> float | None:
+        try:
+            import torch
+
+            if torch.cuda.is_available() and torch.cuda.is_initialized():
+                return torch.cuda.max_memory_allocated() / 2**20
+        except Exception:  # noqa: BLE001
+            pass
+        return None
 
     def run() -> dict:
         import gc
 
-        out = []
+        state: list[dict] = []
         for it in items:
-            gc.collect()
-            _trim_heap()
-            reset = _reset_peak_rss()
-            try:
-                import torch
-
-                if torch.cuda.is_available():
-                    torch.cuda.empty_cache()
-                    torch.cuda.reset_peak_memory_stats()
-            except Exception:  # noqa: BLE001
-                pass
-            base = common.rss_mb()
             try:
                 fn = globals()[it["func"]](**it["kwargs"])
-                timing, res = common.time_call(fn, repeats=repeats, warmup=warmup)
-                cuda_peak = None
-                try:
-                    import torch
-
-                    if torch.cuda.is_available() and torch.cuda.is_initialized():
-                        cuda_peak = torch.cuda.max_memory_allocated() / 2**20
-                except Exception:  # noqa: BLE001
-                    pass
-                out.append({"ok": True, "times": timing.values, "warmup_times": timing.warmup,
-                            "result": common._jsonable(res),
-                            "peak_rss_mb": common.peak_rss_mb() if reset else None,
-                            "baseline_rss_mb": base, "cuda_peak_mb": cuda_peak})
-                del fn
+                state.append({"fn": fn, "ok": True, "times": [], "warmup_times": [], "peak": None,
+                              "cuda": None, "base": None, "result": None})
             except Exception as e:  # noqa: BLE001
-                out.append({"ok": False, "error": f"{type(e).__name__}: {e}\n"
-                            + "".join(traceback.format_exc().splitlines(keepends=True)[-4:])})
+                state.append(_fail(e))
+        rounds = [("warmup_times", k) for k in range(warmup)] + [("times", k) for k in range(repeats)]
+        for key, _ in rounds:
+            for st in state:
+                if not st.get("ok"):
+                    continue
+                gc.collect()
+                _trim_heap()
+                reset = _reset_peak_rss()
+                _cuda_reset()
+                base = common.rss_mb()
+                try:
+                    t0 = time.perf_counter()
+                    res = st["fn"]()
+                    st[key].append(time.perf_counter() - t0)
+                except Exception as e:  # noqa: BLE001
+                    st.clear()
+                    st.update(_fail(e))
+                    continue
+                st["result"] = res
+                st["base"] = base if st["base"] is None else min(st["base"], base)
+                if reset:
+                    pk = common.peak_rss_mb()
+                    st["peak"] = pk if st["peak"] is None else max(st["peak"], pk)
+                cp = _cuda_peak()
+                if cp is not None:
+                    st["cuda"] = cp if st["cuda"] is None else max(st["cuda"], cp)
+        out = []
+        for st in state:
+            if not st.get("ok"):
+                out.append(st)
+                continue
+            out.append({"ok": True, "times": st["times"], "warmup_times": st["warmup_times"],
+                        "result": common._jsonable(st["result"]), "peak_rss_mb": st["peak"],
+                        "baseline_rss_mb": st["base"], "cuda_peak_mb": st["cuda"]})
         return {"items": out}
 
     return run
@@ -895,11 +934,17 @@ def section_scaling(ctx: Context) -> str:
         t2, s2 = common.time_call(job(p.scaling_job_views, addr), p.repeats, 0)
         results["2 nodes"] = (t2, s2)
         ctx.log(f"    2 nodes: {t2.fmt()} s")
-        for n in p.scaling_views:
-            n_eff = min(n, len(names))
-            tn, sn = common.time_call(job(n_eff, addr), p.repeats, 0)
-            results[f"{n_eff} views"] = (tn, sn)
-            ctx.log(f"    {n_eff} views: {tn.fmt()} s")
+        # views sweep, round-robin over the sizes so load changes hit every size alike
+        sweep = [min(n, len(names)) for n in p.scaling_views]
+        vals: dict[int, list[float]] = {n: [] for n in sweep}
+        last: dict[int, dict] = {}
+        for _ in range(p.repeats):
+            for n in sweep:
+                t, last[n] = common.time_call(job(n, addr), 1, 0)
+                vals[n] += t.values
+        for n in sweep:
+            results[f"{n} views"] = (common.Timing(vals[n]), last[n])
+            ctx.log(f"    {n} views: {results[f'{n} views'][0].fmt()} s")
     finally:
         if ray.is_initialized():
             ray.shutdown()
@@ -975,10 +1020,11 @@ def section_method(ctx: Context) -> str:
         f"run(s) (section 4: one warm-up job per cluster shape); figures are the median with "
         f"[min-max]. Configurations are measured "
         + {"process": "each in a fresh Python process",
-           "section": "one section per Python process with the peak RSS reset "
-           "(/proc/self/clear_refs) before each configuration",
-           "inline": "inside the report process with the peak RSS reset "
-           "(/proc/self/clear_refs) before each configuration"}[p.isolate]
+           "section": "one section per Python process, configurations run round-robin "
+           "(round k runs each once, so load changes hit all alike) with the peak RSS reset "
+           "(/proc/self/clear_refs) before each call",
+           "inline": "inside the report process, round-robin, with the peak RSS reset "
+           "(/proc/self/clear_refs) before each call"}[p.isolate]
         + "; peak memory is VmHWM of that process (it includes the Python/torch runtime, "
         "given as baseline below), or torch's CUDA allocator peak on a GPU. Quality figures "
         "(section 1) are deterministic (seeded) single runs. Ratios are between figures "
