@@ -2,7 +2,8 @@
 
 Everything a user can get wrong (spec, scene files, store paths) raises `PatchflowInputError`
 with a message that names the file and the field. The CLI prints it and exits with code 2,
-the REST API answers 4xx with it; neither shows a traceback.
+the REST API answers 4xx with it; neither shows a traceback. `storage.store.StoreError` (and its
+`StoreMismatchError`) are handled the same way.
 """
 from __future__ import annotations
 
@@ -22,5 +23,6 @@ class PatchflowInputError(Exception):
         super().__init__(f"{prefix}: {message}" if prefix else message)
 
 
-class StoreMismatchError(PatchflowInputError):
-    """The output store already holds a different job."""
+# The store's own errors (a store path that holds a different job, a path that is not a
+# store) are defined next to the store, which may not import `service`; the CLI and the REST
+# API treat them as user errors too.
