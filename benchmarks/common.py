@@ -179,8 +179,24 @@ def run_measured(file: str | Path, func: str, kwargs: dict, *, repeats: int = 3,
     return Measured(False, Timing([]), {}, error=f"child exited {proc.returncode}: {tail}", wall_s=wall)
 
 
+def fixed_mmap_threshold(nbytes: int = 128 * 1024) -> bool:
+    """Serve allocations >= nbytes by mmap in this process (glibc mallopt M_MMAP_THRESHOLD).
+
+    It turns off glibc's adaptive threshold, which otherwise keeps freed large tensors in the
+    heap: RSS then follows the live memory, so a peak measured after a reset belongs to the
+    configuration that was measured. Same setting for every configuration. False off glibc.
+    """
+    try:
+        import ctypes
+
+        return bool(ctypes.CDLL("libc.so.6").mallopt(-3, int(nbytes)))  # M_MMAP_THRESHOLD
+    except Exception:  # noqa: BLE001
+        return False
+
+
 def _child_main(file: str, func: str) -> int:
     payload = json.loads(sys.stdin.read() or "{}")
+    fixed_mmap_threshold()
     out: dict[str, Any] = {"ok": False}
     try:
         if payload.get("threads"):

@@ -470,6 +470,7 @@ def batch_child(items: list[dict], repeats: int, warmup: int, device: str = "cpu
     def run() -> dict:
         import gc
 
+        common.fixed_mmap_threshold()
         state: list[dict] = []
         for it in items:
             try:
@@ -539,6 +540,16 @@ def _reset_peak_rss() -> bool:
 # ============================================================================ formatting
 def _mb(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.0f} MiB"
+
+
+def _delta(m: common.Measured) -> str:
+    """Peak memory above the process's resident size before the measured calls (on CUDA the
+    allocator peak is already the work alone)."""
+    if m.cuda_peak_mb is not None:
+        return _mb(m.cuda_peak_mb)
+    if m.peak_rss_mb is None or m.baseline_rss_mb is None:
+        return "n/a"
+    return _mb(max(0.0, m.peak_rss_mb - m.baseline_rss_mb))
 
 
 def _pct(x: float | None) -> str:
@@ -730,10 +741,10 @@ def section_ablations(ctx: Context) -> str:
     hw = None
     for (lab, pm, fu), m in zip(configs, ms):
         if m is None:
-            rows.append([lab, f"n/a: learned weights unavailable ({ctx.learned_error[:90]})"] + [""] * 6)
+            rows.append([lab, f"n/a: learned weights unavailable ({ctx.learned_error[:90]})"] + [""] * 8)
             continue
         if not m.ok:
-            rows.append([lab, _err_line(m)] + [""] * 6)
+            rows.append([lab, _err_line(m)] + [""] * 8)
             continue
         r = m.result
         hw = r["working_hw"]
@@ -744,16 +755,19 @@ def section_ablations(ctx: Context) -> str:
         c = r.get("cloud", {}).get("thresholds", {})
         rows.append([lab, _pct(d.get("within", {}).get("0.05")), _num(d.get("abs_rel")),
                      _pct(d.get("completeness")), _pct(c.get("0.05", {}).get("f1")),
-                     _pct(c.get("0.02", {}).get("f1")), _mb(m.peak_mb), t.fmt(2)])
+                     _pct(c.get("0.02", {}).get("f1")), r.get("num_points", "n/a"), _mb(m.peak_mb),
+                     _delta(m), t.fmt(2)])
     out = [f"{p.ablation_count} consecutive views of {QUALITY_SCENE} (sorted index "
            f"{p.ablation_start}..), working size {hw[1] if hw else '?'}x{hw[0] if hw else '?'}, "
            f"{p.num_sources} sources each; options {_opts_text(ctx.base_pm)}. Depth figures "
            f"against the sensor depth, F1 of the fused cloud against the sensor cloud; "
            f"seconds per view = (inference + fusion) / views, median [min-max] of "
            f"{p.repeats} runs after {p.warmup} warm-up; peak memory = "
-           f"{'CUDA allocator peak' if ctx.device.startswith('cuda') else 'peak RSS of the measuring process'}.\n"]
+           f"{'CUDA allocator peak' if ctx.device.startswith('cuda') else 'peak RSS of the measuring process'}"
+           f", peak - runtime = that peak minus the process's resident size before the call "
+           f"(Python, torch, inputs).\n"]
     out.append(table(["configuration", "<5 cm %", "AbsRel", "completeness %", "F1 5 cm %",
-                      "F1 2 cm %", "peak memory", "s/view"], rows))
+                      "F1 2 cm %", "fused points", "peak memory", "peak - runtime", "s/view"], rows))
     base_lab = configs[0][0]
     if base_lab in per_view:
         for lab in per_view:
@@ -774,7 +788,7 @@ def section_ablations(ctx: Context) -> str:
                [per_view[lab].max - per_view[lab].median for lab in labs]]
         ax.barh(y, med, xerr=err, capsize=3, color="tab:blue")
         ax.set_yticks(y)
-        ax.set_yticklabels([lab[:42] for lab in labs], fontsize=7)
+        ax.set_yticklabels([lab.split(":")[0][:40] for lab in labs], fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel("seconds per view (median, min-max)")
         ax.set_title("Inference ablations")
@@ -819,19 +833,20 @@ def section_size(ctx: Context) -> str:
     size_pts, src_pts = [], []
     for (lab, name, kind), m in zip(labels, ms):
         if not m.ok:
-            (size_rows if kind == "size" else src_rows).append([lab, _err_line(m), "", "", "", ""])
+            (size_rows if kind == "size" else src_rows).append([lab, _err_line(m), "", "", "", "", ""])
             continue
         r = m.result
         mp = r["h"] * r["w"] / 1e6
         row = [name, f"{r['w']}x{r['h']}", r["num_sources"], m.timing.fmt(2), _mb(m.peak_mb),
-               _num(m.timing.median / max(mp, 1e-9), 2)]
+               _delta(m), _num(m.timing.median / max(mp, 1e-9), 2)]
         if kind == "size":
             size_rows.append(row)
             size_pts.append((mp, m, f"{r['w']}x{r['h']}"))
         else:
             src_rows.append(row)
             src_pts.append((r["num_sources"], m))
-    hdr = ["scene", "working size", "sources", "s/view", "peak memory", "s per megapixel"]
+    hdr = ["scene", "working size", "sources", "s/view", "peak memory", "peak - runtime",
+           "s per megapixel"]
     note = ("" if p.size_scale == 1.0 else
             f" (this mode scales the native sizes 540x360 / 1600x1200 / 3072x2048 by {p.size_scale:g})")
     out = [f"One reference view (the middle of the sorted names) with its best {p.num_sources} "
@@ -1025,7 +1040,9 @@ def section_method(ctx: Context) -> str:
            "(/proc/self/clear_refs) before each call",
            "inline": "inside the report process, round-robin, with the peak RSS reset "
            "(/proc/self/clear_refs) before each call"}[p.isolate]
-        + "; peak memory is VmHWM of that process (it includes the Python/torch runtime, "
+        + "; glibc serves allocations of 128 KiB and more by mmap (fixed M_MMAP_THRESHOLD) so "
+        "the resident size follows live memory; peak memory is VmHWM of that process (it "
+        "includes the Python/torch runtime, "
         "given as baseline below), or torch's CUDA allocator peak on a GPU. Quality figures "
         "(section 1) are deterministic (seeded) single runs. Ratios are between figures "
         "measured in this same report run.",
