@@ -19,6 +19,7 @@ __all__ = [
     "write_mvsnet_scene",
     "write_demo_job",
     "write_pfm",
+    "write_depth_png_mm",
 ]
 
 
@@ -121,6 +122,23 @@ def write_colmap_scene(scene: SyntheticScene, out_dir: str | Path,
         xyz = " ".join(_f(x) for x in X)
         lines.append(f"{pid + 1} {xyz} {int(c[0])} {int(c[1])} {int(c[2])} 0.0 {track}")
     (sparse / "points3D.txt").write_text("\n".join(lines) + "\n")
+    return out
+
+
+def write_depth_png_mm(scene: SyntheticScene, out_dir: str | Path,
+                       image_names: list[str] | None = None) -> Path:
+    """Ground-truth depth as uint16 PNGs in millimetres (0 = no surface), one per image name
+    with the extension .png, like a depth sensor's output (hololens_000_dev's depth_gt/).
+
+    Scene units are taken as metres; depths beyond 65.535 are written as 0. Returns out_dir.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, d in zip(_names(scene, image_names), scene.depth):
+        mm = np.round(np.asarray(d, np.float64) * 1000.0)
+        mm[(mm > 65535) | ~np.isfinite(mm)] = 0
+        if not cv2.imwrite(str(out / (Path(name).stem + ".png")), mm.astype(np.uint16)):
+            raise OSError(f"could not write {out / name}")
     return out
 
 

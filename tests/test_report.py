@@ -14,11 +14,9 @@ import sys
 from pathlib import Path
 
 import cv2
-import numpy as np
-import pytest
 
 from pipeline.synthetic import make_scene
-from service.demo_scene import write_colmap_scene
+from service.demo_scene import write_colmap_scene, write_depth_png_mm
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,10 +37,8 @@ def _tiny_root(root: Path) -> Path:
         s = make_scene(kind, num_views=5, height=48, width=64, seed=seed)
         names = [f"{i:05d}.png" for i in range(s.num_views)]
         write_colmap_scene(s, root / name, image_names=names)
-        if name == "hololens_000_dev":
-            (root / name / "depth_gt").mkdir()
-            for n, d in zip(names, s.depth):
-                cv2.imwrite(str(root / name / "depth_gt" / n), np.round(d * 1000).astype(np.uint16))
+        if name == "hololens_000_dev":  # sensor-like ground truth, uint16 millimetres
+            write_depth_png_mm(s, root / name / "depth_gt", image_names=names)
     return root
 
 

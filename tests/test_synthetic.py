@@ -19,6 +19,7 @@ from service.demo_scene import (
     rotmat_to_qvec,
     write_colmap_scene,
     write_demo_job,
+    write_depth_png_mm,
     write_mvsnet_scene,
 )
 
@@ -263,3 +264,13 @@ def test_demo_job_loads_as_spec(tmp_path):
     assert spec.patchmatch.adaptive_sampling_k == 3  # the fast preset applied
     rec = pycolmap.Reconstruction(str(tmp_path / "demo" / "scene" / "sparse"))
     assert rec.num_images() == 3
+
+
+def test_depth_png_in_millimetres(demo, tmp_path):
+    import cv2
+
+    out = write_depth_png_mm(demo, tmp_path / "depth_gt", image_names=[f"{i:05d}.jpg" for i in range(5)])
+    d = cv2.imread(str(out / "00003.png"), cv2.IMREAD_UNCHANGED)
+    assert d.dtype == np.uint16 and d.shape == (H, W)
+    np.testing.assert_allclose(d / 1000.0, demo.depth[3], atol=5e-4 + 1e-7)
+    assert ((d == 0) == (demo.depth[3] == 0)).all()
