@@ -5,7 +5,8 @@ Measures `pipeline.scoring.support_correlation` / `support_ncc` (plain) and the 
 270x180 with S=4 sources, N=16 candidates, Q=9 supporting pixels (dilation 3), C=16 channels,
 G=4 groups (the finest stage of a 540x360 job), and 800x600 (N=4 by default so the plain path
 finishes in minutes on 2 cores). Every (size, primitive, implementation) runs in its own
-subprocess: one warm-up call, then `--repeats` timed calls (median wall time); peak memory is
+subprocess: one warm-up call, then `--repeats` timed calls (median and min wall time, median
+process CPU time, which a busy shared machine disturbs less than wall time); peak memory is
 the rise of the peak RSS (/proc/self/status VmHWM) over the RSS before the first call (inputs
 excluded), or the CUDA allocator's peak over its level before the first call. Prints a table
 and the plain / fused ratios. It is a benchmark, not a test.
@@ -108,17 +109,19 @@ def child(cfg: dict) -> dict:
         sync()
         warm = time.perf_counter() - t0
         del out
-        times = []
+        times, cpu = [], []
         for _ in range(int(cfg["repeats"])):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = fn(*args)
             sync()
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
             del out
     res = {
         "warmup_s": warm,
         "median_s": sorted(times)[len(times) // 2] if times else warm,
         "min_s": min(times) if times else warm,
+        "cpu_s": sorted(cpu)[len(cpu) // 2] if cpu else None,
         "peak_extra_mib": (_status_kb("VmHWM") - rss0) / 1024.0,
         "load_s": load_s,
         "threads": torch.get_num_threads(),
@@ -145,8 +148,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="270x180,800x600", help="WxH list")
     ap.add_argument("--kinds", default="corr,ncc", help="corr (support_correlation), ncc (support_ncc)")
     ap.add_argument("--S", type=int, default=4)
-    ap.add_argument("--N", type=int, default=16, help="candidates at the sizes below 500k pixels")
-    ap.add_argument("--n-large", type=int, default=4, help="candidates at sizes of 500k pixels or more")
+    ap.add_argument("--N", type=int, default=16, help="candidates at the sizes below 400k pixels")
+    ap.add_argument("--n-large", type=int, default=4, help="candidates at sizes of 400k pixels or more")
     ap.add_argument("--C", type=int, default=16)
     ap.add_argument("--G", type=int, default=4)
     ap.add_argument("--dilation", type=int, default=3)
@@ -168,11 +171,12 @@ def main(argv=None) -> int:
     rows = []
     print(f"# kernel_speed: device={a.device} S={a.S} C={a.C} G={a.G} Q=9 (dilation {a.dilation}) "
           f"threads={a.threads or 'default'} repeats={a.repeats} cpus={os.cpu_count()}")
-    hdr = f"{'size':>9} {'kind':>4} {'N':>3} {'impl':>5} {'median s':>9} {'warm-up s':>9} {'peak+ MiB':>9}"
+    hdr = (f"{'size':>9} {'kind':>4} {'N':>3} {'impl':>5} {'median s':>9} {'min s':>9} {'cpu s':>9} "
+           f"{'warm-up s':>9} {'peak+ MiB':>9}")
     print(hdr)
     for size in a.sizes.split(","):
         W, H = (int(x) for x in size.lower().split("x"))
-        N = a.N if W * H < 500_000 else a.n_large
+        N = a.N if W * H < 400_000 else a.n_large
         for kind in a.kinds.split(","):
             res = {}
             for impl in ("fused", "plain"):
@@ -185,13 +189,16 @@ def main(argv=None) -> int:
                     print(f"{size:>9} {kind:>4} {N:>3} {impl:>5} error: {r['error']}")
                     continue
                 mem = r.get("cuda_peak_extra_mib", r["peak_extra_mib"])
-                print(f"{size:>9} {kind:>4} {N:>3} {impl:>5} {r['median_s']:9.3f} {r['warmup_s']:9.3f} {mem:9.1f}",
-                      flush=True)
+                cpu_s = r["cpu_s"] if r.get("cpu_s") is not None else float("nan")
+                print(f"{size:>9} {kind:>4} {N:>3} {impl:>5} {r['median_s']:9.3f} {r['min_s']:9.3f} {cpu_s:9.3f} "
+                      f"{r['warmup_s']:9.3f} {mem:9.1f}", flush=True)
             if all("error" not in res[i] for i in res):
                 p, f = res["plain"], res["fused"]
                 key = "cuda_peak_extra_mib" if "cuda_peak_extra_mib" in p else "peak_extra_mib"
                 mem_ratio = p[key] / max(f[key], 0.1)
-                print(f"{size:>9} {kind:>4} ratio plain/fused: time {p['median_s'] / f['median_s']:.1f}x, "
+                cpu_ratio = (p["cpu_s"] or 0) / max(f["cpu_s"] or 1e-9, 1e-9)
+                print(f"{size:>9} {kind:>4} ratio plain/fused: time {p['median_s'] / f['median_s']:.1f}x "
+                      f"(min {p['min_s'] / f['min_s']:.1f}x, cpu {cpu_ratio:.1f}x), "
                       f"peak memory {mem_ratio:.1f}x ({p[key]:.0f} vs {f[key]:.1f} MiB)", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))

@@ -329,7 +329,7 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
         _correlation_kernel[grid](
             ref, src, dep, nrm, kinv, geo, off, wts, out,
             N, h, w, hs, ws, c, Q, G, cg, 1.0 / cg, MIN_Z,
-            BLOCK_P=block_p, GP=GP, CGP=CGP,
+            BLOCK_P=block_p, GP=GP, CGP=CGP, num_warps=8 if GP * CGP >= 64 else 4,
         )
     return out
 
