@@ -46,6 +46,11 @@ class PatchMatchOptions(_Frozen):
         description="Weight of the capped reprojection error against the photometric score; unset "
         "resolves per scorer (learned: 1.0 as in the paper, ncc: 0.2 as in ACMM).",
     )
+    geometric_sampling: Literal["nearest", "bilinear"] = Field(
+        "nearest",
+        description="How the source view's previous-stage depth is sampled for the reprojection "
+        "error (nearest keeps depth edges; bilinear is smoother on slanted surfaces).",
+    )
     adaptive_sampling_k: int = Field(
         8,
         ge=1,

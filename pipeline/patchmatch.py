@@ -360,7 +360,7 @@ def geometric_errors(ctx: StageContext, depth: Tensor) -> Tensor | None:
             continue
         e = reprojection_error(
             depth, ctx.K_ref, ctx.K_src[i : i + 1], ctx.src_T_ref[i : i + 1], d_src[None],
-            K_src_map=ctx.K_src_map[i][None], mode="nearest", invalid_value=gmax,
+            K_src_map=ctx.K_src_map[i][None], mode=ctx.options.geometric_sampling, invalid_value=gmax,
         )[0]
         out.append(e.clamp_max(gmax))
     return torch.stack(out)
