@@ -239,6 +239,10 @@ def main(args: argparse.Namespace) -> int:
         log.close()
         extra["wall_s"] = wall0 + (time.time() - t_start)
         save()
+    history = extra.get("history") or []
+    if stopped_early and (not history or history[-1].get("step") != step):
+        run_validation("final, time limit")
+        save()
     meta = {
         "steps": step, "wall_s": round(extra["wall_s"], 1), "data": extra.get("data"),
         "train_seeds": extra.get("train_seeds"), "val_seeds": extra.get("val_seeds"),
