@@ -364,3 +364,59 @@ def test_triton_interpreter_matches_plain(tmp_path):
     env = dict(os.environ, TRITON_INTERPRET="1", PYTHONPATH=os.pathsep.join([str(REPO)] + sys.path))
     res = subprocess.run([sys.executable, str(script)], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "ok" in res.stdout, res.stderr[-3000:]
+
+
+# ---------------------------------------------------------------------------------------------
+# reprojection error (geometric consistency), CPU kernel
+
+
+def _reprojection_problem(seed: int, dtype=torch.float64, S: int = 3, N: int = 4, H: int = 12, W: int = 16,
+                          map_hw=(7, 9)):
+    from pipeline.camera import scale_intrinsics
+
+    p = make_problem(seed, S=S, N=N, H=H, W=W, baseline=0.4, rot=0.1, dtype=dtype)
+    g = torch.Generator().manual_seed(seed + 100)
+    hm, wm = map_hw
+    Kmap = torch.stack(
+        [torch.as_tensor(scale_intrinsics(k.numpy(), wm / W, hm / H), dtype=dtype) for k in p["K_src"]]
+    )
+    src_depth = (1.5 + 2.5 * torch.rand(S, hm, wm, generator=g, dtype=torch.float64)).to(dtype)
+    src_depth[torch.rand(S, hm, wm, generator=g) < 0.15] = 0.0  # invalid source pixels
+    return p, src_depth, Kmap
+
+
+@pytest.mark.parametrize("mode", ["nearest", "bilinear"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_reprojection_error_matches_plain(mode, seed):
+    from pipeline.geometry import reprojection_error
+    from pipeline.kernels import get_reprojection_error
+
+    fn = get_reprojection_error("cpu")
+    assert fn is not None
+    p, src_depth, Kmap = _reprojection_problem(seed)
+    T = p["src_T_ref"].clone()
+    T[0, :3, 3] = torch.tensor([0.0, 0.0, -2.5], dtype=torch.float64)  # source inside the depth range
+    args = (p["depth"], p["K_ref"], p["K_src"], T, src_depth)
+    for kmap in (None, Kmap):
+        want = reprojection_error(*args, K_src_map=kmap, mode=mode, invalid_value=3.0)
+        got = fn(*args, K_src_map=kmap, mode=mode, invalid_value=3.0)
+        assert got.shape == want.shape == (3, 4, 12, 16)
+        assert_mostly_close(got, want, 1e-9, 0.0, f"reprojection {mode}")
+        assert bool((want < 3.0).any()) and bool((want == 3.0).any())
+    inf_want = reprojection_error(*args, K_src_map=Kmap, mode=mode)
+    inf_got = fn(*args, K_src_map=Kmap, mode=mode)
+    assert torch.equal(torch.isinf(inf_got), torch.isinf(inf_want))
+    fin = torch.isfinite(inf_want)
+    torch.testing.assert_close(inf_got[fin], inf_want[fin], atol=1e-9, rtol=0)
+    # float32: the same up to rounding (a rare sample may round to another source pixel)
+    a32 = [t.float() for t in args]
+    got32 = fn(*a32, K_src_map=Kmap.float(), mode=mode, invalid_value=3.0)
+    want32 = reprojection_error(*a32, K_src_map=Kmap.float(), mode=mode, invalid_value=3.0)
+    assert got32.dtype == torch.float32
+    assert_mostly_close(got32, want32, 1e-4, 5e-3, f"reprojection {mode} f32")
+
+
+def test_reprojection_error_cuda_is_plain():
+    from pipeline.kernels import get_reprojection_error
+
+    assert get_reprojection_error("cuda") is None

@@ -413,6 +413,101 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
   }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Forward-backward reprojection error (`pipeline.geometry.reprojection_error`, same steps):
+// X = d K_ref^-1 p; Xs = R X + t; x_s = proj(K_s Xs) (z clamped to MIN_Z); x_m = A x_s + a (map
+// grid); D = sample(src_depth, x_m) (nearest: round half to even, or bilinear with clamped
+// corners; 0 outside [0, Wm-1] x [0, Hm-1]); Y = D K_s^-1 [x_s, 1]; Yr = R' Y + t' (ref_T_src);
+// p' = proj(K_ref Yr); err = |p' - p|; invalid_value unless z_s > MIN_Z, inside, D > 0 and
+// z_r > MIN_Z.
+// geo (S, 48): K_s (9), K_s^-1 (9), R (9), t (3), R' (9), t' (3), A (2x2) and a (2).
+template <typename T>
+void reprojection_impl(const at::Tensor& depth, const at::Tensor& kref, const at::Tensor& geo,
+                       const at::Tensor& src_depth, int64_t mode, T min_z, T invalid_value, at::Tensor& out) {
+  const int64_t N = depth.size(0), H = depth.size(1), W = depth.size(2);
+  const int64_t S = src_depth.size(0), Hm = src_depth.size(1), Wm = src_depth.size(2);
+  const int64_t HW = H * W;
+  const T* dep = depth.data_ptr<T>();
+  const T* sd = src_depth.data_ptr<T>();
+  const T* g_all = geo.data_ptr<T>();
+  T Kr[9], Kri[9];
+  for (int i = 0; i < 9; ++i) {
+    Kr[i] = kref.data_ptr<T>()[i];
+    Kri[i] = kref.data_ptr<T>()[9 + i];
+  }
+  T* o = out.data_ptr<T>();
+  const int64_t rows = S * N * H;
+  const int nthreads = std::max(1, at::get_num_threads());
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 4)
+  for (int64_t row = 0; row < rows; ++row) {
+    const int64_t s = row / (N * H);
+    const int64_t n = (row / H) % N;
+    const int64_t v = row % H;
+    const T* g = g_all + 48 * s;
+    const T *Ks = g, *Ksi = g + 9, *R = g + 18, *t = g + 27, *Rb = g + 30, *tb = g + 39, *A = g + 42;
+    const T* map = sd + s * Hm * Wm;
+    const T vf = T(v);
+    for (int64_t u = 0; u < W; ++u) {
+      const T uf = T(u);
+      const T d = dep[n * HW + v * W + u];
+      const T X0 = d * (Kri[0] * uf + Kri[1] * vf + Kri[2]);
+      const T X1 = d * (Kri[3] * uf + Kri[4] * vf + Kri[5]);
+      const T X2 = d * (Kri[6] * uf + Kri[7] * vf + Kri[8]);
+      const T s0 = R[0] * X0 + R[1] * X1 + R[2] * X2 + t[0];
+      const T s1 = R[3] * X0 + R[4] * X1 + R[5] * X2 + t[1];
+      const T s2 = R[6] * X0 + R[7] * X1 + R[8] * X2 + t[2];
+      const T p0 = Ks[0] * s0 + Ks[1] * s1 + Ks[2] * s2;
+      const T p1 = Ks[3] * s0 + Ks[4] * s1 + Ks[5] * s2;
+      const T zs = Ks[6] * s0 + Ks[7] * s1 + Ks[8] * s2;
+      const T zsc = std::max(zs, min_z);
+      const T us = p0 / zsc, vs = p1 / zsc;
+      const T um = A[0] * us + A[1] * vs + A[4];
+      const T vm = A[2] * us + A[3] * vs + A[5];
+      bool inside;
+      T Ds = T(0);
+      if (mode == 0) {  // nearest
+        const T ui = std::nearbyint(um), vi = std::nearbyint(vm);
+        inside = ui >= T(0) && ui <= T(Wm - 1) && vi >= T(0) && vi <= T(Hm - 1);
+        if (inside) Ds = map[static_cast<int64_t>(vi) * Wm + static_cast<int64_t>(ui)];
+      } else {  // bilinear, border-clamped corners
+        inside = um >= T(0) && um <= T(Wm - 1) && vm >= T(0) && vm <= T(Hm - 1);
+        if (inside) {
+          const int64_t x0 = static_cast<int64_t>(um), y0 = static_cast<int64_t>(vm);
+          const int64_t x1 = std::min<int64_t>(x0 + 1, Wm - 1), y1 = std::min<int64_t>(y0 + 1, Hm - 1);
+          const T fx = um - T(x0), fy = vm - T(y0);
+          Ds = (T(1) - fx) * (T(1) - fy) * map[y0 * Wm + x0] + fx * (T(1) - fy) * map[y0 * Wm + x1] +
+               (T(1) - fx) * fy * map[y1 * Wm + x0] + fx * fy * map[y1 * Wm + x1];
+        }
+      }
+      const T r0 = Ksi[0] * us + Ksi[1] * vs + Ksi[2];
+      const T r1 = Ksi[3] * us + Ksi[4] * vs + Ksi[5];
+      const T r2 = Ksi[6] * us + Ksi[7] * vs + Ksi[8];
+      const T Y0 = Ds * r0, Y1 = Ds * r1, Y2 = Ds * r2;
+      const T b0 = Rb[0] * Y0 + Rb[1] * Y1 + Rb[2] * Y2 + tb[0];
+      const T b1 = Rb[3] * Y0 + Rb[4] * Y1 + Rb[5] * Y2 + tb[1];
+      const T b2 = Rb[6] * Y0 + Rb[7] * Y1 + Rb[8] * Y2 + tb[2];
+      const T q0 = Kr[0] * b0 + Kr[1] * b1 + Kr[2] * b2;
+      const T q1 = Kr[3] * b0 + Kr[4] * b1 + Kr[5] * b2;
+      const T zr = Kr[6] * b0 + Kr[7] * b1 + Kr[8] * b2;
+      const T zrc = std::max(zr, min_z);
+      const T eu = q0 / zrc - uf, ev = q1 / zrc - vf;
+      const bool ok = (zs > min_z) && inside && (Ds > T(0)) && (zr > min_z);
+      o[(s * N + n) * HW + v * W + u] = ok ? std::sqrt(eu * eu + ev * ev) : invalid_value;
+    }
+  }
+}
+
+at::Tensor reprojection_error(at::Tensor depth, at::Tensor kref, at::Tensor geo, at::Tensor src_depth,
+                              int64_t mode, double min_z, double invalid_value) {
+  TORCH_CHECK(depth.dim() == 3 && src_depth.dim() == 3, "depth (N,H,W), src_depth (S,Hm,Wm) expected");
+  auto out = at::empty({src_depth.size(0), depth.size(0), depth.size(1), depth.size(2)}, depth.options());
+  AT_DISPATCH_FLOATING_TYPES(depth.scalar_type(), "reprojection_error", [&] {
+    reprojection_impl<scalar_t>(depth, kref, geo, src_depth, mode, static_cast<scalar_t>(min_z),
+                                static_cast<scalar_t>(invalid_value), out);
+  });
+  return out;
+}
+
 at::Tensor support_correlation(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
                                at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
                                int64_t G, double min_z) {
@@ -447,5 +542,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("support_correlation", &support_correlation,
         "Fused supporting-pixel group-wise correlation (S, N, G, H, W), forward only");
   m.def("support_ncc", &support_ncc, "Fused supporting-pixel weighted NCC (S, N, H, W), forward only");
+  m.def("reprojection_error", &reprojection_error,
+        "Fused forward-backward reprojection error (S, N, H, W) through source depth maps");
   m.def("num_threads", []() { return at::get_num_threads(); });
 }

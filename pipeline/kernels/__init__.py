@@ -75,4 +75,14 @@ def get_support_ncc(device) -> Callable | None:
     return _get("support_ncc", device)
 
 
-__all__ = ["get_support_correlation", "get_support_ncc", "unavailable_reason"]
+def get_reprojection_error(device) -> Callable | None:
+    """Fused `pipeline.geometry.reprojection_error(depth, K_ref, K_src, src_T_ref, src_depth,
+    K_src_map=None, mode="nearest", invalid_value=inf) -> (S, N, H, W)` for CPU tensors (the
+    geometric-consistency hotspot of the CPU engine), or None (no CUDA version: the plain path
+    is already fast there)."""
+    if _device_type(device) != "cpu":
+        return None
+    return _get("reprojection_error", device)
+
+
+__all__ = ["get_support_correlation", "get_support_ncc", "get_reprojection_error", "unavailable_reason"]

@@ -246,3 +246,59 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
             float(scoring.NCC_INVALID),
         )
     return out
+
+
+def reprojection_error(
+    depth, K_ref, K_src, src_T_ref, src_depth, K_src_map=None, mode="nearest", invalid_value=float("inf")
+):
+    """Fused `pipeline.geometry.reprojection_error` on CPU tensors (same arguments, semantics and
+    result (S, N, H, W)): forward-backward reprojection error of candidate reference depths
+    (N, H, W) through source depth maps src_depth (S, Hm, Wm) (0 = invalid), `mode` 'nearest'
+    (round half to even, like torch.round) or 'bilinear'. Computed in float32 (float64 when
+    depth or src_depth is float64); per-source matrices in float64, cast. Forward only.
+    """
+    ext = load_extension()
+    if ext is None:
+        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
+    _check_no_grad(depth, src_depth)
+    if depth.dim() != 3:
+        raise ValueError(f"depth must be (N, H, W), got {tuple(depth.shape)}")
+    if src_depth.dim() != 3:
+        raise ValueError(f"src_depth must be (S, Hm, Wm), got {tuple(src_depth.shape)}")
+    S = src_depth.shape[0]
+    if tuple(K_ref.shape) != (3, 3) or tuple(K_src.shape) != (S, 3, 3) or tuple(src_T_ref.shape) != (S, 4, 4):
+        raise ValueError("K_ref (3, 3), K_src (S, 3, 3), src_T_ref (S, 4, 4) expected")
+    if mode not in ("nearest", "bilinear"):
+        raise ValueError(f"unknown sampling mode {mode!r}")
+    dt = _float_dtype(depth, src_depth)
+    f64 = torch.float64
+    Kr = K_ref.detach().to(f64)
+    Ks = K_src.detach().to(f64)
+    T = src_T_ref.detach().to(f64)
+    Kmap = Ks if K_src_map is None else K_src_map.detach().to(f64)
+    A = Kmap @ torch.linalg.inv(Ks)
+    Tb = torch.linalg.inv(T)
+    geo = torch.cat(
+        [
+            Ks.reshape(S, 9),
+            torch.linalg.inv(Ks).reshape(S, 9),
+            T[:, :3, :3].reshape(S, 9),
+            T[:, :3, 3],
+            Tb[:, :3, :3].reshape(S, 9),
+            Tb[:, :3, 3],
+            A[:, :2, :2].reshape(S, 4),
+            A[:, :2, 2],
+        ],
+        dim=1,
+    )
+    kref = torch.cat([Kr.reshape(9), torch.linalg.inv(Kr).reshape(9)])
+    with torch.no_grad():
+        return ext.reprojection_error(
+            depth.detach().to(dt).contiguous(),
+            kref.to(dt).contiguous(),
+            geo.to(dt).contiguous(),
+            src_depth.detach().to(dt).contiguous(),
+            0 if mode == "nearest" else 1,
+            MIN_Z,
+            float(invalid_value),
+        )
