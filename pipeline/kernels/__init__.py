@@ -1,5 +1,6 @@
 """Fused supporting-pixel kernels: the engine asks here for a faster implementation of
-`pipeline.scoring.support_correlation` / `support_ncc` and falls back to the plain path on None.
+`pipeline.scoring.support_correlation` / `support_ncc` (and, on CPU, of
+`pipeline.geometry.reprojection_error`) and falls back to the plain path on None.
 
 Owns selection only: C++/OpenMP extension for CPU tensors (`cpu.py`, JIT-built once per machine),
 Triton for CUDA tensors (`triton_kernels.py`, when `triton` imports). Both return the plain

@@ -1,5 +1,6 @@
 """CPU fused kernels: JIT build of `pipeline/csrc/support_kernels.cpp` (C++/OpenMP) and the
-Python wrappers with the plain path's signatures (`pipeline/scoring.py`).
+Python wrappers with the plain path's signatures (`pipeline/scoring.py` support_correlation and
+support_ncc, `pipeline/geometry.py` reprojection_error).
 
 Owns building, caching and calling the extension; it must not change the results of the plain
 path (same conventions, same masks). Forward only: the wrappers refuse inputs that need a
