@@ -57,7 +57,9 @@ class ServerSettings(BaseModel):
     ray_address: str | None = Field(None, description="Run every job on this Ray cluster instead.")
     max_request_bytes: int = Field(1 << 20, ge=1024, description="Largest accepted request body.")
     cancel_grace_s: float = Field(15.0, gt=0, description="Wait for a cooperative cancel, then kill.")
-    max_attempts: int = Field(3, ge=1, le=100, description="Runs of a job interrupted by restarts.")
+    max_interruptions: int = Field(
+        5, ge=1, le=100, description="Runs of a job cut short by its worker dying or its Ray "
+        "failing (not by the job's own error) before it is failed; server restarts do not count.")
     worker_start_timeout_s: float = Field(600.0, gt=0, description="Time a worker gets to start Ray.")
 
 
@@ -326,9 +328,8 @@ class Executor:
             kind = ev.get("event")
             if kind == "ready":
                 continue
-            if kind == "fatal":
-                self.db.finish(job_id, "failed", error=ev.get("message"))
-                worker.kill()
+            if kind == "fatal":  # the worker's Ray broke: not the job's fault
+                self._interrupted(slot, worker, job_id, f"its worker failed: {ev.get('message')}")
                 return
             if ev.get("job_id") != job_id:
                 continue
@@ -347,11 +348,20 @@ class Executor:
             elif kind == "error":
                 if self.db.row_field(job_id, "cancel_requested"):
                     self.db.finish(job_id, "cancelled", error="cancelled")
+                elif ev.get("kind") == "infra":
+                    # Ray itself failed (worker process or raylet died, object lost, ...):
+                    # a fresh worker gets the job again; its store keeps what was done
+                    self._interrupted(slot, worker, job_id, f"its Ray failed: {ev.get('message')}")
                 else:
                     prefix = "" if ev.get("kind") == "input" else "job failed: "
                     self.db.finish(job_id, "failed", error=prefix + str(ev.get("message")))
                 return
         # the worker died (crash, kill after cancel, or server shutdown)
+        self._interrupted(slot, worker, job_id, f"its worker exited (see {worker.log_path})")
+
+    def _interrupted(self, slot: int, worker: "_Worker", job_id: str, why: str) -> None:
+        """The run of `job_id` ended for a reason outside the job: replace the worker, then
+        re-queue the job (cancelled when asked; failed once it used its interruptions)."""
         worker.kill()
         self._workers[slot] = None
         with self._cond:
@@ -359,11 +369,16 @@ class Executor:
         if stopping:
             return  # stop() re-queued it
         if self.db.row_field(job_id, "cancel_requested"):
-            self.db.finish(job_id, "cancelled", error="cancelled (worker stopped)")
-        elif int(self.db.row_field(job_id, "attempts") or 0) < self.settings.max_attempts:
-            self.db.requeue(job_id, f"re-queued: its worker exited (see {worker.log_path})")
+            self.db.finish(job_id, "cancelled", error=f"cancelled ({why})")
+            return
+        used = int(self.db.row_field(job_id, "interruptions") or 0) + 1
+        if used < self.settings.max_interruptions:
+            log.warning("job %s: %s; re-queued (%d of %d interruptions)", job_id, why, used,
+                        self.settings.max_interruptions)
+            self.db.requeue(job_id, f"re-queued: {why}", interrupted=True)
         else:
-            self.db.finish(job_id, "failed", error=f"its worker exited during each attempt (see {worker.log_path})")
+            self.db.finish(job_id, "failed", error=f"{why}; interrupted {used} times, the store "
+                           "keeps completed work: resubmit the job to resume it")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -466,7 +481,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        rec = db.recover(settings.max_attempts)
+        rec = db.recover()
         if any(rec.values()):
             log.warning("recovered jobs after restart: %s", rec)
         executor.start()
@@ -512,7 +527,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         out = {
             "id": job["id"], "name": job["name"], "state": state, "store": job["store"],
             "created_at": job["created_at"], "started_at": job["started_at"],
-            "finished_at": job["finished_at"], "attempts": job["attempts"], "error": job["error"],
+            "finished_at": job["finished_at"], "attempts": job["attempts"],
+            "interruptions": job.get("interruptions", 0), "error": job["error"],
             "note": job.get("note"), "progress": prog,
             "links": {"self": f"/jobs/{job['id']}", "artifacts": f"/jobs/{job['id']}/artifacts"},
         }

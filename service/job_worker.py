@@ -6,7 +6,11 @@ Protocol (JSON lines). Commands arrive on stdin: {"op": "run", "job_id", "spec":
 --event-fd (stdout/stderr carry Ray's logs and go to a log file): {"event": "ready"},
 {"event": "progress", "job_id", "group", "done", "total"},
 {"event": "result", "job_id", "state", "summary"} or
-{"event": "error", "job_id", "kind": "input"|"internal", "message", "traceback"}.
+{"event": "error", "job_id", "kind": "input"|"internal"|"infra", "message", "traceback"}:
+"input" and "internal" are the job's own errors (bad input, an exception raised by its code),
+"infra" a failure of Ray itself (a worker process, the raylet or an object lost, often under
+memory or CPU pressure), after which the server replaces this worker and re-queues the job.
+A worker whose Ray cannot run its warm-up task reports "fatal" instead of "ready".
 When stdin closes (the server died) the running job is cancelled and the worker exits. The
 server runs it in its own session, so killing that process group also stops its Ray.
 """
@@ -64,21 +68,34 @@ def _ray_connect(address: str | None, num_cpus: int | None) -> None:
                  include_dashboard=False, **kwargs)
 
 
+def _infra_error(err: BaseException) -> bool:
+    """True when `err` is Ray failing rather than the job: any RayError except a task's own
+    exception (RayTaskError whose cause is an ordinary exception of the step code)."""
+    try:
+        import ray.exceptions as rx
+    except Exception:  # noqa: BLE001
+        return False
+    if isinstance(err, rx.RayTaskError):
+        cause = getattr(err, "cause", None)
+        return isinstance(cause, rx.RayError) and not isinstance(cause, rx.RayTaskError)
+    return isinstance(err, rx.RayError)
+
+
 def _import_steps() -> bool:
     import service.steps  # noqa: F401 - torch, the pipeline and the store, once per Ray worker
 
     return True
 
 
-def _warm_up() -> None:
-    """Start one Ray worker process and import the step modules in it, so the first job does
-    not pay for it (Ray keeps idle workers for reuse)."""
+def _warm_up(timeout_s: float = 300.0) -> None:
+    """Import the driver modules here and the step modules in one Ray worker process, so the
+    first job pays for neither (Ray keeps idle workers for reuse). Raises when Ray cannot run
+    a task: such a worker must not be reported ready, or every job it gets would fail."""
     import ray
 
-    try:
-        ray.get(ray.remote(num_cpus=0)(_import_steps).remote(), timeout=300)
-    except Exception as err:  # noqa: BLE001 - warm-up is an optimisation only
-        print(f"warm-up failed: {err}", file=sys.stderr, flush=True)
+    import service.runner  # noqa: F401 - torch, the DAG and the store, in the driver
+
+    ray.get(ray.remote(num_cpus=0)(_import_steps).remote(), timeout=timeout_s)
 
 
 def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event) -> None:
@@ -107,7 +124,7 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
     except BaseException as err:  # noqa: BLE001 - report every failure to the server
         tb = traceback.format_exc()
         print(tb, file=sys.stderr, flush=True)
-        events.send(event="error", job_id=job_id, kind="internal",
+        events.send(event="error", job_id=job_id, kind="infra" if _infra_error(err) else "internal",
                     message=f"{type(err).__name__}: {err}", traceback=tb[-4000:])
 
 
@@ -126,7 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException as err:  # noqa: BLE001
         events.send(event="fatal", message=f"could not start Ray: {type(err).__name__}: {err}")
         return 1
-    _warm_up()
+    try:
+        _warm_up()
+    except BaseException as err:  # noqa: BLE001
+        events.send(event="fatal", message=f"Ray could not run a task: {type(err).__name__}: {err}")
+        return 1
     events.send(event="ready", pid=os.getpid())
 
     job: dict = {}
@@ -144,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             if prev is not None:
                 prev.join(timeout=60)  # it has sent its result and is returning
                 if prev.is_alive():
-                    events.send(event="error", job_id=cmd.get("job_id"), kind="internal",
+                    events.send(event="error", job_id=cmd.get("job_id"), kind="infra",
                                 message="worker is busy", traceback="")
                     continue
             cancel = threading.Event()
@@ -160,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     # stdin closed or stop: cancel the running job, give it a moment, then leave
     if job.get("thread") is not None and job["thread"].is_alive():
         job["cancel"].set()
-        job["thread"].join(timeout=10)
+        job["thread"].join(timeout=HARD_EXIT_S - 5)  # let it record its state; then leave
     try:
         import ray
 

@@ -1,7 +1,10 @@
 """Persistent job table of the REST trigger (one SQLite file), so a restart loses no job.
 
 Owns job records and their state transitions: queued -> running -> done | failed | cancelled
-(a queued job may go straight to cancelled). It knows nothing about HTTP or Ray; the
+(a queued job may go straight to cancelled). A job is failed only for its own errors: a run
+cut short by a server restart goes back to the queue without cost, and one cut short by its
+worker dying (or its Ray failing) is counted in `interruptions`, bounded so that a job that
+kills every worker it gets still ends. `attempts` counts runs started (for the record). It knows nothing about HTTP or Ray; the
 executor in `service/api.py` claims queued jobs and records what its workers report. All
 access goes through one connection guarded by a lock (the server is one process); WAL mode
 keeps a crash from corrupting the file.
@@ -31,6 +34,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     started_at REAL,
     finished_at REAL,
     attempts INTEGER NOT NULL DEFAULT 0,
+    interruptions INTEGER NOT NULL DEFAULT 0,
     cancel_requested INTEGER NOT NULL DEFAULT 0,
     error TEXT,
     summary_json TEXT,
@@ -60,6 +64,10 @@ class JobsDB:
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA synchronous=NORMAL")
             self._conn.executescript(_SCHEMA)
+            cols = {r[1] for r in self._conn.execute("PRAGMA table_info(jobs)").fetchall()}
+            if "interruptions" not in cols:  # a table written by an older server
+                self._conn.execute(
+                    "ALTER TABLE jobs ADD COLUMN interruptions INTEGER NOT NULL DEFAULT 0")
 
     def close(self) -> None:
         with self._lock:
@@ -97,7 +105,7 @@ class JobsDB:
         """Jobs newest first (without their spec), and the total count."""
         where, args = ("WHERE state=?", (state,)) if state else ("", ())
         cols = ("seq, id, name, state, store, created_at, started_at, finished_at, attempts, "
-                "cancel_requested, error, note, progress_json")
+                "interruptions, cancel_requested, error, note, progress_json")
         with self._lock:
             rows = self._exec(
                 f"SELECT {cols} FROM jobs {where} ORDER BY seq DESC LIMIT ? OFFSET ?",
@@ -149,12 +157,17 @@ class JobsDB:
                 (state, time.time(), json.dumps(summary) if summary is not None else None, error, job_id),
             )
 
-    def requeue(self, job_id: str, note: str) -> None:
-        """Put a running job back in the queue (its store keeps what was computed)."""
+    def requeue(self, job_id: str, note: str, *, interrupted: bool = False) -> None:
+        """Put a running job back in the queue (its store keeps what was computed).
+
+        interrupted: its worker died or its Ray failed during the run (counted in
+        `interruptions`); False for a server shutdown, which costs the job nothing.
+        """
         with self._lock:
             self._exec(
-                "UPDATE jobs SET state='queued', note=?, started_at=NULL WHERE id=? AND state='running'",
-                (note, job_id),
+                "UPDATE jobs SET state='queued', note=?, started_at=NULL, "
+                "interruptions=interruptions+? WHERE id=? AND state='running'",
+                (note, 1 if interrupted else 0, job_id),
             )
 
     def request_cancel(self, job_id: str) -> str | None:
@@ -175,24 +188,19 @@ class JobsDB:
             r = self._exec("SELECT state FROM jobs WHERE id=?", (job_id,)).fetchone()
             return None if r is None else str(r[0])
 
-    def recover(self, max_attempts: int) -> dict[str, int]:
+    def recover(self) -> dict[str, int]:
         """After a server restart: jobs left 'running' are re-queued (resumable through their
-        store), or failed once they used `max_attempts`; cancel requests become cancelled."""
-        out = {"requeued": 0, "failed": 0, "cancelled": 0}
+        store; the restart is not the job's fault, so it costs no interruption); those with a
+        cancel request become cancelled."""
+        out = {"requeued": 0, "cancelled": 0}
         with self._lock:
-            rows = self._exec("SELECT id, attempts, cancel_requested FROM jobs WHERE state='running'").fetchall()
+            rows = self._exec("SELECT id, cancel_requested FROM jobs WHERE state='running'").fetchall()
             now = time.time()
             for r in rows:
                 if r["cancel_requested"]:
-                    self._exec("UPDATE jobs SET state='cancelled', finished_at=? WHERE id=?", (now, r["id"]))
+                    self._exec("UPDATE jobs SET state='cancelled', finished_at=?, error=? WHERE id=?",
+                               (now, "cancelled (the server stopped during the run)", r["id"]))
                     out["cancelled"] += 1
-                elif r["attempts"] >= max_attempts:
-                    self._exec(
-                        "UPDATE jobs SET state='failed', finished_at=?, error=? WHERE id=?",
-                        (now, f"the server stopped during each of {r['attempts']} attempts; the store "
-                         "keeps completed work: resubmit the job to resume it", r["id"]),
-                    )
-                    out["failed"] += 1
                 else:
                     self._exec(
                         "UPDATE jobs SET state='queued', started_at=NULL, note=? WHERE id=?",
@@ -203,7 +211,7 @@ class JobsDB:
         return out
 
     def row_field(self, job_id: str, field: str) -> Any:
-        if field not in ("state", "cancel_requested", "attempts", "store", "name"):
+        if field not in ("state", "cancel_requested", "attempts", "interruptions", "store", "name"):
             raise ValueError(f"unknown field {field}")
         with self._lock:
             r = self._exec(f"SELECT {field} FROM jobs WHERE id=?", (job_id,)).fetchone()  # noqa: S608

@@ -327,8 +327,10 @@ def test_jobs_survive_a_server_kill_and_restart(server):
     server.start()
     with httpx.Client(base_url=server.url, timeout=30) as c:
         assert c.get("/jobs", headers=auth()).json()["total"] == before + 6
-        final = wait_final(c, ids, timeout=120)
+        final = wait_final(c, ids, timeout=300)  # a cold Ray start under load comes first
         assert {j["state"] for j in final.values()} == {"done"}, final
+        # the restart was not the jobs' fault: it cost none of them an interruption
+        assert all(j["interruptions"] == 0 and j["error"] is None for j in final.values()), final
         chosen = [final[ids[i]]["store"] for i in (0, 3)]  # left to the server: one per job
         assert len(set(chosen)) == 2 and all(Path(p).parent == server.root / "stores" for p in chosen)
         resumed = [j for j in final.values() if j["attempts"] > 1]
@@ -360,12 +362,21 @@ def test_jobs_db_transitions(tmp_path):
     db = JobsDB(tmp_path / "jobs.sqlite")
     j1 = db.claim_next(set())
     assert j1["id"] == "j1"
-    assert db.recover(max_attempts=3) == {"requeued": 1, "failed": 0, "cancelled": 1}
+    assert db.recover() == {"requeued": 1, "cancelled": 1}
     assert db.get("j1")["state"] == "queued" and "restart" in db.get("j1")["note"]
-    for _ in range(2):
+    for _ in range(3):  # server restarts are not the job's fault: they never fail it
         assert db.claim_next(set())["id"] == "j1"
-        db.recover(max_attempts=3)
-    assert db.get("j1")["state"] == "failed" and "resume" in db.get("j1")["error"]
+        db.recover()
+    j1 = db.get("j1")
+    assert j1["state"] == "queued" and j1["attempts"] == 4 and j1["interruptions"] == 0
+    # a worker death is counted; a server shutdown is not
+    assert db.claim_next(set())["id"] == "j1"
+    db.requeue("j1", "re-queued: its worker exited", interrupted=True)
+    assert db.claim_next(set())["id"] == "j1"
+    db.requeue("j1", "re-queued: the server shut down")
+    assert db.get("j1")["interruptions"] == 1 and db.get("j1")["state"] == "queued"
+    assert db.claim_next(set())["id"] == "j1"
+    db.finish("j1", "failed", error="job failed: boom")
     jobs, total = db.list()
     assert total == 4 and [j["id"] for j in jobs] == ["j3", "j2", "j1", "j0"]
     assert db.counts() == {"done": 1, "failed": 1, "cancelled": 2}
