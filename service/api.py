@@ -5,7 +5,10 @@ Owns HTTP concerns (bearer-token auth, path confinement, request size limit, err
 and the job queue: jobs live in a SQLite file (`service/jobs_db.py`), so a restart loses
 none, and a bounded pool of long-lived worker processes (`service/job_worker.py`, each with a
 warm Ray connection) runs them one job per worker through `service.runner.run_job`. Two jobs
-never write the same store at once. The algorithm and the store format are not its business.
+never write the same store at once. A job is failed only for its own errors (bad input, an
+exception of its code); a run cut short by a server restart, its worker dying or its Ray
+failing is re-queued and resumes from its store (worker deaths and Ray failures are bounded
+by `max_interruptions`). The algorithm and the store format are not its business.
 
 Endpoints (all under bearer auth except /healthz and the OpenAPI pages /docs, /openapi.json):
   POST   /jobs                       JobSpec JSON -> 202 {"id", "state", ...}; 422 field errors

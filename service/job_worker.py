@@ -81,9 +81,30 @@ def _infra_error(err: BaseException) -> bool:
     return isinstance(err, rx.RayError)
 
 
-def _import_steps() -> bool:
-    import service.steps  # noqa: F401 - torch, the pipeline and the store, once per Ray worker
+def _ray_healthy(timeout_s: float = 60.0) -> bool:
+    """Whether this worker's Ray still runs a trivial task (asked after a job failed with an
+    error that is not plainly the job's, e.g. a dead raylet surfacing as a RuntimeError)."""
+    try:
+        import ray
 
+        return bool(ray.get(ray.remote(num_cpus=0)(_import_steps).remote(), timeout=timeout_s))
+    except Exception:  # noqa: BLE001 - any failure means Ray is not usable
+        return False
+
+
+# what a task imports on first use (torch, the pipeline, zarr): the warm-up pays for it once
+_TASK_MODULES = ("service.steps", "storage.store", "service.importer", "pipeline.patchmatch",
+                 "service.fusion_step")
+
+
+def _import_steps() -> bool:
+    import importlib
+
+    for name in _TASK_MODULES:  # a module that fails to import fails its tasks, not this
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass
     return True
 
 
@@ -124,7 +145,8 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
     except BaseException as err:  # noqa: BLE001 - report every failure to the server
         tb = traceback.format_exc()
         print(tb, file=sys.stderr, flush=True)
-        events.send(event="error", job_id=job_id, kind="infra" if _infra_error(err) else "internal",
+        infra = _infra_error(err) or not _ray_healthy()
+        events.send(event="error", job_id=job_id, kind="infra" if infra else "internal",
                     message=f"{type(err).__name__}: {err}", traceback=tb[-4000:])
 
 

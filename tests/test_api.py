@@ -1,6 +1,7 @@
 """REST trigger against a real `patchflow serve` (uvicorn subprocess on 127.0.0.1): auth,
 field-level 422s, path confinement, body limit, 50 concurrent submissions of tiny synthetic
-jobs, cancel (queued and running), and no job lost across a server kill and restart."""
+jobs, cancel (queued and running), no job lost across a server kill and restart, and a job whose
+worker dies resumes on a fresh one."""
 from __future__ import annotations
 
 import json
@@ -403,3 +404,28 @@ def test_serve_needs_a_token(tmp_path, monkeypatch):
                        env={k: v for k, v in os.environ.items() if k != "PATCHFLOW_API_TOKEN"},
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "error:" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_job_resumes_after_its_worker_dies(server):
+    """SIGKILL the worker in the middle of a job: the job is re-queued (not failed), a fresh
+    worker finishes it from what the store already holds."""
+    spec = {**slow_spec("dies.zarr"), "name": "dies"}
+    spec["patchmatch"] = {**spec["patchmatch"], "scales": [0.25, 0.5], "iterations_per_scale": [4, 4]}
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        job_id = c.post("/jobs", json=spec, headers=auth()).json()["id"]
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            j = c.get(f"/jobs/{job_id}", headers=auth()).json()
+            if j["state"] == "running" and any(p["done"] for p in j["progress"].values()):
+                break
+            time.sleep(0.1)
+        assert j["state"] == "running", j
+        pids = server.worker_pids()
+        assert len(pids) == 1
+        os.kill(pids[0], signal.SIGKILL)
+        final = wait_final(c, [job_id], timeout=300)[job_id]
+        j = c.get(f"/jobs/{job_id}", headers=auth()).json()
+    assert final["state"] == "done", final
+    assert j["attempts"] == 2 and j["interruptions"] == 1 and "worker exited" in j["note"], j
+    assert sum(j["summary"]["skipped"].values()) >= 1  # the second run reused the first's work
+    assert server.worker_pids() and pids[0] not in server.worker_pids()
