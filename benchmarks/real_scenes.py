@@ -1,13 +1,13 @@
 """End-to-end run of patchflow on the real scenes, as a new user would do it, with pictures.
 
-Per scene: job spec (the `patchflow spec --preset fast` template plus a working size and
-reference views) -> `run_job` (embedded Ray, ncc scorer, geometric consistency) -> fused PLY ->
+Per scene: job spec (the `patchflow spec` template, defaults or a preset, plus a working size
+and reference views) -> `run_job` (embedded Ray, ncc scorer, geometric consistency) -> fused PLY ->
 orbit snapshot PNG (benchmarks/render_clouds.py) and, for a few views, colour-mapped depth
 (raw final stage | after fusion filtering) and normal previews (storage/export.py). Prints
 point counts, timings, machine load and where every file went. Stores stay outside the repo.
 
     .venv/bin/python benchmarks/real_scenes.py [--scenes temple,dtu24] [--work /tmp/patchflow_real]
-        [--images docs/images] [--preset fast] [--dtu-refs 8] [--dtu-max-size 800] [--overwrite]
+        [--images docs/images] [--preset none|fast] [--dtu-refs 16] [--dtu-max-size 800] [--overwrite]
 
 Each spec is also written as <work>/<scene>.yaml, so `patchflow run <work>/<scene>.yaml`
 reproduces (and, thanks to the store, resumes) the same job.
@@ -39,7 +39,12 @@ def scene_config(key: str, dtu_refs: int, dtu_max_size: int) -> dict:
         return {"dir": "middlebury_temple_sparse", "max_size": 640, "refs": None, "previews": [0, 5, 11]}
     if key == "dtu24":
         return {"dir": "dtu_scan24", "max_size": dtu_max_size, "refs": dtu_refs, "seed_view": 24}
-    raise SystemExit(f"unknown scene {key!r} (temple, dtu24)")
+    if key == "temple_learned":
+        # the learned scorer on a cluster of temple views, for a per-view comparison with the
+        # ncc maps of the full temple run (run 'temple' first)
+        return {"dir": "middlebury_temple_sparse", "max_size": 640, "refs": 6, "seed_view": 5,
+                "patchmatch": {"scorer": "learned"}}
+    raise SystemExit(f"unknown scene {key!r} (temple, dtu24, temple_learned)")
 
 
 def cluster_refs(spec, count: int, seed_view: int) -> list[str]:
@@ -65,9 +70,12 @@ def make_spec(key: str, cfg: dict, work: Path, preset: str):
 
     base = {"name": key, "scene": {"type": "colmap", "path": str(DATA / cfg["dir"])},
             "output": {"store": str(work / f"{key}.zarr")}}
-    spec = apply_preset(spec_from_dict(base, source="<real_scenes>"), preset)
+    spec = spec_from_dict(base, source="<real_scenes>")
+    if preset != "none":
+        spec = apply_preset(spec, preset)
     d = spec.model_dump(mode="json")
     d["max_image_size_px"] = cfg["max_size"]
+    d["patchmatch"].update(cfg.get("patchmatch", {}))
     spec = spec_from_dict(d, source="<real_scenes>")
     if isinstance(cfg["refs"], int):
         d["ref_views"] = cluster_refs(spec, cfg["refs"], cfg["seed_view"])
@@ -88,6 +96,21 @@ def save_png(path: Path, rgb: np.ndarray, max_bytes: int = MAX_PNG_BYTES) -> tup
         rgb = cv2.resize(rgb, (rgb.shape[1] * 3 // 4, rgb.shape[0] * 3 // 4), interpolation=cv2.INTER_AREA)
 
 
+def view_up(meta, points: np.ndarray) -> np.ndarray:
+    """World up for the orbit views. Cameras on a flat ring (Middlebury: images turned 90
+    degrees, so the cameras' -y is no guide) give the ring's normal, on the cameras' side;
+    otherwise minus the mean camera y axis (render_clouds.auto_up)."""
+    R, t = meta.cam_T_world[:, :3, :3], meta.cam_T_world[:, :3, 3]
+    centres = -np.einsum("nji,nj->ni", R, t)
+    c = centres - centres.mean(0)
+    _, sv, vt = np.linalg.svd(c, full_matrices=False)
+    down = -meta.cam_T_world[:, 1, :3].mean(0)
+    if len(centres) >= 6 and sv[2] < 0.15 * sv[1] and np.linalg.norm(down) < 0.5:
+        up = vt[2]
+        return up if (centres.mean(0) - np.median(points, 0)) @ up >= 0 else -up
+    return down / max(np.linalg.norm(down), 1e-9)
+
+
 def snapshot(ply: Path, store, out: Path, size=(480, 360), azimuths=(0.0, 60.0, 180.0)) -> dict:
     """Orbit views of the fused cloud (own colours) with render_clouds; returns points and file."""
     import render_clouds as rc
@@ -97,7 +120,7 @@ def snapshot(ply: Path, store, out: Path, size=(480, 360), azimuths=(0.0, 60.0, 
     if n == 0:
         return {"points": 0, "png": None}
     W, H = size
-    up = rc.auto_up(cloud["points"], store)
+    up = view_up(store.read_scene(), cloud["points"])
     views = rc.orbit_views(cloud["points"], list(azimuths), 20.0, up, (H, W), front=rc.auto_front(cloud, store))
     tiles = [rc.render(cloud["points"], rc.shade(cloud, "color", T), K, T, (H, W), point_px=1) for K, T in views]
     # the same cloud seen from input camera 0's position (what a user compares with the photo)
@@ -191,7 +214,8 @@ def run_scene(key: str, args) -> dict:
            "state": summary["state"], "wall_s": round(wall, 1), "timings": summary["timings"],
            "computed": summary["computed"], "ref_views": len(refs), "working_hw": [int(x) for x in meta.sizes[0]],
            "final_map_hw": None, "load_before": [round(x, 1) for x in load0],
-           "load_after": [round(x, 1) for x in load1], "cpus": os.cpu_count()}
+           "load_after": [round(x, 1) for x in load1], "cpus": os.cpu_count(),
+           "fused_kernel": os.environ.get("PATCHFLOW_NO_CPU_EXTENSION", "") in ("", "0")}
     stage = len(spec.patchmatch.scales) - 1
     if refs and store.maps_done(stage, refs[0]):
         res["final_map_hw"] = list(store.map_array(stage, refs[0], "depth").shape)
@@ -215,12 +239,17 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", default="temple,dtu24")
     ap.add_argument("--work", type=Path, default=Path("/tmp/patchflow_real"), help="specs, stores, PLYs")
     ap.add_argument("--images", type=Path, default=REPO / "docs" / "images", help="PNG snapshots")
-    ap.add_argument("--preset", default="fast")
-    ap.add_argument("--dtu-refs", type=int, default=8, help="dtu_scan24 reference views: a cluster grown from view 24 through its source lists")
+    ap.add_argument("--preset", default="none", help="none (the spec defaults), fast, paper or hr")
+    ap.add_argument("--dtu-refs", type=int, default=16, help="dtu_scan24 reference views: a cluster grown from view 24 through its source lists")
     ap.add_argument("--dtu-max-size", type=int, default=800, help="dtu_scan24 working size, longest side px")
     ap.add_argument("--overwrite", action="store_true", help="recompute complete outputs")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--plain", action="store_true",
+                    help="skip the fused C++ kernel (PATCHFLOW_NO_CPU_EXTENSION=1): its first use "
+                    "compiles it, which takes minutes on a busy machine")
     args = ap.parse_args(argv)
+    if args.plain:
+        os.environ["PATCHFLOW_NO_CPU_EXTENSION"] = "1"  # inherited by the local Ray workers
     args.work = args.work.resolve()
     if REPO in args.work.parents or args.work == REPO:
         raise SystemExit(f"--work {args.work} is inside the repository; use a folder outside it")
