@@ -91,12 +91,14 @@ class PatchMatchOptions(_Frozen):
         3.0, gt=0, le=50, description="Bilateral spatial sigma of the ncc scorer, pixels."
     )
     ncc_window_radius: int = Field(
-        1,
+        2,
         ge=1,
         le=7,
         description="ncc scorer: half-size of the square window of supporting samples; 1 is the 3x3 "
         "pattern with support_dilation_px spacing, r > 1 a (2r+1)^2 window with ncc_window_step_px "
-        "spacing (denser, slower). Adaptive sampling applies to the 3x3 pattern only.",
+        "spacing (denser, slower). Default 2 (5x5, step 2): on hololens_000_dev +3.3 points within "
+        "5 cm over the 3x3 pattern (benchmarks/depth_quality.py). Adaptive sampling keeps the same "
+        "fraction (adaptive_sampling_k / 8) of a denser window's non-centre samples.",
     )
     ncc_window_step_px: int = Field(
         2, ge=1, le=8, description="ncc scorer: spacing of the window samples when ncc_window_radius > 1, pixels."

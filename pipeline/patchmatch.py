@@ -505,8 +505,11 @@ def patchmatch_iteration(
     o = ctx.options
     cd, cn = propose_candidates(ctx, depth, normal, iteration, generator)
     weights = ctx.support
-    if o.adaptive_sampling_k < 8 and ctx.offsets.shape[0] == 9:
-        weights = weights * sample_support_mask(weights, o.adaptive_sampling_k, generator)
+    Q = ctx.offsets.shape[0]
+    if o.adaptive_sampling_k < 8 and Q > 1:
+        # k of the 8 non-centre supports of the 3x3 pattern; the same fraction of a denser window
+        keep = max(1, round(o.adaptive_sampling_k * (Q - 1) / 8))
+        weights = weights * sample_support_mask(weights, keep, generator, centre=Q // 2)
     pho, corr0 = photometric_scores(ctx, cd, cn, weights, need_corr=o.scorer == "learned")
     sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=sample, generator=generator)
     total = pho

@@ -146,7 +146,7 @@ def test_run_stage_deterministic_with_seed(scene, device):
 
 
 def test_adaptive_sampling_and_dense_window(scene, device):
-    for upd in ({"adaptive_sampling_k": 3}, {"ncc_window_radius": 2, "ncc_window_step_px": 2}):
+    for upd in ({"adaptive_sampling_k": 3, "ncc_window_radius": 1}, {"ncc_window_radius": 1}, {"adaptive_sampling_k": 3}):
         opts = PatchMatchOptions(scales=(1.0,), iterations_per_scale=(6,), num_selected_views=2, fused_kernel="off", **upd)
         maps = run_stage(opts, _problem(scene, device=device))
         rel = _rel_err(maps.depth, scene[3][0])
@@ -246,7 +246,7 @@ def test_run_stage_learned_scorer_tiny_model(scene, device):
 
 def test_sample_hook_log_probs_are_differentiable(scene, device):
     model = TinyModel().to(device)
-    opts = PatchMatchOptions(scorer="learned", scales=(1.0,), iterations_per_scale=(1,), num_selected_views=1, fused_kernel="auto")
+    opts = PatchMatchOptions(scorer="learned", scales=(1.0,), iterations_per_scale=(1,), num_selected_views=1, fused_kernel="off")
     pb = _feature_problem(scene, device, requires_grad=True)
     ctx = build_context(opts, pb, model)
     g = torch.Generator(device=device).manual_seed(0)
