@@ -354,7 +354,8 @@ class Executor:
                 elif ev.get("kind") == "infra":
                     # Ray itself failed (worker process or raylet died, object lost, ...):
                     # a fresh worker gets the job again; its store keeps what was done
-                    self._interrupted(slot, worker, job_id, f"its Ray failed: {ev.get('message')}")
+                    self._interrupted(slot, worker, job_id, f"its Ray failed: {ev.get('message')}",
+                                      replace=not ev.get("ray_ok", False))
                 else:
                     prefix = "" if ev.get("kind") == "input" else "job failed: "
                     self.db.finish(job_id, "failed", error=prefix + str(ev.get("message")))
@@ -362,11 +363,14 @@ class Executor:
         # the worker died (crash, kill after cancel, or server shutdown)
         self._interrupted(slot, worker, job_id, f"its worker exited (see {worker.log_path})")
 
-    def _interrupted(self, slot: int, worker: "_Worker", job_id: str, why: str) -> None:
-        """The run of `job_id` ended for a reason outside the job: replace the worker, then
-        re-queue the job (cancelled when asked; failed once it used its interruptions)."""
-        worker.kill()
-        self._workers[slot] = None
+    def _interrupted(self, slot: int, worker: "_Worker", job_id: str, why: str,
+                     replace: bool = True) -> None:
+        """The run of `job_id` ended for a reason outside the job: replace the worker (unless
+        its Ray is known to be fine), then re-queue the job (cancelled when asked; failed once
+        it used its interruptions)."""
+        if replace or not worker.alive():
+            worker.kill()
+            self._workers[slot] = None
         with self._cond:
             stopping = self._stopping
         if stopping:

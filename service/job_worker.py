@@ -9,7 +9,8 @@ Protocol (JSON lines). Commands arrive on stdin: {"op": "run", "job_id", "spec":
 {"event": "error", "job_id", "kind": "input"|"internal"|"infra", "message", "traceback"}:
 "input" and "internal" are the job's own errors (bad input, an exception raised by its code),
 "infra" a failure of Ray itself (a worker process, the raylet or an object lost, often under
-memory or CPU pressure), after which the server replaces this worker and re-queues the job.
+memory or CPU pressure; "ray_ok" says whether this worker's Ray still runs a probe task),
+after which the server re-queues the job (on a fresh worker unless ray_ok).
 A worker whose Ray cannot run its warm-up task reports "fatal" instead of "ready".
 When stdin closes (the server died) the running job is cancelled and the worker exits. The
 server runs it in its own session, so killing that process group also stops its Ray.
@@ -145,9 +146,10 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
     except BaseException as err:  # noqa: BLE001 - report every failure to the server
         tb = traceback.format_exc()
         print(tb, file=sys.stderr, flush=True)
-        infra = _infra_error(err) or not _ray_healthy()
+        ray_ok = _ray_healthy()
+        infra = _infra_error(err) or not ray_ok
         events.send(event="error", job_id=job_id, kind="infra" if infra else "internal",
-                    message=f"{type(err).__name__}: {err}", traceback=tb[-4000:])
+                    ray_ok=ray_ok, message=f"{type(err).__name__}: {err}", traceback=tb[-4000:])
 
 
 def main(argv: list[str] | None = None) -> int:

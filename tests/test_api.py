@@ -56,7 +56,7 @@ class Server:
         with open(log, "wb") as f:
             self.proc = subprocess.Popen(cmd, cwd=str(REPO), env=env, stdout=f, stderr=subprocess.STDOUT,
                                          start_new_session=True)
-        deadline = time.time() + 60
+        deadline = time.time() + 120  # imports alone take long on a loaded machine
         while time.time() < deadline:
             assert self.proc.poll() is None, log.read_text()
             try:
@@ -383,6 +383,29 @@ def test_jobs_db_transitions(tmp_path):
     assert db.counts() == {"done": 1, "failed": 1, "cancelled": 2}
 
 
+def test_jobs_db_opens_a_table_of_an_older_server(tmp_path):
+    import sqlite3
+
+    from service.jobs_db import JobsDB
+
+    path = tmp_path / "old.sqlite"
+    con = sqlite3.connect(path)
+    con.execute("CREATE TABLE jobs (seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT UNIQUE NOT NULL, "
+                "name TEXT NOT NULL, state TEXT NOT NULL, store TEXT NOT NULL, spec_json TEXT NOT NULL, "
+                "created_at REAL NOT NULL, started_at REAL, finished_at REAL, attempts INTEGER NOT NULL "
+                "DEFAULT 0, cancel_requested INTEGER NOT NULL DEFAULT 0, error TEXT, summary_json TEXT, "
+                "progress_json TEXT NOT NULL DEFAULT '{}', note TEXT)")
+    con.execute("INSERT INTO jobs (id, name, state, store, spec_json, created_at, attempts) "
+                "VALUES ('j0', 'n', 'running', '/s', '{}', 0, 3)")
+    con.commit()
+    con.close()
+    db = JobsDB(path)
+    assert db.recover() == {"requeued": 1, "cancelled": 0}  # 3 earlier runs: still re-queued
+    j = db.get("j0")
+    assert j["state"] == "queued" and j["interruptions"] == 0 and j["attempts"] == 3
+    db.close()
+
+
 def test_serve_needs_a_token(tmp_path, monkeypatch):
     from service.commands.serve import read_token
     from service.errors import PatchflowInputError
@@ -429,3 +452,16 @@ def test_job_resumes_after_its_worker_dies(server):
     assert j["attempts"] == 2 and j["interruptions"] == 1 and "worker exited" in j["note"], j
     assert sum(j["summary"]["skipped"].values()) >= 1  # the second run reused the first's work
     assert server.worker_pids() and pids[0] not in server.worker_pids()
+
+
+def test_worker_tells_ray_failures_from_job_errors():
+    import ray.exceptions as rx
+
+    from service.job_worker import _infra_error
+
+    assert not _infra_error(ValueError("bad pixel"))
+    assert not _infra_error(rx.RayTaskError("stage_task", "tb", ValueError("bad pixel")))
+    assert _infra_error(rx.WorkerCrashedError())
+    assert _infra_error(rx.LocalRayletDiedError())
+    assert _infra_error(rx.GetTimeoutError("slow"))
+    assert _infra_error(rx.RayTaskError("stage_task", "tb", rx.WorkerCrashedError()))
