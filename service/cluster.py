@@ -164,7 +164,7 @@ class LocalCluster:
     """
 
     def __init__(self, num_nodes: int = 2, num_cpus_per_node: int = 1, *, temp_dir: str | None = None,
-                 env: dict[str, str] | None = None, start_timeout_s: float = 60.0,
+                 env: dict[str, str] | None = None, start_timeout_s: float = 120.0,
                  auth_token: str | None = None):
         self.num_nodes = int(num_nodes)
         self.num_cpus = int(num_cpus_per_node)

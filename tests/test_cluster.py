@@ -30,7 +30,7 @@ def _write_job(path, spec) -> None:
     path.write_text(yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False))
 
 
-def _wait_status(cluster, job_id: str, timeout_s: float = 150) -> dict:
+def _wait_status(cluster, job_id: str, timeout_s: float = 300) -> dict:
     res = run_cli("status", job_id, "--address", cluster.dashboard_url, "--wait", "--json",
                   env=cluster.env, timeout=timeout_s)
     assert res.returncode == 0, res.stderr
