@@ -41,6 +41,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "body, KiB (default 1024; larger -> 413)")
     parser.add_argument("--cancel-grace-s", type=float, default=15.0, help="seconds a running job "
                         "gets to stop after DELETE before its worker is killed (default 15)")
+    parser.add_argument("--max-interruptions", type=int, default=5, help="times a job may be cut "
+                        "short by its worker dying or its Ray failing before it is failed (its "
+                        "own errors fail it at once; server restarts never count; default 5)")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
 
@@ -80,6 +83,8 @@ def main(args: argparse.Namespace) -> int:
     state_dir = Path(args.state_dir).expanduser().resolve() if args.state_dir else store_root / ".patchflow-server"
     if args.workers < 1:
         raise PatchflowInputError("must be >= 1", field="--workers")
+    if not 1 <= args.max_interruptions <= 100:
+        raise PatchflowInputError("must be in [1, 100]", field="--max-interruptions")
     settings = ServerSettings(
         token=token,
         scene_root=scene_root,
@@ -90,6 +95,7 @@ def main(args: argparse.Namespace) -> int:
         ray_address=args.ray_address,
         max_request_bytes=max(1, args.max_request_kb) * 1024,
         cancel_grace_s=args.cancel_grace_s,
+        max_interruptions=args.max_interruptions,
     )
     logging.basicConfig(level=getattr(logging, args.log_level.upper()),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
