@@ -271,20 +271,18 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
     const int64_t qy = v + P.dy[q];
     const int dx = static_cast<int>(P.dx[q]);
     const T* ref_row = P.ref + qy * W;
-    // gather (invalid samples are zeroed)
+    // gather, branch-free (adaptive sampling makes the valid pattern random): invalid samples
+    // read clamped pixels and are zeroed
     for (int u = 0; u < Wi; ++u) {
-      if (a[u] == T(0)) {
-        yv[u] = T(0);
-        xv[u] = T(0);
-        continue;
-      }
       const T fx = sc.fx[u], fy = sc.fy[u];
       const T* p = src_s + sc.i00[u];
       const int32_t ox = sc.ox[u], oy = sc.oy[u];
       const T y = ((T(1) - fx) * (T(1) - fy)) * p[0] + (fx * (T(1) - fy)) * p[ox] + ((T(1) - fx) * fy) * p[oy] +
                   (fx * fy) * p[oy + ox];
-      yv[u] = y;
-      xv[u] = ref_row[u + dx];
+      const int ux = std::min(std::max(u + dx, 0), Wi - 1);
+      const T m = a[u] != T(0) ? T(1) : T(0);
+      yv[u] = y * m;
+      xv[u] = ref_row[ux] * m;
     }
     // moments (SIMD; invalid samples add exact zeros)
 #pragma GCC ivdep
@@ -508,13 +506,16 @@ at::Tensor reprojection_error(at::Tensor depth, at::Tensor kref, at::Tensor geo,
   return out;
 }
 
+// out: (S, N, G, H, W) contiguous, written in full (the wrapper passes one source at a time).
 at::Tensor support_correlation(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
                                at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
-                               int64_t G, double min_z) {
+                               int64_t G, double min_z, at::Tensor out) {
   TORCH_CHECK(ref.dim() == 3 && src.dim() == 4, "ref (H,W,C), src (S,Hs,Ws,C) expected");
   TORCH_CHECK(G >= 1 && ref.size(2) % G == 0, "C must be divisible by G");
   const int64_t S = src.size(0), N = depth.size(0), H = ref.size(0), W = ref.size(1);
-  auto out = at::empty({S, N, G, H, W}, ref.options());
+  TORCH_CHECK(out.is_contiguous() && out.dim() == 5 && out.size(0) == S && out.size(1) == N && out.size(2) == G &&
+                  out.size(3) == H && out.size(4) == W && out.scalar_type() == ref.scalar_type(),
+              "out must be a contiguous (S, N, G, H, W) tensor of ref's dtype");
   AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_correlation", [&] {
     correlation_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, G,
                                static_cast<scalar_t>(min_z), out);

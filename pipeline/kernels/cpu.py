@@ -189,21 +189,18 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_feat.shape[0])
     dt = _float_dtype(ref_feat, src_feat, depth, normal, weights)
     kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
+    n_src = src_feat.shape[0]
     with torch.no_grad():
         ref = ref_feat.detach().to(dt).permute(1, 2, 0).contiguous()  # H x W x C
-        src = src_feat.detach().to(dt).permute(0, 2, 3, 1).contiguous()  # S x Hs x Ws x C
-        out = ext.support_correlation(
-            ref,
-            src,
-            depth.detach().to(dt).contiguous(),
-            normal.detach().to(dt).contiguous(),
-            kinv,
-            geo,
-            offsets.detach().to(torch.int64).contiguous(),
-            weights.detach().to(dt).contiguous(),
-            groups,
-            MIN_Z,
-        )
+        dep = depth.detach().to(dt).contiguous()
+        nrm = normal.detach().to(dt).contiguous()
+        off = offsets.detach().to(torch.int64).contiguous()
+        wts = weights.detach().to(dt).contiguous()
+        out = torch.empty(n_src, depth.shape[0], groups, h, w, dtype=dt)
+        # one source at a time: only one channel-last source copy is alive (memory)
+        for s in range(n_src):
+            src = src_feat[s : s + 1].detach().to(dt).permute(0, 2, 3, 1).contiguous()  # 1 x Hs x Ws x C
+            ext.support_correlation(ref, src, dep, nrm, kinv, geo[s : s + 1].contiguous(), off, wts, groups, MIN_Z, out[s : s + 1])
     return out
 
 
