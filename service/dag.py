@@ -234,7 +234,10 @@ def _remote(name: str):
     if name not in _REMOTE:
         fn = {"features": _features_task, "stage": _stage_task, "fusion": _fusion_task,
               "ply": _ply_task}[name]
-        _REMOTE[name] = ray.remote(fn)
+        # max_calls=0 (no limit): a worker runs many tasks, so the learned model and the fused
+        # kernel load once per worker process. Ray would default to one task per worker for
+        # functions declared with num_gpus; here GPUs are requested per call via .options().
+        _REMOTE[name] = ray.remote(max_calls=0)(fn)
     return _REMOTE[name]
 
 

@@ -30,6 +30,9 @@ __all__ = [
     "stage_seed",
     "task_record",
     "needed_views",
+    "select_device",
+    "spec_wants_gpu",
+    "get_model",
 ]
 
 # Per-process caches: a Ray worker runs many tasks of the same job.
@@ -60,12 +63,43 @@ def task_record(run_id: str | None, **extra: Any) -> dict:
     return rec
 
 
-def _device() -> str:
+def _in_ray_worker() -> bool:
+    try:
+        import ray
+
+        return bool(ray.is_initialized()) and ray.get_runtime_context().worker.mode == ray.WORKER_MODE
+    except Exception:  # noqa: BLE001 - Ray missing or not started
+        return False
+
+
+def spec_wants_gpu(spec: JobSpec) -> bool:
+    """Whether the job may use GPUs: cluster mode with num_gpus_per_task > 0, or local mode
+    (which hands tasks a share of the machine's GPUs when it has any)."""
+    c = spec.compute
+    if c.mode == "ray":
+        return float(getattr(c, "num_gpus_per_task", 0) or 0) > 0
+    return True
+
+
+def select_device(spec: JobSpec) -> str:
+    """torch device of an image task: 'cuda' when the spec asks for GPUs, CUDA is available and
+    (inside a Ray task) Ray gave this task a GPU; else 'cpu'.
+
+    Ray normally hides GPUs from tasks that did not ask for one, but not always (e.g.
+    RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES), so the task's own GPU ids decide.
+    """
     import torch
 
-    # Ray hides GPUs from tasks that did not ask for one (CUDA_VISIBLE_DEVICES=""), so this
-    # picks CUDA exactly when the task was given a GPU.
-    return "cuda" if torch.cuda.is_available() else "cpu"
+    if not spec_wants_gpu(spec) or not torch.cuda.is_available():
+        return "cpu"
+    if _in_ray_worker():
+        import ray
+
+        return "cuda" if ray.get_gpu_ids() else "cpu"
+    return "cuda"
+
+
+_MODEL_LOADS: dict[str, int] = {}
 
 
 def get_model(device: str):
@@ -77,7 +111,13 @@ def get_model(device: str):
 
             model = load_pretrained(device=device)
             _MODELS[device] = model
+            _MODEL_LOADS[device] = _MODEL_LOADS.get(device, 0) + 1
         return model
+
+
+def model_loads(device: str) -> int:
+    """How many times this process loaded the model on `device` (1 when the cache works)."""
+    return _MODEL_LOADS.get(device, 0)
 
 
 def _scene(store) -> Any:
@@ -148,14 +188,15 @@ def features_step(
     import torch
 
     t0 = time.perf_counter()
-    device = _device()
+    device = select_device(spec)
     model = get_model(device)
     rgb = store.read_image(view)  # (H, W, 3) uint8
     x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device)
     x = x.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # 1 x 3 x H x W
     with torch.no_grad():
         feats, cops = model.extract(x)
-    record = task_record(run_id, device=device, **(extra or {}))
+    record = task_record(run_id, device=device, model_loads=model_loads(device),
+                         seconds=time.perf_counter() - t0, **(extra or {}))
     for s, (f, c) in enumerate(zip(feats, cops)):
         store.write_features(s, view, f[0].to(torch.float16).cpu().numpy(), attrs=record,
                              overwrite=overwrite)
@@ -241,7 +282,7 @@ def stage_step(
     t0 = time.perf_counter()
     opts = spec.patchmatch
     meta = _scene(store)
-    device = _device()
+    device = select_device(spec)
     scale = float(opts.scales[stage])
     learned = opts.scorer == "learned"
     s_idx = _nearest_network_scale(scale) if learned else None
@@ -285,6 +326,8 @@ def stage_step(
     with torch.no_grad():
         maps = run_stage(opts, problem, model=model, generator=generator)
     seconds = time.perf_counter() - t0
+    if learned:
+        extra = {"model_loads": model_loads(device), **(extra or {})}
     record = task_record(run_id, seconds=seconds, seed=seed, device=device, **(extra or {}))
     store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
     out.update(computed=True, seconds=seconds, pid=record["pid"])
