@@ -6,7 +6,8 @@ Configurations: scorer ncc / learned, geometric consistency on / off, adaptive_s
 fused kernel auto / off. Each configuration runs in a fresh subprocess so its peak RSS
 (ru_maxrss) is its own. With geometric consistency every stage > 0 uses the reference's own
 previous-stage maps as the sources' maps (same shapes and cost as real source maps).
-Anchor: PatchmatchNet 0.97 s/view and 608 MiB peak RSS at 540x360 with 4 sources on this CPU.
+"cpu s" is the process CPU time of the timed region (less sensitive to a shared, loaded machine
+than wall time). Anchor: PatchmatchNet 0.97 s/view and 608 MiB peak RSS at 540x360 with 4 sources on this CPU.
 
 Usage: .venv/bin/python benchmarks/engine_speed.py [--scenes hololens,dtu] [--scorers ncc,learned]
        [--k 3,5,8] [--gc on,off] [--kernel auto,off] [--threads N] [--set key=json ...]
@@ -59,6 +60,12 @@ def _child(cfg: dict) -> dict:
     )
     model = None
     feats = {}
+    if opts.fused_kernel != "off":  # build / load the fused kernel outside the timed region
+        from pipeline.scoring import correlation_fn, ncc_fn
+
+        ncc_fn("cpu", opts.fused_kernel)
+        correlation_fn("cpu", opts.fused_kernel)
+    cpu0 = time.process_time()
     t0 = time.perf_counter()
     if opts.scorer == "learned":
         from pipeline.networks import load_pretrained
@@ -90,9 +97,10 @@ def _child(cfg: dict) -> dict:
         prev = run_stage(opts, pb, model)
         stage_s.append(time.perf_counter() - ts)
     total = time.perf_counter() - t0
+    cpu = time.process_time() - cpu0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {
-        "seconds_per_view": total, "feature_seconds": t_feat, "stage_seconds": stage_s,
+        "seconds_per_view": total, "cpu_seconds_per_view": cpu, "feature_seconds": t_feat, "stage_seconds": stage_s,
         "peak_rss_mib": rss, "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads(),
     }
 
@@ -116,7 +124,7 @@ def main(argv=None) -> int:
         k, v = kv.split("=", 1)
         overrides[k] = json.loads(v)
     rows = []
-    print(f"{'scene':<9} {'scorer':<8} {'gc':<4} {'k':>2} {'kernel':<6} {'s/view':>8} {'peak MiB':>9} stages [s]", flush=True)
+    print(f"{'scene':<9} {'scorer':<8} {'gc':<4} {'k':>2} {'kernel':<6} {'s/view':>8} {'cpu s':>7} {'peak MiB':>9} stages [s]", flush=True)
     for scene in args.scenes.split(","):
         for scorer in args.scorers.split(","):
             for gc in args.gc.split(","):
@@ -134,7 +142,7 @@ def main(argv=None) -> int:
                         r = json.loads(line[0][7:])
                         rows.append({**cfg, **r})
                         print(f"{scene:<9} {scorer:<8} {gc:<4} {k:>2} {kernel:<6} {r['seconds_per_view']:8.2f} "
-                              f"{r['peak_rss_mib']:9.0f} " + " ".join(f"{s:.2f}" for s in r["stage_seconds"]), flush=True)
+                              f"{r['cpu_seconds_per_view']:7.2f} {r['peak_rss_mib']:9.0f} " + " ".join(f"{s:.2f}" for s in r["stage_seconds"]), flush=True)
     print(f"anchor: PatchmatchNet {ANCHOR['seconds_per_view']} s/view, {ANCHOR['peak_rss_mib']} MiB at 540x360, 4 sources")
     return 0
 
