@@ -173,3 +173,23 @@ def test_select_device_follows_spec_and_cuda(scene_dir, tmp_path, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert steps.select_device(gpu_cluster) == "cuda"
     assert steps.select_device(cpu_cluster) == "cpu"
+
+
+def test_stage_scales_off_the_network_scales_are_resampled(scene_dir, tmp_path):
+    """Stages at 3/16 and 3/8 read the nearest network scale (1/4, 1/2) resampled to
+    scaled_size(H, W, scale); in-process steps, no Ray."""
+    spec = tiny_spec(scene_dir, tmp_path / "odd.zarr",
+                     patchmatch={"scorer": "learned", "scales": [0.1875, 0.375],
+                                 "iterations_per_scale": [1, 1]})
+    store = open_or_create_store(spec)
+    steps.import_step(spec, store)
+    for v in range(N):
+        steps.features_step(spec, store, v)
+    assert [steps._nearest_network_scale(s) for s in spec.patchmatch.scales] == [1, 2]
+    for k, scale in enumerate(spec.patchmatch.scales):
+        for v in range(N):
+            steps.stage_step(spec, store, k, v)
+            d = store.read_maps(k, v).depth.numpy()
+            assert d.shape == scaled_size(H, W, scale) != scaled_size(H, W, NETWORK_SCALES[k + 1])
+            lo, hi = store.read_scene().depth_ranges[v]
+            assert np.isfinite(d).all() and (d >= lo * 0.999).all() and (d <= hi * 1.001).all()
