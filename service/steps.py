@@ -154,6 +154,24 @@ def needed_views(meta, spec: JobSpec) -> list[list[int]]:
     return [sorted(s) for s in need]
 
 
+def _kernel_record(opts, device: str) -> dict:
+    """Which supporting-pixel path a stage used on CPU: 'fused' (the C++ extension loaded in
+    this process), 'plain', or 'plain (<why the build/load failed>)'. Never triggers a build."""
+    if opts.fused_kernel == "off":
+        return {"kernel": "plain"}
+    if device != "cpu":
+        return {}
+    import sys
+
+    mod = sys.modules.get("pipeline.kernels.cpu")
+    if mod is None:
+        return {"kernel": "plain"}
+    err = mod.load_error()
+    if err is None and mod.load_seconds() is not None:
+        return {"kernel": "fused"}
+    return {"kernel": f"plain ({err})" if err else "plain"}
+
+
 # ----------------------------------------------------------------------------- steps
 def import_step(spec: JobSpec, store, overwrite: bool = False) -> dict:
     """Write cameras and working-size images to the store (resumable; see service/importer)."""
@@ -326,8 +344,9 @@ def stage_step(
     with torch.no_grad():
         maps = run_stage(opts, problem, model=model, generator=generator)
     seconds = time.perf_counter() - t0
+    extra = {**_kernel_record(opts, device), **(extra or {})}
     if learned:
-        extra = {"model_loads": model_loads(device), **(extra or {})}
+        extra["model_loads"] = model_loads(device)
     record = task_record(run_id, seconds=seconds, seed=seed, device=device, **(extra or {}))
     store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
     out.update(computed=True, seconds=seconds, pid=record["pid"])

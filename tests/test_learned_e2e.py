@@ -106,7 +106,7 @@ def test_learned_local_run_end_to_end(scene_dir, gt_depth, tmp_path, shared_ray)
         for v in range(N):
             m = store.marker("maps", k, v)
             assert m is not None and m["run_id"] == first["run_id"], (k, v)
-            assert m["device"] == "cpu" and m["model_loads"] == 1
+            assert m["device"] == "cpu" and m["model_loads"] == 1 and m["kernel"] == "plain"
             maps = store.read_maps(k, v)
             assert tuple(maps.depth.shape) == scaled_size(H, W, scale)
             lo, hi = meta.depth_ranges[v]
