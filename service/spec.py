@@ -231,12 +231,15 @@ class JobSpec(_Frozen):
 # ------------------------------------------------------------------------------ presets
 # Overrides applied on top of a spec. Nested dicts (patchmatch, fusion) merge field by field.
 PRESETS: dict[str, dict[str, Any]] = {
-    # About a third of `paper`: half the iterations, 3 of 8 supporting pixels, fewer sources.
+    # Cheaper than `paper`: about half the iterations and fewer sources. All 8 supporting
+    # pixels are kept: with 3 the ncc scorer correlates over 4 samples per pixel and fuses ~15x
+    # fewer points (docs/results.md, middlebury temple), and the fused kernel makes fewer
+    # supports no faster for ncc.
     "fast": {
         "num_source_views": 4,
         "patchmatch": {
             "iterations_per_scale": (4, 2, 1),
-            "adaptive_sampling_k": 3,
+            "adaptive_sampling_k": 8,
             "num_selected_views": 2,
             "geometric_consistency": True,
         },

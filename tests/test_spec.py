@@ -219,6 +219,10 @@ def test_presets_order_by_cost():
     assert paper.patchmatch.iterations_per_scale == (8, 3, 3)
     assert paper.patchmatch.num_selected_views == 3 and paper.patchmatch.geometric_consistency
     assert hr.max_image_size_px > paper.max_image_size_px
+    # fast saves iterations and sources, not supporting pixels (k=3 starved the ncc scorer).
+    assert fast.patchmatch.adaptive_sampling_k == 8
+    assert sum(fast.patchmatch.iterations_per_scale) < sum(base.patchmatch.iterations_per_scale)
+    assert fast.num_source_views < base.num_source_views
     with pytest.raises(PatchflowInputError, match="unknown preset"):
         apply_preset(base, "ultra")
 
