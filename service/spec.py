@@ -229,7 +229,8 @@ class JobSpec(_Frozen):
 
 
 # ------------------------------------------------------------------------------ presets
-# Overrides applied on top of a spec. Nested dicts (patchmatch, fusion) merge field by field.
+# Defaults for the fields a spec leaves unset: a field the user wrote in the spec (or passed to
+# `spec_from_dict`) wins over the preset. Nested dicts (patchmatch, fusion) merge field by field.
 PRESETS: dict[str, dict[str, Any]] = {
     # Cheaper than `paper`: about half the iterations and fewer sources. All 8 supporting
     # pixels are kept: with 3 the ncc scorer correlates over 4 samples per pixel and fuses ~15x
@@ -292,13 +293,34 @@ def _deep_merge(base: dict, over: dict) -> dict:
     return out
 
 
+def _explicit_fields(model: BaseModel) -> dict[str, Any]:
+    """The fields set explicitly on `model` (pydantic's `model_fields_set`), recursively.
+
+    A nested model the user gave (e.g. `patchmatch: {seed: 1}`) contributes only its own
+    explicitly set fields; defaults filled in by validation are left out.
+    """
+    out: dict[str, Any] = {}
+    # Union tags (scene.type, compute.mode) are kept even when left at their default, so the
+    # merged dict still validates into the same member.
+    tags = {"type", "mode"} & set(type(model).model_fields)
+    for name in model.model_fields_set | tags:
+        value = getattr(model, name)
+        out[name] = _explicit_fields(value) if isinstance(value, BaseModel) else value
+    return out
+
+
 def apply_preset(spec: JobSpec, name: str) -> JobSpec:
-    """A new spec with preset `name`'s overrides applied (the input spec is not changed)."""
+    """A new spec with preset `name` as the defaults under the fields `spec` sets explicitly.
+
+    The preset fills only the fields the spec did not set (pydantic's `model_fields_set`,
+    field by field inside `patchmatch`/`fusion`): with `max_image_size_px: 800` in the file,
+    `--preset paper` keeps 800 and sets the other paper values. The input spec is not changed.
+    """
     if name not in PRESETS:
         raise PatchflowInputError(
             f"unknown preset '{name}' (choose from {', '.join(sorted(PRESETS))})", field="preset"
         )
-    merged = _deep_merge(spec.model_dump(mode="python"), PRESETS[name])
+    merged = _deep_merge(PRESETS[name], _explicit_fields(spec))
     return spec_from_dict(merged, source=f"<preset {name}>")
 
 

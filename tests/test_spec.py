@@ -283,3 +283,30 @@ def test_presets_run_on_a_reduced_scene(name: str, tmp_path: Path):
     d = maps.depth[maps.depth > 0]
     assert d.numel() > 0 and torch.isfinite(d).all()
     assert float(d.min()) >= lo * 0.99 and float(d.max()) <= hi * 1.01
+
+
+def test_preset_keeps_fields_the_spec_sets(tmp_path: Path):
+    """A preset only fills the fields a spec leaves unset: the user's explicit fields win."""
+    f = tmp_path / "job.yaml"
+    f.write_text(
+        yaml.safe_dump(
+            _d(max_image_size_px=800, patchmatch={"scorer": "ncc", "seed": 7},
+               fusion={"max_normal_deg": 25.0})
+        )
+    )
+    spec = load_spec(f)
+    paper = apply_preset(spec, "paper")
+    assert paper.max_image_size_px == 800  # user's, not paper's 1920
+    assert paper.num_source_views == PRESETS["paper"]["num_source_views"]  # unset: preset's
+    assert paper.patchmatch.scorer == "ncc" and paper.patchmatch.seed == 7
+    assert paper.patchmatch.iterations_per_scale == (8, 3, 3)  # unset nested field: preset's
+    assert paper.fusion.max_normal_deg == 25.0
+    assert paper.fusion.max_reprojection_px == PRESETS["paper"]["fusion"]["max_reprojection_px"]
+    assert paper.scene == spec.scene and paper.output == spec.output
+    # The input is unchanged, and a spec built in code (tag left at its default) works too.
+    assert spec.max_image_size_px == 800 and spec.num_source_views == 6
+    coded = JobSpec(name="j", scene=ColmapSource(path="/d"), output={"store": "/o.zarr"},
+                    num_source_views=2)
+    fast = apply_preset(coded, "fast")
+    assert isinstance(fast.scene, ColmapSource) and fast.num_source_views == 2
+    assert fast.patchmatch.iterations_per_scale == (4, 2, 1)

@@ -6,7 +6,8 @@
                                                             an example spec (YAML) to edit
   patchflow spec --check job.yaml [--preset fast]           validate a spec and read its scene
 
-Reads files only; never writes a store.
+A preset gives defaults: fields written in the spec file win over it (field by field inside
+patchmatch/fusion). Reads files only; never writes a store.
 """
 from __future__ import annotations
 
@@ -29,7 +30,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--check", metavar="SPEC", help="validate a job spec file (YAML/JSON) and read its scene"
     )
     parser.add_argument(
-        "--preset", choices=sorted(PRESETS), help="apply a preset (template or --check)"
+        "--preset", choices=sorted(PRESETS),
+        help="apply a preset (template or --check): it sets the fields the spec file leaves "
+        "unset; fields written in the file win (e.g. max_image_size_px: 800 stays 800 with "
+        "--preset paper)",
     )
     parser.add_argument(
         "--scene-type", choices=("colmap", "mvsnet"), default="colmap",
