@@ -310,3 +310,27 @@ def test_preset_keeps_fields_the_spec_sets(tmp_path: Path):
     fast = apply_preset(coded, "fast")
     assert isinstance(fast.scene, ColmapSource) and fast.num_source_views == 2
     assert fast.patchmatch.iterations_per_scale == (4, 2, 1)
+
+
+def test_check_learned_scorer_needs_weights(tmp_path: Path, monkeypatch, capsys):
+    """`patchflow spec --check` with scorer 'learned' checks the weights file exists (no model load)."""
+    from pipeline import networks
+    from service import cli
+
+    f = tmp_path / "job.yaml"
+    f.write_text(yaml.safe_dump(_d(patchmatch={"scorer": "learned"})))
+    ncc = tmp_path / "ncc.yaml"
+    ncc.write_text(yaml.safe_dump(_d()))
+    (tmp_path / "w").mkdir()
+    monkeypatch.setattr(networks, "WEIGHTS_DIR", tmp_path / "w")
+    assert cli.main(["spec", "--check", str(f), "--no-scene"]) != 0
+    err = capsys.readouterr().err
+    assert "weights" in err and str(tmp_path / "w" / networks.DEFAULT_WEIGHTS) in err
+    assert "patchmatch.scorer" in err
+    # The ncc scorer needs none; --preset paper turns learned on, so it checks again.
+    assert cli.main(["spec", "--check", str(ncc), "--no-scene"]) == 0
+    assert cli.main(["spec", "--check", str(ncc), "--no-scene", "--preset", "paper"]) != 0
+    capsys.readouterr()
+    (tmp_path / "w" / networks.DEFAULT_WEIGHTS).write_bytes(b"stub")
+    assert cli.main(["spec", "--check", str(f), "--no-scene"]) == 0
+    assert "learned weights ok" in capsys.readouterr().out

@@ -51,6 +51,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def learned_weights_path():
+    """Path of the weights file that `pipeline.networks.load_pretrained` loads (not loaded here)."""
+    from pipeline import networks  # imports torch, builds no model
+
+    return networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS
+
+
 def _template(args: argparse.Namespace) -> str:
     if not args.scene or not args.store:
         raise PatchflowInputError(
@@ -78,6 +85,16 @@ def _check(args: argparse.Namespace) -> int:
     if args.preset:
         spec = apply_preset(spec, args.preset)
     print(f"{args.check}: spec ok (job '{spec.name}', scene {spec.scene.type} at {spec.scene.path})")
+    if spec.patchmatch.scorer == "learned":
+        path = learned_weights_path()
+        if not path.is_file():
+            raise PatchflowInputError(
+                f"scorer 'learned' needs the shipped weights, not found at {path}; reinstall "
+                "patchflow with its package data, train them with `patchflow train` and copy the "
+                "result there, or set patchmatch.scorer: ncc (no weights)",
+                path=args.check, field="patchmatch.scorer",
+            )
+        print(f"learned weights ok: {path}")
     if args.no_scene:
         return 0
     from service.scene import read_scene
