@@ -231,7 +231,8 @@ class JobStore:
             old_hash = root.get("spec_hash")
             if spec_hash is not None and old_hash is not None:
                 same = spec_hash == old_hash
-                detail = f"spec hash {old_hash} != {spec_hash}"
+                differs = _json_diff(root.get("job_json", "null"), job_json)
+                detail = f"job differs in: {differs}; spec hash {old_hash[:12]} != {spec_hash[:12]}"
             else:
                 same = json.loads(root.get("job_json", "null")) == json.loads(job_json)
                 detail = f"job differs in: {_json_diff(root.get('job_json', 'null'), job_json)}"

@@ -334,3 +334,20 @@ def test_check_learned_scorer_needs_weights(tmp_path: Path, monkeypatch, capsys)
     (tmp_path / "w" / networks.DEFAULT_WEIGHTS).write_bytes(b"stub")
     assert cli.main(["spec", "--check", str(f), "--no-scene"]) == 0
     assert "learned weights ok" in capsys.readouterr().out
+
+
+def test_store_mismatch_names_the_differing_fields(tmp_path: Path):
+    """A store made for one spec refuses another and names the job fields that differ."""
+    from storage.store import JobStore, StoreMismatchError
+
+    a = spec_from_dict(_d())
+    b = spec_from_dict(_d(max_image_size_px=800, patchmatch={"seed": 3}))
+    store = tmp_path / "job.zarr"
+    JobStore.create(store, a.model_dump_json(), spec_hash=spec_hash(a))
+    with pytest.raises(StoreMismatchError) as info:
+        JobStore.create(store, b.model_dump_json(), spec_hash=spec_hash(b))
+    msg = str(info.value)
+    assert "max_image_size_px" in msg and "patchmatch" in msg and "spec hash" in msg
+    assert "fusion" not in msg and "name" not in msg.split("job differs in:")[1].split(";")[0]
+    # The same job reopens.
+    JobStore.create(store, a.model_dump_json(), spec_hash=spec_hash(a))
