@@ -139,6 +139,8 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
             "normal": ex.resize_nearest(f_n, (Ho, Wo)),
         }
         for kind, arr in maps.items():
+            if "npy" not in formats and "pfm" not in formats:
+                break  # depth/, normal/... exist only for the array formats
             target = out / kind / stem
             target.parent.mkdir(parents=True, exist_ok=True)
             if "npy" in formats:
