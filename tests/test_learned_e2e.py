@@ -18,7 +18,7 @@ from pipeline.networks import NETWORK_SCALES, PatchflowModel, load_pretrained
 from pipeline.synthetic import make_scene
 from service import steps
 from service.runner import open_or_create_store, run_job
-from service.spec import apply_preset
+from service.spec import apply_preset, spec_from_dict
 from storage.store import JobStore
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 
@@ -147,11 +147,21 @@ def test_random_init_model_misses_the_bound(scene_dir, gt_depth, tmp_path, monke
 
 def test_paper_preset_runs_on_a_reduced_copy(scene_dir, tmp_path, shared_ray):
     """The `paper` preset (learned scorer) with fewer iterations and no fused-kernel build."""
-    base = tiny_spec(scene_dir, tmp_path / "paper.zarr")
+    # fields a spec sets win over the preset: set only the reductions, not the scorer
+    base = spec_from_dict({
+        "name": "tiny-paper",
+        "scene": {"type": "colmap", "path": str(scene_dir)},
+        "num_source_views": 2,
+        "max_image_size_px": 64,
+        "patchmatch": {"iterations_per_scale": [2, 1, 1], "fused_kernel": "off"},
+        "fusion": {"min_consistent_views": 1},
+        "output": {"store": str(tmp_path / "paper.zarr")},
+        "compute": {"mode": "local", "num_cpus": 2},
+    }, source="<test>")
     spec = apply_preset(base, "paper")
     assert spec.patchmatch.scorer == "learned"
-    spec = spec.model_copy(update={"patchmatch": spec.patchmatch.model_copy(
-        update={"iterations_per_scale": (2, 1, 1), "fused_kernel": "off"})})
+    assert spec.patchmatch.iterations_per_scale == (2, 1, 1)
+    assert spec.patchmatch.fused_kernel == "off"
     summary = run_job(spec, progress=False)
     assert summary["state"] == "done"
     assert summary["computed"]["features"] == N and summary["computed"]["stage2"] == N
