@@ -273,20 +273,27 @@ def _put(img, text, org, scale=0.4):
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
+def robust_depth_range(depth: np.ndarray, percentiles: tuple[float, float] = (2.0, 98.0)
+                       ) -> tuple[float, float]:
+    """(lo, hi) percentiles of the valid (finite, > 0) values of a depth map (H, W);
+    (0, 1) when none is valid."""
+    d = np.asarray(depth, dtype=np.float32)
+    vals = d[np.isfinite(d) & (d > 0)]
+    if vals.size == 0:
+        return 0.0, 1.0
+    lo, hi = np.percentile(vals, list(percentiles))
+    return float(lo), float(hi)
+
+
 def depth_preview(depth: np.ndarray, depth_range: tuple[float, float] | None = None,
                   colorbar: bool = True) -> np.ndarray:
     """RGB (H, W [+ bar], 3) uint8 preview: turbo colour map over the depth range (near = red
     end), invalid (0) black, and a labelled colour bar on the right showing the range.
-    depth_range defaults to the 2nd-98th percentile of the valid depths."""
+    depth_range: explicit (lo, hi); None uses `robust_depth_range(depth)` (2nd-98th percentile
+    of this map's valid depths; a view's search range is much wider than the object)."""
     d = np.asarray(depth, dtype=np.float32)
     valid = np.isfinite(d) & (d > 0)
-    if depth_range is None:
-        if valid.any():
-            lo, hi = np.percentile(d[valid], [2, 98])
-        else:
-            lo, hi = 0.0, 1.0
-    else:
-        lo, hi = depth_range
+    lo, hi = robust_depth_range(d) if depth_range is None else depth_range
     lo, hi = float(lo), float(hi)
     if hi <= lo:
         hi = lo + 1e-6

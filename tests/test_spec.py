@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -351,3 +352,43 @@ def test_store_mismatch_names_the_differing_fields(tmp_path: Path):
     assert "fusion" not in msg and "name" not in msg.split("job differs in:")[1].split(";")[0]
     # The same job reopens.
     JobStore.create(store, a.model_dump_json(), spec_hash=spec_hash(a))
+
+
+# ------------------------------------------------------------------ export of a real job store
+from tests.test_export import job_store  # noqa: E402,F401 - the real-store fixture
+
+
+def test_export_makes_only_requested_folders_and_robust_previews(job_store, tmp_path):  # noqa: F811
+    """--formats ply,png makes no map folders; depth previews colour over the map's own
+    2nd-98th percentile unless a range is given."""
+    import cv2
+
+    from service.commands.export import export_store
+    from service.fusion_step import fusion_step
+    from storage import export as ex
+
+    spec, store, sc = job_store
+    fusion_step(spec, store, list(range(sc.num_views)), 0)
+    out = tmp_path / "a"
+    export_store(store, out, ["ply", "png"], progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["fused.ply", "preview"]
+
+    out = tmp_path / "b"
+    export_store(store, out, ["npy", "png"], views=[0], progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["depth", "depth_raw", "normal", "normal_raw", "preview"]
+    stem = sc.names[0].rsplit(".", 1)[0]
+    for kind in ("depth", "depth_raw"):
+        d = np.load(out / kind / f"{stem}.npy")
+        png = cv2.cvtColor(cv2.imread(str(out / "preview" / f"{stem}_{kind}.png")), cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(png, ex.depth_preview(d, ex.robust_depth_range(d)))
+        lo, hi = ex.robust_depth_range(d)
+        vals = d[d > 0]
+        assert vals.min() <= lo < hi <= vals.max()
+    # An explicit range is used as given.
+    out = tmp_path / "c"
+    export_store(store, out, ["png"], views=[0], progress=False, depth_range=(0.1, 100.0))
+    png = cv2.cvtColor(cv2.imread(str(out / "preview" / f"{stem}_depth_raw.png")), cv2.COLOR_BGR2RGB)
+    d = np.load(tmp_path / "b" / "depth_raw" / f"{stem}.npy")
+    np.testing.assert_array_equal(png, ex.depth_preview(d, (0.1, 100.0)))
+    assert not np.array_equal(png, ex.depth_preview(d))
+    assert ex.robust_depth_range(np.zeros((3, 3))) == (0.0, 1.0)

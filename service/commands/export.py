@@ -8,7 +8,8 @@ resolution, float32, scene units, 0 where no depth; normals (H, W, 3), camera fr
   depth_raw/<stem>.npy|.pfm, normal_raw/<stem>.npy|.pfm  final PatchMatch stage, unfiltered
   colmap/  COLMAP dense workspace: images/, sparse/ (text, PINHOLE), stereo/fusion.cfg,
            stereo/{depth,normal}_maps/<name>.{photometric,geometric}.bin (raw, filtered)
-  preview/<stem>_depth.png, <stem>_depth_raw.png (colour bar = depth range), <stem>_normal.png
+  preview/<stem>_depth.png, <stem>_depth_raw.png, <stem>_normal.png   colours span the 2nd-98th
+           percentile of each map's valid depths (or --depth-range LO,HI); the colour bar shows it
 Example: patchflow export out/job.zarr --out out/export --formats ply,npy,png
 """
 from __future__ import annotations
@@ -34,6 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--views", default=None,
                         help="comma-separated view indices to export maps of (default: every view with maps)")
     parser.add_argument("--stage", type=int, default=None, help="stage whose maps to export (default: the final one)")
+    parser.add_argument("--depth-range", metavar="LO,HI", default=None,
+                        help="depth range (scene units) the PNG previews colour over (default: the "
+                        "2nd-98th percentile of each map's valid depths)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -74,8 +78,13 @@ def _stem(name: str) -> Path:
 
 
 def export_store(store, out: str | Path, formats: list[str], views: list[int] | None = None,
-                 stage: int | None = None, progress: bool = True) -> dict:
-    """Write the exports of `store` into `out`; returns a summary (files per format, points)."""
+                 stage: int | None = None, progress: bool = True,
+                 depth_range: tuple[float, float] | None = None) -> dict:
+    """Write the exports of `store` into `out`; returns a summary (files per format, points).
+
+    depth_range: (lo, hi) the depth previews colour over; None uses each map's 2nd-98th
+    percentile of valid depths (the view's search range is wider than the object).
+    """
     from pipeline.fusion import consistency_mask
     from service.fusion_step import map_getter, write_ply
     from storage import export as ex
@@ -160,8 +169,7 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
             img = cv2.resize(img, (Wo, Ho), interpolation=cv2.INTER_LINEAR) if img.shape[:2] != (Ho, Wo) else img
             _write_image(colmap / "images" / name, img)
         if "png" in formats:
-            lo, hi = (float(x) for x in meta.depth_ranges[v])
-            rng = (lo, hi) if hi > lo > 0 else None
+            rng = depth_range
             prev = out / "preview"
             ex.write_png(prev / f"{stem}_depth.png", ex.depth_preview(maps["depth"], rng))
             ex.write_png(prev / f"{stem}_depth_raw.png", ex.depth_preview(maps["depth_raw"], rng))
@@ -231,7 +239,17 @@ def main(args: argparse.Namespace) -> int:
             views = [int(x) for x in args.views.split(",") if x.strip()]
         except ValueError:
             raise PatchflowInputError(f"expected comma-separated integers, got {args.views!r}", field="--views") from None
-    summary = export_store(store, args.out, formats, views=views, stage=args.stage, progress=not args.quiet)
+    depth_range = None
+    if args.depth_range:
+        try:
+            lo, hi = (float(x) for x in args.depth_range.split(","))
+        except ValueError:
+            raise PatchflowInputError(f"expected LO,HI, got {args.depth_range!r}", field="--depth-range") from None
+        if not (0 <= lo < hi and np.isfinite(hi)):
+            raise PatchflowInputError(f"need 0 <= LO < HI, got {args.depth_range!r}", field="--depth-range")
+        depth_range = (lo, hi)
+    summary = export_store(store, args.out, formats, views=views, stage=args.stage, progress=not args.quiet,
+                           depth_range=depth_range)
     files = ", ".join(f"{k}: {n}" for k, n in summary["files"].items())
     pts = f", {summary['points']} points" if "points" in summary else ""
     print(f"exported {summary.get('views', 0)} views (stage {summary['stage']}){pts} to {summary['out']} ({files})")
