@@ -5,11 +5,13 @@ support_ncc, `pipeline/geometry.py` reprojection_error).
 Owns building, caching and calling the extension; it must not change the results of the plain
 path (same conventions, same masks). Forward only: the wrappers refuse inputs that need a
 gradient. The build runs once per machine into `TORCH_EXTENSIONS_DIR` (when set) or
-`~/.cache/patchflow/torch_extensions/<python>-<torch>`; it needs `ninja` (a dependency) and a
-C++ compiler with OpenMP.
+`~/.cache/patchflow/torch_extensions/<python>-<torch>`, in a folder keyed by a hash of the
+source (an edited source never overwrites a loaded .so), with a one-line note on stderr when it
+compiles; it needs `ninja` (a dependency) and a C++ compiler with OpenMP.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import shutil
@@ -35,15 +37,33 @@ _error: str | None = None
 _build_seconds: float | None = None
 
 
+_CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno"]
+_LDFLAGS = ["-fopenmp"]
+
+
+def source_hash() -> str:
+    """Short hex SHA-256 of the kernel sources and build flags (keys the build folder)."""
+    h = hashlib.sha256()
+    for src in SOURCES:
+        h.update(src.name.encode())
+        h.update(src.read_bytes())
+    h.update(" ".join(_CFLAGS + _LDFLAGS).encode())
+    return h.hexdigest()[:12]
+
+
 def build_dir() -> Path:
-    """Where the extension is built and cached (created on demand)."""
+    """Where the extension is built and cached (created on demand).
+
+    One folder per source hash (`<EXT_NAME>-<source_hash()>`): an edited source builds into a
+    new folder and never replaces a .so that a running process has loaded.
+    """
     root = os.environ.get("TORCH_EXTENSIONS_DIR")
     if root:
         base = Path(root)
     else:
         tag = f"py{sys.version_info.major}{sys.version_info.minor}-torch{torch.__version__.split('+')[0]}"
         base = Path.home() / ".cache" / "patchflow" / "torch_extensions" / tag
-    path = base / EXT_NAME
+    path = base / f"{EXT_NAME}-{source_hash()}"
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -83,12 +103,20 @@ def load_extension():
             _ensure_ninja_on_path()
             from torch.utils.cpp_extension import load
 
+            where = build_dir()
+            if not (where / f"{EXT_NAME}.so").is_file():
+                print(
+                    "patchflow: compiling patchflow's C++ kernels (first use on this machine, "
+                    f"~1 min) into {where} ...",
+                    file=sys.stderr, flush=True,
+                )
+                log.info("building the fused CPU kernel into %s", where)
             _ext = load(
                 name=EXT_NAME,
                 sources=[str(s) for s in SOURCES],
-                extra_cflags=["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno"],
-                extra_ldflags=["-fopenmp"],
-                build_directory=str(build_dir()),
+                extra_cflags=list(_CFLAGS),
+                extra_ldflags=list(_LDFLAGS),
+                build_directory=str(where),
                 verbose=False,
             )
             _build_seconds = time.perf_counter() - t0
