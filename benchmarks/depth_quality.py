@@ -28,6 +28,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from pipeline.fusion import median_filter  # noqa: E402
 from pipeline.options import PatchMatchOptions  # noqa: E402
 from pipeline.patchmatch import reconstruct_views  # noqa: E402
 from pipeline.types import SceneMeta  # noqa: E402
@@ -142,6 +143,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave)")
     ap.add_argument("--json", default="", help="write results to this JSON file")
+    ap.add_argument("--median-px", type=int, default=5,
+                    help="also score nearest + this median filter, as fusion upsamples (<= 1: off)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -171,31 +174,40 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         maps = reconstruct_views(opts, meta, images, model=model, views=needed)
         dt = time.perf_counter() - t0
-        per = []
-        acc = {k: [] for k in ("pred", "gt")}
-        for r in refs:
-            d = maps[r].depth.cpu().numpy()
-            gt = gts[r]
-            up = cv2.resize(d, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
-            per.append(metrics(up, gt))
-            acc["pred"].append(up)
-            acc["gt"].append(gt)
-        allm = metrics(np.concatenate([p.ravel() for p in acc["pred"]]), np.concatenate([g.ravel() for g in acc["gt"]]))
-        allm["seconds_per_view"] = dt / len(needed)
-        results[cfg] = {"all": allm, "per_frame": dict(zip(frames, per))}
-        print(f"[{cfg}] {len(needed)} views in {dt:.1f} s ({dt / len(needed):.2f} s/view); "
-              f"per frame within 5cm: " + " ".join(f"{f}:{m['within_5cm']:.2f}" for f, m in zip(frames, per)), flush=True)
+        # Two readings of the same maps: nearest upsampling alone, and nearest + median as
+        # fusion upsamples (paper Sec. 4.1), which is what the fused cloud is built from.
+        for suffix, median_px in (("", 0), ("+med", args.median_px)):
+            if suffix and median_px <= 1:
+                continue
+            per = []
+            acc = {k: [] for k in ("pred", "gt")}
+            for r in refs:
+                d = maps[r].depth.cpu().numpy().astype(np.float32)
+                gt = gts[r]
+                up = cv2.resize(d, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
+                if median_px > 1:
+                    up = median_filter(up, median_px)
+                per.append(metrics(up, gt))
+                acc["pred"].append(up)
+                acc["gt"].append(gt)
+            allm = metrics(np.concatenate([p.ravel() for p in acc["pred"]]), np.concatenate([g.ravel() for g in acc["gt"]]))
+            allm["seconds_per_view"] = dt / len(needed)
+            results[cfg + suffix] = {"all": allm, "per_frame": dict(zip(frames, per))}
+            print(f"[{cfg + suffix}] {len(needed)} views in {dt:.1f} s ({dt / len(needed):.2f} s/view); "
+                  f"per frame within 5cm: " + " ".join(f"{f}:{m['within_5cm']:.2f}" for f, m in zip(frames, per)), flush=True)
     print()
     print(f"{'config':<12} {'<2cm':>7} {'<5cm':>7} {'<10cm':>7} {'AbsRel':>7} {'med[m]':>7} {'s/view':>7}")
     for cfg, r in results.items():
         a = r["all"]
-        print(f"{cfg:<12} {a['within_2cm']:7.3f} {a['within_5cm']:7.3f} {a['within_10cm']:7.3f} "
+        print(f"{cfg:<14} {a['within_2cm']:7.3f} {a['within_5cm']:7.3f} {a['within_10cm']:7.3f} "
               f"{a['abs_rel']:7.3f} {a['median_abs_m']:7.3f} {a['seconds_per_view']:7.2f}")
     ref = REFERENCE
-    print(f"{ref['name']:<12} {'':>7} {ref['within_5cm']:7.3f} {ref['within_10cm']:7.3f} {ref['abs_rel']:7.3f}")
-    if "ncc+gc" in results:
-        a = results["ncc+gc"]["all"]
-        print(f"\nncc+gc vs {ref['name']}: within 5cm {100 * (a['within_5cm'] - ref['within_5cm']):+.1f} pts, "
+    print(f"{ref['name']:<14} {'':>7} {ref['within_5cm']:7.3f} {ref['within_10cm']:7.3f} {ref['abs_rel']:7.3f}")
+    for key in ("ncc+gc", "ncc+gc+med"):
+        if key not in results:
+            continue
+        a = results[key]["all"]
+        print(f"{key} vs {ref['name']}: within 5cm {100 * (a['within_5cm'] - ref['within_5cm']):+.1f} pts, "
               f"within 10cm {100 * (a['within_10cm'] - ref['within_10cm']):+.1f} pts, "
               f"AbsRel {a['abs_rel'] - ref['abs_rel']:+.3f}")
     if args.json:

@@ -261,7 +261,7 @@ def test_demo_job_loads_as_spec(tmp_path):
     assert spec.scene.type == "colmap"
     assert spec.scene.path == str((tmp_path / "demo" / "scene").resolve())
     assert spec.output.store == str((tmp_path / "demo" / "job.zarr").resolve())
-    assert spec.patchmatch.adaptive_sampling_k == 3  # the fast preset applied
+    assert spec.patchmatch.iterations_per_scale == (4, 2, 1)  # the fast preset applied
     rec = pycolmap.Reconstruction(str(tmp_path / "demo" / "scene" / "sparse"))
     assert rec.num_images() == 3
 
