@@ -420,3 +420,21 @@ def test_reprojection_error_cuda_is_plain():
     from pipeline.kernels import get_reprojection_error
 
     assert get_reprojection_error("cuda") is None
+
+
+def test_stale_build_lock_is_removed_but_a_fresh_one_kept(tmp_path):
+    """A lock left by a killed build must not block every later load forever."""
+    import os
+    import time
+
+    from pipeline.kernels import cpu
+
+    lock = tmp_path / "lock"
+    lock.write_text("")
+    cpu._remove_stale_build_lock(tmp_path)
+    assert lock.exists(), "a fresh lock belongs to a build in progress"
+    old = time.time() - cpu.STALE_BUILD_LOCK_S - 60
+    os.utime(lock, (old, old))
+    cpu._remove_stale_build_lock(tmp_path)
+    assert not lock.exists()
+    cpu._remove_stale_build_lock(tmp_path)  # no lock: nothing to do

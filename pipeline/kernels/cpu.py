@@ -85,6 +85,26 @@ def _ensure_ninja_on_path() -> None:
             return
 
 
+# torch's build lock ("lock" in the build folder) has no timeout: a process killed mid-build
+# (a retried Ray worker, the OOM killer) leaves it behind and every later load waits forever.
+# No build takes this long, even on a loaded 2-core machine (seen here: under 7 minutes).
+STALE_BUILD_LOCK_S = 15 * 60
+
+
+def _remove_stale_build_lock(where: Path) -> None:
+    lock = where / "lock"
+    try:
+        age = time.time() - lock.stat().st_mtime
+    except FileNotFoundError:
+        return
+    if age > STALE_BUILD_LOCK_S:
+        log.warning("removing a stale kernel build lock (%.0f s old) at %s", age, lock)
+        try:
+            lock.unlink()
+        except FileNotFoundError:
+            pass
+
+
 def load_extension():
     """The compiled module, building it on first use; None (reason in `load_error()`) when the
     build or load fails. Thread-safe; the result, failure included, is cached per process."""
@@ -104,6 +124,7 @@ def load_extension():
             from torch.utils.cpp_extension import load
 
             where = build_dir()
+            _remove_stale_build_lock(where)
             if not (where / f"{EXT_NAME}.so").is_file():
                 print(
                     "patchflow: compiling patchflow's C++ kernels (first use on this machine, "
