@@ -40,10 +40,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from service.jobs_db import FINAL_STATES, JobsDB, new_job_id
+from service.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
 
 log = logging.getLogger("patchflow.api")
 
-_TAGS = {"colmap", "mvsnet", "local", "ray"}
 
 
 class ServerSettings(BaseModel):
@@ -389,14 +389,6 @@ class Executor:
 
 
 # ----------------------------------------------------------------------------- helpers
-def _loc_to_field(loc: tuple) -> str:
-    parts = [str(p) for p in loc]
-    if len(parts) > 1 and parts[0] in ("scene", "compute") and parts[1] in _TAGS:
-        parts = [parts[0]] + parts[2:]
-    out = ""
-    for p in parts:
-        out += f"[{p}]" if p.isdigit() else ("." if out else "") + p
-    return out or "<root>"
 
 
 def _field_errors(err: ValidationError) -> list[dict]:
