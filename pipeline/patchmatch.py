@@ -27,7 +27,6 @@ from .geometry import (
     pixel_rays,
     propagate_plane_depth,
     random_normals,
-    reprojection_error,
     vec_norm,
 )
 from .options import PatchMatchOptions
@@ -37,6 +36,7 @@ from .scoring import (
     learned_score,
     ncc_fn,
     ncc_to_score,
+    reprojection_fn,
     sample_support_mask,
     support_offsets,
 )
@@ -353,12 +353,14 @@ def geometric_errors(ctx: StageContext, depth: Tensor) -> Tensor | None:
     if not ctx.use_geometric:
         return None
     gmax = ctx.options.geometric_max_px
+    fn = reprojection_fn(depth.device, ctx.options.fused_kernel,
+                         needs_grad=torch.is_grad_enabled() and depth.requires_grad)
     out = []
     for i, d_src in enumerate(ctx.src_depth):
         if d_src is None:
             out.append(torch.full_like(depth, gmax))
             continue
-        e = reprojection_error(
+        e = fn(
             depth, ctx.K_ref, ctx.K_src[i : i + 1], ctx.src_T_ref[i : i + 1], d_src[None],
             K_src_map=ctx.K_src_map[i][None], mode=ctx.options.geometric_sampling, invalid_value=gmax,
         )[0]

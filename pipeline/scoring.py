@@ -372,6 +372,16 @@ def ncc_fn(device, fused_kernel: str = "auto"):
     return _kernel("get_support_ncc", device, fused_kernel) or support_ncc
 
 
+def reprojection_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
+    """`geometry.reprojection_error` implementation to use: the fused CPU kernel (same arguments
+    and result) when options allow, it is available and no gradient is needed, else the plain path."""
+    from pipeline.geometry import reprojection_error  # noqa: PLC0415
+
+    if needs_grad:
+        return reprojection_error
+    return _kernel("get_reprojection_error", device, fused_kernel) or reprojection_error
+
+
 __all__ = [
     "support_offsets",
     "support_correlation",
@@ -382,6 +392,7 @@ __all__ = [
     "learned_score",
     "correlation_fn",
     "ncc_fn",
+    "reprojection_fn",
     "iter_support_samples",
     "CHUNK_ELEMENTS",
     "NCC_MIN_VAR",
