@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .geometry import MIN_Z, pixel_rays, support_depths
+from .geometry import MIN_Z, pixel_rays, reprojection_error, support_depths
 
 #: per-chunk budget of S x C x N_chunk x rows x W elements of one supporting-pixel sample
 CHUNK_ELEMENTS = 1 << 20
@@ -375,8 +375,6 @@ def ncc_fn(device, fused_kernel: str = "auto"):
 def reprojection_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
     """`geometry.reprojection_error` implementation to use: the fused CPU kernel (same arguments
     and result) when options allow, it is available and no gradient is needed, else the plain path."""
-    from pipeline.geometry import reprojection_error  # noqa: PLC0415
-
     if needs_grad:
         return reprojection_error
     return _kernel("get_reprojection_error", device, fused_kernel) or reprojection_error
