@@ -30,7 +30,7 @@ demo: setup
 	$(BIN)/patchflow demo --out outputs/demo
 
 test: setup
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -v --durations=15 tests
 
 bench-quick: setup
 	$(BIN)/python benchmarks/report.py --quick

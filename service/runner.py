@@ -179,6 +179,8 @@ def run_job(
             bars = _Progress(totals, skipped, False)
             finished(dag.TaskId("ply"), write_ply(spec, store, overwrite=overwrite), bars)
         else:
+            if cancel_event is not None and cancel_event.is_set():
+                raise JobCancelled()  # before any task exists: nothing to cancel in Ray
             started = _ray_init(spec, address)
             opts = dag.task_options(spec, ray.cluster_resources())
             dag.check_resources(opts, ray.nodes())
@@ -197,9 +199,16 @@ def run_job(
                     for r in ready:
                         finished(submitted[r], _get(r), bars)  # _get re-raises task errors
             except BaseException:
+                # Graceful cancel: queued tasks are dropped and running ones get a
+                # KeyboardInterrupt at their next Python step. force=True would SIGKILL the
+                # workers, and force-cancelling tasks still in flight to a worker is where
+                # Ray's cancellation races live (the likely cause of a
+                # driver that exited mid-test in CI). A task stopped
+                # half-way leaves its arrays without their done-marker, so nothing it wrote
+                # is mistaken for a result.
                 for r in pending:
                     try:
-                        ray.cancel(r, force=True)
+                        ray.cancel(r, force=False)
                     except Exception:  # noqa: BLE001 - already finished or gone
                         pass
                 raise

@@ -176,6 +176,31 @@ def test_cancel_event_stops_the_job(scene_dir, tmp_path, shared_ray):
     assert JobStore.open(spec.output.store).get_state() == "cancelled"
 
 
+def test_cancel_mid_run_keeps_finished_work(scene_dir, tmp_path, shared_ray):
+    """Cancelled after its first task: no PLY, finished maps stay valid, a rerun completes
+    and does not redo them."""
+    spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
+    ev = threading.Event()
+    events: list[dict] = []
+
+    def on_event(e: dict) -> None:
+        events.append(e)
+        ev.set()
+
+    summary = run_job(spec, progress=False, cancel_event=ev, on_event=on_event)
+    assert summary["state"] == "cancelled" and summary["ply"] is None
+    store = JobStore.open(spec.output.store)
+    assert store.get_state() == "cancelled"
+    meta = store.read_scene()
+    done = {(k, v) for k in range(3) for v in range(meta.num_views) if store.maps_done(k, v)}
+    for k, v in done:  # whatever is marked done reads back whole
+        assert np.isfinite(store.read_maps(k, v).depth.numpy()).any()
+    assert len(events) >= 1 and len(done) < 3 * meta.num_views
+    again = run_job(spec, progress=False)
+    assert again["state"] == "done" and Path(again["ply"]).is_file()
+    assert sum(again["skipped"].values()) >= len(done)
+
+
 def test_task_graph_has_no_stage_barrier():
     """Stage k of view i waits for stage k-1 of i and of its sources only."""
     pairs = np.array([[1, -1], [0, 2], [1, 3], [2, -1], [5, -1], [4, -1]])

@@ -181,7 +181,7 @@ def test_one_step_lowers_loss_on_fixed_batch(tiny_data):
     opt.step()
     with torch.no_grad():
         after = loss()
-    assert float(after.loss) < float(before.loss)
+    assert float(after.loss) < float(before.loss.detach())
     assert np.isfinite(before.parts["abs_rel"])
 
 
