@@ -31,13 +31,13 @@ from .geometry import (
 )
 from .options import PatchMatchOptions
 from .scoring import (
+    adaptive_support_weights,
     bilateral_weights,
     correlation_fn,
     learned_score,
     ncc_fn,
     ncc_to_score,
     reprojection_fn,
-    sample_support_mask,
     support_offsets,
 )
 from .types import SceneMeta, StageMaps, StageProblem, ViewTensors
@@ -511,7 +511,7 @@ def patchmatch_iteration(
     if o.adaptive_sampling_k < 8 and Q > 1:
         # k of the 8 non-centre supports of the 3x3 pattern; the same fraction of a denser window
         keep = max(1, round(o.adaptive_sampling_k * (Q - 1) / 8))
-        weights = weights * sample_support_mask(weights, keep, generator, centre=Q // 2)
+        weights = adaptive_support_weights(weights, keep, generator, centre=Q // 2)
     pho, corr0 = photometric_scores(ctx, cd, cn, weights, need_corr=o.scorer == "learned")
     sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=sample, generator=generator)
     total = pho

@@ -328,6 +328,24 @@ def sample_support_mask(
     return mask
 
 
+def adaptive_support_weights(
+    weights: Tensor, k: int, generator: torch.Generator | None = None, centre: int = 4
+) -> Tensor:
+    """Weights of the adaptive sampling step: `sample_support_mask` applied, then the kept weights
+    rescaled per pixel to the sum of all Q weights.
+
+    The learned scorer's aggregated correlation is a weighted sum (not a weighted mean), so
+    without the rescale a k-of-8 draw would shrink it by about (k + 1) / 9 and shift the MLP's
+    input away from what training showed it (training rescales the same way). Weighted NCC
+    is invariant to the rescale. weights: (Q, H, W) >= 0; returns (Q, H, W), zero where dropped.
+    """
+    mask = sample_support_mask(weights, k, generator, centre=centre)
+    if k >= weights.shape[0] - 1:
+        return weights
+    kept = weights * mask
+    return kept * (weights.sum(0, keepdim=True) / kept.sum(0, keepdim=True).clamp_min(1e-6))
+
+
 def ncc_to_score(ncc: Tensor, score_max: float) -> Tensor:
     """Photometric log-disbelief of the ncc scorer: (1 - ncc) / 2 * S_max, in [0, S_max]."""
     return (1.0 - ncc) * (0.5 * score_max)

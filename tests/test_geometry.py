@@ -23,6 +23,7 @@ from pipeline.geometry import (
     transform_points,
 )
 from pipeline.scoring import (
+    adaptive_support_weights,
     bilateral_weights,
     sample_support_mask,
     support_correlation,
@@ -307,6 +308,12 @@ def test_bilateral_weights_and_adaptive_mask(device):
     m = sample_support_mask(p, 3, g)
     assert torch.all(m[:4] == 0)
     assert torch.all(sample_support_mask(p, 8, g) == 1)
+    # the engine's weights: dropped supports are zero, the kept ones sum to the full pattern's sum
+    full = torch.rand(9, 8, 10, dtype=F64, device=device) + 0.01
+    w = adaptive_support_weights(full, 3, g)
+    assert torch.all((w > 0).sum(0) == 4) and torch.all(w[4] > 0)
+    torch.testing.assert_close(w.sum(0), full.sum(0))
+    assert torch.equal(adaptive_support_weights(full, 8, g), full)
 
 
 def test_support_correlation_grad_through_depth(device):
