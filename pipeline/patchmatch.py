@@ -36,6 +36,7 @@ from .scoring import (
     correlation_fn,
     learned_score,
     ncc_fn,
+    ncc_selected_fn,
     ncc_to_score,
     reprojection_fn,
     support_offsets,
@@ -451,6 +452,12 @@ def select_views(
     return ViewSelection(visibility=vis, selected=selected, log_prob=log_prob)
 
 
+def _gather_views(x: Tensor, selected: Tensor) -> Tensor:
+    """x (S, N, H, W) per-source values -> (k, N, H, W) at the per-pixel selected sources
+    selected (k, H, W)."""
+    return x.gather(0, selected[:, None].expand(-1, x.shape[1], -1, -1))
+
+
 def geometric_weight(options: PatchMatchOptions) -> float:
     """Weight w of min(E, G_max) in the candidate score. learned: options.resolved_geometric_weight().
     ncc: the resolved weight is relative to the ACMM cost 1 - NCC in [0, 2] (ACMM: 0.2), so it is
@@ -512,13 +519,27 @@ def patchmatch_iteration(
         # k of the 8 non-centre supports of the 3x3 pattern; the same fraction of a denser window
         keep = max(1, round(o.adaptive_sampling_k * (Q - 1) / 8))
         weights = adaptive_support_weights(weights, keep, generator, centre=Q // 2)
-    pho, corr0 = photometric_scores(ctx, cd, cn, weights, need_corr=o.scorer == "learned")
-    sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=sample, generator=generator)
-    total = pho
+    if o.scorer == "ncc":
+        # View selection needs the current plane on every source; the other candidates are
+        # scored on the k selected views only (the others get zero visibility, so scoring them
+        # would be wasted work: with S sources that is (S - k) / S of the warps).
+        pho0, corr0 = photometric_scores(ctx, cd[:1], cn[:1], weights)
+        sel = select_views(ctx, pho0[:, 0], corr0, depth, normal, sample=sample, generator=generator)
+        fn = ncc_selected_fn(cd.device, o.fused_kernel)
+        ncc_rest = fn(ctx.ref, ctx.src, cd[1:], cn[1:], ctx.K_ref, ctx.K_src, ctx.src_T_ref,
+                      ctx.offsets, weights, sel.selected)
+        pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None],
+                             ncc_to_score(ncc_rest, o.score_max)], dim=1)  # k x N x H x W
+    else:
+        pho, corr0 = photometric_scores(ctx, cd, cn, weights, need_corr=True)
+        sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=sample, generator=generator)
+        pho_sel = _gather_views(pho, sel.selected)
+    total = pho_sel
     geo = geometric_errors(ctx, cd)
     if geo is not None:
-        total = total + geometric_weight(o) * geo
-    score = (sel.visibility[:, None] * total).sum(dim=0)  # N x H x W
+        total = total + geometric_weight(o) * _gather_views(geo, sel.selected)
+    vis_sel = sel.visibility.gather(0, sel.selected)  # k x H x W
+    score = (vis_sel[:, None] * total).sum(dim=0)  # N x H x W
     cand_lp = None
     if sample:
         logp = torch.log_softmax(-score / CANDIDATE_TEMPERATURE, dim=0)

@@ -21,7 +21,8 @@ contribute 0.
 """
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 
 import torch
 import torch.nn.functional as F
@@ -283,6 +284,31 @@ def support_ncc(
     return out
 
 
+def support_ncc_selected(
+    ref_img: Tensor,
+    src_img: Tensor,
+    depth: Tensor,
+    normal: Tensor,
+    K_ref: Tensor,
+    K_src: Tensor,
+    src_T_ref: Tensor,
+    offsets: Tensor,
+    weights: Tensor,
+    view: Tensor,
+    ncc: Callable | None = None,
+) -> Tensor:
+    """`support_ncc` against per-pixel selected sources only: view (J, H, W) integer source
+    indices in [0, S); returns (J, N, H, W) with out[j, n, p] = support_ncc(...)[view[j, p], n, p].
+
+    This plain version computes all S sources (with `ncc`, default `support_ncc`) and gathers;
+    the fused CPU kernel warps only the selected ones, which is where the saving is: the engine
+    scores its candidates on the k views that view selection kept, not on all S.
+    """
+    full = (ncc or support_ncc)(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
+    N = full.shape[1]
+    return full.gather(0, view.long()[:, None].expand(-1, N, -1, -1))
+
+
 # --------------------------------------------------------------------------------------------
 # Scorers built on the primitives
 # --------------------------------------------------------------------------------------------
@@ -390,6 +416,15 @@ def ncc_fn(device, fused_kernel: str = "auto"):
     return _kernel("get_support_ncc", device, fused_kernel) or support_ncc
 
 
+def ncc_selected_fn(device, fused_kernel: str = "auto"):
+    """`support_ncc_selected` implementation: the fused per-pixel-source kernel where it exists
+    (CPU), else the plain gather over the full result of `ncc_fn` (fused full NCC on CUDA)."""
+    fn = _kernel("get_support_ncc_selected", device, fused_kernel)
+    if fn is not None:
+        return fn
+    return functools.partial(support_ncc_selected, ncc=ncc_fn(device, fused_kernel))
+
+
 def reprojection_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
     """`geometry.reprojection_error` implementation to use: the fused CPU kernel (same arguments
     and result) when options allow, it is available and no gradient is needed, else the plain path."""
@@ -402,12 +437,15 @@ __all__ = [
     "support_offsets",
     "support_correlation",
     "support_ncc",
+    "support_ncc_selected",
     "bilateral_weights",
+    "adaptive_support_weights",
     "sample_support_mask",
     "ncc_to_score",
     "learned_score",
     "correlation_fn",
     "ncc_fn",
+    "ncc_selected_fn",
     "reprojection_fn",
     "iter_support_samples",
     "CHUNK_ELEMENTS",

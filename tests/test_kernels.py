@@ -165,6 +165,29 @@ def test_ncc_matches_plain_float64(fused, device, case, seed):
     assert bool((want > scoring.NCC_INVALID).any())
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_ncc_selected_views_match_the_full_result(device, dtype):
+    """NCC against per-pixel selected sources = the full (S, N, H, W) result gathered there."""
+    fn = scoring.ncc_selected_fn(device, "on")
+    p = make_problem(30, S=4, N=5, H=14, W=18, dtype=dtype)
+    args = ncc_args(p, device)
+    g = torch.Generator().manual_seed(3)
+    view = torch.stack([torch.randperm(4, generator=g)[:3] for _ in range(14 * 18)], -1).reshape(3, 14, 18)
+    view = view.to(device)
+    got = fn(*args, view)
+    assert got.shape == (3, 5, 14, 18) and got.dtype == dtype
+    want = scoring.support_ncc(*to_dtype(args, torch.float64)).gather(0, view[:, None].expand(-1, 5, -1, -1))
+    rtol, frac = exact_tolerance(device) if dtype == torch.float64 else (1e-4, 2e-3)
+    assert_mostly_close(got, want, rtol, frac, "ncc selected")
+    assert bool((want > scoring.NCC_INVALID).any())
+    # the same view twice gives the same rows; an index out of range is refused
+    twice = fn(*args, view[:1].expand(2, -1, -1).contiguous())
+    assert torch.equal(twice[0], twice[1])
+    if torch.device(device).type == "cpu":
+        with pytest.raises(ValueError, match="view indices"):
+            fn(*args, torch.full((1, 14, 18), 4, dtype=torch.int64))
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_float32_matches_plain(fused, device, seed):
     p = make_problem(seed + 20, S=3, N=4, C=16, G=4, H=16, W=20, baseline=0.6, dtype=torch.float32)

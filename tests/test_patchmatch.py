@@ -136,6 +136,17 @@ def test_run_stage_recovers_plane_ncc(scene, device):
     torch.testing.assert_close(maps.visibility.sum(0).cpu(), torch.ones(36, 48))
 
 
+def test_fused_and_plain_engine_agree(scene, device):
+    """The fused path (candidates scored on the selected views only) finds the planes the plain
+    path (every view scored, then weighted by visibility) finds."""
+    base = dict(scales=(1.0,), iterations_per_scale=(4,), num_selected_views=1)
+    plain = run_stage(PatchMatchOptions(**base, fused_kernel="off"), _problem(scene, device=device))
+    fused = run_stage(PatchMatchOptions(**base, fused_kernel="on"), _problem(scene, device=device))
+    same = ((fused.depth - plain.depth).abs() <= 1e-4 * plain.depth).float().mean()
+    assert same > 0.97, same
+    assert _rel_err(fused.depth, scene[3][0]).median() < 0.03
+
+
 def test_run_stage_deterministic_with_seed(scene, device):
     opts = PatchMatchOptions(scales=(1.0,), iterations_per_scale=(2,), fused_kernel="off")
     a = run_stage(opts, _problem(scene, device=device))

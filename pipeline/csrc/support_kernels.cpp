@@ -81,6 +81,9 @@ struct Problem {
   const int64_t* dx;
   const int64_t* dy;
   int64_t S, N, H, W, Hs, Ws, C, G, Q;
+  const int32_t* view = nullptr;  // ncc on selected views: J x H x W source index per pixel
+  const T* geo_flat = nullptr;     // the same geometry as `geo`, S x 12 [A (9), b (3)]
+  int64_t J = 0;
   T min_z, min_var, min_weight_fraction, invalid;
 };
 
@@ -93,9 +96,12 @@ struct Scratch {
   std::vector<T> xv, yv;            // ncc: reference and source intensities of the samples
   std::vector<T> acc;               // correlation: W x C per-channel sums
   std::vector<double> mom;          // ncc: 6 x W moments
-  explicit Scratch(int64_t W, int64_t C, bool ncc)
+  std::vector<T> gsel;              // selected views: 12 x W per-pixel A (9), b (3) of the row
+  std::vector<int32_t> base;        // selected views: offset of each pixel's source image
+  explicit Scratch(int64_t W, int64_t C, bool ncc, bool sel = false)
       : dnum(W), mp(W), m0(W), m1(W), a(W), fx(W), fy(W), i00(W), ox(W), oy(W), xv(ncc ? W : 0),
-        yv(ncc ? W : 0), acc(ncc ? 0 : W * C), mom(ncc ? 6 * W : 0) {}
+        yv(ncc ? W : 0), acc(ncc ? 0 : W * C), mom(ncc ? 6 * W : 0), gsel(sel ? 12 * W : 0),
+        base(sel ? W : 0) {}
 };
 
 // Plane terms of every pixel of row v for candidate n (SIMD).
@@ -134,7 +140,9 @@ __attribute__((always_inline)) inline void row_planes(const Problem<T>& P, int64
 // sample is valid else 0, and its bilinear footprint (clamped into the source image where
 // invalid, so every index is safe to read). Returns false when the whole row
 // v + dy lies outside the reference image.
-template <typename T>
+// SEL: the source differs per pixel: its A, b come from the scratch rows that
+// select_row_geometry filled, and i00 includes the source's offset in the S x Hs x Ws stack.
+template <typename T, bool SEL = false>
 __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const SourceGeo<T>& g, int64_t q,
                                                     int64_t v, Scratch<T>& sc) {
   const int64_t W = P.W, H = P.H;
@@ -145,8 +153,6 @@ __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const S
   const T dx = T(dxi), dy = T(dyi), qyf = T(qy);
   const T xmax = T(P.Ws - 1), ymax = T(P.Hs - 1), min_z = P.min_z, wmax = T(W - 1);
   const int32_t Wsi = static_cast<int32_t>(P.Ws), Hsi = static_cast<int32_t>(P.Hs);
-  const T a0 = g.A[0], a1 = g.A[1], a2 = g.A[2], a3 = g.A[3], a4 = g.A[4], a5 = g.A[5];
-  const T a6 = g.A[6], a7 = g.A[7], a8 = g.A[8], b0 = g.b[0], b1 = g.b[1], b2 = g.b[2];
   const T* dnum = sc.dnum.data();
   const T* mp = sc.mp.data();
   const T* m0 = sc.m0.data();
@@ -158,18 +164,35 @@ __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const S
   int32_t* oxs = sc.ox.data();
   int32_t* oys = sc.oy.data();
   const int Wi = static_cast<int>(W), dxs = static_cast<int>(dxi);
+  const T* gs = sc.gsel.data();  // SEL: 12 rows of W, filled by select_row_geometry
+  const int32_t* bs = sc.base.data();
 #pragma GCC ivdep
   for (int u = 0; u < Wi; ++u) {
+    T a0 = g.A[0], a1 = g.A[1], a2 = g.A[2], a3 = g.A[3], a4 = g.A[4], a5 = g.A[5];
+    T a6 = g.A[6], a7 = g.A[7], a8 = g.A[8], b0 = g.b[0], b1 = g.b[1], b2 = g.b[2];
+    int32_t base = 0;
+    if constexpr (SEL) {
+      a0 = gs[u], a1 = gs[Wi + u], a2 = gs[2 * Wi + u], a3 = gs[3 * Wi + u], a4 = gs[4 * Wi + u];
+      a5 = gs[5 * Wi + u], a6 = gs[6 * Wi + u], a7 = gs[7 * Wi + u], a8 = gs[8 * Wi + u];
+      b0 = gs[9 * Wi + u], b1 = gs[10 * Wi + u], b2 = gs[11 * Wi + u];
+      base = bs[u];
+    }
     const T qx = T(u + dxs);
     T den = mp[u] + m0[u] * dx + m1[u] * dy;
     den = std::abs(den) < T(1e-8) ? T(-1e-8) : den;
-    const T dq = dnum[u] / den;
-    const T z = dq * (a6 * qx + a7 * qyf + a8) + b2;
-    const T x = (dq * (a0 * qx + a1 * qyf + a2) + b0) / z;
-    const T y = (dq * (a3 * qx + a4 * qyf + a5) + b1) / z;
+    // With d_q = dnum / den, x_i = d_q A_i [q, 1] + b_i = X_i / den for X_i = dnum A_i [q, 1] + b_i den,
+    // so q' = (X_0 / X_2, X_1 / X_2): one division per sample instead of three. The tests
+    // d_q > 0 and x_2 > MIN_Z become dnum den > 0 and X_2 den > MIN_Z den^2 (den^2 > 0).
+    const T dn = dnum[u];
+    const T Z = dn * (a6 * qx + a7 * qyf + a8) + b2 * den;
+    const T iz = T(1) / Z;
+    const T x = (dn * (a0 * qx + a1 * qyf + a2) + b0 * den) * iz;
+    const T y = (dn * (a3 * qx + a4 * qyf + a5) + b1 * den) * iz;
     const T wu = w[u];
-    const bool ok = (qx >= T(0)) & (qx <= wmax) & (dq > T(0)) & (z > min_z) & (x >= T(0)) & (x <= xmax) &
-                    (y >= T(0)) & (y <= ymax) & (wu != T(0));
+    const T pos = dn * den;
+    const T zden = Z * den - min_z * (den * den);
+    const bool ok = (qx >= T(0)) & (qx <= wmax) & (pos > T(0)) & (zden > T(0)) &
+                    (x >= T(0)) & (x <= xmax) & (y >= T(0)) & (y <= ymax) & (wu != T(0));
     a[u] = ok ? wu : T(0);
     // clamped into the image (NaN -> 0) so that invalid samples still index real pixels
     const T xc = std::min(xmax, std::max(T(0), x));
@@ -178,7 +201,7 @@ __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const S
     const int32_t y0 = static_cast<int32_t>(yc);
     fxs[u] = xc - T(x0);
     fys[u] = yc - T(y0);
-    i00[u] = y0 * Wsi + x0;
+    i00[u] = base + y0 * Wsi + x0;
     oxs[u] = x0 + 1 < Wsi ? 1 : 0;  // border clamp of the right / lower corner
     oys[u] = y0 + 1 < Hsi ? Wsi : 0;
   }
@@ -246,14 +269,29 @@ __attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>
 // ---------------------------------------------------------------------------------------------
 // Weighted NCC of one row (formula and accumulation order of `pipeline.scoring.support_ncc`;
 // moments in double: the single-pass variance E[x^2] - E[x]^2 cancels badly in float32).
+// Per-pixel geometry rows of the selected sources vw (length W) for row_warp<T, true>.
 template <typename T>
+inline void select_row_geometry(const Problem<T>& P, const int32_t* vw, Scratch<T>& sc) {
+  const int64_t W = P.W;
+  const int32_t plane = static_cast<int32_t>(P.Hs * P.Ws);
+  for (int64_t u = 0; u < W; ++u) {
+    const T* g = P.geo_flat + 12 * vw[u];
+    for (int k = 0; k < 12; ++k) sc.gsel[k * W + u] = g[k];
+    sc.base[u] = vw[u] * plane;
+  }
+}
+
+// SEL: row = (j, n, v) over the per-pixel selected sources P.view[j] (output J x N x H x W);
+// else row = (s, n, v) (output S x N x H x W).
+template <typename T, bool SEL = false>
 __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
   const int64_t N = P.N, H = P.H, W = P.W, HW = H * W;
-  const int64_t s = row / (N * H);
+  const int64_t s = row / (N * H);  // SEL: j
   const int64_t n = (row / H) % N;
   const int64_t v = row % H;
-  const SourceGeo<T>& g = P.geo[s];
-  const T* src_s = P.src + s * P.Hs * P.Ws;
+  const SourceGeo<T>& g = P.geo[SEL ? 0 : s];
+  const T* src_s = SEL ? P.src : P.src + s * P.Hs * P.Ws;
+  if constexpr (SEL) select_row_geometry(P, P.view + s * HW + v * W, sc);
   row_planes(P, n, v, sc);
   double* sa = sc.mom.data();
   double* sx = sa + W;
@@ -267,7 +305,7 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
   T* yv = sc.yv.data();
   const int Wi = static_cast<int>(W);
   for (int64_t q = 0; q < P.Q; ++q) {
-    if (!row_warp(P, g, q, v, sc)) continue;
+    if (!row_warp<T, SEL>(P, g, q, v, sc)) continue;
     const int64_t qy = v + P.dy[q];
     const int dx = static_cast<int>(P.dx[q]);
     const T* ref_row = P.ref + qy * W;
@@ -335,6 +373,12 @@ PF_CLONES void correlation_row(const Problem<double>& P, int64_t row, Scratch<do
 }
 PF_CLONES void ncc_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) { ncc_row_impl(P, row, sc); }
 PF_CLONES void ncc_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) { ncc_row_impl(P, row, sc); }
+PF_CLONES void ncc_sel_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
+  ncc_row_impl<float, true>(P, row, sc);
+}
+PF_CLONES void ncc_sel_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
+  ncc_row_impl<double, true>(P, row, sc);
+}
 
 template <typename T>
 Problem<T> make_problem(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
@@ -385,7 +429,8 @@ void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Te
 template <typename T>
 void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth, const at::Tensor& normal,
               const at::Tensor& kinv, const at::Tensor& geo, const at::Tensor& offsets, const at::Tensor& weights,
-              T min_z, T min_var, T min_weight_fraction, T invalid, at::Tensor& out) {
+              T min_z, T min_var, T min_weight_fraction, T invalid, at::Tensor& out,
+              const at::Tensor* view = nullptr) {
   const auto sgeo = unpack_geo<T>(geo);
   const Offsets off(offsets);
   Problem<T> P = make_problem<T>(ref, src, depth, normal, kinv, sgeo, off, weights, out);
@@ -401,13 +446,23 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
   for (int64_t q = 0; q < P.Q; ++q)
     for (int64_t i = 0; i < HW; ++i) total[i] += P.weights[q * HW + i];
   P.total = total.data();
-  const int64_t rows = P.S * P.N * P.H;
+  if (view != nullptr) {
+    P.view = view->data_ptr<int32_t>();
+    P.J = view->size(0);
+    P.geo_flat = geo.data_ptr<T>();
+  }
+  const int64_t rows = (view != nullptr ? P.J : P.S) * P.N * P.H;
   const int nthreads = std::max(1, at::get_num_threads());
 #pragma omp parallel num_threads(nthreads)
   {
-    Scratch<T> sc(P.W, 1, true);
+    Scratch<T> sc(P.W, 1, true, view != nullptr);
+    if (view != nullptr) {
 #pragma omp for schedule(dynamic, 2)
-    for (int64_t row = 0; row < rows; ++row) ncc_row(P, row, sc);
+      for (int64_t row = 0; row < rows; ++row) ncc_sel_row(P, row, sc);
+    } else {
+#pragma omp for schedule(dynamic, 2)
+      for (int64_t row = 0; row < rows; ++row) ncc_row(P, row, sc);
+    }
   }
 }
 
@@ -537,12 +592,35 @@ at::Tensor support_ncc(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Ten
   return out;
 }
 
+// view: (J, H, W) int32 source index per pixel in [0, S); out (J, N, H, W): the NCC of
+// candidate n at pixel p against source view[j, p] only (the wrapper validates the indices).
+at::Tensor support_ncc_selected(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
+                                at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
+                                at::Tensor view, double min_z, double min_var, double min_weight_fraction,
+                                double invalid) {
+  TORCH_CHECK(ref.dim() == 2 && src.dim() == 3, "ref (H,W), src (S,Hs,Ws) expected");
+  const int64_t N = depth.size(0), H = ref.size(0), W = ref.size(1);
+  TORCH_CHECK(view.dim() == 3 && view.size(1) == H && view.size(2) == W && view.is_contiguous() &&
+                  view.scalar_type() == at::kInt,
+              "view must be a contiguous int32 (J, H, W) tensor");
+  TORCH_CHECK(src.numel() < (int64_t(1) << 31), "source image stack too large for int32 indexing");
+  auto out = at::empty({view.size(0), N, H, W}, ref.options());
+  AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_ncc_selected", [&] {
+    ncc_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, static_cast<scalar_t>(min_z),
+                       static_cast<scalar_t>(min_var), static_cast<scalar_t>(min_weight_fraction),
+                       static_cast<scalar_t>(invalid), out, &view);
+  });
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("support_correlation", &support_correlation,
         "Fused supporting-pixel group-wise correlation (S, N, G, H, W), forward only");
   m.def("support_ncc", &support_ncc, "Fused supporting-pixel weighted NCC (S, N, H, W), forward only");
+  m.def("support_ncc_selected", &support_ncc_selected,
+        "Fused weighted NCC (J, N, H, W) against per-pixel selected sources, forward only");
   m.def("reprojection_error", &reprojection_error,
         "Fused forward-backward reprojection error (S, N, H, W) through source depth maps");
   m.def("num_threads", []() { return at::get_num_threads(); });

@@ -76,6 +76,15 @@ def get_support_ncc(device) -> Callable | None:
     return _get("support_ncc", device)
 
 
+def get_support_ncc_selected(device) -> Callable | None:
+    """Fused `support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref,
+    offsets, weights, view) -> (J, N, H, W)` (NCC against per-pixel selected sources only) for
+    CPU tensors, or None (on CUDA the engine gathers from the full fused result)."""
+    if _device_type(device) != "cpu":
+        return None
+    return _get("support_ncc_selected", device)
+
+
 def get_reprojection_error(device) -> Callable | None:
     """Fused `pipeline.geometry.reprojection_error(depth, K_ref, K_src, src_T_ref, src_depth,
     K_src_map=None, mode="nearest", invalid_value=inf) -> (S, N, H, W)` for CPU tensors (the
@@ -86,4 +95,10 @@ def get_reprojection_error(device) -> Callable | None:
     return _get("reprojection_error", device)
 
 
-__all__ = ["get_support_correlation", "get_support_ncc", "get_reprojection_error", "unavailable_reason"]
+__all__ = [
+    "get_support_correlation",
+    "get_support_ncc",
+    "get_support_ncc_selected",
+    "get_reprojection_error",
+    "unavailable_reason",
+]

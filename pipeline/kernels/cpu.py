@@ -37,7 +37,9 @@ _error: str | None = None
 _build_seconds: float | None = None
 
 
-_CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno"]
+# -fno-trapping-math: without it GCC keeps the branch-free validity masks of the warp as
+# branches (an ordered compare may trap) and does not vectorise the loop; results are unchanged.
+_CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
 _LDFLAGS = ["-fopenmp"]
 
 
@@ -287,6 +289,48 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
             geo,
             offsets.detach().to(torch.int64).contiguous(),
             weights.detach().to(dt).contiguous(),
+            MIN_Z,
+            float(scoring.NCC_MIN_VAR),
+            float(scoring.NCC_MIN_WEIGHT_FRACTION),
+            float(scoring.NCC_INVALID),
+        )
+    return out
+
+
+def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view):
+    """Fused `pipeline.scoring.support_ncc_selected`: the weighted NCC of every candidate against
+    per-pixel selected sources only. view: (J, H, W) integer source indices in [0, S). Returns
+    (J, N, H, W); out[j, n, p] equals support_ncc(...)[view[j, p], n, p]. Forward only."""
+    from pipeline import scoring
+
+    ext = load_extension()
+    if ext is None:
+        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
+    _check_no_grad(ref_img, src_img, depth, normal, weights)
+    if ref_img.dim() != 3 or ref_img.shape[0] != 1:
+        raise ValueError(f"ref_img must be (1, H, W), got {tuple(ref_img.shape)}")
+    if src_img.dim() != 4 or src_img.shape[1] != 1:
+        raise ValueError(f"src_img must be (S, 1, Hs, Ws), got {tuple(src_img.shape)}")
+    _, h, w = ref_img.shape
+    num_src = src_img.shape[0]
+    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), num_src)
+    if view.dim() != 3 or tuple(view.shape[1:]) != (h, w) or view.dtype.is_floating_point:
+        raise ValueError(f"view must be an integer (J, {h}, {w}) tensor, got {view.dtype} {tuple(view.shape)}")
+    if view.numel() and (int(view.min()) < 0 or int(view.max()) >= num_src):
+        raise ValueError(f"view indices must lie in [0, {num_src})")
+    dt = _float_dtype(ref_img, src_img, depth, normal, weights)
+    kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
+    with torch.no_grad():
+        out = ext.support_ncc_selected(
+            ref_img.detach().to(dt)[0].contiguous(),
+            src_img.detach().to(dt)[:, 0].contiguous(),
+            depth.detach().to(dt).contiguous(),
+            normal.detach().to(dt).contiguous(),
+            kinv,
+            geo,
+            offsets.detach().to(torch.int64).contiguous(),
+            weights.detach().to(dt).contiguous(),
+            view.detach().to(torch.int32).contiguous(),
             MIN_Z,
             float(scoring.NCC_MIN_VAR),
             float(scoring.NCC_MIN_WEIGHT_FRACTION),
