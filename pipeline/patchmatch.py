@@ -31,9 +31,11 @@ from .geometry import (
 )
 from .options import PatchMatchOptions
 from .scoring import (
-    adaptive_support_weights,
+    adaptive_support_slots,
     bilateral_weights,
+    compact_ncc_fns,
     correlation_fn,
+    dense_weights,
     learned_score,
     ncc_fn,
     ncc_selected_fn,
@@ -147,6 +149,22 @@ class StageContext:
     src_depth: list[Tensor | None] = field(default_factory=list)
     K_src_map: list[Tensor | None] = field(default_factory=list)
     model: object = None
+    _propagation: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
+
+    def propagation_tables(self) -> tuple[Tensor, Tensor]:
+        """(index (P, H*W) int64 flat source pixel of each PROPAGATION_OFFSETS neighbour, border
+        replicated; rays (P, 3, H, W) of those neighbours), built once per stage."""
+        if self._propagation is None:
+            dev = self.rays.device
+            v = torch.arange(self.H, device=dev)[:, None]
+            u = torch.arange(self.W, device=dev)[None, :]
+            index = torch.stack([
+                ((v + dy).clamp(0, self.H - 1) * self.W + (u + dx).clamp(0, self.W - 1)).reshape(-1)
+                for dx, dy in PROPAGATION_OFFSETS
+            ])
+            rays = self.rays.reshape(3, -1)[:, index].reshape(3, len(PROPAGATION_OFFSETS), self.H, self.W)
+            self._propagation = (index, rays.transpose(0, 1).contiguous())
+        return self._propagation
 
     @property
     def num_sources(self) -> int:
@@ -270,18 +288,6 @@ def upsample_planes(prev: StageMaps, ctx: StageContext, generator=None) -> tuple
     return d, face_camera(n, ctx.rays)
 
 
-def _gather_shift(x: Tensor, dx: int, dy: int) -> Tensor:
-    """out[..., v, u] = x[..., clamp(v + dy), clamp(u + dx)] (border replicated)."""
-    H, W = x.shape[-2:]
-    iy = (torch.arange(H, device=x.device) + dy).clamp(0, H - 1)
-    ix = (torch.arange(W, device=x.device) + dx).clamp(0, W - 1)
-    return x[..., iy, :][..., ix]
-
-
-def _gather_rays(rays: Tensor, dx: int, dy: int) -> Tensor:
-    return _gather_shift(rays, dx, dy)
-
-
 def propose_candidates(
     ctx: StageContext, depth: Tensor, normal: Tensor, iteration: int, generator=None
 ) -> tuple[Tensor, Tensor]:
@@ -295,12 +301,12 @@ def propose_candidates(
     """
     o = ctx.options
     rays = ctx.rays
-    ds, ns = [depth], [normal]
-    for dx, dy in PROPAGATION_OFFSETS:
-        dn = _gather_shift(depth, dx, dy)
-        nn_ = _gather_shift(normal, dx, dy)
-        ds.append(propagate_plane_depth(dn, nn_, _gather_rays(rays, dx, dy), rays))
-        ns.append(nn_)
+    index, rays_nb = ctx.propagation_tables()
+    P = index.shape[0]
+    d_nb = depth.reshape(-1)[index].reshape(P, ctx.H, ctx.W)
+    n_nb = normal.reshape(3, -1)[:, index].reshape(3, P, ctx.H, ctx.W).transpose(0, 1)
+    ds = [depth[None], propagate_plane_depth(d_nb, n_nb, rays_nb, rays)]
+    ns = [normal[None], n_nb]
     f = o.perturbation_decay**iteration * o.perturbation_stage_decay**ctx.stage
     dmin, dmax = ctx.depth_range
     span = 1.0 / dmin - 1.0 / dmax
@@ -312,10 +318,10 @@ def propose_candidates(
     n_pert = perturb_normals(normal[None].expand(2, -1, -1, -1), rays, o.normal_perturbation_deg * f, generator)
     d_rand = random_depths((1, ctx.H, ctx.W), ctx.depth_range, generator, dev)[0]
     n_rand = random_normals(1, rays, generator=generator, max_angle_deg=60.0)[0]
-    ds += [d_pert[0], depth, d_pert[1], d_rand]
-    ns += [normal, n_pert[0], n_pert[1], n_rand]
-    cd = torch.stack(ds).clamp(dmin, dmax)
-    cn = torch.stack(ns)
+    ds.append(torch.stack([d_pert[0], depth, d_pert[1], d_rand]))
+    ns.append(torch.stack([normal, n_pert[0], n_pert[1], n_rand]))
+    cd = torch.cat(ds).clamp(dmin, dmax)
+    cn = torch.cat(ns)
     return cd, cn
 
 
@@ -452,6 +458,12 @@ def select_views(
     return ViewSelection(visibility=vis, selected=selected, log_prob=log_prob)
 
 
+def _argmin0(x: Tensor) -> Tensor:
+    """argmin over dim 0 (first minimum on ties) via torch.min, which on CPU is ~10x faster
+    than torch.argmin over a leading dimension (measured on (17, 180, 270) float32)."""
+    return torch.min(x, dim=0).indices
+
+
 def _gather_views(x: Tensor, selected: Tensor) -> Tensor:
     """x (S, N, H, W) per-source values -> (k, N, H, W) at the per-pixel selected sources
     selected (k, H, W)."""
@@ -515,19 +527,32 @@ def patchmatch_iteration(
     cd, cn = propose_candidates(ctx, depth, normal, iteration, generator)
     weights = ctx.support
     Q = ctx.offsets.shape[0]
+    drawn = None
     if o.adaptive_sampling_k < 8 and Q > 1:
         # k of the 8 non-centre supports of the 3x3 pattern; the same fraction of a denser window
         keep = max(1, round(o.adaptive_sampling_k * (Q - 1) / 8))
-        weights = adaptive_support_weights(weights, keep, generator, centre=Q // 2)
+        drawn = adaptive_support_slots(weights, keep, generator, centre=Q // 2)
+        if drawn is not None:
+            weights = dense_weights(*drawn, Q)
     if o.scorer == "ncc":
         # View selection needs the current plane on every source; the other candidates are
         # scored on the k selected views only (the others get zero visibility, so scoring them
-        # would be wasted work: with S sources that is (S - k) / S of the warps).
-        pho0, corr0 = photometric_scores(ctx, cd[:1], cn[:1], weights)
-        sel = select_views(ctx, pho0[:, 0], corr0, depth, normal, sample=sample, generator=generator)
-        fn = ncc_selected_fn(cd.device, o.fused_kernel)
-        ncc_rest = fn(ctx.ref, ctx.src, cd[1:], cn[1:], ctx.K_ref, ctx.K_src, ctx.src_T_ref,
-                      ctx.offsets, weights, sel.selected)
+        # would be wasted work: with S sources that is (S - k) / S of the warps). With adaptive
+        # sampling the fused kernels warp only the drawn supports (compact slots).
+        compact = compact_ncc_fns(cd.device, o.fused_kernel) if drawn is not None else None
+        args = (ctx.ref, ctx.src)
+        geo_args = (ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets)
+        if compact is not None:
+            full_fn, sel_fn = compact
+            kw = dict(slots=drawn[0])
+            w_used = drawn[1]
+        else:
+            full_fn, sel_fn = ncc_fn(cd.device, o.fused_kernel), ncc_selected_fn(cd.device, o.fused_kernel)
+            kw = {}
+            w_used = weights
+        pho0 = ncc_to_score(full_fn(*args, cd[:1], cn[:1], *geo_args, w_used, **kw), o.score_max)
+        sel = select_views(ctx, pho0[:, 0], None, depth, normal, sample=sample, generator=generator)
+        ncc_rest = sel_fn(*args, cd[1:], cn[1:], *geo_args, w_used, sel.selected, **kw)
         pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None],
                              ncc_to_score(ncc_rest, o.score_max)], dim=1)  # k x N x H x W
     else:
@@ -543,14 +568,14 @@ def patchmatch_iteration(
     cand_lp = None
     if sample:
         logp = torch.log_softmax(-score / CANDIDATE_TEMPERATURE, dim=0)
-        greedy = torch.argmin(score.detach(), dim=0)
+        greedy = _argmin0(score.detach())
         u = torch.rand(greedy.shape, generator=generator, device=greedy.device)
         gum = torch.rand(score.shape, generator=generator, device=greedy.device).clamp(1e-12, 1 - 1e-7)
         drawn = torch.argmax(logp.detach() - torch.log(-torch.log(gum)), dim=0)
         chosen = torch.where(u < epsilon, drawn, greedy)
         cand_lp = torch.gather(logp, 0, chosen[None])[0]
     else:
-        chosen = torch.argmin(score.detach(), dim=0)
+        chosen = _argmin0(score.detach())
     idx = chosen[None]
     new_d = torch.gather(cd, 0, idx)[0]
     new_n = torch.gather(cn, 0, idx[:, None].expand(1, 3, -1, -1))[0]

@@ -227,6 +227,7 @@ def support_ncc(
     offsets: Tensor,
     weights: Tensor,
     chunk_elements: int = CHUNK_ELEMENTS,
+    slots: Tensor | None = None,
 ) -> Tensor:
     """Weighted normalised cross-correlation over the supporting samples of each candidate plane.
 
@@ -241,8 +242,12 @@ def support_ncc(
         ncc = clamp(cxy / sqrt(vx vy), -1, 1)
     and ncc = NCC_INVALID (-1) where A < NCC_MIN_WEIGHT_FRACTION * sum_q weights[q, p] or
     A <= 0 or vx < NCC_MIN_VAR or vy < NCC_MIN_VAR.
+    slots: optional compact supports (J, H, W) indices into offsets, weights then (J, H, W)
+    (`adaptive_support_slots`); the same as their `dense_weights`.
     Returns (S, N, H, W).
     """
+    if slots is not None:
+        weights = dense_weights(slots, weights, offsets.shape[0])
     if ref_img.dim() != 3 or ref_img.shape[0] != 1:
         raise ValueError(f"ref_img must be (1, H, W), got {tuple(ref_img.shape)}")
     _check(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
@@ -296,6 +301,7 @@ def support_ncc_selected(
     weights: Tensor,
     view: Tensor,
     ncc: Callable | None = None,
+    slots: Tensor | None = None,
 ) -> Tensor:
     """`support_ncc` against per-pixel selected sources only: view (J, H, W) integer source
     indices in [0, S); returns (J, N, H, W) with out[j, n, p] = support_ncc(...)[view[j, p], n, p].
@@ -304,6 +310,8 @@ def support_ncc_selected(
     the fused CPU kernel warps only the selected ones, which is where the saving is: the engine
     scores its candidates on the k views that view selection kept, not on all S.
     """
+    if slots is not None:
+        weights = dense_weights(slots, weights, offsets.shape[0])
     full = (ncc or support_ncc)(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
     N = full.shape[1]
     return full.gather(0, view.long()[:, None].expand(-1, N, -1, -1))
@@ -354,22 +362,46 @@ def sample_support_mask(
     return mask
 
 
-def adaptive_support_weights(
+def adaptive_support_slots(
     weights: Tensor, k: int, generator: torch.Generator | None = None, centre: int = 4
-) -> Tensor:
-    """Weights of the adaptive sampling step: `sample_support_mask` applied, then the kept weights
-    rescaled per pixel to the sum of all Q weights.
+) -> tuple[Tensor, Tensor] | None:
+    """Adaptive sampling as compact supports: (slots (k+1, H, W) int64 indices of the centre and
+    the k drawn supports per pixel (draw of `sample_support_mask`), their weights (k+1, H, W)
+    rescaled per pixel to the sum of all Q weights), or None when k >= Q - 1 (keep all).
 
     The learned scorer's aggregated correlation is a weighted sum (not a weighted mean), so
     without the rescale a k-of-8 draw would shrink it by about (k + 1) / 9 and shift the MLP's
     input away from what training showed it (training rescales the same way). Weighted NCC
-    is invariant to the rescale. weights: (Q, H, W) >= 0; returns (Q, H, W), zero where dropped.
+    is invariant to the rescale.
     """
-    mask = sample_support_mask(weights, k, generator, centre=centre)
-    if k >= weights.shape[0] - 1:
+    Q = weights.shape[0]
+    if k >= Q - 1:
+        return None
+    logw = torch.log(weights.detach().clamp_min(1e-12))
+    u = torch.rand(weights.shape, generator=generator, device=weights.device, dtype=weights.dtype)
+    g = logw - torch.log(-torch.log(u.clamp(1e-12, 1 - 1e-7)))
+    g[centre] = float("inf")
+    slots = torch.topk(g, k + 1, dim=0).indices
+    kept = weights.gather(0, slots)
+    kept = kept * (weights.sum(0, keepdim=True) / kept.sum(0, keepdim=True).clamp_min(1e-6))
+    return slots, kept
+
+
+def dense_weights(slots: Tensor, weights: Tensor, num_offsets: int) -> Tensor:
+    """Compact supports (slots (J, H, W), weights (J, H, W)) as dense (Q, H, W) weights, zero at
+    the supports not drawn (what the plain scorers take)."""
+    out = weights.new_zeros((num_offsets, *weights.shape[1:]))
+    return out.scatter(0, slots, weights)
+
+
+def adaptive_support_weights(
+    weights: Tensor, k: int, generator: torch.Generator | None = None, centre: int = 4
+) -> Tensor:
+    """Dense (Q, H, W) form of `adaptive_support_slots` (the weights unchanged when k >= Q - 1)."""
+    drawn = adaptive_support_slots(weights, k, generator, centre)
+    if drawn is None:
         return weights
-    kept = weights * mask
-    return kept * (weights.sum(0, keepdim=True) / kept.sum(0, keepdim=True).clamp_min(1e-6))
+    return dense_weights(*drawn, weights.shape[0])
 
 
 def ncc_to_score(ncc: Tensor, score_max: float) -> Tensor:
@@ -425,6 +457,17 @@ def ncc_selected_fn(device, fused_kernel: str = "auto"):
     return functools.partial(support_ncc_selected, ncc=ncc_fn(device, fused_kernel))
 
 
+def compact_ncc_fns(device, fused_kernel: str = "auto"):
+    """(full, selected) NCC implementations that take compact supports (`slots=`) natively,
+    warping only the kept samples: the fused CPU kernels; None where they are not available
+    (the engine then passes dense weights)."""
+    sel = _kernel("get_support_ncc_selected", device, fused_kernel)
+    full = _kernel("get_support_ncc", device, fused_kernel)
+    if sel is None or full is None or torch.device(device).type != "cpu":
+        return None
+    return full, sel
+
+
 def reprojection_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
     """`geometry.reprojection_error` implementation to use: the fused CPU kernel (same arguments
     and result) when options allow, it is available and no gradient is needed, else the plain path."""
@@ -440,6 +483,9 @@ __all__ = [
     "support_ncc_selected",
     "bilateral_weights",
     "adaptive_support_weights",
+    "adaptive_support_slots",
+    "dense_weights",
+    "compact_ncc_fns",
     "sample_support_mask",
     "ncc_to_score",
     "learned_score",

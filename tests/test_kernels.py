@@ -188,6 +188,36 @@ def test_ncc_selected_views_match_the_full_result(device, dtype):
             fn(*args, torch.full((1, 14, 18), 4, dtype=torch.int64))
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compact_supports_match_dense_weights(dtype):
+    """Adaptive sampling as compact slots (only the drawn samples warped) = the dense weights
+    with zeros elsewhere, for the full and the selected-view NCC, fused and plain."""
+    compact = scoring.compact_ncc_fns("cpu", "on")
+    assert compact is not None
+    full_fn, sel_fn = compact
+    p = make_problem(31, S=3, N=4, H=14, W=18, dtype=dtype)
+    args = ncc_args(p, "cpu")
+    *head, w = args
+    g = torch.Generator().manual_seed(5)
+    slots, wc = scoring.adaptive_support_slots(w, 3, g)
+    assert slots.shape == (4, 14, 18) and torch.all(slots[0] == 4)  # centre first (infinite key)
+    torch.testing.assert_close(wc.sum(0), w.sum(0))
+    dense = scoring.dense_weights(slots, wc, w.shape[0])
+    assert torch.all((dense > 0).sum(0) == 4)
+    rtol, frac = (1e-9, 0.0) if dtype == torch.float64 else (1e-4, 2e-3)
+    want = scoring.support_ncc(*to_dtype(head, torch.float64), dense.double())
+    assert_mostly_close(full_fn(*head, wc, slots=slots), want, rtol, frac, "compact full")
+    assert_mostly_close(scoring.support_ncc(*head, wc, slots=slots), want, 1e-3 if dtype == torch.float32 else rtol,
+                        2e-2 if dtype == torch.float32 else 0.0, "compact plain")
+    view = torch.stack([torch.randperm(3, generator=g)[:2] for _ in range(14 * 18)], -1).reshape(2, 14, 18)
+    got = sel_fn(*head, wc, view, slots=slots)
+    assert_mostly_close(got, want.gather(0, view[:, None].expand(-1, 4, -1, -1)), rtol, frac, "compact selected")
+    with pytest.raises(ValueError, match="slot indices"):
+        full_fn(*head, wc, slots=torch.full_like(slots, w.shape[0]))
+    with pytest.raises(ValueError, match="weights must be"):
+        full_fn(*head, w, slots=slots)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_float32_matches_plain(fused, device, seed):
     p = make_problem(seed + 20, S=3, N=4, C=16, G=4, H=16, W=20, baseline=0.6, dtype=torch.float32)

@@ -139,12 +139,13 @@ def test_run_stage_recovers_plane_ncc(scene, device):
 def test_fused_and_plain_engine_agree(scene, device):
     """The fused path (candidates scored on the selected views only) finds the planes the plain
     path (every view scored, then weighted by visibility) finds."""
-    base = dict(scales=(1.0,), iterations_per_scale=(4,), num_selected_views=1)
-    plain = run_stage(PatchMatchOptions(**base, fused_kernel="off"), _problem(scene, device=device))
-    fused = run_stage(PatchMatchOptions(**base, fused_kernel="on"), _problem(scene, device=device))
-    same = ((fused.depth - plain.depth).abs() <= 1e-4 * plain.depth).float().mean()
-    assert same > 0.97, same
-    assert _rel_err(fused.depth, scene[3][0]).median() < 0.03
+    for k in (8, 3):  # k = 3: the fused path warps only the drawn supports (compact slots)
+        base = dict(scales=(1.0,), iterations_per_scale=(4,), num_selected_views=1, adaptive_sampling_k=k)
+        plain = run_stage(PatchMatchOptions(**base, fused_kernel="off"), _problem(scene, device=device))
+        fused = run_stage(PatchMatchOptions(**base, fused_kernel="on"), _problem(scene, device=device))
+        same = ((fused.depth - plain.depth).abs() <= 1e-4 * plain.depth).float().mean()
+        assert same > 0.97, (k, same)
+        assert _rel_err(fused.depth, scene[3][0]).median() < 0.03
 
 
 def test_run_stage_deterministic_with_seed(scene, device):

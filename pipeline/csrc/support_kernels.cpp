@@ -82,6 +82,7 @@ struct Problem {
   const int64_t* dy;
   int64_t S, N, H, W, Hs, Ws, C, G, Q;
   const int32_t* view = nullptr;  // ncc on selected views: J x H x W source index per pixel
+  const int32_t* slot = nullptr;  // compact supports: Q x H x W offset index per pixel (weights Q x H x W)
   const T* geo_flat = nullptr;     // the same geometry as `geo`, S x 12 [A (9), b (3)]
   int64_t J = 0;
   T min_z, min_var, min_weight_fraction, invalid;
@@ -98,10 +99,11 @@ struct Scratch {
   std::vector<double> mom;          // ncc: 6 x W moments
   std::vector<T> gsel;              // selected views: 12 x W per-pixel A (9), b (3) of the row
   std::vector<int32_t> base;        // selected views: offset of each pixel's source image
+  std::vector<int32_t> sdx, sdy, ridx;  // compact supports: per-pixel offset and reference index
   explicit Scratch(int64_t W, int64_t C, bool ncc, bool sel = false)
       : dnum(W), mp(W), m0(W), m1(W), a(W), fx(W), fy(W), i00(W), ox(W), oy(W), xv(ncc ? W : 0),
         yv(ncc ? W : 0), acc(ncc ? 0 : W * C), mom(ncc ? 6 * W : 0), gsel(sel ? 12 * W : 0),
-        base(sel ? W : 0) {}
+        base(sel ? W : 0), sdx(W), sdy(W), ridx(W) {}
 };
 
 // Plane terms of every pixel of row v for candidate n (SIMD).
@@ -142,11 +144,14 @@ __attribute__((always_inline)) inline void row_planes(const Problem<T>& P, int64
 // v + dy lies outside the reference image.
 // SEL: the source differs per pixel: its A, b come from the scratch rows that
 // select_row_geometry filled, and i00 includes the source's offset in the S x Hs x Ws stack.
-template <typename T, bool SEL = false>
+// COMPACT: q is a slot, the offset differs per pixel (sc.sdx / sc.sdy, filled by
+// compact_row_offsets); the row check becomes a per-pixel mask and sc.ridx gets each sample's
+// (clamped) reference pixel index.
+template <typename T, bool SEL = false, bool COMPACT = false>
 __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const SourceGeo<T>& g, int64_t q,
                                                     int64_t v, Scratch<T>& sc) {
   const int64_t W = P.W, H = P.H;
-  const int64_t dxi = P.dx[q], dyi = P.dy[q];
+  const int64_t dxi = COMPACT ? 0 : P.dx[q], dyi = COMPACT ? 0 : P.dy[q];
   const int64_t qy = v + dyi;
   if (qy < 0 || qy >= H) return false;
   const T* w = P.weights + q * H * W + v * W;
@@ -166,6 +171,10 @@ __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const S
   const int Wi = static_cast<int>(W), dxs = static_cast<int>(dxi);
   const T* gs = sc.gsel.data();  // SEL: 12 rows of W, filled by select_row_geometry
   const int32_t* bs = sc.base.data();
+  const int32_t* sdx = sc.sdx.data();
+  const int32_t* sdy = sc.sdy.data();
+  int32_t* ridx = sc.ridx.data();
+  const int Hi = static_cast<int>(H), vi = static_cast<int>(v);
 #pragma GCC ivdep
   for (int u = 0; u < Wi; ++u) {
     T a0 = g.A[0], a1 = g.A[1], a2 = g.A[2], a3 = g.A[3], a4 = g.A[4], a5 = g.A[5];
@@ -177,21 +186,33 @@ __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const S
       b0 = gs[9 * Wi + u], b1 = gs[10 * Wi + u], b2 = gs[11 * Wi + u];
       base = bs[u];
     }
-    const T qx = T(u + dxs);
-    T den = mp[u] + m0[u] * dx + m1[u] * dy;
+    T ddx = dx, ddy = dy, qyr = qyf;
+    int qxi = u + dxs;
+    bool row_ok = true;
+    if constexpr (COMPACT) {
+      const int qyi = vi + sdy[u];
+      qxi = u + sdx[u];
+      ddx = T(sdx[u]);
+      ddy = T(sdy[u]);
+      qyr = T(qyi);
+      row_ok = (qyi >= 0) & (qyi < Hi);
+      ridx[u] = std::min(std::max(qyi, 0), Hi - 1) * Wi + std::min(std::max(qxi, 0), Wi - 1);
+    }
+    const T qx = T(qxi);
+    T den = mp[u] + m0[u] * ddx + m1[u] * ddy;
     den = std::abs(den) < T(1e-8) ? T(-1e-8) : den;
     // With d_q = dnum / den, x_i = d_q A_i [q, 1] + b_i = X_i / den for X_i = dnum A_i [q, 1] + b_i den,
     // so q' = (X_0 / X_2, X_1 / X_2): one division per sample instead of three. The tests
     // d_q > 0 and x_2 > MIN_Z become dnum den > 0 and X_2 den > MIN_Z den^2 (den^2 > 0).
     const T dn = dnum[u];
-    const T Z = dn * (a6 * qx + a7 * qyf + a8) + b2 * den;
+    const T Z = dn * (a6 * qx + a7 * qyr + a8) + b2 * den;
     const T iz = T(1) / Z;
-    const T x = (dn * (a0 * qx + a1 * qyf + a2) + b0 * den) * iz;
-    const T y = (dn * (a3 * qx + a4 * qyf + a5) + b1 * den) * iz;
+    const T x = (dn * (a0 * qx + a1 * qyr + a2) + b0 * den) * iz;
+    const T y = (dn * (a3 * qx + a4 * qyr + a5) + b1 * den) * iz;
     const T wu = w[u];
     const T pos = dn * den;
     const T zden = Z * den - min_z * (den * den);
-    const bool ok = (qx >= T(0)) & (qx <= wmax) & (pos > T(0)) & (zden > T(0)) &
+    const bool ok = row_ok & (qx >= T(0)) & (qx <= wmax) & (pos > T(0)) & (zden > T(0)) &
                     (x >= T(0)) & (x <= xmax) & (y >= T(0)) & (y <= ymax) & (wu != T(0));
     a[u] = ok ? wu : T(0);
     // clamped into the image (NaN -> 0) so that invalid samples still index real pixels
@@ -281,9 +302,20 @@ inline void select_row_geometry(const Problem<T>& P, const int32_t* vw, Scratch<
   }
 }
 
+// Per-pixel offsets of slot j of row v (compact supports) for row_warp<T, SEL, true>.
+template <typename T>
+inline void compact_row_offsets(const Problem<T>& P, int64_t j, int64_t v, Scratch<T>& sc) {
+  const int32_t* sl = P.slot + (j * P.H + v) * P.W;
+  for (int64_t u = 0; u < P.W; ++u) {
+    sc.sdx[u] = static_cast<int32_t>(P.dx[sl[u]]);
+    sc.sdy[u] = static_cast<int32_t>(P.dy[sl[u]]);
+  }
+}
+
 // SEL: row = (j, n, v) over the per-pixel selected sources P.view[j] (output J x N x H x W);
 // else row = (s, n, v) (output S x N x H x W).
-template <typename T, bool SEL = false>
+// COMPACT: P.Q slots with per-pixel offsets P.slot and weights (Q x H x W), see row_warp.
+template <typename T, bool SEL = false, bool COMPACT = false>
 __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
   const int64_t N = P.N, H = P.H, W = P.W, HW = H * W;
   const int64_t s = row / (N * H);  // SEL: j
@@ -305,9 +337,11 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
   T* yv = sc.yv.data();
   const int Wi = static_cast<int>(W);
   for (int64_t q = 0; q < P.Q; ++q) {
-    if (!row_warp<T, SEL>(P, g, q, v, sc)) continue;
-    const int64_t qy = v + P.dy[q];
-    const int dx = static_cast<int>(P.dx[q]);
+    if constexpr (COMPACT) compact_row_offsets(P, q, v, sc);
+    if (!row_warp<T, SEL, COMPACT>(P, g, q, v, sc)) continue;
+    const int64_t qy = COMPACT ? v : v + P.dy[q];
+    const int dx = COMPACT ? 0 : static_cast<int>(P.dx[q]);
+    const int32_t* ridx = sc.ridx.data();
     const T* ref_row = P.ref + qy * W;
     // gather, branch-free (adaptive sampling makes the valid pattern random): invalid samples
     // read clamped pixels and are zeroed
@@ -317,10 +351,14 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
       const int32_t ox = sc.ox[u], oy = sc.oy[u];
       const T y = ((T(1) - fx) * (T(1) - fy)) * p[0] + (fx * (T(1) - fy)) * p[ox] + ((T(1) - fx) * fy) * p[oy] +
                   (fx * fy) * p[oy + ox];
-      const int ux = std::min(std::max(u + dx, 0), Wi - 1);
       const T m = a[u] != T(0) ? T(1) : T(0);
       yv[u] = y * m;
-      xv[u] = ref_row[ux] * m;
+      if constexpr (COMPACT) {
+        xv[u] = P.ref[ridx[u]] * m;
+      } else {
+        const int ux = std::min(std::max(u + dx, 0), Wi - 1);
+        xv[u] = ref_row[ux] * m;
+      }
     }
     // moments (SIMD; invalid samples add exact zeros)
 #pragma GCC ivdep
@@ -373,6 +411,18 @@ PF_CLONES void correlation_row(const Problem<double>& P, int64_t row, Scratch<do
 }
 PF_CLONES void ncc_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) { ncc_row_impl(P, row, sc); }
 PF_CLONES void ncc_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) { ncc_row_impl(P, row, sc); }
+PF_CLONES void ncc_compact_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
+  ncc_row_impl<float, false, true>(P, row, sc);
+}
+PF_CLONES void ncc_compact_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
+  ncc_row_impl<double, false, true>(P, row, sc);
+}
+PF_CLONES void ncc_sel_compact_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
+  ncc_row_impl<float, true, true>(P, row, sc);
+}
+PF_CLONES void ncc_sel_compact_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
+  ncc_row_impl<double, true, true>(P, row, sc);
+}
 PF_CLONES void ncc_sel_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
   ncc_row_impl<float, true>(P, row, sc);
 }
@@ -430,10 +480,14 @@ template <typename T>
 void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth, const at::Tensor& normal,
               const at::Tensor& kinv, const at::Tensor& geo, const at::Tensor& offsets, const at::Tensor& weights,
               T min_z, T min_var, T min_weight_fraction, T invalid, at::Tensor& out,
-              const at::Tensor* view = nullptr) {
+              const at::Tensor* view = nullptr, const at::Tensor* slot = nullptr) {
   const auto sgeo = unpack_geo<T>(geo);
   const Offsets off(offsets);
   Problem<T> P = make_problem<T>(ref, src, depth, normal, kinv, sgeo, off, weights, out);
+  if (slot != nullptr) {  // compact supports: Q slots per pixel instead of the offset count
+    P.slot = slot->data_ptr<int32_t>();
+    P.Q = slot->size(0);
+  }
   P.C = 1;
   P.G = 1;
   P.min_z = min_z;
@@ -456,9 +510,16 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
 #pragma omp parallel num_threads(nthreads)
   {
     Scratch<T> sc(P.W, 1, true, view != nullptr);
-    if (view != nullptr) {
+    const bool compact = slot != nullptr;
+    if (view != nullptr && compact) {
+#pragma omp for schedule(dynamic, 2)
+      for (int64_t row = 0; row < rows; ++row) ncc_sel_compact_row(P, row, sc);
+    } else if (view != nullptr) {
 #pragma omp for schedule(dynamic, 2)
       for (int64_t row = 0; row < rows; ++row) ncc_sel_row(P, row, sc);
+    } else if (compact) {
+#pragma omp for schedule(dynamic, 2)
+      for (int64_t row = 0; row < rows; ++row) ncc_compact_row(P, row, sc);
     } else {
 #pragma omp for schedule(dynamic, 2)
       for (int64_t row = 0; row < rows; ++row) ncc_row(P, row, sc);
@@ -578,16 +639,26 @@ at::Tensor support_correlation(at::Tensor ref, at::Tensor src, at::Tensor depth,
   return out;
 }
 
+// slot: empty, or (Q', H, W) int32 offset indices per pixel with weights (Q', H, W) (compact
+// supports: only the kept samples of adaptive sampling are warped).
+void check_slot(const at::Tensor& slot, const at::Tensor& weights, int64_t H, int64_t W) {
+  if (slot.numel() == 0) return;
+  TORCH_CHECK(slot.dim() == 3 && slot.size(1) == H && slot.size(2) == W && slot.is_contiguous() &&
+                  slot.scalar_type() == at::kInt && weights.size(0) == slot.size(0),
+              "slot must be a contiguous int32 (Q', H, W) tensor matching the weights");
+}
+
 at::Tensor support_ncc(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal, at::Tensor kinv,
-                       at::Tensor geo, at::Tensor offsets, at::Tensor weights, double min_z, double min_var,
-                       double min_weight_fraction, double invalid) {
+                       at::Tensor geo, at::Tensor offsets, at::Tensor weights, at::Tensor slot, double min_z,
+                       double min_var, double min_weight_fraction, double invalid) {
   TORCH_CHECK(ref.dim() == 2 && src.dim() == 3, "ref (H,W), src (S,Hs,Ws) expected");
   const int64_t S = src.size(0), N = depth.size(0), H = ref.size(0), W = ref.size(1);
+  check_slot(slot, weights, H, W);
   auto out = at::empty({S, N, H, W}, ref.options());
   AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_ncc", [&] {
     ncc_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, static_cast<scalar_t>(min_z),
                        static_cast<scalar_t>(min_var), static_cast<scalar_t>(min_weight_fraction),
-                       static_cast<scalar_t>(invalid), out);
+                       static_cast<scalar_t>(invalid), out, nullptr, slot.numel() ? &slot : nullptr);
   });
   return out;
 }
@@ -596,19 +667,20 @@ at::Tensor support_ncc(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Ten
 // candidate n at pixel p against source view[j, p] only (the wrapper validates the indices).
 at::Tensor support_ncc_selected(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
                                 at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
-                                at::Tensor view, double min_z, double min_var, double min_weight_fraction,
-                                double invalid) {
+                                at::Tensor view, at::Tensor slot, double min_z, double min_var,
+                                double min_weight_fraction, double invalid) {
   TORCH_CHECK(ref.dim() == 2 && src.dim() == 3, "ref (H,W), src (S,Hs,Ws) expected");
   const int64_t N = depth.size(0), H = ref.size(0), W = ref.size(1);
   TORCH_CHECK(view.dim() == 3 && view.size(1) == H && view.size(2) == W && view.is_contiguous() &&
                   view.scalar_type() == at::kInt,
               "view must be a contiguous int32 (J, H, W) tensor");
   TORCH_CHECK(src.numel() < (int64_t(1) << 31), "source image stack too large for int32 indexing");
+  check_slot(slot, weights, H, W);
   auto out = at::empty({view.size(0), N, H, W}, ref.options());
   AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_ncc_selected", [&] {
     ncc_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, static_cast<scalar_t>(min_z),
                        static_cast<scalar_t>(min_var), static_cast<scalar_t>(min_weight_fraction),
-                       static_cast<scalar_t>(invalid), out, &view);
+                       static_cast<scalar_t>(invalid), out, &view, slot.numel() ? &slot : nullptr);
   });
   return out;
 }

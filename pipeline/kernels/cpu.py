@@ -194,6 +194,25 @@ def check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, hw, n
         raise ValueError(f"weights must be ({q}, {h}, {w}), got {tuple(weights.shape)}")
 
 
+def _dense_like(offsets, h, w) -> Tensor:
+    """A (Q, h, w) placeholder with the dense weights' shape (for check_common; no data)."""
+    return torch.empty((offsets.shape[0], h, w), device="meta")
+
+
+def _slot_tensor(slots, weights, offsets, hw) -> Tensor:
+    """Validated int32 (J, H, W) slots (compact supports), or an empty tensor for none."""
+    if slots is None:
+        return torch.empty(0, dtype=torch.int32)
+    h, w = hw
+    if slots.dim() != 3 or tuple(slots.shape[1:]) != (h, w) or slots.dtype.is_floating_point:
+        raise ValueError(f"slots must be an integer (J, {h}, {w}) tensor, got {slots.dtype} {tuple(slots.shape)}")
+    if tuple(weights.shape) != tuple(slots.shape):
+        raise ValueError(f"with slots, weights must be {tuple(slots.shape)}, got {tuple(weights.shape)}")
+    if slots.numel() and (int(slots.min()) < 0 or int(slots.max()) >= offsets.shape[0]):
+        raise ValueError(f"slot indices must lie in [0, {offsets.shape[0]})")
+    return slots.detach().to(torch.int32).contiguous()
+
+
 def source_geometry(K_ref: Tensor, K_src: Tensor, src_T_ref: Tensor, dtype: torch.dtype):
     """(K_ref^-1 flat (9,), geo (S, 12)): per source A = K_src R K_ref^-1 (row-major) and
     b = K_src t, computed in float64 and cast to `dtype`, on the inputs' device."""
@@ -255,7 +274,7 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     return out
 
 
-def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights):
+def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, slots=None):
     """Fused `pipeline.scoring.support_ncc` on CPU tensors (same semantics and constants).
 
     ref_img: (1, H, W) reference intensity in [0, 1]; src_img: (S, 1, Hs, Ws); depth (N, H, W);
@@ -264,6 +283,9 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
     NCC_INVALID where invalid; float32 (float64 when any float input is float64). Samples are
     warped in that dtype; the weighted moments are accumulated in float64 in the plain path's
     order (float32 single-pass variances cancel badly on flat patches). Forward only.
+    slots: optional (J, H, W) indices into offsets with weights (J, H, W): compact supports,
+    the same result as the dense (Q, H, W) weights that scatter them (`scoring.dense_weights`),
+    warping J samples per pixel instead of Q (adaptive sampling at inference).
     """
     from pipeline import scoring
 
@@ -276,7 +298,9 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
     if src_img.dim() != 4 or src_img.shape[1] != 1:
         raise ValueError(f"src_img must be (S, 1, Hs, Ws), got {tuple(src_img.shape)}")
     _, h, w = ref_img.shape
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_img.shape[0])
+    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets,
+                 weights if slots is None else _dense_like(offsets, h, w), (h, w), src_img.shape[0])
+    slot_t = _slot_tensor(slots, weights, offsets, (h, w))
     dt = _float_dtype(ref_img, src_img, depth, normal, weights)
     kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
     with torch.no_grad():
@@ -289,6 +313,7 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
             geo,
             offsets.detach().to(torch.int64).contiguous(),
             weights.detach().to(dt).contiguous(),
+            slot_t,
             MIN_Z,
             float(scoring.NCC_MIN_VAR),
             float(scoring.NCC_MIN_WEIGHT_FRACTION),
@@ -297,10 +322,12 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
     return out
 
 
-def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view):
+def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view,
+                         slots=None):
     """Fused `pipeline.scoring.support_ncc_selected`: the weighted NCC of every candidate against
     per-pixel selected sources only. view: (J, H, W) integer source indices in [0, S). Returns
-    (J, N, H, W); out[j, n, p] equals support_ncc(...)[view[j, p], n, p]. Forward only."""
+    (J, N, H, W); out[j, n, p] equals support_ncc(...)[view[j, p], n, p]. slots: compact supports
+    as in `support_ncc`. Forward only."""
     from pipeline import scoring
 
     ext = load_extension()
@@ -313,7 +340,9 @@ def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_re
         raise ValueError(f"src_img must be (S, 1, Hs, Ws), got {tuple(src_img.shape)}")
     _, h, w = ref_img.shape
     num_src = src_img.shape[0]
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), num_src)
+    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets,
+                 weights if slots is None else _dense_like(offsets, h, w), (h, w), num_src)
+    slot_t = _slot_tensor(slots, weights, offsets, (h, w))
     if view.dim() != 3 or tuple(view.shape[1:]) != (h, w) or view.dtype.is_floating_point:
         raise ValueError(f"view must be an integer (J, {h}, {w}) tensor, got {view.dtype} {tuple(view.shape)}")
     if view.numel() and (int(view.min()) < 0 or int(view.max()) >= num_src):
@@ -331,6 +360,7 @@ def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_re
             offsets.detach().to(torch.int64).contiguous(),
             weights.detach().to(dt).contiguous(),
             view.detach().to(torch.int32).contiguous(),
+            slot_t,
             MIN_Z,
             float(scoring.NCC_MIN_VAR),
             float(scoring.NCC_MIN_WEIGHT_FRACTION),
