@@ -233,9 +233,10 @@ class JobSpec(_Frozen):
 # `spec_from_dict`) wins over the preset. Nested dicts (patchmatch, fusion) merge field by field.
 PRESETS: dict[str, dict[str, Any]] = {
     # Cheaper than `paper`: about half the iterations and fewer sources. All 8 supporting
-    # pixels are kept: with 3 the ncc scorer correlates over 4 samples per pixel and fuses ~15x
-    # fewer points (docs/results.md, middlebury temple), and the fused kernel makes fewer
-    # supports no faster for ncc.
+    # pixels are kept. Adaptive sampling of 3 (paper "Adapt-3"; the fused kernels then warp 10
+    # of the 25 ncc window samples) is faster still, 0.35 against 0.47 s/view on
+    # hololens_000_dev with depth within 1 point at 5 and 10 cm, but fuses half the points on
+    # middlebury temple (docs/results.md); set patchmatch.adaptive_sampling_k: 3 for that.
     "fast": {
         "num_source_views": 4,
         "patchmatch": {
