@@ -7,7 +7,11 @@ depth_gt/NNNNN.png (uint16 mm) on valid GT pixels (a missing prediction is a mis
 Reports fraction within 2/5/10 cm, AbsRel and median absolute error per configuration, and the
 margin over the PatchmatchNet reference (36.0 % within 5 cm, 58.5 % within 10 cm, AbsRel 0.077).
 
-Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,learned,learned+gc]
+Configs: ncc, ncc+gc (paper stages 1/8, 1/4, 1/2 with 8/3/3 iterations), ncc+gc+refine (the
+`quality` preset: plus 2 iterations at 1/2 with geometric consistency on the sources' 1/2 maps),
+learned, learned+gc.
+
+Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc]
        [--frames 19,34,...] [--set key=value ...] (PatchMatchOptions overrides, JSON values)
 Reads cameras with pycolmap (COLMAP (0.5, 0.5) pixel centres converted to (0, 0)); depth range
 per view = 1st/99th percentile of its sparse point depths x 0.75 / x 1.25.
@@ -131,6 +135,10 @@ def build_meta(frames, names, K, T, sparse, size, num_src=4):
 CONFIGS = {
     "ncc": dict(scorer="ncc", geometric_consistency=False),
     "ncc+gc": dict(scorer="ncc", geometric_consistency=True),
+    # the `quality` preset: a 4th stage at 1/2 whose geometric consistency sees the sources'
+    # 1/2-scale maps (ACMM-style final pass)
+    "ncc+gc+refine": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 0.5),
+                          iterations_per_scale=(8, 3, 3, 2)),
     "learned": dict(scorer="learned", geometric_consistency=False),
     "learned+gc": dict(scorer="learned", geometric_consistency=True),
 }
@@ -138,7 +146,7 @@ CONFIGS = {
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--configs", default="ncc,ncc+gc,learned,learned+gc")
+    ap.add_argument("--configs", default="ncc,ncc+gc,ncc+gc+refine,learned,learned+gc")
     ap.add_argument("--frames", default=",".join(str(f) for f in FRAMES))
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave)")
@@ -203,7 +211,7 @@ def main(argv=None) -> int:
               f"{a['abs_rel']:7.3f} {a['median_abs_m']:7.3f} {a['seconds_per_view']:7.2f}")
     ref = REFERENCE
     print(f"{ref['name']:<14} {'':>7} {ref['within_5cm']:7.3f} {ref['within_10cm']:7.3f} {ref['abs_rel']:7.3f}")
-    for key in ("ncc+gc", "ncc+gc+med"):
+    for key in ("ncc+gc", "ncc+gc+med", "ncc+gc+refine", "ncc+gc+refine+med"):
         if key not in results:
             continue
         a = results[key]["all"]

@@ -239,7 +239,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", default="temple,dtu24")
     ap.add_argument("--work", type=Path, default=Path("/tmp/patchflow_real"), help="specs, stores, PLYs")
     ap.add_argument("--images", type=Path, default=REPO / "docs" / "images", help="PNG snapshots")
-    ap.add_argument("--preset", default="none", help="none (the spec defaults), fast, paper or hr")
+    ap.add_argument("--preset", default="none", help="none (the spec defaults), fast, quality, paper or hr")
     ap.add_argument("--dtu-refs", type=int, default=16, help="dtu_scan24 reference views: a cluster grown from view 24 through its source lists")
     ap.add_argument("--dtu-max-size", type=int, default=800, help="dtu_scan24 working size, longest side px")
     ap.add_argument("--overwrite", action="store_true", help="recompute complete outputs")

@@ -192,7 +192,7 @@ def write_demo_job(out_dir: str | Path, preset: str = "fast", *, num_views: int 
     """Render the demo scene into out_dir/scene (COLMAP) and write out_dir/job.yaml.
 
     The job reads `scene/` and writes `job.zarr` next to job.yaml (paths relative to it), local
-    compute, with `preset` ('fast', 'paper', 'hr') applied. Returns the job.yaml path.
+    compute, with `preset` ('fast', 'quality', 'paper', 'hr') applied. Returns the job.yaml path.
     """
     from service.spec import apply_preset, spec_from_dict, spec_to_yaml
 

@@ -267,6 +267,21 @@ PRESETS: dict[str, dict[str, Any]] = {
             "upsample_median": True,
         },
     },
+    # ncc with a refinement stage: after the paper's 1/8, 1/4, 1/2 stages, two more iterations
+    # at 1/2 whose geometric consistency uses the sources' 1/2-scale maps (ACMM's final
+    # geometric-consistency pass) instead of their 1/4-scale ones. hololens_000_dev: +2.0 points
+    # within 5 cm and +2.2 within 10 cm over 8/3/3, for about 25 % more time (docs/results.md).
+    "quality": {
+        "patchmatch": {
+            "scales": (0.125, 0.25, 0.5, 0.5),
+            "iterations_per_scale": (8, 3, 3, 2),
+            "scorer": "ncc",
+            "num_selected_views": 3,
+            "geometric_consistency": True,
+            "adaptive_sampling_k": 8,
+        },
+        "fusion": {"upsample_median": True},
+    },
     # Paper high-resolution setting: 3200 px longest side (ETH3D 3200x2112).
     "hr": {
         "num_source_views": 10,

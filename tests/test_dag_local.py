@@ -201,6 +201,20 @@ def test_cancel_mid_run_keeps_finished_work(scene_dir, tmp_path, shared_ray):
     assert sum(again["skipped"].values()) >= len(done)
 
 
+def test_refinement_stage_at_the_same_scale(scene_dir, tmp_path, shared_ray):
+    """A last stage at the previous stage's scale (the `quality` preset's refinement): its
+    geometric consistency reads the sources' maps of that same scale; the job completes."""
+    spec = tiny_spec(scene_dir, tmp_path / "job.zarr",
+                     patchmatch={"scales": [0.25, 0.5, 1.0, 1.0], "iterations_per_scale": [2, 1, 1, 1]})
+    summary = run_job(spec, progress=False)
+    assert summary["state"] == "done" and summary["counts"]["stage3"] == 4
+    store = JobStore.open(spec.output.store)
+    a, b = store.read_maps(2, 0), store.read_maps(3, 0)
+    assert a.depth.shape == b.depth.shape
+    assert not np.array_equal(a.depth.numpy(), b.depth.numpy())  # it refined something
+    assert Path(summary["ply"]).is_file()
+
+
 def test_task_graph_has_no_stage_barrier():
     """Stage k of view i waits for stage k-1 of i and of its sources only."""
     pairs = np.array([[1, -1], [0, 2], [1, 3], [2, -1], [5, -1], [4, -1]])
