@@ -270,7 +270,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # ncc with a refinement stage: after the paper's 1/8, 1/4, 1/2 stages, two more iterations
     # at 1/2 whose geometric consistency uses the sources' 1/2-scale maps (ACMM's final
     # geometric-consistency pass) instead of their 1/4-scale ones. hololens_000_dev: +2.0 points
-    # within 5 cm and +2.2 within 10 cm over 8/3/3, for about 25 % more time (docs/results.md).
+    # within 5 cm and +2.2 within 10 cm over 8/3/3, for about 40 % more time (docs/results.md).
     "quality": {
         "patchmatch": {
             "scales": (0.125, 0.25, 0.5, 0.5),
