@@ -35,6 +35,7 @@ from .scoring import (
     bilateral_weights,
     compact_ncc_fns,
     correlation_fn,
+    correlation_selected_fn,
     dense_weights,
     learned_score,
     ncc_fn,
@@ -556,9 +557,19 @@ def patchmatch_iteration(
         pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None],
                              ncc_to_score(ncc_rest, o.score_max)], dim=1)  # k x N x H x W
     else:
-        pho, corr0 = photometric_scores(ctx, cd, cn, weights, need_corr=True)
-        sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=sample, generator=generator)
-        pho_sel = _gather_views(pho, sel.selected)
+        # learned: the same split; the MLP also runs only on the selected views' correlations
+        pho0, corr0 = photometric_scores(ctx, cd[:1], cn[:1], weights, need_corr=True)
+        sel = select_views(ctx, pho0[:, 0], corr0, depth, normal, sample=sample, generator=generator)
+        model = ctx.model
+        grad = torch.is_grad_enabled() and (
+            weights.requires_grad or ctx.ref.requires_grad or ctx.src.requires_grad
+            or any(p.requires_grad for p in model.parameters())
+        )
+        fn = correlation_selected_fn(cd.device, o.fused_kernel, needs_grad=grad)
+        corr_rest = fn(ctx.ref, ctx.src, cd[1:], cn[1:], ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets,
+                       weights, model.num_groups, sel.selected)
+        pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None],
+                             learned_score(model, corr_rest)], dim=1)  # k x N x H x W
     total = pho_sel
     geo = geometric_errors(ctx, cd)
     if geo is not None:

@@ -216,6 +216,32 @@ def support_correlation(
     return out
 
 
+def support_correlation_selected(
+    ref_feat: Tensor,
+    src_feat: Tensor,
+    depth: Tensor,
+    normal: Tensor,
+    K_ref: Tensor,
+    K_src: Tensor,
+    src_T_ref: Tensor,
+    offsets: Tensor,
+    weights: Tensor,
+    groups: int,
+    view: Tensor,
+    corr: Callable | None = None,
+) -> Tensor:
+    """`support_correlation` against per-pixel selected sources only: view (J, H, W) integer
+    source indices in [0, S); returns (J, N, G, H, W), out[j, n, :, p] =
+    support_correlation(...)[view[j, p], n, :, p]. This plain version computes all S sources
+    (with `corr`, default `support_correlation`) and gathers, so it stays differentiable; the
+    fused CPU kernel warps only the selected ones."""
+    full = (corr or support_correlation)(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets,
+                                         weights, groups)
+    S, N, G, H, W = full.shape
+    idx = view.long()[:, None, None].expand(-1, N, G, -1, -1)
+    return full.gather(0, idx)
+
+
 def support_ncc(
     ref_img: Tensor,
     src_img: Tensor,
@@ -448,6 +474,17 @@ def ncc_fn(device, fused_kernel: str = "auto"):
     return _kernel("get_support_ncc", device, fused_kernel) or support_ncc
 
 
+def correlation_selected_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
+    """`support_correlation_selected` implementation: the fused CPU kernel when allowed and no
+    gradient is needed, else the plain gather over `correlation_fn`'s full result."""
+    if not needs_grad:
+        fn = _kernel("get_support_correlation_selected", device, fused_kernel)
+        if fn is not None:
+            return fn
+    return functools.partial(support_correlation_selected,
+                             corr=correlation_fn(device, fused_kernel, needs_grad=needs_grad))
+
+
 def ncc_selected_fn(device, fused_kernel: str = "auto"):
     """`support_ncc_selected` implementation: the fused per-pixel-source kernel where it exists
     (CPU), else the plain gather over the full result of `ncc_fn` (fused full NCC on CUDA)."""
@@ -479,6 +516,7 @@ def reprojection_fn(device, fused_kernel: str = "auto", needs_grad: bool = False
 __all__ = [
     "support_offsets",
     "support_correlation",
+    "support_correlation_selected",
     "support_ncc",
     "support_ncc_selected",
     "bilateral_weights",
@@ -490,6 +528,7 @@ __all__ = [
     "ncc_to_score",
     "learned_score",
     "correlation_fn",
+    "correlation_selected_fn",
     "ncc_fn",
     "ncc_selected_fn",
     "reprojection_fn",

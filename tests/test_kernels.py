@@ -189,6 +189,27 @@ def test_ncc_selected_views_match_the_full_result(device, dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_correlation_selected_views_match_the_full_result(device, dtype):
+    """Correlation against per-pixel selected sources = the full result gathered there; the
+    plain (gradient) path gives the same."""
+    p = make_problem(32, S=4, N=3, C=16, G=4, H=12, W=15, dtype=dtype)
+    args = corr_args(p, device)
+    g = torch.Generator().manual_seed(4)
+    view = torch.stack([torch.randperm(4, generator=g)[:2] for _ in range(12 * 15)], -1).reshape(2, 12, 15).to(device)
+    got = scoring.correlation_selected_fn(device, "on")(*args, view)
+    assert got.shape == (2, 3, 4, 12, 15)
+    want = scoring.support_correlation(*to_dtype(args, torch.float64)).gather(0, view[:, None, None].expand(-1, 3, 4, -1, -1))
+    rtol, frac = exact_tolerance(device) if dtype == torch.float64 else (1e-4, 2e-3)
+    assert_mostly_close(got, want, rtol, frac, "correlation selected")
+    plain = scoring.correlation_selected_fn(device, "on", needs_grad=True)(*args, view)
+    assert_mostly_close(plain, want, 1e-9 if dtype == torch.float64 else 1e-4, 0.0 if dtype == torch.float64 else 2e-3,
+                        "correlation selected plain")
+    if torch.device(device).type == "cpu":
+        with pytest.raises(ValueError, match="view indices"):
+            scoring.correlation_selected_fn(device, "on")(*args, torch.full((1, 12, 15), 7))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_compact_supports_match_dense_weights(dtype):
     """Adaptive sampling as compact slots (only the drawn samples warped) = the dense weights
     with zeros elsewhere, for the full and the selected-view NCC, fused and plain."""

@@ -229,6 +229,18 @@ __attribute__((always_inline)) inline bool row_warp(const Problem<T>& P, const S
   return true;
 }
 
+// Per-pixel geometry rows of the selected sources vw (length W) for row_warp<T, true>.
+template <typename T>
+inline void select_row_geometry(const Problem<T>& P, const int32_t* vw, Scratch<T>& sc) {
+  const int64_t W = P.W;
+  const int32_t plane = static_cast<int32_t>(P.Hs * P.Ws);
+  for (int64_t u = 0; u < W; ++u) {
+    const T* g = P.geo_flat + 12 * vw[u];
+    for (int k = 0; k < 12; ++k) sc.gsel[k * W + u] = g[k];
+    sc.base[u] = vw[u] * plane;
+  }
+}
+
 // acc[c] += r[c] * (w00 p00[c] + w01 p01[c] + w10 p10[c] + w11 p11[c]) for c < C (CC = C when
 // known at compile time, else 0 and the runtime C).
 template <typename T, int CC>
@@ -247,19 +259,21 @@ __attribute__((always_inline)) inline void channel_madd(T* __restrict acc, const
 // Group-wise correlation of one row:
 // out[s, n, g, v, u] = sum_q a_q(u) mean_{c in g} ref[c](q) src[s, c](q'), accumulated per
 // channel and reduced to groups once per pixel.
-template <typename T, int CC>
+// SEL: row = (j, n, v) over the per-pixel selected sources P.view[j] (output J x N x G x H x W).
+template <typename T, int CC, bool SEL = false>
 __attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
   const int64_t N = P.N, H = P.H, W = P.W, C = P.C, G = P.G, HW = H * W;
-  const int64_t s = row / (N * H);
+  const int64_t s = row / (N * H);  // SEL: j
   const int64_t n = (row / H) % N;
   const int64_t v = row % H;
-  const SourceGeo<T>& g = P.geo[s];
-  const T* src_s = P.src + s * P.Hs * P.Ws * C;
+  const SourceGeo<T>& g = P.geo[SEL ? 0 : s];
+  const T* src_s = SEL ? P.src : P.src + s * P.Hs * P.Ws * C;
+  if constexpr (SEL) select_row_geometry(P, P.view + s * HW + v * W, sc);
   row_planes(P, n, v, sc);
   T* acc = sc.acc.data();
   std::fill(sc.acc.begin(), sc.acc.end(), T(0));
   for (int64_t q = 0; q < P.Q; ++q) {
-    if (!row_warp(P, g, q, v, sc)) continue;
+    if (!row_warp<T, SEL>(P, g, q, v, sc)) continue;
     const int64_t qy = v + P.dy[q], dx = P.dx[q];
     const T* ref_row = P.ref + qy * W * C;
     for (int64_t u = 0; u < W; ++u) {
@@ -290,18 +304,6 @@ __attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>
 // ---------------------------------------------------------------------------------------------
 // Weighted NCC of one row (formula and accumulation order of `pipeline.scoring.support_ncc`;
 // moments in double: the single-pass variance E[x^2] - E[x]^2 cancels badly in float32).
-// Per-pixel geometry rows of the selected sources vw (length W) for row_warp<T, true>.
-template <typename T>
-inline void select_row_geometry(const Problem<T>& P, const int32_t* vw, Scratch<T>& sc) {
-  const int64_t W = P.W;
-  const int32_t plane = static_cast<int32_t>(P.Hs * P.Ws);
-  for (int64_t u = 0; u < W; ++u) {
-    const T* g = P.geo_flat + 12 * vw[u];
-    for (int k = 0; k < 12; ++k) sc.gsel[k * W + u] = g[k];
-    sc.base[u] = vw[u] * plane;
-  }
-}
-
 // Per-pixel offsets of slot j of row v (compact supports) for row_warp<T, SEL, true>.
 template <typename T>
 inline void compact_row_offsets(const Problem<T>& P, int64_t j, int64_t v, Scratch<T>& sc) {
@@ -392,14 +394,14 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
   }
 }
 
-template <typename T>
+template <typename T, bool SEL = false>
 __attribute__((always_inline)) inline void correlation_row_any(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
   switch (P.C) {
-    case 8: return correlation_row_impl<T, 8>(P, row, sc);
-    case 16: return correlation_row_impl<T, 16>(P, row, sc);
-    case 32: return correlation_row_impl<T, 32>(P, row, sc);
-    case 64: return correlation_row_impl<T, 64>(P, row, sc);
-    default: return correlation_row_impl<T, 0>(P, row, sc);
+    case 8: return correlation_row_impl<T, 8, SEL>(P, row, sc);
+    case 16: return correlation_row_impl<T, 16, SEL>(P, row, sc);
+    case 32: return correlation_row_impl<T, 32, SEL>(P, row, sc);
+    case 64: return correlation_row_impl<T, 64, SEL>(P, row, sc);
+    default: return correlation_row_impl<T, 0, SEL>(P, row, sc);
   }
 }
 
@@ -408,6 +410,12 @@ PF_CLONES void correlation_row(const Problem<float>& P, int64_t row, Scratch<flo
 }
 PF_CLONES void correlation_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
   correlation_row_any(P, row, sc);
+}
+PF_CLONES void correlation_sel_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
+  correlation_row_any<float, true>(P, row, sc);
+}
+PF_CLONES void correlation_sel_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
+  correlation_row_any<double, true>(P, row, sc);
 }
 PF_CLONES void ncc_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) { ncc_row_impl(P, row, sc); }
 PF_CLONES void ncc_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) { ncc_row_impl(P, row, sc); }
@@ -459,20 +467,30 @@ template <typename T>
 void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
                       const at::Tensor& normal, const at::Tensor& kinv, const at::Tensor& geo,
                       const at::Tensor& offsets, const at::Tensor& weights, int64_t G, T min_z,
-                      at::Tensor& out) {
+                      at::Tensor& out, const at::Tensor* view = nullptr) {
   const auto sgeo = unpack_geo<T>(geo);
   const Offsets off(offsets);
   Problem<T> P = make_problem<T>(ref, src, depth, normal, kinv, sgeo, off, weights, out);
   P.C = ref.size(2);
   P.G = G;
   P.min_z = min_z;
-  const int64_t rows = P.S * P.N * P.H;
+  if (view != nullptr) {
+    P.view = view->data_ptr<int32_t>();
+    P.J = view->size(0);
+    P.geo_flat = geo.data_ptr<T>();
+  }
+  const int64_t rows = (view != nullptr ? P.J : P.S) * P.N * P.H;
   const int nthreads = std::max(1, at::get_num_threads());
 #pragma omp parallel num_threads(nthreads)
   {
-    Scratch<T> sc(P.W, P.C, false);
+    Scratch<T> sc(P.W, P.C, false, view != nullptr);
+    if (view != nullptr) {
 #pragma omp for schedule(dynamic, 2)
-    for (int64_t row = 0; row < rows; ++row) correlation_row(P, row, sc);
+      for (int64_t row = 0; row < rows; ++row) correlation_sel_row(P, row, sc);
+    } else {
+#pragma omp for schedule(dynamic, 2)
+      for (int64_t row = 0; row < rows; ++row) correlation_row(P, row, sc);
+    }
   }
 }
 
@@ -648,6 +666,27 @@ void check_slot(const at::Tensor& slot, const at::Tensor& weights, int64_t H, in
               "slot must be a contiguous int32 (Q', H, W) tensor matching the weights");
 }
 
+// view: (J, H, W) int32 source index per pixel; src (S, Hs, Ws, C) all sources channel-last.
+// Returns (J, N, G, H, W): the correlation of candidate n at pixel p with source view[j, p].
+at::Tensor support_correlation_selected(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
+                                        at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
+                                        at::Tensor view, int64_t G, double min_z) {
+  TORCH_CHECK(ref.dim() == 3 && src.dim() == 4, "ref (H,W,C), src (S,Hs,Ws,C) expected");
+  TORCH_CHECK(G >= 1 && ref.size(2) % G == 0, "C must be divisible by G");
+  const int64_t N = depth.size(0), H = ref.size(0), W = ref.size(1);
+  TORCH_CHECK(view.dim() == 3 && view.size(1) == H && view.size(2) == W && view.is_contiguous() &&
+                  view.scalar_type() == at::kInt,
+              "view must be a contiguous int32 (J, H, W) tensor");
+  TORCH_CHECK(src.size(0) * src.size(1) * src.size(2) < (int64_t(1) << 31),
+              "source stack too large for int32 pixel indexing");
+  auto out = at::empty({view.size(0), N, G, H, W}, ref.options());
+  AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_correlation_selected", [&] {
+    correlation_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, G,
+                               static_cast<scalar_t>(min_z), out, &view);
+  });
+  return out;
+}
+
 at::Tensor support_ncc(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal, at::Tensor kinv,
                        at::Tensor geo, at::Tensor offsets, at::Tensor weights, at::Tensor slot, double min_z,
                        double min_var, double min_weight_fraction, double invalid) {
@@ -690,6 +729,8 @@ at::Tensor support_ncc_selected(at::Tensor ref, at::Tensor src, at::Tensor depth
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("support_correlation", &support_correlation,
         "Fused supporting-pixel group-wise correlation (S, N, G, H, W), forward only");
+  m.def("support_correlation_selected", &support_correlation_selected,
+        "Fused group-wise correlation (J, N, G, H, W) against per-pixel selected sources, forward only");
   m.def("support_ncc", &support_ncc, "Fused supporting-pixel weighted NCC (S, N, H, W), forward only");
   m.def("support_ncc_selected", &support_ncc_selected,
         "Fused weighted NCC (J, N, H, W) against per-pixel selected sources, forward only");

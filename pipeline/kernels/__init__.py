@@ -76,6 +76,15 @@ def get_support_ncc(device) -> Callable | None:
     return _get("support_ncc", device)
 
 
+def get_support_correlation_selected(device) -> Callable | None:
+    """Fused `support_correlation_selected(ref_feat, src_feat, depth, normal, K_ref, K_src,
+    src_T_ref, offsets, weights, groups, view) -> (J, N, G, H, W)` for CPU tensors, or None (on
+    CUDA the engine gathers from the full fused result)."""
+    if _device_type(device) != "cpu":
+        return None
+    return _get("support_correlation_selected", device)
+
+
 def get_support_ncc_selected(device) -> Callable | None:
     """Fused `support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref,
     offsets, weights, view) -> (J, N, H, W)` (NCC against per-pixel selected sources only) for
@@ -97,6 +106,7 @@ def get_reprojection_error(device) -> Callable | None:
 
 __all__ = [
     "get_support_correlation",
+    "get_support_correlation_selected",
     "get_support_ncc",
     "get_support_ncc_selected",
     "get_reprojection_error",

@@ -274,6 +274,55 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     return out
 
 
+def _check_view(view, hw, num_src) -> Tensor:
+    """Validated int32 (J, H, W) per-pixel source indices."""
+    h, w = hw
+    if view.dim() != 3 or tuple(view.shape[1:]) != (h, w) or view.dtype.is_floating_point:
+        raise ValueError(f"view must be an integer (J, {h}, {w}) tensor, got {view.dtype} {tuple(view.shape)}")
+    if view.numel() and (int(view.min()) < 0 or int(view.max()) >= num_src):
+        raise ValueError(f"view indices must lie in [0, {num_src})")
+    return view.detach().to(torch.int32).contiguous()
+
+
+def support_correlation_selected(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights,
+                                 groups, view):
+    """Fused `pipeline.scoring.support_correlation_selected`: (J, N, G, H, W) correlations of
+    every candidate against the per-pixel selected sources view (J, H, W) only; out[j, n, :, p]
+    equals support_correlation(...)[view[j, p], n, :, p]. Forward only. All sources are held
+    channel-last at once (S x Hs x Ws x C)."""
+    ext = load_extension()
+    if ext is None:
+        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
+    _check_no_grad(ref_feat, src_feat, depth, normal, weights)
+    if ref_feat.dim() != 3 or src_feat.dim() != 4 or src_feat.shape[1] != ref_feat.shape[0]:
+        raise ValueError(
+            f"ref_feat (C, H, W) and src_feat (S, C, Hs, Ws) expected, got {tuple(ref_feat.shape)} "
+            f"and {tuple(src_feat.shape)}"
+        )
+    c, h, w = ref_feat.shape
+    groups = int(groups)
+    if groups < 1 or c % groups:
+        raise ValueError(f"groups={groups} must divide C={c}")
+    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_feat.shape[0])
+    view_t = _check_view(view, (h, w), src_feat.shape[0])
+    dt = _float_dtype(ref_feat, src_feat, depth, normal, weights)
+    kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
+    with torch.no_grad():
+        return ext.support_correlation_selected(
+            ref_feat.detach().to(dt).permute(1, 2, 0).contiguous(),
+            src_feat.detach().to(dt).permute(0, 2, 3, 1).contiguous(),
+            depth.detach().to(dt).contiguous(),
+            normal.detach().to(dt).contiguous(),
+            kinv,
+            geo,
+            offsets.detach().to(torch.int64).contiguous(),
+            weights.detach().to(dt).contiguous(),
+            view_t,
+            groups,
+            MIN_Z,
+        )
+
+
 def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, slots=None):
     """Fused `pipeline.scoring.support_ncc` on CPU tensors (same semantics and constants).
 
