@@ -194,6 +194,21 @@ def check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, hw, n
         raise ValueError(f"weights must be ({q}, {h}, {w}), got {tuple(weights.shape)}")
 
 
+def check_features(ref_feat: Tensor, src_feat: Tensor, groups) -> tuple[int, int, int, int]:
+    """Validate (C, H, W) reference and (S, C, Hs, Ws) source features and G | C; returns
+    (C, H, W, G)."""
+    if ref_feat.dim() != 3 or src_feat.dim() != 4 or src_feat.shape[1] != ref_feat.shape[0]:
+        raise ValueError(
+            f"ref_feat (C, H, W) and src_feat (S, C, Hs, Ws) expected, got {tuple(ref_feat.shape)} "
+            f"and {tuple(src_feat.shape)}"
+        )
+    c, h, w = ref_feat.shape
+    g = int(groups)
+    if g < 1 or c % g:
+        raise ValueError(f"groups={g} must divide C={c}")
+    return c, h, w, g
+
+
 def _dense_like(offsets, h, w) -> Tensor:
     """A (Q, h, w) placeholder with the dense weights' shape (for check_common; no data)."""
     return torch.empty((offsets.shape[0], h, w), device="meta")
@@ -234,6 +249,17 @@ def _float_dtype(*tensors: Tensor) -> torch.dtype:
 # public wrappers (CPU tensors)
 
 
+def _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, groups):
+    """The loaded extension and the validated (H, W, G) of a correlation call."""
+    ext = load_extension()
+    if ext is None:
+        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
+    _check_no_grad(ref_feat, src_feat, depth, normal, weights)
+    _, h, w, groups = check_features(ref_feat, src_feat, groups)
+    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_feat.shape[0])
+    return ext, h, w, groups
+
+
 def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, groups):
     """Fused `pipeline.scoring.support_correlation` on CPU tensors (same semantics).
 
@@ -243,20 +269,8 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     Returns (S, N, G, H, W) in float32 (float64 when any float input is float64).
     Computes in that dtype with accumulators of that dtype; forward only.
     """
-    ext = load_extension()
-    if ext is None:
-        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
-    _check_no_grad(ref_feat, src_feat, depth, normal, weights)
-    if ref_feat.dim() != 3 or src_feat.dim() != 4 or src_feat.shape[1] != ref_feat.shape[0]:
-        raise ValueError(
-            f"ref_feat (C, H, W) and src_feat (S, C, Hs, Ws) expected, got {tuple(ref_feat.shape)} "
-            f"and {tuple(src_feat.shape)}"
-        )
-    c, h, w = ref_feat.shape
-    groups = int(groups)
-    if groups < 1 or c % groups:
-        raise ValueError(f"groups={groups} must divide C={c}")
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_feat.shape[0])
+    ext, h, w, groups = _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref,
+                                              offsets, weights, groups)
     dt = _float_dtype(ref_feat, src_feat, depth, normal, weights)
     kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
     n_src = src_feat.shape[0]
@@ -290,20 +304,8 @@ def support_correlation_selected(ref_feat, src_feat, depth, normal, K_ref, K_src
     every candidate against the per-pixel selected sources view (J, H, W) only; out[j, n, :, p]
     equals support_correlation(...)[view[j, p], n, :, p]. Forward only. All sources are held
     channel-last at once (S x Hs x Ws x C)."""
-    ext = load_extension()
-    if ext is None:
-        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
-    _check_no_grad(ref_feat, src_feat, depth, normal, weights)
-    if ref_feat.dim() != 3 or src_feat.dim() != 4 or src_feat.shape[1] != ref_feat.shape[0]:
-        raise ValueError(
-            f"ref_feat (C, H, W) and src_feat (S, C, Hs, Ws) expected, got {tuple(ref_feat.shape)} "
-            f"and {tuple(src_feat.shape)}"
-        )
-    c, h, w = ref_feat.shape
-    groups = int(groups)
-    if groups < 1 or c % groups:
-        raise ValueError(f"groups={groups} must divide C={c}")
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_feat.shape[0])
+    ext, h, w, groups = _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref,
+                                              offsets, weights, groups)
     view_t = _check_view(view, (h, w), src_feat.shape[0])
     dt = _float_dtype(ref_feat, src_feat, depth, normal, weights)
     kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
@@ -336,39 +338,7 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
     the same result as the dense (Q, H, W) weights that scatter them (`scoring.dense_weights`),
     warping J samples per pixel instead of Q (adaptive sampling at inference).
     """
-    from pipeline import scoring
-
-    ext = load_extension()
-    if ext is None:
-        raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
-    _check_no_grad(ref_img, src_img, depth, normal, weights)
-    if ref_img.dim() != 3 or ref_img.shape[0] != 1:
-        raise ValueError(f"ref_img must be (1, H, W), got {tuple(ref_img.shape)}")
-    if src_img.dim() != 4 or src_img.shape[1] != 1:
-        raise ValueError(f"src_img must be (S, 1, Hs, Ws), got {tuple(src_img.shape)}")
-    _, h, w = ref_img.shape
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets,
-                 weights if slots is None else _dense_like(offsets, h, w), (h, w), src_img.shape[0])
-    slot_t = _slot_tensor(slots, weights, offsets, (h, w))
-    dt = _float_dtype(ref_img, src_img, depth, normal, weights)
-    kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
-    with torch.no_grad():
-        out = ext.support_ncc(
-            ref_img.detach().to(dt)[0].contiguous(),
-            src_img.detach().to(dt)[:, 0].contiguous(),
-            depth.detach().to(dt).contiguous(),
-            normal.detach().to(dt).contiguous(),
-            kinv,
-            geo,
-            offsets.detach().to(torch.int64).contiguous(),
-            weights.detach().to(dt).contiguous(),
-            slot_t,
-            MIN_Z,
-            float(scoring.NCC_MIN_VAR),
-            float(scoring.NCC_MIN_WEIGHT_FRACTION),
-            float(scoring.NCC_INVALID),
-        )
-    return out
+    return _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, None, slots)
 
 
 def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view,
@@ -377,6 +347,12 @@ def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_re
     per-pixel selected sources only. view: (J, H, W) integer source indices in [0, S). Returns
     (J, N, H, W); out[j, n, p] equals support_ncc(...)[view[j, p], n, p]. slots: compact supports
     as in `support_ncc`. Forward only."""
+    return _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view, slots)
+
+
+def _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view, slots):
+    """Validate, convert and call the extension's support_ncc (view None) or
+    support_ncc_selected."""
     from pipeline import scoring
 
     ext = load_extension()
@@ -392,14 +368,11 @@ def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_re
     check_common(depth, normal, K_ref, K_src, src_T_ref, offsets,
                  weights if slots is None else _dense_like(offsets, h, w), (h, w), num_src)
     slot_t = _slot_tensor(slots, weights, offsets, (h, w))
-    if view.dim() != 3 or tuple(view.shape[1:]) != (h, w) or view.dtype.is_floating_point:
-        raise ValueError(f"view must be an integer (J, {h}, {w}) tensor, got {view.dtype} {tuple(view.shape)}")
-    if view.numel() and (int(view.min()) < 0 or int(view.max()) >= num_src):
-        raise ValueError(f"view indices must lie in [0, {num_src})")
+    view_t = None if view is None else _check_view(view, (h, w), num_src)
     dt = _float_dtype(ref_img, src_img, depth, normal, weights)
     kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
     with torch.no_grad():
-        out = ext.support_ncc_selected(
+        args = [
             ref_img.detach().to(dt)[0].contiguous(),
             src_img.detach().to(dt)[:, 0].contiguous(),
             depth.detach().to(dt).contiguous(),
@@ -408,14 +381,12 @@ def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_re
             geo,
             offsets.detach().to(torch.int64).contiguous(),
             weights.detach().to(dt).contiguous(),
-            view.detach().to(torch.int32).contiguous(),
-            slot_t,
-            MIN_Z,
-            float(scoring.NCC_MIN_VAR),
-            float(scoring.NCC_MIN_WEIGHT_FRACTION),
-            float(scoring.NCC_INVALID),
-        )
-    return out
+        ]
+        consts = (MIN_Z, float(scoring.NCC_MIN_VAR), float(scoring.NCC_MIN_WEIGHT_FRACTION),
+                  float(scoring.NCC_INVALID))
+        if view_t is None:
+            return ext.support_ncc(*args, slot_t, *consts)
+        return ext.support_ncc_selected(*args, view_t, slot_t, *consts)
 
 
 def reprojection_error(

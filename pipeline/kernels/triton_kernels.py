@@ -17,7 +17,7 @@ from torch import Tensor
 
 from pipeline.geometry import MIN_Z
 
-from .cpu import _check_no_grad, _float_dtype, check_common, source_geometry
+from .cpu import _check_no_grad, _float_dtype, check_common, check_features, source_geometry
 
 try:  # optional dependency
     import triton
@@ -299,16 +299,8 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     (S, N, G, H, W); computed and returned in float32). Forward only."""
     _require()
     _check_no_grad(ref_feat, src_feat, depth, normal, weights)
-    if ref_feat.dim() != 3 or src_feat.dim() != 4 or src_feat.shape[1] != ref_feat.shape[0]:
-        raise ValueError(
-            f"ref_feat (C, H, W) and src_feat (S, C, Hs, Ws) expected, got {tuple(ref_feat.shape)} "
-            f"and {tuple(src_feat.shape)}"
-        )
-    c, h, w = ref_feat.shape
+    c, h, w, G = check_features(ref_feat, src_feat, groups)
     S, _, hs, ws = src_feat.shape
-    G = int(groups)
-    if G < 1 or c % G:
-        raise ValueError(f"groups={G} must divide C={c}")
     check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), S)
     N, Q = depth.shape[0], offsets.shape[0]
     f32 = torch.float32
