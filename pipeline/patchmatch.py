@@ -42,6 +42,7 @@ from .scoring import (
     ncc_selected_fn,
     ncc_to_score,
     reprojection_fn,
+    reprojection_selected_fn,
     support_offsets,
 )
 from .types import SceneMeta, StageMaps, StageProblem, ViewTensors
@@ -151,6 +152,7 @@ class StageContext:
     K_src_map: list[Tensor | None] = field(default_factory=list)
     model: object = None
     _propagation: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
+    _stacked_maps: tuple | None = field(default=None, repr=False)
 
     def propagation_tables(self) -> tuple[Tensor, Tensor]:
         """(index (P, H*W) int64 flat source pixel of each PROPAGATION_OFFSETS neighbour, border
@@ -166,6 +168,17 @@ class StageContext:
             rays = self.rays.reshape(3, -1)[:, index].reshape(3, len(PROPAGATION_OFFSETS), self.H, self.W)
             self._propagation = (index, rays.transpose(0, 1).contiguous())
         return self._propagation
+
+    def stacked_source_maps(self) -> tuple[Tensor, Tensor] | None:
+        """(maps (S, Hm, Wm), K_maps (S, 3, 3)): the sources' previous-stage depth maps stacked,
+        or None when one is missing (the per-source path then skips it) or their sizes differ.
+        Built once per stage."""
+        if self._stacked_maps is None:
+            maps, Ks = list(self.src_depth), list(self.K_src_map)
+            ok = (len(maps) == self.num_sources and all(m is not None for m in maps)
+                  and all(k is not None for k in Ks) and len({tuple(m.shape) for m in maps}) == 1)
+            self._stacked_maps = (torch.stack(maps), torch.stack(Ks)) if ok else ()
+        return self._stacked_maps or None
 
     @property
     def num_sources(self) -> int:
@@ -354,13 +367,25 @@ def photometric_scores(
     return score, (corr[:, 0] if need_corr else None)
 
 
-def geometric_errors(ctx: StageContext, depth: Tensor) -> Tensor | None:
+def geometric_errors(ctx: StageContext, depth: Tensor, selected: Tensor | None = None) -> Tensor | None:
     """Capped forward-backward reprojection errors min(E_i, G_max) (S, N, H, W) of candidate
     depths (N, H, W) through the sources' previous-stage depth (G_max where missing/invalid), or
-    None when geometric consistency is off for this stage."""
+    None when geometric consistency is off for this stage. With selected (k, H, W) per-pixel
+    source indices: (k, N, H, W) through those sources only (the fused CPU kernel computes just
+    those when every source has a map of one size; otherwise all are computed and gathered)."""
     if not ctx.use_geometric:
         return None
     gmax = ctx.options.geometric_max_px
+    if selected is not None:
+        needs_grad = torch.is_grad_enabled() and depth.requires_grad
+        fn = reprojection_selected_fn(depth.device, ctx.options.fused_kernel, needs_grad=needs_grad)
+        stacked = ctx.stacked_source_maps() if fn is not None else None
+        if stacked is None:
+            return _gather_views(geometric_errors(ctx, depth), selected)
+        maps, K_maps = stacked
+        e = fn(depth, ctx.K_ref, ctx.K_src, ctx.src_T_ref, maps, selected, K_src_map=K_maps,
+               mode=ctx.options.geometric_sampling, invalid_value=gmax)
+        return e.clamp_max(gmax)
     fn = reprojection_fn(depth.device, ctx.options.fused_kernel,
                          needs_grad=torch.is_grad_enabled() and depth.requires_grad)
     out = []
@@ -571,9 +596,9 @@ def patchmatch_iteration(
         pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None],
                              learned_score(model, corr_rest)], dim=1)  # k x N x H x W
     total = pho_sel
-    geo = geometric_errors(ctx, cd)
+    geo = geometric_errors(ctx, cd, sel.selected)  # k x N x H x W
     if geo is not None:
-        total = total + geometric_weight(o) * _gather_views(geo, sel.selected)
+        total = total + geometric_weight(o) * geo
     vis_sel = sel.visibility.gather(0, sel.selected)  # k x H x W
     score = (vis_sel[:, None] * total).sum(dim=0)  # N x H x W
     cand_lp = None

@@ -505,6 +505,14 @@ def compact_ncc_fns(device, fused_kernel: str = "auto"):
     return full, sel
 
 
+def reprojection_selected_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
+    """Fused reprojection error through per-pixel selected sources (CPU kernel), or None (the
+    engine then computes all sources with `reprojection_fn` and gathers)."""
+    if needs_grad:
+        return None
+    return _kernel("get_reprojection_error_selected", device, fused_kernel)
+
+
 def reprojection_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
     """`geometry.reprojection_error` implementation to use: the fused CPU kernel (same arguments
     and result) when options allow, it is available and no gradient is needed, else the plain path."""
@@ -532,6 +540,7 @@ __all__ = [
     "ncc_fn",
     "ncc_selected_fn",
     "reprojection_fn",
+    "reprojection_selected_fn",
     "iter_support_samples",
     "CHUNK_ELEMENTS",
     "NCC_MIN_VAR",

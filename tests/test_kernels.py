@@ -490,6 +490,24 @@ def test_reprojection_error_matches_plain(mode, seed):
     assert_mostly_close(got32, want32, 1e-4, 5e-3, f"reprojection {mode} f32")
 
 
+@pytest.mark.parametrize("mode", ["nearest", "bilinear"])
+def test_reprojection_error_selected_views(mode):
+    """Through per-pixel selected sources = the full result gathered there."""
+    from pipeline.kernels import get_reprojection_error, get_reprojection_error_selected
+
+    p, src_depth, Kmap = _reprojection_problem(7)
+    args = (p["depth"], p["K_ref"], p["K_src"], p["src_T_ref"], src_depth)
+    g = torch.Generator().manual_seed(2)
+    view = torch.stack([torch.randperm(3, generator=g)[:2] for _ in range(12 * 16)], -1).reshape(2, 12, 16)
+    full = get_reprojection_error("cpu")(*args, K_src_map=Kmap, mode=mode, invalid_value=3.0)
+    got = get_reprojection_error_selected("cpu")(*args, view, K_src_map=Kmap, mode=mode, invalid_value=3.0)
+    assert got.shape == (2, 4, 12, 16)
+    assert torch.equal(got, full.gather(0, view[:, None].expand(-1, 4, -1, -1)))
+    assert bool((got < 3.0).any())
+    with pytest.raises(ValueError, match="view indices"):
+        get_reprojection_error_selected("cpu")(*args, torch.full((1, 12, 16), 3), K_src_map=Kmap, mode=mode)
+
+
 def test_reprojection_error_cuda_is_plain():
     from pipeline.kernels import get_reprojection_error
 

@@ -202,6 +202,15 @@ def test_reconstruct_views_geometric_consistency(device):
     assert e_true.median() < 0.1 and e_off.median() > 1.0
     ctx_off = build_context(opts.model_copy(update={"geometric_consistency": False}), pb)
     assert not ctx_off.use_geometric
+    # through per-pixel selected sources: the fused kernel equals the full result gathered
+    sel = torch.stack([torch.ones(48, 64, dtype=torch.int64), torch.zeros(48, 64, dtype=torch.int64)]).to(device)
+    sel[:, :, ::2] = sel.flip(0)[:, :, ::2]
+    d = torch.stack([gt[0].depth, 1.1 * gt[0].depth]).to(device)
+    full = geometric_errors(ctx, d)
+    want = full.gather(0, sel[:, None].expand(-1, 2, -1, -1))
+    ctx_fused = build_context(opts.model_copy(update={"fused_kernel": "on"}), pb)
+    torch.testing.assert_close(geometric_errors(ctx_fused, d, sel), want, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(geometric_errors(ctx, d, sel), want)  # plain: gather
 
 
 class TinyModel(nn.Module):

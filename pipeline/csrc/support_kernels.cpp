@@ -553,9 +553,11 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
 // p' = proj(K_ref Yr); err = |p' - p|; invalid_value unless z_s > MIN_Z, inside, D > 0 and
 // z_r > MIN_Z.
 // geo (S, 48): K_s (9), K_s^-1 (9), R (9), t (3), R' (9), t' (3), A (2x2) and a (2).
+// view (optional, J x H x W int32): per-pixel source of output row j (out J x N x H x W).
 template <typename T>
 void reprojection_impl(const at::Tensor& depth, const at::Tensor& kref, const at::Tensor& geo,
-                       const at::Tensor& src_depth, int64_t mode, T min_z, T invalid_value, at::Tensor& out) {
+                       const at::Tensor& src_depth, int64_t mode, T min_z, T invalid_value, at::Tensor& out,
+                       const at::Tensor* view = nullptr) {
   const int64_t N = depth.size(0), H = depth.size(1), W = depth.size(2);
   const int64_t S = src_depth.size(0), Hm = src_depth.size(1), Wm = src_depth.size(2);
   const int64_t HW = H * W;
@@ -568,18 +570,20 @@ void reprojection_impl(const at::Tensor& depth, const at::Tensor& kref, const at
     Kri[i] = kref.data_ptr<T>()[9 + i];
   }
   T* o = out.data_ptr<T>();
-  const int64_t rows = S * N * H;
+  const int32_t* vw = view != nullptr ? view->data_ptr<int32_t>() : nullptr;
+  const int64_t rows = (view != nullptr ? view->size(0) : S) * N * H;
   const int nthreads = std::max(1, at::get_num_threads());
 #pragma omp parallel for num_threads(nthreads) schedule(dynamic, 4)
   for (int64_t row = 0; row < rows; ++row) {
-    const int64_t s = row / (N * H);
+    const int64_t s_row = row / (N * H);  // the source, or with view the output row j
     const int64_t n = (row / H) % N;
     const int64_t v = row % H;
-    const T* g = g_all + 48 * s;
-    const T *Ks = g, *Ksi = g + 9, *R = g + 18, *t = g + 27, *Rb = g + 30, *tb = g + 39, *A = g + 42;
-    const T* map = sd + s * Hm * Wm;
     const T vf = T(v);
     for (int64_t u = 0; u < W; ++u) {
+      const int64_t s = vw != nullptr ? int64_t(vw[(s_row * H + v) * W + u]) : s_row;
+      const T* g = g_all + 48 * s;
+      const T *Ks = g, *Ksi = g + 9, *R = g + 18, *t = g + 27, *Rb = g + 30, *tb = g + 39, *A = g + 42;
+      const T* map = sd + s * Hm * Wm;
       const T uf = T(u);
       const T d = dep[n * HW + v * W + u];
       const T X0 = d * (Kri[0] * uf + Kri[1] * vf + Kri[2]);
@@ -624,7 +628,7 @@ void reprojection_impl(const at::Tensor& depth, const at::Tensor& kref, const at
       const T zrc = std::max(zr, min_z);
       const T eu = q0 / zrc - uf, ev = q1 / zrc - vf;
       const bool ok = (zs > min_z) && inside && (Ds > T(0)) && (zr > min_z);
-      o[(s * N + n) * HW + v * W + u] = ok ? std::sqrt(eu * eu + ev * ev) : invalid_value;
+      o[(s_row * N + n) * HW + v * W + u] = ok ? std::sqrt(eu * eu + ev * ev) : invalid_value;
     }
   }
 }
@@ -636,6 +640,21 @@ at::Tensor reprojection_error(at::Tensor depth, at::Tensor kref, at::Tensor geo,
   AT_DISPATCH_FLOATING_TYPES(depth.scalar_type(), "reprojection_error", [&] {
     reprojection_impl<scalar_t>(depth, kref, geo, src_depth, mode, static_cast<scalar_t>(min_z),
                                 static_cast<scalar_t>(invalid_value), out);
+  });
+  return out;
+}
+
+// view: (J, H, W) int32 per-pixel source; returns (J, N, H, W) errors through those sources only.
+at::Tensor reprojection_error_selected(at::Tensor depth, at::Tensor kref, at::Tensor geo, at::Tensor src_depth,
+                                       at::Tensor view, int64_t mode, double min_z, double invalid_value) {
+  TORCH_CHECK(depth.dim() == 3 && src_depth.dim() == 3, "depth (N,H,W), src_depth (S,Hm,Wm) expected");
+  TORCH_CHECK(view.dim() == 3 && view.size(1) == depth.size(1) && view.size(2) == depth.size(2) &&
+                  view.is_contiguous() && view.scalar_type() == at::kInt,
+              "view must be a contiguous int32 (J, H, W) tensor");
+  auto out = at::empty({view.size(0), depth.size(0), depth.size(1), depth.size(2)}, depth.options());
+  AT_DISPATCH_FLOATING_TYPES(depth.scalar_type(), "reprojection_error_selected", [&] {
+    reprojection_impl<scalar_t>(depth, kref, geo, src_depth, mode, static_cast<scalar_t>(min_z),
+                                static_cast<scalar_t>(invalid_value), out, &view);
   });
   return out;
 }
@@ -736,5 +755,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "Fused weighted NCC (J, N, H, W) against per-pixel selected sources, forward only");
   m.def("reprojection_error", &reprojection_error,
         "Fused forward-backward reprojection error (S, N, H, W) through source depth maps");
+  m.def("reprojection_error_selected", &reprojection_error_selected,
+        "Fused reprojection error (J, N, H, W) through per-pixel selected source depth maps");
   m.def("num_threads", []() { return at::get_num_threads(); });
 }

@@ -104,11 +104,20 @@ def get_reprojection_error(device) -> Callable | None:
     return _get("reprojection_error", device)
 
 
+def get_reprojection_error_selected(device) -> Callable | None:
+    """Fused `reprojection_error_selected(depth, K_ref, K_src, src_T_ref, src_depth, view,
+    K_src_map=None, mode="nearest", invalid_value=inf) -> (J, N, H, W)` for CPU tensors, or None."""
+    if _device_type(device) != "cpu":
+        return None
+    return _get("reprojection_error_selected", device)
+
+
 __all__ = [
     "get_support_correlation",
     "get_support_correlation_selected",
     "get_support_ncc",
     "get_support_ncc_selected",
     "get_reprojection_error",
+    "get_reprojection_error_selected",
     "unavailable_reason",
 ]

@@ -398,6 +398,25 @@ def reprojection_error(
     (round half to even, like torch.round) or 'bilinear'. Computed in float32 (float64 when
     depth or src_depth is float64); per-source matrices in float64, cast. Forward only.
     """
+    ext, args = _reprojection_args(depth, K_ref, K_src, src_T_ref, src_depth, K_src_map, mode)
+    with torch.no_grad():
+        return ext.reprojection_error(*args, 0 if mode == "nearest" else 1, MIN_Z, float(invalid_value))
+
+
+def reprojection_error_selected(
+    depth, K_ref, K_src, src_T_ref, src_depth, view, K_src_map=None, mode="nearest", invalid_value=float("inf")
+):
+    """`reprojection_error` through per-pixel selected sources only: view (J, H, W) integer
+    source indices in [0, S); returns (J, N, H, W), out[j, n, p] = reprojection_error(...)[view[j, p], n, p]."""
+    ext, args = _reprojection_args(depth, K_ref, K_src, src_T_ref, src_depth, K_src_map, mode)
+    view_t = _check_view(view, tuple(depth.shape[1:]), src_depth.shape[0])
+    with torch.no_grad():
+        return ext.reprojection_error_selected(*args, view_t, 0 if mode == "nearest" else 1, MIN_Z,
+                                               float(invalid_value))
+
+
+def _reprojection_args(depth, K_ref, K_src, src_T_ref, src_depth, K_src_map, mode):
+    """The loaded extension and its (depth, kref, geo, src_depth) arguments, validated."""
     ext = load_extension()
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
@@ -433,13 +452,6 @@ def reprojection_error(
         dim=1,
     )
     kref = torch.cat([Kr.reshape(9), torch.linalg.inv(Kr).reshape(9)])
-    with torch.no_grad():
-        return ext.reprojection_error(
-            depth.detach().to(dt).contiguous(),
-            kref.to(dt).contiguous(),
-            geo.to(dt).contiguous(),
-            src_depth.detach().to(dt).contiguous(),
-            0 if mode == "nearest" else 1,
-            MIN_Z,
-            float(invalid_value),
-        )
+    args = (depth.detach().to(dt).contiguous(), kref.to(dt).contiguous(), geo.to(dt).contiguous(),
+            src_depth.detach().to(dt).contiguous())
+    return ext, args
