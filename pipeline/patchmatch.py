@@ -345,24 +345,46 @@ def propose_candidates(
 
 
 def photometric_scores(
-    ctx: StageContext, depth: Tensor, normal: Tensor, weights: Tensor, need_corr: bool = False
+    ctx: StageContext,
+    depth: Tensor,
+    normal: Tensor,
+    weights: Tensor,
+    need_corr: bool = False,
+    selected: Tensor | None = None,
+    slots: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor | None]:
     """Per-view photometric log-disbelief (S, N, H, W) in [0, S_max] of candidates depth (N, H, W),
-    normal (N, 3, H, W), with support weights (Q, H, W). Also returns the learned correlations of
-    candidate 0 (S, G, H, W) when need_corr (learned scorer; None for ncc)."""
+    normal (N, 3, H, W), with dense support weights (Q, H, W). Also returns the learned
+    correlations of candidate 0 (S, G, H, W) when need_corr (learned scorer; None for ncc).
+
+    selected (k, H, W): score against those per-pixel sources only, (k, N, H, W) (fused kernels
+    warp just those; plain paths compute all and gather). slots: the adaptive-sampling draw
+    (indices, weights) that `weights` scatters; the fused CPU NCC kernels then warp only the
+    drawn supports.
+    """
     o = ctx.options
     dev = depth.device
+    geo = (ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets)
+    sel = () if selected is None else (selected,)
     if o.scorer == "ncc":
-        fn = ncc_fn(dev, o.fused_kernel)
-        ncc = fn(ctx.ref, ctx.src, depth, normal, ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets, weights)
+        compact = compact_ncc_fns(dev, o.fused_kernel) if slots is not None else None
+        if compact is not None:
+            fn = compact[0] if selected is None else compact[1]
+            ncc = fn(ctx.ref, ctx.src, depth, normal, *geo, slots[1], *sel, slots=slots[0])
+        else:
+            fn = ncc_fn(dev, o.fused_kernel) if selected is None else ncc_selected_fn(dev, o.fused_kernel)
+            ncc = fn(ctx.ref, ctx.src, depth, normal, *geo, weights, *sel)
         return ncc_to_score(ncc, o.score_max), None
     model = ctx.model
     grad = torch.is_grad_enabled() and (
         weights.requires_grad or ctx.ref.requires_grad or ctx.src.requires_grad
         or any(p.requires_grad for p in model.parameters())
     )
-    fn = correlation_fn(dev, o.fused_kernel, needs_grad=grad)
-    corr = fn(ctx.ref, ctx.src, depth, normal, ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets, weights, model.num_groups)
+    if selected is None:
+        fn = correlation_fn(dev, o.fused_kernel, needs_grad=grad)
+    else:
+        fn = correlation_selected_fn(dev, o.fused_kernel, needs_grad=grad)
+    corr = fn(ctx.ref, ctx.src, depth, normal, *geo, weights, model.num_groups, *sel)
     score = learned_score(model, corr)
     return score, (corr[:, 0] if need_corr else None)
 
@@ -553,48 +575,20 @@ def patchmatch_iteration(
     cd, cn = propose_candidates(ctx, depth, normal, iteration, generator)
     weights = ctx.support
     Q = ctx.offsets.shape[0]
-    drawn = None
+    slots = None
     if o.adaptive_sampling_k < 8 and Q > 1:
         # k of the 8 non-centre supports of the 3x3 pattern; the same fraction of a denser window
         keep = max(1, round(o.adaptive_sampling_k * (Q - 1) / 8))
-        drawn = adaptive_support_slots(weights, keep, generator, centre=Q // 2)
-        if drawn is not None:
-            weights = dense_weights(*drawn, Q)
-    if o.scorer == "ncc":
-        # View selection needs the current plane on every source; the other candidates are
-        # scored on the k selected views only (the others get zero visibility, so scoring them
-        # would be wasted work: with S sources that is (S - k) / S of the warps). With adaptive
-        # sampling the fused kernels warp only the drawn supports (compact slots).
-        compact = compact_ncc_fns(cd.device, o.fused_kernel) if drawn is not None else None
-        args = (ctx.ref, ctx.src)
-        geo_args = (ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets)
-        if compact is not None:
-            full_fn, sel_fn = compact
-            kw = dict(slots=drawn[0])
-            w_used = drawn[1]
-        else:
-            full_fn, sel_fn = ncc_fn(cd.device, o.fused_kernel), ncc_selected_fn(cd.device, o.fused_kernel)
-            kw = {}
-            w_used = weights
-        pho0 = ncc_to_score(full_fn(*args, cd[:1], cn[:1], *geo_args, w_used, **kw), o.score_max)
-        sel = select_views(ctx, pho0[:, 0], None, depth, normal, sample=sample, generator=generator)
-        ncc_rest = sel_fn(*args, cd[1:], cn[1:], *geo_args, w_used, sel.selected, **kw)
-        pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None],
-                             ncc_to_score(ncc_rest, o.score_max)], dim=1)  # k x N x H x W
-    else:
-        # learned: the same split; the MLP also runs only on the selected views' correlations
-        pho0, corr0 = photometric_scores(ctx, cd[:1], cn[:1], weights, need_corr=True)
-        sel = select_views(ctx, pho0[:, 0], corr0, depth, normal, sample=sample, generator=generator)
-        model = ctx.model
-        grad = torch.is_grad_enabled() and (
-            weights.requires_grad or ctx.ref.requires_grad or ctx.src.requires_grad
-            or any(p.requires_grad for p in model.parameters())
-        )
-        fn = correlation_selected_fn(cd.device, o.fused_kernel, needs_grad=grad)
-        corr_rest = fn(ctx.ref, ctx.src, cd[1:], cn[1:], ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets,
-                       weights, model.num_groups, sel.selected)
-        pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None],
-                             learned_score(model, corr_rest)], dim=1)  # k x N x H x W
+        slots = adaptive_support_slots(weights, keep, generator, centre=Q // 2)
+        if slots is not None:
+            weights = dense_weights(*slots, Q)
+    # View selection needs the current plane on every source; the other candidates are scored
+    # on the k selected views only (the others get zero visibility, so scoring them would be
+    # wasted work: (S - k) / S of the warps, and for the learned scorer of its MLP too).
+    pho0, corr0 = photometric_scores(ctx, cd[:1], cn[:1], weights, need_corr=o.scorer == "learned", slots=slots)
+    sel = select_views(ctx, pho0[:, 0], corr0, depth, normal, sample=sample, generator=generator)
+    pho_rest, _ = photometric_scores(ctx, cd[1:], cn[1:], weights, selected=sel.selected, slots=slots)
+    pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None], pho_rest], dim=1)  # k x N x H x W
     total = pho_sel
     geo = geometric_errors(ctx, cd, sel.selected)  # k x N x H x W
     if geo is not None:
