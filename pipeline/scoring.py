@@ -375,24 +375,18 @@ def sample_support_mask(
     weights: (Q, H, W) >= 0 (coplanarity or bilateral). Returns a (Q, H, W) 0/1 mask of the same
     dtype; k >= Q - 1 keeps everything. Uses Gumbel top-k on log-weights (ties: tiny epsilon).
     """
-    Q = weights.shape[0]
-    if k >= Q - 1:
+    drawn = adaptive_support_slots(weights, k, generator, centre)
+    if drawn is None:
         return torch.ones_like(weights)
-    logw = torch.log(weights.detach().clamp_min(1e-12))
-    u = torch.rand(weights.shape, generator=generator, device=weights.device, dtype=weights.dtype)
-    g = logw - torch.log(-torch.log(u.clamp(1e-12, 1 - 1e-7)))
-    g[centre] = float("inf")
-    idx = torch.topk(g, k + 1, dim=0).indices
-    mask = torch.zeros_like(weights)
-    mask.scatter_(0, idx, 1.0)
-    return mask
+    return torch.zeros_like(weights).scatter_(0, drawn[0], 1.0)
 
 
 def adaptive_support_slots(
     weights: Tensor, k: int, generator: torch.Generator | None = None, centre: int = 4
 ) -> tuple[Tensor, Tensor] | None:
     """Adaptive sampling as compact supports: (slots (k+1, H, W) int64 indices of the centre and
-    the k drawn supports per pixel (draw of `sample_support_mask`), their weights (k+1, H, W)
+    the k drawn supports per pixel (Gumbel top-k on log-weights, without replacement, with
+    probability proportional to `weights`), their weights (k+1, H, W)
     rescaled per pixel to the sum of all Q weights), or None when k >= Q - 1 (keep all).
 
     The learned scorer's aggregated correlation is a weighted sum (not a weighted mean), so
