@@ -10,8 +10,10 @@
 //   x = d_q (K_s R_s K_ref^-1) [q, 1] + K_s t_s,  q' = (x_0 / x_2, x_1 / x_2);
 // a sample is valid iff q is inside the reference image, d_q > 0, x_2 > MIN_Z and q' lies in
 // [0, Ws-1] x [0, Hs-1]; source values are bilinear with border-clamped corners, pixel
-// centres at integers. Invalid samples and zero-weight samples contribute nothing (they are
-// skipped, which is what makes adaptive support sampling cheaper here).
+// centres at integers. Invalid samples and zero-weight samples contribute nothing.
+// Variants: per-pixel selected sources (SEL: only the views that view selection kept are
+// warped) and, for NCC, compact supports (COMPACT: per-pixel offset slots, so adaptive
+// sampling warps only the drawn samples).
 
 #include <torch/extension.h>
 
