@@ -617,7 +617,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
                 existing = JobStore.open(spec.output.store, read_only=True)
                 old = existing.spec_hash
             except StoreError as err:
-                raise HTTPException(400, detail=f"output.store: {err}") from None
+                # A store that an active job is still creating cannot be read yet; this job
+                # queues behind that one and its own run checks the store then.
+                if not db.active_on_store(spec.output.store):
+                    raise HTTPException(400, detail=f"output.store: {err}") from None
+                old = None
             if old is not None and old != spec_hash(spec):
                 raise HTTPException(400, detail=f"output.store: {spec.output.store} holds a different "
                                     "job; choose another store")

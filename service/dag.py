@@ -197,19 +197,51 @@ def _task_context(label: str) -> dict:
         return {}
 
 
+def cancel_marker(store_path: str, run_id: str) -> Path:
+    """The file that tells the tasks of run `run_id` to stop: beside the store (tasks can read
+    it wherever they can read the store), not inside it (the store holds only Zarr data)."""
+    p = Path(store_path)
+    return p.with_name(f"{p.name}.cancel-{run_id}")
+
+
+def request_cancel(store_path: str, run_id: str) -> None:
+    """Ask every task of the run that has not started yet to return at once (cooperative
+    cancellation; see service.runner for why Ray's own task cancel is not used)."""
+    cancel_marker(store_path, run_id).write_text("cancelled\n")
+
+
+def clear_cancel(store_path: str, run_id: str) -> None:
+    cancel_marker(store_path, run_id).unlink(missing_ok=True)
+
+
+def _cancelled(store_path: str, run_id: str, label: str) -> dict | None:
+    """The result of a task that its run cancelled before it started, else None."""
+    if cancel_marker(store_path, run_id).exists():
+        return {"task": label, "cancelled": True, "skipped": True}
+    return None
+
+
 def _features_task(spec, store_path, view, overwrite, run_id, *deps):
-    extra = _task_context(TaskId("features", -1, view).label())
+    label = TaskId("features", -1, view).label()
+    if (c := _cancelled(store_path, run_id, label)) is not None:
+        return c
+    extra = _task_context(label)
     return steps.features_step(spec, _open_store(store_path), view, overwrite, run_id=run_id,
                                extra=extra)
 
 
 def _stage_task(spec, store_path, stage, view, overwrite, run_id, *deps):
-    extra = _task_context(TaskId("stage", stage, view).label())
+    label = TaskId("stage", stage, view).label()
+    if (c := _cancelled(store_path, run_id, label)) is not None:
+        return c
+    extra = _task_context(label)
     return steps.stage_step(spec, _open_store(store_path), stage, view, overwrite, run_id=run_id,
                             extra=extra)
 
 
 def _fusion_task(spec, store_path, part, views, overwrite, run_id, *deps):
+    if (c := _cancelled(store_path, run_id, TaskId("fusion", -1, part).label())) is not None:
+        return c
     out = steps.fusion_step(spec, _open_store(store_path), views=list(views), part=int(part),
                             overwrite=overwrite, run_id=run_id)
     return {"step": "fusion", "part": int(part), "views": list(views),
@@ -219,6 +251,8 @@ def _fusion_task(spec, store_path, part, views, overwrite, run_id, *deps):
 def _ply_task(spec, store_path, overwrite, run_id, *deps):
     from service import fusion_step as fs
 
+    if (c := _cancelled(store_path, run_id, TaskId("ply").label())) is not None:
+        return c
     out = fs.write_ply(spec, _open_store(store_path), overwrite=overwrite)
     if not isinstance(out, dict):
         out = {"ply": str(out)}

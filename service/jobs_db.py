@@ -119,6 +119,15 @@ class JobsDB:
             rows = self._exec("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall()
         return {r[0]: int(r[1]) for r in rows}
 
+    def active_on_store(self, store: str) -> bool:
+        """Whether a queued, running or cancelling job writes to `store`."""
+        with self._lock:
+            row = self._exec(
+                "SELECT 1 FROM jobs WHERE store=? AND state IN ('queued', 'running', 'cancelling') LIMIT 1",
+                (store,),
+            ).fetchone()
+        return row is not None
+
     def claim_next(self, busy_stores: set[str]) -> dict | None:
         """Mark the oldest queued job whose store is not busy as running and return it."""
         with self._lock:

@@ -191,6 +191,7 @@ def run_job(
                      len(submitted), len(plan.complete))
             bars = _Progress(totals, skipped, progress)
             pending = list(submitted)
+            drained = True
             try:
                 while pending:
                     if cancel_event is not None and cancel_event.is_set():
@@ -198,22 +199,24 @@ def run_job(
                     ready, pending = ray.wait(pending, num_returns=1, timeout=0.25)
                     for r in ready:
                         finished(submitted[r], _get(r), bars)  # _get re-raises task errors
-            except BaseException:
-                # Graceful cancel: queued tasks are dropped and running ones get a
-                # KeyboardInterrupt at their next Python step. force=True would SIGKILL the
-                # workers, and force-cancelling tasks still in flight to a worker is where
-                # Ray's cancellation races live (the likely cause of a
-                # driver that exited mid-test in CI). A task stopped
-                # half-way leaves its arrays without their done-marker, so nothing it wrote
-                # is mistaken for a result.
-                for r in pending:
-                    try:
-                        ray.cancel(r, force=False)
-                    except Exception:  # noqa: BLE001 - already finished or gone
-                        pass
+            except BaseException as exc:
+                # Cooperative stop: a marker beside the store makes every task that has not
+                # started return at once, and the running ones finish their step; then wait
+                # for all of them. Ray's own ray.cancel is not used: cancelling tasks that are
+                # completing at that moment trips a check in Ray's driver ("Tried to complete
+                # task that was not pending", seen in CI with Ray 2.60), which kills the whole
+                # driver process. Tasks that finish mark their arrays done as usual (kept for a
+                # rerun); one killed half-way (Ctrl-C in local mode: shutdown stops the workers)
+                # leaves its arrays without a done-marker, so nothing is mistaken for a result.
+                dag.request_cancel(store_path, run_id)
+                interrupted = isinstance(exc, KeyboardInterrupt) and started  # shutdown stops them
+                if not interrupted and not _drain(pending, DRAIN_TIMEOUT_S):
+                    drained = False
                 raise
             finally:
                 bars.close()
+                if drained:
+                    dag.clear_cancel(store_path, run_id)
         state = "done"
         ply = (results.get("ply") or {}).get("ply")
         timings = {g: round(group_end[g] - t_graph, 3) for g in group_end}
@@ -244,6 +247,24 @@ def run_job(
             log.exception("could not record job state %s", state)
         if started:
             ray.shutdown()
+
+
+DRAIN_TIMEOUT_S = 300.0
+
+
+def _drain(refs: list, timeout_s: float) -> bool:
+    """Wait until every task in refs has ended (results and errors ignored); False when some
+    are still running after timeout_s (they will stop at their next task start; the cancel
+    marker stays so that they do)."""
+    import ray
+
+    if not refs:
+        return True
+    _, left = ray.wait(list(refs), num_returns=len(refs), timeout=timeout_s)
+    if left:
+        log.warning("%d tasks still running %.0f s after the job stopped; they skip their work "
+                    "when they start", len(left), timeout_s)
+    return not left
 
 
 def _check_weights(spec: JobSpec) -> None:

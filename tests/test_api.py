@@ -117,6 +117,13 @@ def auth() -> dict:
     return {"Authorization": f"Bearer {TOKEN}"}
 
 
+def submit(client: httpx.Client, spec: dict) -> str:
+    """POST a job; its id (the response body in the failure message otherwise)."""
+    r = client.post("/jobs", json=spec, headers=auth())
+    assert r.status_code == 202, (r.status_code, r.text)
+    return r.json()["id"]
+
+
 def tiny_spec(name: str, store: str | None) -> dict:
     spec = {
         "name": name,
@@ -285,9 +292,9 @@ def test_fifty_concurrent_submissions(server):
 
 def test_cancel_running_and_queued(server):
     with httpx.Client(base_url=server.url, timeout=30) as c:
-        a = c.post("/jobs", json=slow_spec("slow.zarr"), headers=auth()).json()["id"]
+        a = submit(c, slow_spec("slow.zarr"))
         # same store: must wait for `a` (never two writers on one store), so it stays queued
-        b = c.post("/jobs", json=slow_spec("slow.zarr"), headers=auth()).json()["id"]
+        b = submit(c, slow_spec("slow.zarr"))
         deadline = time.time() + 60
         while time.time() < deadline:
             ja = c.get(f"/jobs/{a}", headers=auth()).json()
@@ -311,7 +318,7 @@ def test_jobs_survive_a_server_kill_and_restart(server):
     with httpx.Client(base_url=server.url, timeout=30) as c:
         before = c.get("/jobs", headers=auth()).json()["total"]
         specs = [tiny_spec(f"restart{i}", None if i % 3 == 0 else f"restart/r{i}.zarr") for i in range(6)]
-        ids = [c.post("/jobs", json=s, headers=auth()).json()["id"] for s in specs]
+        ids = [submit(c, s) for s in specs]
         deadline = time.time() + 60
         while time.time() < deadline:
             states = [c.get(f"/jobs/{i}", headers=auth()).json()["state"] for i in ids]
@@ -435,7 +442,7 @@ def test_job_resumes_after_its_worker_dies(server):
     spec = {**slow_spec("dies.zarr"), "name": "dies"}
     spec["patchmatch"] = {**spec["patchmatch"], "scales": [0.25, 0.5], "iterations_per_scale": [4, 4]}
     with httpx.Client(base_url=server.url, timeout=30) as c:
-        job_id = c.post("/jobs", json=spec, headers=auth()).json()["id"]
+        job_id = submit(c, spec)
         deadline = time.time() + 120
         while time.time() < deadline:
             j = c.get(f"/jobs/{job_id}", headers=auth()).json()
