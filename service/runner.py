@@ -117,7 +117,8 @@ def run_job(
     address: None = the spec's compute mode (local: in-process Ray; ray: its address);
         'local' forces local mode; anything else is a Ray address ('auto', 'ray://h:10001').
     progress: show progress on stderr (tqdm bars on a terminal, lines otherwise).
-    cancel_event: when set, pending tasks are cancelled and the summary says 'cancelled'.
+    cancel_event: when set, tasks not yet started skip their work (a marker beside the store,
+        `dag.request_cancel`), running ones finish their step, and the summary says 'cancelled'.
     overwrite: recompute outputs that are already complete.
     on_event: called with {'task', 'group', 'done', 'total'} after each finished task (the
         REST API uses it for per-stage progress).
