@@ -465,6 +465,18 @@ Problem<T> make_problem(const at::Tensor& ref, const at::Tensor& src, const at::
   return P;
 }
 
+// Runs row(P, r, scratch) for r in [0, rows) on the OpenMP threads, one Scratch per thread.
+template <typename T, typename RowFn>
+void parallel_rows(const Problem<T>& P, int64_t rows, bool ncc, bool sel, RowFn row) {
+  const int nthreads = std::max(1, at::get_num_threads());
+#pragma omp parallel num_threads(nthreads)
+  {
+    Scratch<T> sc(P.W, P.C, ncc, sel);
+#pragma omp for schedule(dynamic, 2)
+    for (int64_t r = 0; r < rows; ++r) row(P, r, sc);
+  }
+}
+
 template <typename T>
 void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
                       const at::Tensor& normal, const at::Tensor& kinv, const at::Tensor& geo,
@@ -482,18 +494,9 @@ void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Te
     P.geo_flat = geo.data_ptr<T>();
   }
   const int64_t rows = (view != nullptr ? P.J : P.S) * P.N * P.H;
-  const int nthreads = std::max(1, at::get_num_threads());
-#pragma omp parallel num_threads(nthreads)
-  {
-    Scratch<T> sc(P.W, P.C, false, view != nullptr);
-    if (view != nullptr) {
-#pragma omp for schedule(dynamic, 2)
-      for (int64_t row = 0; row < rows; ++row) correlation_sel_row(P, row, sc);
-    } else {
-#pragma omp for schedule(dynamic, 2)
-      for (int64_t row = 0; row < rows; ++row) correlation_row(P, row, sc);
-    }
-  }
+  using Row = void (*)(const Problem<T>&, int64_t, Scratch<T>&);
+  const Row row = view != nullptr ? static_cast<Row>(correlation_sel_row) : static_cast<Row>(correlation_row);
+  parallel_rows(P, rows, false, view != nullptr, row);
 }
 
 template <typename T>
@@ -526,25 +529,11 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
     P.geo_flat = geo.data_ptr<T>();
   }
   const int64_t rows = (view != nullptr ? P.J : P.S) * P.N * P.H;
-  const int nthreads = std::max(1, at::get_num_threads());
-#pragma omp parallel num_threads(nthreads)
-  {
-    Scratch<T> sc(P.W, 1, true, view != nullptr);
-    const bool compact = slot != nullptr;
-    if (view != nullptr && compact) {
-#pragma omp for schedule(dynamic, 2)
-      for (int64_t row = 0; row < rows; ++row) ncc_sel_compact_row(P, row, sc);
-    } else if (view != nullptr) {
-#pragma omp for schedule(dynamic, 2)
-      for (int64_t row = 0; row < rows; ++row) ncc_sel_row(P, row, sc);
-    } else if (compact) {
-#pragma omp for schedule(dynamic, 2)
-      for (int64_t row = 0; row < rows; ++row) ncc_compact_row(P, row, sc);
-    } else {
-#pragma omp for schedule(dynamic, 2)
-      for (int64_t row = 0; row < rows; ++row) ncc_row(P, row, sc);
-    }
-  }
+  using Row = void (*)(const Problem<T>&, int64_t, Scratch<T>&);
+  const bool compact = slot != nullptr;
+  const Row row = view != nullptr ? (compact ? static_cast<Row>(ncc_sel_compact_row) : static_cast<Row>(ncc_sel_row))
+                                  : (compact ? static_cast<Row>(ncc_compact_row) : static_cast<Row>(ncc_row));
+  parallel_rows(P, rows, true, view != nullptr, row);
 }
 
 // ---------------------------------------------------------------------------------------------
