@@ -465,6 +465,18 @@ Problem<T> make_problem(const at::Tensor& ref, const at::Tensor& src, const at::
   return P;
 }
 
+// Points P at the per-pixel selected sources (view, J x H x W) if any; returns the row count
+// (J or S) x N x H of the call.
+template <typename T>
+int64_t attach_view(Problem<T>& P, const at::Tensor* view, const at::Tensor& geo) {
+  if (view != nullptr) {
+    P.view = view->data_ptr<int32_t>();
+    P.J = view->size(0);
+    P.geo_flat = geo.data_ptr<T>();
+  }
+  return (view != nullptr ? P.J : P.S) * P.N * P.H;
+}
+
 // Runs row(P, r, scratch) for r in [0, rows) on the OpenMP threads, one Scratch per thread.
 template <typename T, typename RowFn>
 void parallel_rows(const Problem<T>& P, int64_t rows, bool ncc, bool sel, RowFn row) {
@@ -488,12 +500,7 @@ void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Te
   P.C = ref.size(2);
   P.G = G;
   P.min_z = min_z;
-  if (view != nullptr) {
-    P.view = view->data_ptr<int32_t>();
-    P.J = view->size(0);
-    P.geo_flat = geo.data_ptr<T>();
-  }
-  const int64_t rows = (view != nullptr ? P.J : P.S) * P.N * P.H;
+  const int64_t rows = attach_view(P, view, geo);
   using Row = void (*)(const Problem<T>&, int64_t, Scratch<T>&);
   const Row row = view != nullptr ? static_cast<Row>(correlation_sel_row) : static_cast<Row>(correlation_row);
   parallel_rows(P, rows, false, view != nullptr, row);
@@ -523,12 +530,7 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
   for (int64_t q = 0; q < P.Q; ++q)
     for (int64_t i = 0; i < HW; ++i) total[i] += P.weights[q * HW + i];
   P.total = total.data();
-  if (view != nullptr) {
-    P.view = view->data_ptr<int32_t>();
-    P.J = view->size(0);
-    P.geo_flat = geo.data_ptr<T>();
-  }
-  const int64_t rows = (view != nullptr ? P.J : P.S) * P.N * P.H;
+  const int64_t rows = attach_view(P, view, geo);
   using Row = void (*)(const Problem<T>&, int64_t, Scratch<T>&);
   const bool compact = slot != nullptr;
   const Row row = view != nullptr ? (compact ? static_cast<Row>(ncc_sel_compact_row) : static_cast<Row>(ncc_sel_row))
