@@ -174,7 +174,8 @@ def _check_no_grad(*tensors: Tensor) -> None:
 
 
 def check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, hw, num_src):
-    """Validate the geometric arguments shared by both kernels (shapes as in `scoring.py`)."""
+    """Validate the geometric arguments shared by both kernels (shapes as in `scoring.py`);
+    weights None: the caller checks them (compact supports, `_slot_tensor`)."""
     h, w = hw
     if depth.dim() != 3 or tuple(depth.shape[1:]) != (h, w):
         raise ValueError(f"depth must be (N, {h}, {w}), got {tuple(depth.shape)}")
@@ -190,7 +191,7 @@ def check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, hw, n
     if offsets.dim() != 2 or offsets.shape[1] != 2:
         raise ValueError(f"offsets must be (Q, 2), got {tuple(offsets.shape)}")
     q = offsets.shape[0]
-    if tuple(weights.shape) != (q, h, w):
+    if weights is not None and tuple(weights.shape) != (q, h, w):
         raise ValueError(f"weights must be ({q}, {h}, {w}), got {tuple(weights.shape)}")
 
 
@@ -207,11 +208,6 @@ def check_features(ref_feat: Tensor, src_feat: Tensor, groups) -> tuple[int, int
     if g < 1 or c % g:
         raise ValueError(f"groups={g} must divide C={c}")
     return c, h, w, g
-
-
-def _dense_like(offsets, h, w) -> Tensor:
-    """A (Q, h, w) placeholder with the dense weights' shape (for check_common; no data)."""
-    return torch.empty((offsets.shape[0], h, w), device="meta")
 
 
 def _slot_tensor(slots, weights, offsets, hw) -> Tensor:
@@ -366,7 +362,7 @@ def _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weig
     _, h, w = ref_img.shape
     num_src = src_img.shape[0]
     check_common(depth, normal, K_ref, K_src, src_T_ref, offsets,
-                 weights if slots is None else _dense_like(offsets, h, w), (h, w), num_src)
+                 weights if slots is None else None, (h, w), num_src)
     slot_t = _slot_tensor(slots, weights, offsets, (h, w))
     view_t = None if view is None else _check_view(view, (h, w), num_src)
     dt = _float_dtype(ref_img, src_img, depth, normal, weights)
