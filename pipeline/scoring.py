@@ -414,16 +414,6 @@ def dense_weights(slots: Tensor, weights: Tensor, num_offsets: int) -> Tensor:
     return out.scatter(0, slots, weights)
 
 
-def adaptive_support_weights(
-    weights: Tensor, k: int, generator: torch.Generator | None = None, centre: int = 4
-) -> Tensor:
-    """Dense (Q, H, W) form of `adaptive_support_slots` (the weights unchanged when k >= Q - 1)."""
-    drawn = adaptive_support_slots(weights, k, generator, centre)
-    if drawn is None:
-        return weights
-    return dense_weights(*drawn, weights.shape[0])
-
-
 def ncc_to_score(ncc: Tensor, score_max: float) -> Tensor:
     """Photometric log-disbelief of the ncc scorer: (1 - ncc) / 2 * S_max, in [0, S_max]."""
     return (1.0 - ncc) * (0.5 * score_max)
@@ -522,7 +512,6 @@ __all__ = [
     "support_ncc",
     "support_ncc_selected",
     "bilateral_weights",
-    "adaptive_support_weights",
     "adaptive_support_slots",
     "dense_weights",
     "compact_ncc_fns",

@@ -23,8 +23,9 @@ from pipeline.geometry import (
     transform_points,
 )
 from pipeline.scoring import (
-    adaptive_support_weights,
+    adaptive_support_slots,
     bilateral_weights,
+    dense_weights,
     sample_support_mask,
     support_correlation,
     support_ncc,
@@ -310,10 +311,10 @@ def test_bilateral_weights_and_adaptive_mask(device):
     assert torch.all(sample_support_mask(p, 8, g) == 1)
     # the engine's weights: dropped supports are zero, the kept ones sum to the full pattern's sum
     full = torch.rand(9, 8, 10, dtype=F64, device=device) + 0.01
-    w = adaptive_support_weights(full, 3, g)
+    w = dense_weights(*adaptive_support_slots(full, 3, g), 9)
     assert torch.all((w > 0).sum(0) == 4) and torch.all(w[4] > 0)
     torch.testing.assert_close(w.sum(0), full.sum(0))
-    assert torch.equal(adaptive_support_weights(full, 8, g), full)
+    assert adaptive_support_slots(full, 8, g) is None  # all 8 kept: the weights as they are
 
 
 def test_support_correlation_grad_through_depth(device):
