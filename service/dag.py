@@ -6,6 +6,12 @@ refs of stage k-1 of i and (geometric consistency) of i's sources as top-level a
 Ray starts it as soon as exactly those are done (no barrier between stages). Refs carry
 small dicts; arrays go through the store. Complete outputs are found from their done-markers
 before submission and get no task. It never computes anything itself (see service/steps.py).
+
+Scale: `WindowedSubmitter` keeps only a window of Ray tasks in flight (4 per task slot), in
+topological order, so the driver holds a few dozen refs however many views the job has, and
+a dependency that already ended is read from the store instead of passed as a ref. Cheap
+(stage, view) tasks (coarse stages of small images) are batched several to one Ray task
+(`stage_batch_sizes`) so Ray's per-task cost stays a small share of the work.
 """
 from __future__ import annotations
 
@@ -29,6 +35,11 @@ __all__ = [
     "check_resources",
     "task_deps",
     "submit_plan",
+    "Unit",
+    "plan_units",
+    "stage_batch_sizes",
+    "WindowedSubmitter",
+    "default_window",
 ]
 
 FUSION_GROUP_SIZE = 4
@@ -267,7 +278,7 @@ def _remote(name: str):
 
     if name not in _REMOTE:
         fn = {"features": _features_task, "stage": _stage_task, "fusion": _fusion_task,
-              "ply": _ply_task}[name]
+              "ply": _ply_task, "stagebatch": _stage_batch_task}[name]
         # max_calls=0 (no limit): a worker runs many tasks, so the learned model and the fused
         # kernel load once per worker process. Ray would default to one task per worker for
         # functions declared with num_gpus; here GPUs are requested per call via .options().
@@ -307,47 +318,230 @@ def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
     return deps
 
 
-def submit_plan(
-    plan: JobPlan,
-    spec: JobSpec,
-    store_path: str,
-    *,
-    run_id: str,
-    overwrite: bool,
-    options: dict[str, Any],
-) -> dict[Any, TaskId]:
-    """Submit every incomplete task; returns {ObjectRef: TaskId}. Call inside ray.init().
+# ----------------------------------------------------------------------------- submission
+BATCH_TARGET_WORK = 400_000
+"""Estimated work (map pixels x iterations x (sources + 1)) a stage task should reach before it
+stands alone; cheaper (stage, view) tasks of one stage are batched into one Ray task so that
+Ray's per-task cost (a few ms: scheduling, argument resolution, result) stays a small share.
+Calibrated with benchmarks/large_scene.py (see docs/results.md)."""
+MAX_STAGE_BATCH = 16
+"""Most (stage, view) tasks run in one batched Ray task (bounds what a retry recomputes)."""
+DEFAULT_WINDOW_PER_SLOT = 4
+"""Ray tasks kept in flight per task slot of the cluster (slot = CPUs / CPUs per task)."""
+MIN_WINDOW = 16
 
-    A task gets the refs of its incomplete dependencies as top-level arguments (Ray resolves
-    them before it starts); complete dependencies are simply read from the store.
+
+@dataclass(frozen=True)
+class Unit:
+    """What one Ray task runs: one TaskId, or several stage tasks of one stage (a batch)."""
+
+    tasks: tuple[TaskId, ...]
+
+    @property
+    def kind(self) -> str:
+        t = self.tasks[0]
+        return "stagebatch" if len(self.tasks) > 1 else t.kind
+
+    def label(self) -> str:
+        if len(self.tasks) == 1:
+            return self.tasks[0].label()
+        views = [t.index for t in self.tasks]
+        return f"stage{self.tasks[0].stage}/views{views[0]}-{views[-1]}x{len(views)}"
+
+
+def stage_work(spec: JobSpec, meta, stage: int, view: int) -> float:
+    """Estimated work of one (stage, view) task: map pixels x iterations x (sources + 1)."""
+    from pipeline.camera import scaled_size
+
+    opts = spec.patchmatch
+    h, w = (int(x) for x in meta.sizes[view])
+    sh, sw = scaled_size(h, w, float(opts.scales[stage]))
+    return float(sh * sw) * float(opts.iterations_per_scale[stage]) * (len(meta.sources(view)) + 1)
+
+
+def stage_batch_sizes(spec: JobSpec, meta, plan: JobPlan,
+                      target: float | None = None) -> list[int]:
+    """(stage, view) tasks per Ray task at each stage: 1 when a task is expensive enough, else
+    enough of them to reach `target` (default BATCH_TARGET_WORK; at most MAX_STAGE_BATCH).
+    Uses the median view of each stage."""
+    target = BATCH_TARGET_WORK if target is None else target
+    out = []
+    for k, views in enumerate(plan.stage_views):
+        if not views or target <= 0:
+            out.append(1)
+            continue
+        work = stage_work(spec, meta, k, views[len(views) // 2])
+        out.append(int(min(MAX_STAGE_BATCH, max(1, math.ceil(target / max(work, 1.0))))))
+    return out
+
+
+def plan_units(plan: JobPlan, batch_sizes: list[int] | None = None) -> list[Unit]:
+    """The incomplete tasks of `plan` as Ray units in submission (topological) order.
+
+    Stage tasks of one stage are grouped `batch_sizes[k]` at a time in view order (views of a
+    batch are neighbours in the scene's order, so they share sources); a batch never holds
+    tasks of two stages, so no batch depends on itself.
     """
-    import ray
+    deps = task_deps(plan)
+    units: list[Unit] = []
+    pending: list[TaskId] = []
+    size = 1
 
-    base = {"max_retries": int(options.get("max_retries", 3)), "retry_exceptions": [OSError]}
-    image_opts = {**base, "num_cpus": options.get("num_cpus", 1.0),
-                  "num_gpus": options.get("num_gpus", 0.0)}
-    light_opts = {**base, "num_cpus": min(1.0, float(options.get("num_cpus", 1.0)))}
-    spec_ref = ray.put(spec)  # one copy in the object store, resolved per task
-    refs: dict[TaskId, Any] = {}
-    submitted: dict[Any, TaskId] = {}
-    for tid, deps in task_deps(plan).items():
+    def flush() -> None:
+        nonlocal pending
+        for i in range(0, len(pending), max(1, size)):
+            units.append(Unit(tuple(pending[i:i + max(1, size)])))
+        pending = []
+
+    for tid in deps:
         if tid in plan.complete:
             continue
-        dep_refs = [refs[d] for d in deps if d in refs]
-        if tid.kind == "features":
-            fn, opts, args = "features", image_opts, (tid.index, overwrite, run_id)
-        elif tid.kind == "stage":
-            fn, opts, args = "stage", image_opts, (tid.stage, tid.index, overwrite, run_id)
-        elif tid.kind == "fusion":
-            fn, opts = "fusion", light_opts
-            args = (tid.index, list(plan.fusion_groups[tid.index]), overwrite, run_id)
+        if tid.kind == "stage":
+            b = batch_sizes[tid.stage] if batch_sizes else 1
+            if pending and (pending[0].stage != tid.stage or b != size):
+                flush()
+            size = b
+            pending.append(tid)
+            continue
+        flush()
+        units.append(Unit((tid,)))
+    flush()
+    return units
+
+
+def _stage_batch_task(spec, store_path, stage, views, overwrite, run_id, *deps):
+    """Several (stage, view) tasks in one Ray task, one after the other; a list of results."""
+    out = []
+    for v in views:
+        out.append(_stage_task(spec, store_path, stage, v, overwrite, run_id))
+    return out
+
+
+class WindowedSubmitter:
+    """Submits a plan's units to Ray a window at a time, so the driver holds at most `window`
+    ObjectRefs (not one per task of a 10 000-view job) and Ray's scheduler queue stays short.
+
+    Units are submitted in topological order; a unit gets as arguments the refs of those of
+    its dependencies that are still in flight (Ray starts it when they end), dependencies that
+    already ended are read from the store. A unit whose dependency failed is never submitted
+    (the driver re-raises that failure first). Call inside ray.init().
+    """
+
+    def __init__(self, plan: JobPlan, spec: JobSpec, store_path: str, *, run_id: str,
+                 overwrite: bool, options: dict[str, Any], window: int | None = None,
+                 batch_sizes: list[int] | None = None):
+        import ray
+
+        self.plan = plan
+        self.spec_ref = ray.put(spec)  # one copy in the object store, resolved per task
+        self.store_path = store_path
+        self.run_id = run_id
+        self.overwrite = overwrite
+        base = {"max_retries": int(options.get("max_retries", 3)), "retry_exceptions": [OSError]}
+        self.image_opts = {**base, "num_cpus": options.get("num_cpus", 1.0),
+                           "num_gpus": options.get("num_gpus", 0.0)}
+        self.light_opts = {**base, "num_cpus": min(1.0, float(options.get("num_cpus", 1.0)))}
+        self.units = plan_units(plan, batch_sizes)
+        self.deps = task_deps(plan)
+        if window is None:
+            window = default_window(options)
+        self.window = max(1, int(window))
+        self.next = 0
+        self.in_flight: dict[Any, Unit] = {}
+        self.ref_of: dict[TaskId, Any] = {}  # in-flight tasks only
+        self.max_in_flight = 0
+        self.submitted_units = 0
+
+    @property
+    def num_units(self) -> int:
+        return len(self.units)
+
+    def done(self) -> bool:
+        return self.next >= len(self.units) and not self.in_flight
+
+    def fill(self) -> int:
+        """Submit units until the window is full; returns how many were submitted."""
+        n = 0
+        while self.next < len(self.units) and len(self.in_flight) < self.window:
+            self._submit(self.units[self.next])
+            self.next += 1
+            n += 1
+        self.max_in_flight = max(self.max_in_flight, len(self.in_flight))
+        return n
+
+    def _submit(self, unit: Unit) -> None:
+        members = set(unit.tasks)
+        dep_refs: list[Any] = []
+        for t in unit.tasks:
+            for d in self.deps.get(t, []):
+                if d not in members and d in self.ref_of:
+                    dep_refs.append(self.ref_of[d])
+        dep_refs = list({id(r): r for r in dep_refs}.values())
+        t = unit.tasks[0]
+        ov, rid = self.overwrite, self.run_id
+        if unit.kind == "stagebatch":
+            fn, opts = "stagebatch", self.image_opts
+            args = (t.stage, [x.index for x in unit.tasks], ov, rid)
+        elif t.kind == "features":
+            fn, opts, args = "features", self.image_opts, (t.index, ov, rid)
+        elif t.kind == "stage":
+            fn, opts, args = "stage", self.image_opts, (t.stage, t.index, ov, rid)
+        elif t.kind == "fusion":
+            fn, opts = "fusion", self.light_opts
+            args = (t.index, list(self.plan.fusion_groups[t.index]), ov, rid)
         else:
-            fn, opts, args = "ply", light_opts, (overwrite, run_id)
-        r = _remote(fn).options(name=tid.label(), **opts).remote(spec_ref, store_path, *args,
-                                                                   *dep_refs)
-        refs[tid] = r
-        submitted[r] = tid
-    return submitted
+            fn, opts, args = "ply", self.light_opts, (ov, rid)
+        ref = _remote(fn).options(name=unit.label(), **opts).remote(
+            self.spec_ref, self.store_path, *args, *dep_refs)
+        self.in_flight[ref] = unit
+        for x in unit.tasks:
+            self.ref_of[x] = ref
+        self.submitted_units += 1
+
+    def pending(self) -> list:
+        """Refs of the units in flight."""
+        return list(self.in_flight)
+
+    def finish(self, ref, result: Any) -> list[tuple[TaskId, Any]]:
+        """Forget a finished unit's ref; its (TaskId, result) pairs (one per task of a batch)."""
+        unit = self.in_flight.pop(ref)
+        for x in unit.tasks:
+            self.ref_of.pop(x, None)
+        if unit.kind == "stagebatch":
+            res = result if isinstance(result, list) else [result] * len(unit.tasks)
+            return list(zip(unit.tasks, res))
+        return [(unit.tasks[0], result)]
+
+
+def default_window(options: dict[str, Any], cluster_cpus: float | None = None) -> int:
+    """Units in flight: DEFAULT_WINDOW_PER_SLOT per task slot of the cluster, at least
+    MIN_WINDOW; PATCHFLOW_TASK_WINDOW overrides."""
+    env = os.environ.get("PATCHFLOW_TASK_WINDOW")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise PatchflowInputError(f"PATCHFLOW_TASK_WINDOW must be an integer, got {env!r}",
+                                      field="PATCHFLOW_TASK_WINDOW") from None
+    if cluster_cpus is None:
+        try:
+            import ray
+
+            cluster_cpus = float(ray.cluster_resources().get("CPU", 1.0))
+        except Exception:  # noqa: BLE001 - not connected
+            cluster_cpus = 1.0
+    slots = max(1.0, cluster_cpus / max(float(options.get("num_cpus", 1.0)), 1e-3))
+    return max(MIN_WINDOW, int(DEFAULT_WINDOW_PER_SLOT * slots))
+
+
+def submit_plan(plan: JobPlan, spec: JobSpec, store_path: str, *, run_id: str, overwrite: bool,
+                options: dict[str, Any]) -> dict[Any, TaskId]:
+    """Submit every incomplete task at once, one Ray task each (no window, no batching);
+    returns {ObjectRef: TaskId}. Small jobs and tests; `run_job` uses WindowedSubmitter."""
+    sub = WindowedSubmitter(plan, spec, store_path, run_id=run_id, overwrite=overwrite,
+                            options=options, window=10**9)
+    sub.fill()
+    return {r: u.tasks[0] for r, u in sub.in_flight.items()}
 
 
 def stage_count(spec: JobSpec) -> int:

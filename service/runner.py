@@ -156,6 +156,7 @@ def run_job(
         group_end: dict[str, float] = {}
         results: dict[str, Any] = {}
         t_graph = time.perf_counter()
+        units_info: dict[str, int] = {}
 
         def finished(tid: dag.TaskId, res: Any, bars: _Progress) -> None:
             g = plan.group_name(tid)
@@ -186,32 +187,42 @@ def run_job(
             opts = dag.task_options(spec, ray.cluster_resources())
             dag.check_resources(opts, ray.nodes())
             t_graph = time.perf_counter()
-            submitted = dag.submit_plan(plan, spec, store_path, run_id=run_id,
-                                        overwrite=overwrite, options=opts)
-            log.info("job %s run %s: %d tasks submitted, %d complete", spec.name, run_id,
-                     len(submitted), len(plan.complete))
+            sub = dag.WindowedSubmitter(
+                plan, spec, store_path, run_id=run_id, overwrite=overwrite, options=opts,
+                batch_sizes=dag.stage_batch_sizes(spec, meta, plan))
+            log.info("job %s run %s: %d tasks in %d Ray units (window %d), %d complete",
+                     spec.name, run_id, len(todo) + 1, sub.num_units, sub.window,
+                     len(plan.complete))
             bars = _Progress(totals, skipped, progress)
-            pending = list(submitted)
             drained = True
             try:
-                while pending:
+                while not sub.done():
                     if cancel_event is not None and cancel_event.is_set():
                         raise JobCancelled()
-                    ready, pending = ray.wait(pending, num_returns=1, timeout=0.25)
+                    sub.fill()
+                    pending = sub.pending()
+                    ready, _ = ray.wait(pending, num_returns=1, timeout=0.25)
+                    if ready:  # collect everything else that is ready too, without waiting
+                        more, _ = ray.wait(pending, num_returns=len(pending), timeout=0)
+                        ready = list({r: None for r in list(ready) + list(more)})
                     for r in ready:
-                        finished(submitted[r], _get(r), bars)  # _get re-raises task errors
+                        for tid, res in sub.finish(r, _get(r)):  # _get re-raises task errors
+                            finished(tid, res, bars)
+                units_info.update(units=sub.num_units, window=sub.window,
+                                  max_in_flight=sub.max_in_flight)
             except BaseException as exc:
                 # Cooperative stop: a marker beside the store makes every task that has not
                 # started return at once, and the running ones finish their step; then wait
-                # for all of them. Ray's own ray.cancel is not used: cancelling tasks that are
-                # completing at that moment trips a check in Ray's driver ("Tried to complete
-                # task that was not pending", seen in CI with Ray 2.60), which kills the whole
-                # driver process. Tasks that finish mark their arrays done as usual (kept for a
-                # rerun); one killed half-way (Ctrl-C in local mode: shutdown stops the workers)
-                # leaves its arrays without a done-marker, so nothing is mistaken for a result.
+                # for all of them (units not yet submitted never are). Ray's own ray.cancel is
+                # not used: cancelling tasks that are completing at that moment trips a check
+                # in Ray's driver ("Tried to complete task that was not pending", seen in CI
+                # with Ray 2.60), which kills the whole driver process. Tasks that finish mark
+                # their arrays done as usual (kept for a rerun); one killed half-way (Ctrl-C in
+                # local mode: shutdown stops the workers) leaves its arrays without a
+                # done-marker, so nothing is mistaken for a result.
                 dag.request_cancel(store_path, run_id)
                 interrupted = isinstance(exc, KeyboardInterrupt) and started  # shutdown stops them
-                if not interrupted and not _drain(pending, DRAIN_TIMEOUT_S):
+                if not interrupted and not _drain(sub.pending(), DRAIN_TIMEOUT_S):
                     drained = False
                 raise
             finally:
@@ -235,6 +246,7 @@ def run_job(
             "computed": computed,
             "skipped": skipped,
             "counts": totals,
+            "ray": units_info,
         }
     except JobCancelled:
         state = "cancelled"

@@ -246,3 +246,67 @@ def test_check_resources_refuses_impossible_tasks():
         dag.check_resources({"num_cpus": 1, "num_gpus": 1}, nodes)
     with pytest.raises(PatchflowInputError, match="CPU"):
         dag.check_resources({"num_cpus": 4, "num_gpus": 0}, nodes)
+
+
+def test_units_batch_cheap_stage_tasks_in_topological_order():
+    """Batches hold tasks of one stage only, in view order; complete tasks get no unit; every
+    dependency of a unit's task lies in an earlier unit (or in the same batch: never)."""
+    pairs = np.array([[1, -1], [0, 2], [1, 3], [2, -1], [5, -1], [4, -1]])
+    plan = dag.JobPlan(
+        feature_views=[],
+        stage_views=[[0, 1, 2, 3, 4, 5]] * 3,
+        fusion_groups=[[0, 1, 2, 3], [4, 5]],
+        sources={v: [int(j) for j in pairs[v] if j >= 0] for v in range(6)},
+        geometric_consistency=True,
+    )
+    T = dag.TaskId
+    plan.complete.add(T("stage", 0, 1))
+    units = dag.plan_units(plan, [4, 2, 1])
+    stage0 = [u for u in units if u.tasks[0].kind == "stage" and u.tasks[0].stage == 0]
+    assert [[t.index for t in u.tasks] for u in stage0] == [[0, 2, 3, 4], [5]]
+    assert stage0[0].kind == "stagebatch" and stage0[0].label() == "stage0/views0-4x4"
+    stage1 = [u for u in units if u.tasks[0].kind == "stage" and u.tasks[0].stage == 1]
+    assert [len(u.tasks) for u in stage1] == [2, 2, 2]
+    assert all(len(u.tasks) == 1 for u in units if u.tasks[0].kind == "stage" and u.tasks[0].stage == 2)
+    flat = [t for u in units for t in u.tasks]
+    assert T("stage", 0, 1) not in flat and len(flat) == len(dag.task_deps(plan)) - 1
+    where = {t: i for i, u in enumerate(units) for t in u.tasks}
+    deps = dag.task_deps(plan)
+    for t, i in where.items():
+        for d in deps[t]:
+            assert d in plan.complete or where[d] < i, (t, d)
+
+
+def test_stage_batch_sizes_follow_the_work_per_task(scene_dir, tmp_path):
+    spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
+    from service.scene import read_scene
+
+    meta = read_scene(spec).meta
+    plan = dag.plan_job(spec, meta, JobStore.create(tmp_path / "job.zarr", spec.model_dump_json()))
+    work = [dag.stage_work(spec, meta, k, 0) for k in range(3)]
+    assert work[0] < work[1] < work[2]
+    sizes = dag.stage_batch_sizes(spec, meta, plan, target=work[1] * 2)
+    assert sizes[0] > sizes[1] >= sizes[2] >= 1 and sizes[1] == 2
+    assert dag.stage_batch_sizes(spec, meta, plan, target=0) == [1, 1, 1]
+    assert max(dag.stage_batch_sizes(spec, meta, plan, target=1e12)) == dag.MAX_STAGE_BATCH
+
+
+def test_windowed_run_holds_at_most_window_refs(scene_dir, tmp_path, shared_ray, monkeypatch):
+    """With a window of 2 the driver never has more than 2 units in flight, and the maps
+    equal those of a run with everything submitted at once and no batching."""
+    monkeypatch.setenv("PATCHFLOW_TASK_WINDOW", "2")
+    a = tiny_spec(scene_dir, tmp_path / "a.zarr")
+    sa = run_job(a, progress=False)
+    assert sa["state"] == "done" and sa["ray"]["window"] == 2
+    assert 1 <= sa["ray"]["max_in_flight"] <= 2
+    assert sa["computed"] == {"stage0": 4, "stage1": 4, "stage2": 4, "fusion": 2}
+    monkeypatch.setenv("PATCHFLOW_TASK_WINDOW", "1000")
+    monkeypatch.setattr(dag, "BATCH_TARGET_WORK", 0)
+    b = tiny_spec(scene_dir, tmp_path / "b.zarr")
+    sb = run_job(b, progress=False)
+    assert sb["ray"]["units"] == 3 * 4 + 1 + 1 and sb["ray"]["units"] > sa["ray"]["units"]
+    A, B = JobStore.open(a.output.store), JobStore.open(b.output.store)
+    for k in range(3):
+        for v in range(4):
+            np.testing.assert_array_equal(A.read_maps(k, v).depth.numpy(), B.read_maps(k, v).depth.numpy())
+    assert A.fused_count() == B.fused_count()
