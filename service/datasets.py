@@ -14,6 +14,7 @@ BlendedMVS has no normals: they are derived from the depth (`pipeline.losses.nor
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -183,3 +184,304 @@ class MvsnetTrainingSet:
         return sample_from_arrays(
             np.stack(images), np.stack(Ks), T, depth, None, list(range(len(views))), sc.depth_ranges[ref]
         )
+
+
+# ---------------------------------------------------------------------------------------------
+# Posed RGB-D sequences (hololens layout) and pseudo-labelled scenes, for the supervised
+# pre-training stage (`pipeline/pretrain.py`) and the REINFORCE stage.
+
+EVAL_FRAMES: tuple[int, ...] = (19, 34, 49, 68, 84, 109, 132, 159, 174)
+"""Reference frames of benchmarks/depth_quality.py on hololens_000_dev (image numbers)."""
+
+EVAL_RADIUS = 4
+"""Neighbours on each side of an evaluation frame that are excluded from training too (its
+sources in the benchmark are -3..+1)."""
+
+
+def frame_exclusion(frames=EVAL_FRAMES, radius: int = EVAL_RADIUS) -> set[int]:
+    """Frame numbers f - radius .. f + radius of every frame f (the training exclusion list)."""
+    return {int(f) + d for f in frames for d in range(-radius, radius + 1)}
+
+
+def _frame_number(name: str) -> int | None:
+    stem = Path(name).stem
+    return int(stem) if stem.isdigit() else None
+
+
+def _is_excluded(name: str, exclude_names: set[str], exclude_numbers: set[int]) -> bool:
+    num = _frame_number(name)
+    return name in exclude_names or Path(name).name in exclude_names or (num is not None and num in exclude_numbers)
+
+
+def smooth_normals(depth, K, radius: int = 2, max_rel_spread: float = 0.05):
+    """Camera-frame normals (3, H, W) of a noisy sensor depth map (H, W) (torch, 0 = invalid).
+
+    The depth is box-filtered over (2 radius + 1)^2 valid pixels first, but only where the
+    window's depths spread by less than max_rel_spread (no smoothing across discontinuities,
+    whose pixels get no normal); then `pipeline.losses.normals_from_depth`.
+    """
+    import torch
+    import torch.nn.functional as F
+
+    from pipeline.losses import normals_from_depth
+
+    k = 2 * radius + 1
+    valid = (depth > 0).to(depth.dtype)
+    pad = (radius, radius, radius, radius)
+    s = F.avg_pool2d(F.pad((depth * valid)[None, None], pad), k, stride=1)[0, 0]
+    c = F.avg_pool2d(F.pad(valid[None, None], pad), k, stride=1)[0, 0]
+    big = torch.where(valid > 0, depth, torch.zeros_like(depth))
+    small = torch.where(valid > 0, depth, torch.full_like(depth, float("inf")))
+    dmax = F.max_pool2d(F.pad(big[None, None], pad), k, stride=1)[0, 0]
+    dmin = -F.max_pool2d(F.pad(-small[None, None], pad, value=-float("inf")), k, stride=1)[0, 0]
+    ok = (valid > 0) & (c > 0.5) & ((dmax - dmin) < max_rel_spread * depth)
+    sm = torch.where(ok, s / c.clamp_min(1e-6), torch.zeros_like(depth))
+    return normals_from_depth(sm, K)
+
+
+class RgbdSequenceSet:
+    """(reference, sources) samples of a posed RGB-D sequence: images/, depth_gt/ (uint16 mm,
+    0 = invalid, same grid and K as the image) and a COLMAP sparse model with the poses.
+
+    View selection is the one inference uses (`service.scene.read_scene`: sources ranked by
+    shared sparse points with a triangulation-angle check), computed with a pool of
+    `source_pool` sources; sources in the exclusion list are dropped from a view's ranking and
+    the best `num_sources` remaining ones are its sources. A view is a training reference when
+    it is not excluded, has at least `min_sources` allowed sources and a depth scale (below).
+
+    Depth targets are in the units of the poses. The sensor depth of a frame disagrees with
+    the sparse SfM points (which are triangulated with the given poses, so they fix the scale
+    the engine reconstructs in) by a frame-dependent factor of a few percent (docs/results.md),
+    so with `rescale_to_sfm` each frame's sensor depth is multiplied by the median of
+    z_sparse / z_sensor over the sparse points it observes (at least `min_scale_points` with a
+    valid sensor depth, else the frame is no reference and its depth is not used for
+    visibility labels). `scale[v]` holds the factors.
+
+    exclude: image names and/or frame numbers (ints, matched to numeric file stems) that must
+    never be a reference or a source of any sample.
+    """
+
+    def __init__(self, root: str | Path, exclude=(), num_sources: int = 6, source_pool: int = 16,
+                 min_sources: int = 2, depth_dir: str = "depth_gt", depth_unit_m: float = 0.001,
+                 rescale_to_sfm: bool = True, min_scale_points: int = 20):
+        from service.scene import _read_colmap, read_scene
+        from service.spec import ColmapSource, JobSpec, OutputSpec
+
+        root = Path(root)
+        self.root = root
+        ddir = root / depth_dir
+        if not ddir.is_dir():
+            raise PatchflowInputError(f"no {depth_dir} folder (sensor depth)", path=str(root), field="depth_dir")
+        src = ColmapSource(path=str(root))
+        spec = JobSpec(name="training", scene=src, num_source_views=min(32, source_pool),
+                       max_image_size_px=16384, output=OutputSpec(store=str(root / "unused.zarr")))
+        scene = read_scene(spec)
+        meta = scene.meta
+        self.meta = meta
+        self.image_paths = list(scene.image_paths)
+        self.names = list(meta.names)
+        N = meta.num_views
+        self.depth_paths = []
+        for v, n in enumerate(self.names):
+            p = ddir / n
+            if not p.is_file():
+                p = ddir / (Path(n).stem + ".png")
+            if not p.is_file():
+                raise PatchflowInputError(f"no depth map for image '{n}'", path=str(p), field="depth_dir")
+            self.depth_paths.append(p)
+        self.depth_unit_m = float(depth_unit_m)
+        names_x = {e for e in exclude if isinstance(e, str)}
+        nums_x = {int(e) for e in exclude if not isinstance(e, str)}
+        self.excluded = [_is_excluded(n, names_x, nums_x) for n in self.names]
+        self.num_sources = int(num_sources)
+        # per-frame scale of the sensor depth to the poses' units
+        self.scale = np.ones(N)
+        self.has_scale = np.ones(N, dtype=bool)
+        if rescale_to_sfm:
+            raw = _read_colmap(src, root)
+            self.has_scale[:] = False
+            for v in range(N):
+                sel = raw.obs_point[raw.obs_view == v]
+                if sel.size < min_scale_points or raw.points3d is None:
+                    continue
+                T = meta.cam_T_world[v]
+                X = raw.points3d[sel] @ T[:3, :3].T + T[:3, 3]
+                z = X[:, 2]
+                uv = X @ meta.K[v].T
+                u = np.rint(uv[:, 0] / np.maximum(uv[:, 2], 1e-9)).astype(np.int64)
+                w_ = np.rint(uv[:, 1] / np.maximum(uv[:, 2], 1e-9)).astype(np.int64)
+                H, W = (int(x) for x in meta.sizes[v])
+                ok = (z > 0) & (u >= 0) & (u < W) & (w_ >= 0) & (w_ < H)
+                if ok.sum() < min_scale_points:
+                    continue
+                d = self._raw_depth(v)[w_[ok], u[ok]]
+                good = d > 0
+                if good.sum() < min_scale_points:
+                    continue
+                self.scale[v] = float(np.median(z[ok][good] / d[good]))
+                self.has_scale[v] = True
+        self.plan: list[tuple[int, list[int]]] = []
+        for v in range(N):
+            if self.excluded[v] or not self.has_scale[v]:
+                continue
+            srcs = [j for j in meta.sources(v) if not self.excluded[j]][: self.num_sources]
+            if len(srcs) >= min_sources:
+                self.plan.append((v, srcs))
+        if not self.plan:
+            raise PatchflowInputError("no training reference left after the exclusion list", path=str(root),
+                                      field="exclude")
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def _raw_depth(self, v: int) -> np.ndarray:
+        d = cv2.imread(str(self.depth_paths[v]), cv2.IMREAD_UNCHANGED)
+        if d is None or d.ndim != 2:
+            raise PatchflowInputError("cannot read a one-channel depth image", path=str(self.depth_paths[v]),
+                                      field="depth_dir")
+        H, W = (int(x) for x in self.meta.sizes[v])
+        if d.shape != (H, W):
+            raise PatchflowInputError(f"depth map is {d.shape[1]}x{d.shape[0]} but its image is {W}x{H}",
+                                      path=str(self.depth_paths[v]), field="depth_dir")
+        return d.astype(np.float64) * self.depth_unit_m
+
+    def depth(self, v: int) -> np.ndarray:
+        """(H, W) float32 depth of view v in the poses' units (0 = invalid or no scale)."""
+        if not self.has_scale[v]:
+            return np.zeros(tuple(int(x) for x in self.meta.sizes[v]), np.float32)
+        return (self._raw_depth(v) * self.scale[v]).astype(np.float32)
+
+    def sample_views(self, step: int, seed: int = 0) -> tuple[int, list[int]]:
+        """(reference, sources) of training step `step` (a pure function of seed and step)."""
+        rng = np.random.default_rng([int(seed), int(step), 41])
+        return self.plan[int(rng.integers(len(self.plan)))]
+
+    def sample(self, step: int, seed: int = 0):
+        """`pipeline.pretrain.PretrainSample` (full-size reference and sources) of step `step`."""
+        import torch
+
+        from pipeline.pretrain import PretrainSample
+
+        ref, srcs = self.sample_views(step, seed)
+        views = [ref] + srcs
+        imgs = [torch.from_numpy(_read_image(self.image_paths[v])).permute(2, 0, 1).float() / 255.0 for v in views]
+        K = torch.from_numpy(self.meta.K[views]).float()
+        T = torch.from_numpy(self.meta.cam_T_world[views]).float()
+        d = torch.from_numpy(self.depth(ref))
+        n = smooth_normals(d, K[0])
+        d = torch.where(n.abs().sum(0) > 0, d, torch.zeros_like(d))
+        sd = torch.stack([torch.from_numpy(self.depth(j)) for j in srcs])
+        dr = tuple(float(x) for x in self.meta.depth_ranges[ref])
+        return PretrainSample(imgs[0], torch.stack(imgs[1:]), K[0], K[1:], T[0], T[1:], d, n, sd, dr,
+                              tuple(self.names[v] for v in views))
+
+
+class PseudoLabelSet:
+    """(reference, sources) samples of a reconstructed job store with pseudo-labels: the pixels
+    of its final-stage maps that fusion keeps with at least `min_consistent_views` agreeing
+    views (2 px / 1 % / 10 degrees by default), with their depth and normal. Only those pixels
+    carry a loss; the other pixels have depth 0. The sources are the store's own view
+    selection (inference's). Labels are computed once and cached as
+    `<cache_dir>/<view index>.npz` (default: `<store>/adapt/pseudo`).
+    """
+
+    def __init__(self, store_path: str | Path, min_consistent_views: int = 3, max_reprojection_px: float = 2.0,
+                 max_relative_depth: float = 0.01, max_normal_deg: float = 10.0, num_sources: int = 6,
+                 min_labelled_fraction: float = 0.01, cache_dir: str | Path | None = None, progress=None,
+                 exclude=()):
+        from pipeline.fusion import consistency_mask
+        from pipeline.options import FusionOptions
+        from service.fusion_step import map_getter
+        from storage.store import JobStore
+
+        self.store_path = Path(store_path)
+        try:
+            store = JobStore.open(self.store_path, read_only=True)
+        except Exception as e:  # noqa: BLE001 - StoreError or zarr errors
+            raise PatchflowInputError(f"cannot open the job store: {e}", path=str(store_path), field="output.store") from None
+        self.store = store
+        if not store.scene_done():
+            raise PatchflowInputError("the job store has no scene yet: run the job first", path=str(store_path),
+                                      field="output.store")
+        meta = store.read_scene(with_points=False)
+        self.meta = meta
+        stage = self._final_stage(store, meta)
+        if stage is None:
+            raise PatchflowInputError("the job store has no depth maps: run the job first", path=str(store_path),
+                                      field="output.store")
+        get_maps = map_getter(store, stage)
+        fo = FusionOptions(min_consistent_views=min_consistent_views, max_reprojection_px=max_reprojection_px,
+                           max_relative_depth=max_relative_depth, max_normal_deg=max_normal_deg)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else self.store_path / "adapt" / "pseudo"
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        names_x = {e for e in exclude if isinstance(e, str)}
+        nums_x = {int(e) for e in exclude if not isinstance(e, str)}
+        self.labelled: dict[int, float] = {}
+        views = [v for v in range(meta.num_views) if store.maps_done(stage, v)
+                 and not _is_excluded(meta.names[v], names_x, nums_x)]
+        for i, v in enumerate(views):
+            f = self.cache_dir / f"{v}.npz"
+            if not f.is_file():
+                d, n, keep = consistency_mask(v, meta, get_maps, fo)
+                d = np.where(keep, d, 0).astype(np.float32)
+                n = (n * keep[None]).astype(np.float32)
+                tmp = f.with_name(f.name + ".tmp.npz")
+                np.savez_compressed(tmp, depth=d, normal=n)
+                os.replace(tmp, f)
+            with np.load(f) as z:
+                self.labelled[v] = float((z["depth"] > 0).mean())
+            if progress is not None:
+                progress(i + 1, len(views))
+        self.num_sources = int(num_sources)
+        self.plan: list[tuple[int, list[int]]] = []
+        for v, frac in self.labelled.items():
+            if frac < min_labelled_fraction:
+                continue
+            srcs = [j for j in meta.sources(v) if j in self.labelled or True][: self.num_sources]
+            srcs = [j for j in srcs if not _is_excluded(meta.names[j], names_x, nums_x)]
+            if srcs:
+                self.plan.append((v, srcs))
+
+    @staticmethod
+    def _final_stage(store, meta) -> int | None:
+        for stage in range(7, -1, -1):
+            if any(store.maps_done(stage, v) for v in range(meta.num_views)):
+                return stage
+        return None
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def labels(self, v: int) -> tuple[np.ndarray, np.ndarray]:
+        """(depth (H, W), normal (3, H, W)) pseudo-labels of view v (zeros where none)."""
+        f = self.cache_dir / f"{v}.npz"
+        if v not in self.labelled or not f.is_file():
+            H, W = (int(x) for x in self.meta.sizes[v])
+            return np.zeros((H, W), np.float32), np.zeros((3, H, W), np.float32)
+        with np.load(f) as z:
+            return z["depth"], z["normal"]
+
+    def sample_views(self, step: int, seed: int = 0) -> tuple[int, list[int]]:
+        rng = np.random.default_rng([int(seed), int(step), 43])
+        return self.plan[int(rng.integers(len(self.plan)))]
+
+    def sample(self, step: int, seed: int = 0):
+        import torch
+
+        from pipeline.pretrain import PretrainSample
+
+        ref, srcs = self.sample_views(step, seed)
+        views = [ref] + srcs
+        imgs = [torch.from_numpy(np.ascontiguousarray(self.store.read_image(v))).permute(2, 0, 1).float() / 255.0
+                for v in views]
+        sizes = {tuple(im.shape[-2:]) for im in imgs[1:]}
+        if len(sizes) != 1:
+            raise PatchflowInputError("source images of one view differ in size", path=str(self.store_path),
+                                      field="images")
+        K = torch.from_numpy(self.meta.K[views]).float()
+        T = torch.from_numpy(self.meta.cam_T_world[views]).float()
+        d, n = self.labels(ref)
+        sd = torch.stack([torch.from_numpy(self.labels(j)[0]) for j in srcs])
+        dr = tuple(float(x) for x in self.meta.depth_ranges[ref])
+        return PretrainSample(imgs[0], torch.stack(imgs[1:]), K[0], K[1:], T[0], T[1:], torch.from_numpy(d),
+                              torch.from_numpy(n), sd, dr, tuple(self.meta.names[v] for v in views))
