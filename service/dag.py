@@ -115,13 +115,18 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
     )
     if overwrite:
         return plan
-    for v in feature_views:
-        if store.features_done(v):
-            plan.complete.add(TaskId("features", -1, v))
+    # One listing of the store's done index per kind and stage (not one read per view).
+    if feature_views:
+        from storage.store import NETWORK_SCALES
+
+        have = set(feature_views)
+        for kind in ("features", "coplanarity"):
+            for s_idx in range(NETWORK_SCALES):
+                have &= set(store.done_indices(kind, s_idx))
+        plan.complete.update(TaskId("features", -1, v) for v in feature_views if v in have)
     for k, views in enumerate(stage_views):
-        for v in views:
-            if store.maps_done(k, v):
-                plan.complete.add(TaskId("stage", k, v))
+        done = set(store.done_indices("maps", k))
+        plan.complete.update(TaskId("stage", k, v) for v in views if v in done)
     parts = set(int(p) for p in store.fused_parts())
     for p in range(len(groups)):
         if p in parts:

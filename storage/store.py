@@ -27,6 +27,12 @@ Layout (view index `v` as `v%05d`, scale index `s<i>`, stage `stage<k>`, part `p
       fused/part00000/                 group;  done marker on the group
         points, normals                float32 (M, 3)                   chunks <= (65536, 3)
         colors                         uint8   (M, 3)
+      _done/<node key>                 empty file per complete node (the done index), e.g.
+                                       _done/stage2/v00017, _done/fused/part00003
+
+Where: a local folder (zarr LocalStore) or an object-store URL `s3://bucket/prefix` (zarr
+FsspecStore over s3fs; credentials and endpoint from the AWS environment, see
+`s3_storage_options`). Both hold the same keys.
 
 Compression: Blosc zstd, clevel 5, byte shuffle. Spatial chunks never exceed the sizes above
 and are chosen to split each axis evenly (1920 rows -> 8 chunks of 240), so one worker reads
@@ -34,7 +40,10 @@ tiles, never a whole scene. No sharding: every array has exactly one writer, so 
 ever shared by two writers.
 
 Done-markers: an array (or a maps/fused group) is complete when its `zarr.json` carries
-`done: true`; the single owner writes it after the data. A LocalStore key is replaced by
+`done: true`; the single owner writes it after the data, then its done-index entry (a rewrite
+deletes the entry first). The index lets `done_indices` answer "which views are complete at
+stage k" from one listing (one LIST request on S3) instead of one metadata read per view;
+stores written before it (no `done_index` root attribute) are scanned node by node. A LocalStore key is replaced by
 rename, so a reader sees either the old or the new metadata. Writing an incomplete array
 rewrites it from scratch; with `overwrite=False` a complete array is left alone and the write
 returns False. Inputs are checked before anything on disk is touched, so bad input never
@@ -74,6 +83,7 @@ NETWORK_SCALES = 3
 MAP_NAMES = ("depth", "normal", "visibility", "score")
 FUSED_NAMES = ("points", "normals", "colors")
 _RESERVED_MARKER_KEYS = {"done_at"}
+DONE_INDEX = "_done"
 _CAMERA_ARRAYS = (
     "K",
     "cam_T_world",
@@ -177,33 +187,185 @@ def _json_diff(a: str, b: str) -> str:
     return ", ".join(keys) if keys else "formatting only"
 
 
+
+# --------------------------------------------------------------------------- where the bytes live
+def is_url(location: str | os.PathLike) -> bool:
+    """True for an object-store URL such as 's3://bucket/prefix' (anything 'proto://' except
+    file://); such stores go through fsspec, local folders through the file system."""
+    s = str(location)
+    return "://" in s and not s.startswith("file://")
+
+
+def s3_storage_options() -> dict:
+    """fsspec/s3fs options for s3:// stores. Credentials come from botocore's usual chain
+    (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_SESSION_TOKEN, AWS_PROFILE and
+    ~/.aws/credentials, instance roles); AWS_ENDPOINT_URL_S3 or AWS_ENDPOINT_URL points at an
+    S3-compatible server (MinIO, Ceph, a test server)."""
+    opts: dict[str, Any] = {}
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    if endpoint:
+        opts["endpoint_url"] = endpoint
+    if os.environ.get("AWS_PROFILE"):
+        opts["profile"] = os.environ["AWS_PROFILE"]
+    return opts
+
+
+def _fsspec_for(url: str, *, asynchronous: bool = False):
+    """(filesystem, root path without protocol) of an object-store URL."""
+    try:
+        import fsspec
+    except ImportError:  # pragma: no cover - fsspec comes with zarr
+        raise StoreError("object-store URLs need fsspec", path=url) from None
+    proto = url.split("://", 1)[0]
+    opts = s3_storage_options() if proto in ("s3", "s3a") else {}
+    try:
+        fs = fsspec.filesystem(proto, asynchronous=asynchronous, **opts)
+    except ImportError as err:
+        raise StoreError(f"{proto}:// stores need an extra package ({err}); install patchflow[s3]",
+                         path=url) from None
+    except ValueError as err:
+        raise StoreError(f"unsupported store URL ({err})", path=url) from None
+    return fs, url.split("://", 1)[1].rstrip("/")
+
+
+class _LocalFiles:
+    """Plain-file access below a local store folder (keys use '/')."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def _p(self, key: str) -> Path:
+        return self.root / key if key else self.root
+
+    def read_text(self, key: str) -> str | None:
+        try:
+            return self._p(key).read_text()
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+
+    def write_text(self, key: str, text: str) -> None:
+        p = self._p(key)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_name(f"{p.name}.tmp{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, p)
+
+    def exists(self, key: str) -> bool:
+        return self._p(key).exists()
+
+    def listdir(self, key: str) -> list[str]:
+        try:
+            return os.listdir(self._p(key))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def remove(self, key: str) -> None:
+        target = self._p(key)
+        if target.is_dir():
+            shutil.rmtree(target, ignore_errors=True)
+        elif target.exists():
+            target.unlink(missing_ok=True)
+
+    def is_empty_or_missing(self) -> bool:
+        return not self.root.exists() or (self.root.is_dir() and not any(self.root.iterdir()))
+
+
+class _FsspecFiles:
+    """The same operations on an fsspec filesystem (s3fs); listings are never served from
+    fsspec's cache, since other processes write the store."""
+
+    def __init__(self, url: str):
+        self.fs, self.root = _fsspec_for(url)
+
+    def _p(self, key: str) -> str:
+        return f"{self.root}/{key}" if key else self.root
+
+    def read_text(self, key: str) -> str | None:
+        try:
+            return self.fs.cat_file(self._p(key)).decode()
+        except FileNotFoundError:
+            return None
+
+    def write_text(self, key: str, text: str) -> None:
+        self.fs.pipe_file(self._p(key), text.encode())
+
+    def exists(self, key: str) -> bool:
+        self.fs.invalidate_cache(self._p(key))
+        return bool(self.fs.exists(self._p(key)))
+
+    def listdir(self, key: str) -> list[str]:
+        path = self._p(key)
+        try:
+            entries = self.fs.ls(path, detail=False, refresh=True)
+        except FileNotFoundError:
+            return []
+        return [e.rstrip("/").rsplit("/", 1)[-1] for e in entries if e.rstrip("/") != path]
+
+    def remove(self, key: str) -> None:
+        path = self._p(key)
+        try:
+            self.fs.rm(path, recursive=True)
+        except FileNotFoundError:
+            pass
+        self.fs.invalidate_cache(path)
+
+    def is_empty_or_missing(self) -> bool:
+        return not self.listdir("")
+
+
 class JobStore:
     """Typed access to one job's Zarr store. See the module docstring for the layout."""
 
     def __init__(self, path: str | os.PathLike, *, read_only: bool = False):
-        """Use `JobStore.create` or `JobStore.open`; this constructor does not check the path."""
-        self.path = Path(path).resolve()
+        """Use `JobStore.create` or `JobStore.open`; this constructor does not check the path.
+
+        path: a local folder or an object-store URL ('s3://bucket/prefix'). `self.path` is a
+        resolved Path for a folder and the URL string for an object store.
+        """
+        self.remote = is_url(path)
+        self.path: Path | str = str(path).rstrip("/") if self.remote else Path(path).resolve()
         self.read_only = read_only
-        self._zstore: LocalStore | None = None
+        self._zstore = None
+        self._files_obj = None
 
     # ------------------------------------------------------------------ pickling / opening
     def __getstate__(self) -> dict:
         return {"path": str(self.path), "read_only": self.read_only}
 
     def __setstate__(self, state: dict) -> None:
-        self.path = Path(state["path"])
-        self.read_only = state["read_only"]
-        self._zstore = None
+        self.__init__(state["path"], read_only=state["read_only"])
 
     def __repr__(self) -> str:
         return f"JobStore({str(self.path)!r})"
 
     @property
-    def zstore(self) -> LocalStore:
-        """The underlying zarr LocalStore (opened on first use)."""
+    def url(self) -> str:
+        """The store's location as a string (folder path or URL)."""
+        return str(self.path)
+
+    @property
+    def _files(self):
+        if self._files_obj is None:
+            self._files_obj = _FsspecFiles(self.url) if self.remote else _LocalFiles(Path(self.path))
+        return self._files_obj
+
+    @property
+    def zstore(self):
+        """The underlying zarr store (LocalStore, or FsspecStore for a URL), opened on first use."""
         if self._zstore is None:
-            self._zstore = LocalStore(str(self.path), read_only=self.read_only)
+            if self.remote:
+                from zarr.storage import FsspecStore
+
+                fs, root = _fsspec_for(self.url, asynchronous=True)
+                self._zstore = FsspecStore(fs, path=root, read_only=self.read_only)
+            else:
+                self._zstore = LocalStore(str(self.path), read_only=self.read_only)
         return self._zstore
+
+    def sibling(self, name: str) -> str:
+        """Location of a file `name` beside the store (same folder or prefix), as a string."""
+        base = self.url.rsplit("/", 1)[0] if self.remote else str(Path(self.path).parent)
+        return f"{base}/{name}"
 
     @classmethod
     def create(
@@ -222,10 +384,11 @@ class JobStore:
             json.loads(job_json)
         except ValueError as err:
             raise ValueError(f"job_json is not valid JSON: {err}") from None
-        p = Path(path).expanduser().resolve()
-        if p.exists() and not p.is_dir():
+        p: Path | str = path if is_url(path) else Path(path).expanduser().resolve()
+        if not is_url(p) and p.exists() and not p.is_dir():
             raise StoreError("exists and is not a folder", path=p)
-        if p.is_dir() and any(p.iterdir()):
+        probe = cls(p)
+        if not probe._files.is_empty_or_missing():
             store = cls.open(p)
             root = store._root_attrs()
             old_hash = root.get("spec_hash")
@@ -250,7 +413,8 @@ class JobStore:
             if update:
                 store._group("", mode="r+").update_attributes(update)
             return store
-        p.mkdir(parents=True, exist_ok=True)
+        if not is_url(p):
+            p.mkdir(parents=True, exist_ok=True)
         store = cls(p)
         zarr.open_group(
             store.zstore,
@@ -263,6 +427,7 @@ class JobStore:
                 "spec_hash": spec_hash,
                 "state": "created",
                 "state_at": time.time(),
+                "done_index": True,
             },
         )
         return store
@@ -270,14 +435,22 @@ class JobStore:
     @classmethod
     def open(cls, path: str | os.PathLike, *, read_only: bool = False) -> "JobStore":
         """Open an existing store; StoreError when `path` is not a patchflow job store."""
-        p = Path(path).expanduser().resolve()
-        if not p.exists():
+        p: Path | str = path if is_url(path) else Path(path).expanduser().resolve()
+        store = cls(p, read_only=read_only)
+        if not is_url(p) and not p.exists():
             raise StoreError("no such store", path=p)
-        meta_file = p / "zarr.json"
-        if not p.is_dir() or not meta_file.is_file():
+        if not is_url(p) and not p.is_dir():
             raise StoreError("not a patchflow job store (no zarr.json)", path=p)
         try:
-            meta = json.loads(meta_file.read_text())
+            text = store._files.read_text("zarr.json")
+        except OSError as err:
+            raise StoreError(f"cannot read the store ({err})", path=p) from None
+        if text is None:
+            if is_url(p) and store._files.is_empty_or_missing():
+                raise StoreError("no such store", path=p)
+            raise StoreError("not a patchflow job store (no zarr.json)", path=p)
+        try:
+            meta = json.loads(text)
         except ValueError:
             raise StoreError("not a patchflow job store (unreadable zarr.json)", path=p) from None
         attrs = meta.get("attributes", {})
@@ -289,16 +462,16 @@ class JobStore:
                 f"reads ({FORMAT_VERSION})",
                 path=p,
             )
-        return cls(p, read_only=read_only)
+        return store
 
     # ------------------------------------------------------------------ low-level helpers
     def _meta(self, key: str) -> dict | None:
         """The zarr.json of a node, read fresh from disk, or None when absent."""
-        f = self.path / key / "zarr.json" if key else self.path / "zarr.json"
-        try:
-            return json.loads(f.read_text())
-        except FileNotFoundError:
+        text = self._files.read_text(f"{key}/zarr.json" if key else "zarr.json")
+        if text is None:
             return None
+        try:
+            return json.loads(text)
         except ValueError:
             return None
 
@@ -331,11 +504,7 @@ class JobStore:
 
     def _remove(self, key: str) -> None:
         """Delete a node (array or group) and everything below it."""
-        target = self.path / key
-        if target.is_dir():
-            shutil.rmtree(target, ignore_errors=True)
-        elif target.exists():
-            target.unlink()
+        self._files.remove(key)
 
     def _new_array(self, key: str, data: np.ndarray, chunks: tuple[int, ...], attrs: dict | None = None):
         arr = zarr.create_array(
@@ -355,14 +524,52 @@ class JobStore:
 
     def _mark_done(self, node, attrs: dict) -> None:
         node.update_attributes({"done": True, "done_at": time.time(), "marker": attrs})
+        if self._has_index():
+            self._files.write_text(f"{DONE_INDEX}/{node.path}", "")
+
+    def _has_index(self) -> bool:
+        """Whether this store keeps the done index (stores created by this version do)."""
+        if getattr(self, "_index_flag", None) is None:
+            self._index_flag = bool(self._root_attrs().get("done_index", False))
+        return self._index_flag
 
     def _begin(self, key: str, overwrite: bool) -> bool:
         """Prepare to (re)write node `key`: False when it is complete and may be kept."""
         self._require_writable()
         if self._is_done(key) and not overwrite:
+            if self._has_index() and not self._files.exists(f"{DONE_INDEX}/{key}"):
+                self._files.write_text(f"{DONE_INDEX}/{key}", "")  # a writer died in between
             return False
+        if self._has_index():
+            self._files.remove(f"{DONE_INDEX}/{key}")  # never listed done while rewritten
         self._remove(key)  # an incomplete or to-be-overwritten node is rewritten from scratch
         return True
+
+    def done_indices(self, kind: str, *args: int) -> list[int]:
+        """Indices of every complete output of one kind, ascending, from one listing.
+
+        kind/args: 'image'; 'features'|'coplanarity', scale_idx; 'maps', stage; 'fused'.
+        With the done index this is one directory listing (one LIST request on S3) however
+        many views the job has; stores without it are scanned node by node.
+        """
+        if kind == "image":
+            folder, prefix = "scene/images", "v"
+        elif kind in ("features", "coplanarity"):
+            if len(args) != 1:
+                raise TypeError(f"done_indices({kind!r}, scale_idx)")
+            folder, prefix = f"{kind}/s{int(args[0])}", "v"
+        elif kind == "maps":
+            if len(args) != 1:
+                raise TypeError("done_indices('maps', stage)")
+            folder, prefix = f"stage{int(args[0])}", "v"
+        elif kind == "fused":
+            folder, prefix = "fused", "part"
+        else:
+            raise ValueError(f"unknown kind {kind!r}: image, features, coplanarity, maps, fused")
+        if self._has_index():
+            return self._list(f"{DONE_INDEX}/{folder}", prefix)
+        width = 5
+        return [i for i in self._list(folder, prefix) if self._is_done(f"{folder}/{prefix}{i:0{width}d}")]
 
     def _scene_light(self) -> dict | None:
         """{'names', 'sizes', 'ref_views'} of the complete scene (cached per done-marker), or
@@ -734,11 +941,7 @@ class JobStore:
         return True
 
     def _list(self, key: str, prefix: str) -> list[int]:
-        d = self.path / key
-        try:
-            names = os.listdir(d)
-        except FileNotFoundError:
-            return []
+        names = self._files.listdir(key)
         out = []
         for n in names:
             if n.startswith(prefix) and n[len(prefix):].isdigit():
@@ -747,7 +950,7 @@ class JobStore:
 
     def fused_parts(self) -> list[int]:
         """Indices of the complete fused parts, ascending."""
-        return [p for p in self._list("fused", "part") if self._is_done(f"fused/{_pkey(p)}")]
+        return self.done_indices("fused")
 
     def fused_count(self) -> int:
         """Total number of points over the complete fused parts."""
@@ -778,18 +981,15 @@ class JobStore:
             "scene": light is not None,
             "num_views": len(light["names"]) if light is not None else None,
             "num_ref_views": len(light["ref_views"]) if light is not None else None,
-            "images": [v for v in self._list("scene/images", "v") if self.image_done(v)],
+            "images": self.done_indices("image"),
         }
         for kind in ("features", "coplanarity"):
-            out[kind] = {
-                s: [v for v in self._list(f"{kind}/s{s}", "v") if self._is_done(f"{kind}/s{s}/{_vkey(v)}")]
-                for s in self._list(kind, "s")
-            }
+            out[kind] = {s: self.done_indices(kind, s) for s in self._list(kind, "s")}
         stages = sorted(
-            int(n[5:]) for n in (os.listdir(self.path) if self.path.is_dir() else [])
+            int(n[5:]) for n in self._files.listdir("")
             if n.startswith("stage") and n[5:].isdigit()
         )
-        out["stages"] = {k: [v for v in self._list(f"stage{k}", "v") if self.maps_done(k, v)] for k in stages}
+        out["stages"] = {k: self.done_indices("maps", k) for k in stages}
         out["fused_parts"] = self.fused_parts()
         out["fused_points"] = self.fused_count()
         return out
