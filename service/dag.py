@@ -213,26 +213,60 @@ def _task_context(label: str) -> dict:
         return {}
 
 
-def cancel_marker(store_path: str, run_id: str) -> Path:
+def cancel_marker(store_path: str, run_id: str) -> str:
     """The file that tells the tasks of run `run_id` to stop: beside the store (tasks can read
-    it wherever they can read the store), not inside it (the store holds only Zarr data)."""
+    it wherever they can read the store, S3 included), not inside it (the store holds only
+    Zarr data). A path for a local store, a URL for an object store."""
+    from storage.store import is_url
+
+    if is_url(store_path):
+        base, name = str(store_path).rstrip("/").rsplit("/", 1)
+        return f"{base}/{name}.cancel-{run_id}"
     p = Path(store_path)
-    return p.with_name(f"{p.name}.cancel-{run_id}")
+    return str(p.with_name(f"{p.name}.cancel-{run_id}"))
+
+
+def _marker_fs(marker: str):
+    from storage.store import _fsspec_for, is_url
+
+    return _fsspec_for(marker)[0] if is_url(marker) else None
 
 
 def request_cancel(store_path: str, run_id: str) -> None:
     """Ask every task of the run that has not started yet to return at once (cooperative
     cancellation; see service.runner for why Ray's own task cancel is not used)."""
-    cancel_marker(store_path, run_id).write_text("cancelled\n")
+    m = cancel_marker(store_path, run_id)
+    fs = _marker_fs(m)
+    if fs is None:
+        Path(m).write_text("cancelled\n")
+    else:
+        fs.pipe_file(m, b"cancelled\n")
 
 
 def clear_cancel(store_path: str, run_id: str) -> None:
-    cancel_marker(store_path, run_id).unlink(missing_ok=True)
+    m = cancel_marker(store_path, run_id)
+    fs = _marker_fs(m)
+    if fs is None:
+        Path(m).unlink(missing_ok=True)
+        return
+    try:
+        fs.rm_file(m)
+    except FileNotFoundError:
+        pass
+
+
+def _is_cancelled(store_path: str, run_id: str) -> bool:
+    m = cancel_marker(store_path, run_id)
+    fs = _marker_fs(m)
+    if fs is None:
+        return Path(m).exists()
+    fs.invalidate_cache(m)
+    return bool(fs.exists(m))
 
 
 def _cancelled(store_path: str, run_id: str, label: str) -> dict | None:
     """The result of a task that its run cancelled before it started, else None."""
-    if cancel_marker(store_path, run_id).exists():
+    if _is_cancelled(store_path, run_id):
         return {"task": label, "cancelled": True, "skipped": True}
     return None
 

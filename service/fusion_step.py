@@ -105,8 +105,11 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
 
 def default_ply_path(store) -> Path:
     """Where a job's PLY goes by default: next to the store, `<store name without .zarr>.ply`."""
-    p = Path(store.path)
-    return p.with_name((p.name[:-5] if p.name.endswith(".zarr") else p.name) + ".ply")
+    name = str(store.path).rstrip("/").rsplit("/", 1)[-1]
+    ply = (name[:-5] if name.endswith(".zarr") else name) + ".ply"
+    if getattr(store, "remote", False):
+        return store.sibling(ply)  # an object-store URL beside the store
+    return Path(store.path).with_name(ply)
 
 
 def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> dict:
@@ -126,7 +129,12 @@ def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> 
         store = args[0]
     else:
         raise TypeError("write_ply(store, path=None) or write_ply(spec, store)")
-    path = Path(path) if path is not None else default_ply_path(store)
+    path = path if path is not None else default_ply_path(store)
+    from storage.store import is_url
+
+    if is_url(path):
+        return _write_remote_ply(store, str(path), overwrite)
+    path = Path(path)
     count = int(store.fused_count())
     if not overwrite and path.exists():
         try:
@@ -138,3 +146,32 @@ def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> 
         for points, normals, colors in store.iter_fused():
             w.write(points, normals, colors)
     return {"ply": str(path), "points": count, "computed": True}
+
+
+def _write_remote_ply(store, url: str, overwrite: bool) -> dict:
+    """The PLY of an object-store job: streamed to a local temporary file, then uploaded in
+    one put (S3 objects appear whole), kept when it already holds the store's point count."""
+    import tempfile
+
+    from storage.export import PlyWriter, ply_vertex_count
+    from storage.store import _fsspec_for
+
+    fs = _fsspec_for(url)[0]
+    count = int(store.fused_count())
+    with tempfile.TemporaryDirectory(prefix="patchflow-ply-") as tmp:
+        local = Path(tmp) / "job.ply"
+        if not overwrite:
+            try:
+                fs.invalidate_cache(url)
+                if fs.exists(url):
+                    with fs.open(url, "rb") as fh:
+                        local.write_bytes(fh.read(4096))
+                    if ply_vertex_count(local) == count:
+                        return {"ply": url, "points": count, "computed": False}
+            except (ValueError, OSError):
+                pass
+        with PlyWriter(local, count=count) as w:
+            for points, normals, colors in store.iter_fused():
+                w.write(points, normals, colors)
+        fs.put_file(str(local), url)
+    return {"ply": url, "points": count, "computed": True}

@@ -108,8 +108,10 @@ class OutputSpec(_Frozen):
     store: str = Field(
         ...,
         min_length=1,
-        description="Job store directory (Zarr v3, e.g. 'out/job.zarr'); relative paths resolve "
-        "against the spec file's folder. One store holds one job.",
+        description="Job store: a directory (Zarr v3, e.g. 'out/job.zarr'; relative paths "
+        "resolve against the spec file's folder) or an S3 URL 's3://bucket/prefix/job.zarr' "
+        "(credentials from AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY or AWS_PROFILE, endpoint "
+        "from AWS_ENDPOINT_URL for S3-compatible servers). One store holds one job.",
     )
 
     @field_validator("store")

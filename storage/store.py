@@ -516,7 +516,7 @@ class JobStore:
             compressors=_compressors(),
             fill_value=0,
             attributes=attrs or {},
-            overwrite=True,
+            overwrite=False,  # `_begin` removed the node already; no second prefix deletion
         )
         if data.size:
             arr[...] = data
