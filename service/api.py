@@ -406,8 +406,13 @@ def _field_errors(err: ValidationError) -> list[dict]:
 
 def _confine(raw: Any, root: Path, what: str) -> str:
     """Absolute path of `raw` (relative to `root`) that must stay inside `root`; 400 if not."""
+    from service.spec import path_problem
+
     if not isinstance(raw, str) or not raw.strip():
         raise HTTPException(422, detail=[{"field": what, "msg": "must be a non-empty path", "type": "value_error"}])
+    problem = path_problem(raw)  # NUL bytes, over-long names...: a field error, not a 500
+    if problem is not None:
+        raise HTTPException(422, detail=[{"field": what, "msg": f"path {problem}", "type": "value_error"}])
     if "://" in raw:
         raise HTTPException(400, detail=f"{what}: URLs are not accepted by this server; give a path under {root}")
     p = Path(raw).expanduser()
@@ -610,6 +615,15 @@ def create_app(settings: ServerSettings) -> FastAPI:
                                         f"{scene_root}")
         if not Path(spec.scene.path).is_dir():
             raise HTTPException(400, detail=f"scene.path: {spec.scene.path} is not a folder")
+        from starlette.concurrency import run_in_threadpool
+
+        from service.errors import PatchflowInputError
+        from service.scene_paths import check_image_paths
+
+        try:  # image names inside the scene files (absolute, '..', symlinks) stay in the root
+            await run_in_threadpool(check_image_paths, spec, [scene_root])
+        except PatchflowInputError as err:
+            raise HTTPException(400, detail=str(err)) from None
         if Path(spec.output.store).exists():
             try:
                 from storage.store import JobStore, StoreError

@@ -330,12 +330,14 @@ def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
 
     features(v): nothing (the scene is imported by the driver first).
     stage(k, v): features of v and its sources (learned scorer); stage(k-1, v); with
-        geometric consistency also stage(k-1, j) for every source j of v.
+        geometric consistency also stage(k-1, j) for every source j of v that stage k-1
+        computes (a view with no sources of its own has no maps).
     fusion(p): the finest-stage tasks of its views and of their sources that are computed.
     ply: every fusion part.
     """
     deps: dict[TaskId, list[TaskId]] = {}
     feats = set(plan.feature_views)
+    computed = [set(views) for views in plan.stage_views]
     for v in plan.feature_views:
         deps[TaskId("features", -1, v)] = []
     for k, views in enumerate(plan.stage_views):
@@ -343,8 +345,8 @@ def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
             d = [TaskId("features", -1, j) for j in [v] + plan.sources.get(v, []) if j in feats]
             if k > 0:
                 d.append(TaskId("stage", k - 1, v))
-                if plan.geometric_consistency:
-                    d += [TaskId("stage", k - 1, j) for j in plan.sources.get(v, [])]
+                if plan.geometric_consistency:  # sources without maps (no sources) are skipped
+                    d += [TaskId("stage", k - 1, j) for j in plan.sources.get(v, []) if j in computed[k - 1]]
             deps[TaskId("stage", k, v)] = list(dict.fromkeys(d))
     last = len(plan.stage_views) - 1
     finest = set(plan.stage_views[-1]) if plan.stage_views else set()

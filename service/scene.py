@@ -21,13 +21,31 @@ import numpy as np
 from pipeline.camera import camera_center, scale_intrinsics
 from pipeline.types import SceneMeta
 from service.errors import PatchflowInputError
+from service.scene_paths import (  # noqa: F401 - re-exported: check_image_paths, IMAGE_EXTS
+    IMAGE_EXTS,
+    _confine_image,
+    _err,
+    _ext_rank,
+    _find_model_dir,
+    _mvsnet_images,
+    _resolve_dir,
+    _scene_folders,
+    check_image_paths,
+    imgs_file_of,
+)
 from service.spec import ColmapSource, JobSpec, MvsnetSource
 
 log = logging.getLogger(__name__)
 
-__all__ = ["LoadedScene", "read_scene", "load_working_image", "select_views", "working_size"]
+__all__ = [
+    "LoadedScene",
+    "read_scene",
+    "load_working_image",
+    "select_views",
+    "working_size",
+    "check_image_paths",
+]
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".pgm", ".ppm", ".exr")
 MIN_TRIANGULATION_DEG = 1.0  # view pairs whose 75th-percentile angle is below this are dropped
 DEPTH_WIDEN = (0.75, 1.25)  # factors applied to the 1st / 99th percentile sparse depths
 MIN_POINTS_FOR_RANGE = 5
@@ -68,10 +86,6 @@ class LoadedScene:
     image_paths: list[Path]
     source: ColmapSource | MvsnetSource
     distortion: list[tuple[np.ndarray, np.ndarray] | None] = field(default_factory=list)
-
-
-def _err(msg: str, path=None, field=None) -> PatchflowInputError:
-    return PatchflowInputError(msg, path=str(path) if path is not None else None, field=field)
 
 
 # ------------------------------------------------------------------------------ images
@@ -242,21 +256,6 @@ def _check_K(K: np.ndarray, path, field: str) -> None:
 
 
 # ------------------------------------------------------------------------------ COLMAP
-def _find_model_dir(src: ColmapSource, root: Path) -> Path:
-    base = Path(src.sparse_dir)
-    base = base if base.is_absolute() else root / base
-    if not base.is_dir():
-        raise _err("sparse model folder does not exist", base, "scene.sparse_dir")
-    for cand in (base, base / "0"):
-        if any((cand / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
-            return cand
-    raise _err(
-        "no COLMAP model here (expected cameras/images/points3D .bin or .txt, or a 0/ subfolder)",
-        base,
-        "scene.sparse_dir",
-    )
-
-
 def _data_lines(path: Path) -> list[tuple[int, str]]:
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
@@ -377,6 +376,13 @@ def validate_colmap_text(model: Path) -> None:
         img_ids[iid] = npts
     if not img_ids:
         raise _err("no images in the model (empty sparse model)", imgs_p, "IMAGE_ID")
+    if len(img_ids) == 1:
+        raise _err(
+            f"the sparse model has one view only ('{next(iter(names))}'); multi-view stereo needs "
+            "at least two posed images that overlap",
+            imgs_p,
+            "IMAGE_ID",
+        )
 
     pt_ids: set[int] = set()
     for lineno, ln in _data_lines(pts_p):
@@ -463,11 +469,8 @@ class _RawScene:
     obs_point: np.ndarray  # (O,) point index of each observation
     depth_ranges: np.ndarray | None = None  # (N,2) from the source files (MVSNet)
     pairs: list[list[tuple[int, float]]] | None = None  # from pair.txt (MVSNet)
-
-
-def _resolve_dir(root: Path, sub: str) -> Path:
-    p = Path(sub)
-    return p if p.is_absolute() else (root / p)
+    pair_file: Path | None = None  # the pair.txt read (MVSNet)
+    pair_lines: dict[int, int] = field(default_factory=dict)  # view -> line of its sources in pair.txt
 
 
 def _points_from_reconstruction(rec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -537,10 +540,6 @@ def read_points3d_bin(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return xyz, img, rank[point_of]
 
 
-def imgs_file_of(model: Path) -> Path:
-    return model / ("images.bin" if (model / "images.bin").is_file() else "images.txt")
-
-
 def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
     import pycolmap
 
@@ -559,6 +558,7 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
         raise _err("image folder does not exist", images_dir, "scene.images_dir")
     cams_file = model / ("cameras.bin" if has_bin else "cameras.txt")
     imgs_file = model / ("images.bin" if has_bin else "images.txt")
+    folders = _scene_folders(root, images_dir)
 
     images = sorted(rec.images.values(), key=lambda im: im.name)
     unposed = [im.name for im in images if not im.has_pose]
@@ -567,6 +567,14 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
         images = [im for im in images if im.has_pose]
         if not images:
             raise _err("no image of the sparse model has a pose (none registered)", imgs_file_of(model), "QVEC")
+    if len(images) == 1:
+        extra = f" ({len(unposed)} other image(s) have no pose)" if unposed else ""
+        raise _err(
+            f"the sparse model has one view only ('{images[0].name}'){extra}; multi-view stereo "
+            "needs at least two posed images that overlap",
+            imgs_file,
+            "IMAGE_ID",
+        )
     names = [im.name for im in images]
     dup = {n for n in names if names.count(n) > 1} if len(set(names)) != len(names) else set()
     if dup:
@@ -592,7 +600,7 @@ def _read_colmap(src: ColmapSource, root: Path) -> _RawScene:
         _check_pose(cam_T_world[v], imgs_file, f"QVEC/TVEC of image '{im.name}'")
         K[v] = Kv
         distortion.append(None if dist is None else (Kv.copy(), dist))
-        path = images_dir / im.name
+        path = _confine_image(im.name, images_dir / im.name, folders, imgs_file, "NAME")
         hw = probe_image(path)
         if hw != (cam.height, cam.width):
             raise _err(
@@ -699,32 +707,53 @@ def read_mvsnet_cam(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[float, fl
 
 
 def read_pair_file(path: Path, num_views: int) -> list[list[tuple[int, float]]]:
-    """Per view, (source id, score) pairs of an MVSNet pair.txt, validated against num_views."""
+    """Per view, (source id, score) pairs of an MVSNet pair.txt over views 0..num_views-1."""
+    return _read_pair_file(path, list(range(num_views)))[0]
+
+
+def _read_pair_file(path: Path, ids: list[int]) -> tuple[list[list[tuple[int, float]]], dict[int, int]]:
+    """(per view index, (source view index, score) pairs; view index -> line number of its
+    source line) of an MVSNet pair.txt whose view ids are the frame ids `ids` (sorted; view
+    index i is frame ids[i]).
+
+    Writers of PatchmatchNet/MVSNet folders number views by frame (ids need not be 0..N-1),
+    may list only some of the views (the others get no sources and are not reconstructed, but
+    may still be sources) and may give a view zero sources.
+    """
     if not path.is_file():
         raise _err("pair file does not exist", path, "scene.pair_file")
-    toks_lines = [(i + 1, ln.split()) for i, ln in enumerate(path.read_text().splitlines()) if ln.strip()]
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise _err(f"cannot read pair file: {e}", path, "scene.pair_file") from None
+    toks_lines = [(i + 1, ln.split()) for i, ln in enumerate(text.splitlines()) if ln.strip()]
     if not toks_lines:
         raise _err("pair file is empty", path, "view count")
+    view_of = {fid: v for v, fid in enumerate(ids)}
+    N = len(ids)
+    known = f"views {ids[0]}..{ids[-1]}" if ids == list(range(ids[0], ids[-1] + 1)) else f"{N} camera files"
     lineno, t = toks_lines[0]
     try:
         n = int(t[0])
     except (ValueError, IndexError):
         raise _err(f"line {lineno}: first line must be the number of views", path, "view count") from None
-    if n != num_views:
-        raise _err(f"pair file lists {n} views but the cams folder has {num_views}", path, "view count")
-    out: list[list[tuple[int, float]] | None] = [None] * n
+    if not (0 < n <= N):
+        raise _err(f"pair file lists {n} views but the cams folder has {N}", path, "view count")
+    out: list[list[tuple[int, float]] | None] = [None] * N
+    src_line: dict[int, int] = {}
     k = 1
     for _ in range(n):
-        if k + 1 >= len(toks_lines) + 1 or k >= len(toks_lines):
+        if k >= len(toks_lines):
             raise _err(f"pair file ends early: expected {n} views", path, "view id")
         ln_ref, tref = toks_lines[k]
         try:
             ref = int(tref[0])
         except (ValueError, IndexError):
             raise _err(f"line {ln_ref}: '{' '.join(tref)}' is not a view id", path, "view id") from None
-        if not (0 <= ref < n):
-            raise _err(f"line {ln_ref}: view {ref} does not exist (views are 0..{n - 1})", path, "view id")
-        if out[ref] is not None:
+        if ref not in view_of:
+            raise _err(f"line {ln_ref}: view {ref} has no camera file ({known})", path, "view id")
+        rv = view_of[ref]
+        if out[rv] is not None:
             raise _err(f"line {ln_ref}: view {ref} is listed twice", path, "view id")
         if k + 1 >= len(toks_lines):
             raise _err(f"line {ln_ref}: view {ref} has no source line", path, "sources")
@@ -735,14 +764,14 @@ def read_pair_file(path: Path, num_views: int) -> list[list[tuple[int, float]]]:
             vals = [float(x) for x in ts[1:]]
         except (ValueError, IndexError):
             raise _err(f"line {ln_src}: source line must be 'count id score ...'", path, "sources") from None
-        if len(vals) != 2 * m:
+        if m < 0 or len(vals) != 2 * m:
             raise _err(f"line {ln_src}: says {m} sources but has {len(vals) // 2}", path, "sources")
         srcs = []
         for a in range(m):
             sid, score = vals[2 * a], vals[2 * a + 1]
-            if sid != int(sid) or not (0 <= int(sid) < n):
+            if sid != int(sid) or int(sid) not in view_of:
                 raise _err(
-                    f"line {ln_src}: source view {sid:g} of view {ref} does not exist (views are 0..{n - 1})",
+                    f"line {ln_src}: source view {sid:g} of view {ref} has no camera file ({known})",
                     path,
                     "sources",
                 )
@@ -750,14 +779,32 @@ def read_pair_file(path: Path, num_views: int) -> list[list[tuple[int, float]]]:
                 raise _err(f"line {ln_src}: view {ref} lists itself as a source", path, "sources")
             if not math.isfinite(score):
                 raise _err(f"line {ln_src}: score must be finite", path, "sources")
-            srcs.append((int(sid), score))
-        out[ref] = srcs
-    return [o if o is not None else [] for o in out]
+            srcs.append((view_of[int(sid)], score))
+        out[rv] = srcs
+        src_line[rv] = ln_src
+    return [o if o is not None else [] for o in out], src_line
 
 
-def _ext_rank(f: Path) -> int:
-    ext = f.suffix.lower()
-    return IMAGE_EXTS.index(ext) if ext in IMAGE_EXTS else len(IMAGE_EXTS)
+def _mvsnet_cam_files(cams_dir: Path) -> dict[int, Path]:
+    """Frame id -> camera file (<digits>_cam.txt) of an MVSNet cams folder."""
+    found: dict[int, Path] = {}
+    for f in sorted(cams_dir.iterdir()):
+        m = _CAM_RE.match(f.name)
+        if not m:
+            continue
+        fid = int(m.group(1))
+        if fid in found:
+            raise _err(f"two camera files for view {fid}: {found[fid].name} and {f.name}", cams_dir,
+                       "scene.cams_dir")
+        found[fid] = f
+    return found
+
+
+def _mvsnet_image_of(fid: int, by_stem: dict[str, Path]) -> Path | None:
+    img = by_stem.get(f"{fid:08d}")
+    if img is None:  # other zero paddings ('12.jpg', '000012.png')
+        img = next((f for st, f in by_stem.items() if st.isdigit() and int(st) == fid), None)
+    return img
 
 
 def _read_mvsnet(src: MvsnetSource, root: Path) -> _RawScene:
@@ -767,48 +814,54 @@ def _read_mvsnet(src: MvsnetSource, root: Path) -> _RawScene:
     images_dir = _resolve_dir(root, src.images_dir).resolve()
     if not images_dir.is_dir():
         raise _err("image folder does not exist", images_dir, "scene.images_dir")
-    ids = sorted(int(m.group(1)) for f in cams_dir.iterdir() if (m := _CAM_RE.match(f.name)))
-    if not ids:
+    cam_files = _mvsnet_cam_files(cams_dir)
+    if not cam_files:
         raise _err("no camera files (expected %08d_cam.txt)", cams_dir, "scene.cams_dir")
-    if ids != list(range(len(ids))):
-        missing = sorted(set(range(ids[-1] + 1)) - set(ids))
-        raise _err(f"camera files must be numbered 0..N-1; missing {missing[:5]}", cams_dir, "scene.cams_dir")
+    ids = sorted(cam_files)  # frame ids; view index i is frame ids[i]
     N = len(ids)
-    by_stem: dict[str, Path] = {}
-    # Deterministic when one view has several files: the first extension of IMAGE_EXTS wins.
-    for f in sorted(images_dir.iterdir(), key=lambda f: (f.stem, _ext_rank(f))):
-        if f.suffix.lower() in IMAGE_EXTS:
-            by_stem.setdefault(f.stem, f)
+    if N == 1:
+        raise _err(
+            f"the cams folder has one view only ({cam_files[ids[0]].name}); multi-view stereo needs "
+            "at least two views that overlap",
+            cams_dir,
+            "scene.cams_dir",
+        )
+    by_stem = _mvsnet_images(images_dir)
+    folders = _scene_folders(root, images_dir)
     K = np.zeros((N, 3, 3))
     cam_T_world = np.zeros((N, 4, 4))
     sizes = np.zeros((N, 2), dtype=np.int64)
     ranges = np.zeros((N, 2))
     have_range = True
     paths = []
-    for i in ids:
-        cam_path = cams_dir / f"{i:08d}_cam.txt"
-        E, Ki, dr = read_mvsnet_cam(cam_path)
+    for i, fid in enumerate(ids):
+        E, Ki, dr = read_mvsnet_cam(cam_files[fid])
         cam_T_world[i] = E
         K[i] = Ki
         if dr is None:
             have_range = False
         else:
             ranges[i] = dr
-        img = by_stem.get(f"{i:08d}")
+        img = _mvsnet_image_of(fid, by_stem)
         if img is None:
-            raise _err(f"image of view {i} not found (expected {i:08d}.<png|jpg|...>)", images_dir, "image")
+            raise _err(f"image of view {fid} not found (expected {fid:08d}.<png|jpg|...>)", images_dir, "image")
+        img = _confine_image(img.name, img, folders, img, "image")
         hw = probe_image(img)
         if i > 0 and tuple(sizes[0]) != hw:
             raise _err(
-                f"image is {hw[1]}x{hw[0]} but view 0 is {sizes[0][1]}x{sizes[0][0]}; all images of an "
-                "MVSNet folder must have one size",
+                f"image is {hw[1]}x{hw[0]} but view {ids[0]} is {sizes[0][1]}x{sizes[0][0]}; all images "
+                "of an MVSNet folder must have one size",
                 img,
                 "image size",
             )
         sizes[i] = hw
         paths.append(img)
     pair_path = _resolve_dir(root, src.pair_file)
-    pairs = read_pair_file(pair_path, N)
+    pairs, pair_lines = _read_pair_file(pair_path, ids)
+    unlisted = [paths[v].name for v in range(N) if v not in pair_lines]
+    if unlisted:
+        log.info("%d view(s) not listed in %s are used as sources only: %s", len(unlisted), pair_path,
+                 unlisted[:5])
     return _RawScene(
         names=[p.name for p in paths],
         image_paths=paths,
@@ -821,6 +874,8 @@ def _read_mvsnet(src: MvsnetSource, root: Path) -> _RawScene:
         obs_point=np.zeros(0, dtype=np.int64),
         depth_ranges=ranges if have_range else None,
         pairs=pairs,
+        pair_file=pair_path,
+        pair_lines=pair_lines,
     )
 
 
@@ -1059,7 +1114,10 @@ def read_scene(spec: JobSpec) -> LoadedScene:
         ref_views = []
         for k, name in enumerate(spec.ref_views):
             if name not in index:
-                close = [n for n in raw.names if Path(n).stem == Path(name).stem][:3]
+                stem = Path(name).stem
+                close = [n for n in raw.names if Path(n).stem == stem]
+                if not close and stem.isdigit():  # '12' for '00000012.jpg'
+                    close = [n for n in raw.names if Path(n).stem.isdigit() and int(Path(n).stem) == int(stem)]
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
                 raise _err(f"image '{name}' is not in the scene{hint}", root, f"ref_views[{k}]")
             ref_views.append(index[name])
@@ -1075,12 +1133,24 @@ def read_scene(spec: JobSpec) -> LoadedScene:
     no_src = [v for v in ref_views if pairs[v, 0] < 0]
     if no_src and spec.ref_views is not None:
         v = no_src[0]
+        k = ref_views.index(v)
+        if raw.pair_file is not None:
+            line = raw.pair_lines.get(v)
+            why = (f"its row in {raw.pair_file.name} (line {line}) lists no source views" if line is not None
+                   else f"{raw.pair_file.name} does not list it")
+            raise _err(
+                f"reference view '{raw.names[v]}' has no usable source view: {why}; add sources "
+                "to its row in the pair file or remove it from ref_views (it can still serve as "
+                "a source of other views)",
+                raw.pair_file,
+                f"ref_views[{k}]",
+            )
         raise _err(
             f"reference view '{raw.names[v]}' has no usable source view (no other view shares "
             "enough sparse points with a triangulation angle of at least 1 degree); remove it "
             "from ref_views",
             root,
-            f"ref_views[{ref_views.index(v)}]",
+            f"ref_views[{k}]",
         )
     if no_src:
         log.warning(

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.options import FusionOptions, PatchMatchOptions
 from service.errors import PatchflowInputError
@@ -33,6 +33,10 @@ __all__ = [
     "json_schema",
     "spec_hash",
     "spec_to_yaml",
+    "path_problem",
+    "preset_overrides",
+    "preset_warning",
+    "spec_template",
 ]
 
 
@@ -40,10 +44,67 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _nonblank(value: str, what: str) -> str:
+MAX_PATH_CHARS = 4096  # Linux PATH_MAX
+MAX_NAME_BYTES = 255  # longest file or folder name (NAME_MAX of Linux and macOS file systems)
+
+
+def path_problem(value: str) -> str | None:
+    """Why the string `value` cannot name a file on this machine, or None when it can.
+
+    Refused: NUL bytes and other control characters, lone surrogates (not encodable), empty or
+    blank strings, more than MAX_PATH_CHARS characters, a component longer than MAX_NAME_BYTES
+    bytes and `~user` of an unknown user. Checked before any `Path` call, which would raise
+    ValueError / OSError / RuntimeError on these instead of a field error.
+    """
+    if "\x00" in value:
+        return "contains a NUL byte (\\x00), which no file name can hold"
     if not value.strip():
-        raise ValueError(f"{what} must not be empty")
+        return "must not be empty"
+    bad = next((c for c in value if ord(c) < 0x20 or ord(c) == 0x7F), None)
+    if bad is not None:
+        return f"contains the control character U+{ord(bad):04X}, which is not allowed in a path"
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return "is not valid Unicode (it holds a lone surrogate)"
+    if len(value) > MAX_PATH_CHARS:
+        return f"is {len(value)} characters long; a path may have at most {MAX_PATH_CHARS}"
+    for part in value.split("/"):
+        n = len(part.encode("utf-8"))
+        if n > MAX_NAME_BYTES:
+            return (f"has a file or folder name of {n} bytes ('{part[:24]}...'); names are limited "
+                    f"to {MAX_NAME_BYTES} bytes")
+    if value.startswith("~"):
+        try:
+            Path(value).expanduser()
+        except RuntimeError:
+            user = value[1:].split("/", 1)[0]
+            return f"starts with '~{user}', but there is no user '{user}' on this machine"
+    return None
+
+
+def _nonblank(value: str, what: str) -> str:
+    problem = path_problem(value)
+    if problem is not None:
+        raise ValueError(f"{what} {problem}")
     return value
+
+
+def _image_name(value: Any) -> Any:
+    """ref_views entries are image file names: say so when given a number (or anything else)."""
+    if not isinstance(value, str):
+        kind = "an integer" if isinstance(value, int) and not isinstance(value, bool) else type(value).__name__
+        raise ValueError(
+            f"expected an image name such as '00000000.png' (a file in the image folder), got "
+            f"{value!r} ({kind}); list views by their image file names"
+        )
+    problem = path_problem(value)
+    if problem is not None:
+        raise ValueError(f"image name {problem}")
+    return value
+
+
+ImageName = Annotated[str, BeforeValidator(_image_name)]
 
 
 class ColmapSource(_Frozen):
@@ -165,7 +226,7 @@ class JobSpec(_Frozen):
     scene: SceneSource = Field(
         ..., description="Scene source, discriminated on `type` ('colmap' or 'mvsnet')."
     )
-    ref_views: list[str] | None = Field(
+    ref_views: list[ImageName] | None = Field(
         None,
         min_length=1,
         description="Image names (relative to the image folder) of the views to reconstruct; "
@@ -342,6 +403,63 @@ def apply_preset(spec: JobSpec, name: str) -> JobSpec:
     return spec_from_dict(merged, source=f"<preset {name}>")
 
 
+def _leaves(d: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_leaves(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _get(model: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        model = getattr(model, part)
+    return model
+
+
+def preset_overrides(spec: JobSpec, name: str) -> tuple[list[str], int]:
+    """(fields of preset `name` that `spec` sets itself to another value, number of fields the
+    preset sets): with `apply_preset` the spec's values win, so these preset values are lost.
+
+    Dotted names (e.g. 'patchmatch.iterations_per_scale'), in the preset's order.
+    """
+    if name not in PRESETS:
+        raise PatchflowInputError(
+            f"unknown preset '{name}' (choose from {', '.join(sorted(PRESETS))})", field="preset"
+        )
+    preset_leaves = _leaves(PRESETS[name])
+    explicit = _leaves(_explicit_fields(spec))
+    applied = apply_preset(spec, name)
+    pure = spec_from_dict(
+        _deep_merge(PRESETS[name], {"name": spec.name, "scene": _explicit_fields(spec.scene),
+                                    "output": _explicit_fields(spec.output)}),
+        source=f"<preset {name}>",
+    )
+    lost = [k for k in preset_leaves if k in explicit and _get(applied, k) != _get(pure, k)]
+    return lost, len(preset_leaves)
+
+
+def preset_warning(spec: JobSpec, name: str, source: str) -> str | None:
+    """A one-paragraph warning when the spec file overrides fields that preset `name` sets
+    (`--preset` then silently does less than asked), else None."""
+    lost, total = preset_overrides(spec, name)
+    if not lost:
+        return None
+    if len(lost) == total:
+        return (
+            f"warning: {source} sets every field that preset '{name}' sets ({', '.join(lost)}), "
+            f"so --preset {name} changes nothing. Remove those fields from the file to use the "
+            "preset (`patchflow spec --scene ... --store ...` writes a template that leaves them out)."
+        )
+    return (
+        f"warning: {source} sets {len(lost)} of the {total} fields that preset '{name}' sets; "
+        f"the file's values win for: {', '.join(lost)}"
+    )
+
+
 # ------------------------------------------------------------------------------ loading
 _TAGS = {"colmap", "mvsnet", "local", "ray"}
 
@@ -383,15 +501,17 @@ def _is_url(p: str) -> bool:
 
 
 def _resolve_paths(d: dict, base_dir: Path) -> dict:
+    """Relative scene.path and output.store made absolute against base_dir. Strings that
+    cannot be paths are left as they are for validation to name."""
     d = dict(d)
     scene = d.get("scene")
-    if isinstance(scene, dict) and isinstance(scene.get("path"), str) and scene["path"].strip():
+    if isinstance(scene, dict) and isinstance(scene.get("path"), str) and path_problem(scene["path"]) is None:
         p = Path(scene["path"]).expanduser()
         if not p.is_absolute():
             p = base_dir / p
         d["scene"] = {**scene, "path": str(p.resolve())}
     out = d.get("output")
-    if isinstance(out, dict) and isinstance(out.get("store"), str) and out["store"].strip():
+    if isinstance(out, dict) and isinstance(out.get("store"), str) and path_problem(out["store"]) is None:
         s = out["store"]
         if not _is_url(s):
             p = Path(s).expanduser()
@@ -454,6 +574,50 @@ def json_schema() -> dict:
 def spec_to_yaml(spec: JobSpec) -> str:
     """The spec as YAML text that `load_spec` reads back to an equal spec."""
     return yaml.safe_dump(spec.model_dump(mode="json"), sort_keys=False)
+
+
+def _yaml_scalar(value: Any) -> str:
+    """One-line YAML of a scalar or a list of scalars (flow style)."""
+    text = yaml.safe_dump(value, default_flow_style=True, width=10**6).strip()
+    if text.endswith("\n..."):
+        text = text[: -len("\n...")]
+    return text.strip()
+
+
+def _yaml_lines(key: str, value: Any, indent: str, commented: bool) -> list[str]:
+    lead = f"{indent}# " if commented else indent
+    if isinstance(value, dict):
+        out = [f"{lead}{key}:"]
+        for sub, sv in value.items():
+            out += _yaml_lines(sub, sv, "", False)
+        return [out[0]] + [f"{lead}  {ln}" for ln in out[1:]]
+    return [f"{lead}{_yaml_scalar(key)}: {_yaml_scalar(value)}"]
+
+
+def spec_template(spec: JobSpec, preset: str | None = None) -> str:
+    """YAML of `spec` that writes only the fields set explicitly (what a user must set, plus
+    the preset's fields when `preset` is given) and every other field commented out at its
+    default, so that `patchflow run FILE --preset NAME` can still fill them.
+
+    `load_spec` of the text gives `spec` (with the preset applied); uncommenting a line sets
+    that field to the value shown.
+    """
+    explicit = _explicit_fields(spec)
+    if preset is not None:
+        explicit = _deep_merge(PRESETS[preset], explicit)
+        spec = apply_preset(spec, preset)
+    full = spec.model_dump(mode="json")
+    lines: list[str] = []
+    for key, value in full.items():
+        if key not in explicit:
+            lines += _yaml_lines(key, value, "", commented=True)
+        elif isinstance(value, dict) and isinstance(explicit[key], dict):
+            lines.append(f"{key}:")
+            for sub, sv in value.items():
+                lines += _yaml_lines(sub, sv, "  ", commented=sub not in explicit[key])
+        else:
+            lines += _yaml_lines(key, value, "", commented=False)
+    return "\n".join(lines) + "\n"
 
 
 _RESULT_FIELDS = (

@@ -139,17 +139,19 @@ def needed_views(meta, spec: JobSpec) -> list[list[int]]:
 
     The finest stage computes the reference views. With geometric consistency a stage-k task
     reads the stage-(k-1) maps of all its source views, so stage k-1 covers the closure:
-    needed[k-1] = needed[k] + sources of needed[k].
+    needed[k-1] = needed[k] + sources of needed[k], less the views that have no source view
+    themselves (e.g. a zero-source row of an MVSNet pair.txt): those cannot be reconstructed,
+    serve as photometric sources only, and geometric consistency skips them.
     """
     opts = spec.patchmatch
     num_stages = len(opts.scales)
     need: list[set[int]] = [set() for _ in range(num_stages)]
-    need[-1] = {int(v) for v in meta.ref_views}
+    need[-1] = {int(v) for v in meta.ref_views if meta.sources(int(v))}
     for k in range(num_stages - 1, 0, -1):
         below = set(need[k])
         if opts.geometric_consistency:
             for v in need[k]:
-                below.update(meta.sources(v))
+                below.update(j for j in meta.sources(v) if meta.sources(j))
         need[k - 1] = below
     return [sorted(s) for s in need]
 
@@ -305,6 +307,12 @@ def stage_step(
     learned = opts.scorer == "learned"
     s_idx = _nearest_network_scale(scale) if learned else None
     sources = meta.sources(view)
+    if not sources:
+        from service.errors import PatchflowInputError
+
+        raise PatchflowInputError(
+            f"view '{meta.names[view]}' has no source view and cannot be reconstructed (it can "
+            "only serve as a source of other views)", field="ref_views")
 
     def view_tensors(j: int):
         feats = cop = None

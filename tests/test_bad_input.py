@@ -273,7 +273,8 @@ MVSNET_CASES: list[tuple[str, Callable, str, str]] = [
     ("zero_focal", m_zero_focal, "00000002_cam.txt", "intrinsic"),
     ("missing_image", m_missing_image, "images", "image"),
     ("depth_min_ge_max", m_depth_order, "00000001_cam.txt", "depth"),
-    ("cam_numbering_gap", m_cam_gap, "cams", "scene.cams_dir"),
+    # Frame-numbered views (gaps) are fine; a pair.txt naming a view without a camera is not.
+    ("pair_view_without_camera", m_cam_gap, "pair.txt", "view count"),
     ("no_pair_file", m_no_pair, "pair.txt", "scene.pair_file"),
 ]
 

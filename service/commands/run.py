@@ -48,10 +48,13 @@ def print_summary(summary: dict, as_json: bool = False) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from service.runner import run_job
-    from service.spec import apply_preset, load_spec
+    from service.spec import apply_preset, load_spec, preset_warning
 
     spec = load_spec(args.spec)
     if args.preset:
+        warning = preset_warning(spec, args.preset, args.spec)
+        if warning:
+            print(warning, file=sys.stderr)
         spec = apply_preset(spec, args.preset)
     summary = run_job(spec, address=args.address, progress=not args.no_progress,
                       overwrite=args.overwrite)

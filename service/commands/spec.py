@@ -2,12 +2,15 @@
 
   patchflow spec --schema                                   JSON schema of a job spec
   patchflow spec --list-presets                             the preset overrides (YAML)
-  patchflow spec --preset fast --scene-type colmap --scene data/temple --store out/temple.zarr
-                                                            an example spec (YAML) to edit
+  patchflow spec --scene-type colmap --scene data/temple --store out/temple.zarr > job.yaml
+                                                            a spec (YAML) to edit: only what a job
+                                                            must set, every default commented out
   patchflow spec --check job.yaml [--preset fast]           validate a spec and read its scene
 
 A preset gives defaults: fields written in the spec file win over it (field by field inside
-patchmatch/fusion). Reads files only; never writes a store.
+patchmatch/fusion), and `--check`/`patchflow run` warn when the file overrides fields the
+preset sets. `--preset` with a template writes the preset's fields into it. Reads files only;
+never writes a store.
 """
 from __future__ import annotations
 
@@ -19,7 +22,15 @@ import sys
 import yaml
 
 from service.errors import PatchflowInputError
-from service.spec import PRESETS, apply_preset, json_schema, load_spec, spec_from_dict, spec_to_yaml
+from service.spec import (
+    PRESETS,
+    apply_preset,
+    json_schema,
+    load_spec,
+    preset_warning,
+    spec_from_dict,
+    spec_template,
+)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -70,19 +81,23 @@ def _template(args: argparse.Namespace) -> str:
     spec = spec_from_dict(
         {"name": args.name, "scene": scene, "output": {"store": args.store}}, source="<command line>"
     )
-    if args.preset:
-        spec = apply_preset(spec, args.preset)
     head = (
-        f"# patchflow job spec ({'preset ' + args.preset if args.preset else 'defaults'}); "
-        "relative paths resolve against this file's folder.\n"
-        "# Every field: `patchflow spec --schema`.\n"
+        "# patchflow job spec; relative paths resolve against this file's folder.\n"
+        + (f"# Written out: what a job must set and the fields of preset '{args.preset}'.\n"
+           if args.preset else "# Written out: only what a job must set.\n")
+        + "# Commented out: every other field at its default; `patchflow run FILE --preset NAME`\n"
+        "# fills them from the preset. Uncomment a line to set that field yourself: a field\n"
+        "# written in this file wins over any preset. All fields: `patchflow spec --schema`.\n"
     )
-    return head + spec_to_yaml(spec)
+    return head + spec_template(spec, args.preset)
 
 
 def _check(args: argparse.Namespace) -> int:
     spec = load_spec(args.check)
     if args.preset:
+        warning = preset_warning(spec, args.preset, args.check)
+        if warning:
+            print(warning, file=sys.stderr)
         spec = apply_preset(spec, args.preset)
     print(f"{args.check}: spec ok (job '{spec.name}', scene {spec.scene.type} at {spec.scene.path})")
     if spec.patchmatch.scorer == "learned":
