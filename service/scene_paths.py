@@ -121,8 +121,9 @@ def check_image_paths(spec: JobSpec, roots: list[Path] | tuple[Path, ...] = ()) 
     (e.g. the REST server's --scene-root). Returns the number of images checked.
 
     Cheap: reads only the image names (COLMAP images.txt/.bin) or the image folder listing
-    (MVSNet). Raises PatchflowInputError naming the image ("outside the scene folder").
-    Other scene problems are left to `read_scene`.
+    (MVSNet). Raises PatchflowInputError naming the image ("outside the scene folder"), or
+    the field of a scene folder or file that does not exist; other scene problems are left to
+    `read_scene`.
     """
     src = spec.scene
     root = Path(src.path).expanduser()
@@ -135,15 +136,18 @@ def check_image_paths(spec: JobSpec, roots: list[Path] | tuple[Path, ...] = ()) 
         if not all(f.is_relative_to(r) for r in resolved_roots):
             raise _err(f"the scene's folder {f} is outside the allowed root "
                        f"{' / '.join(map(str, resolved_roots))}", root, "scene.path")
+    if not images_dir.is_dir():
+        raise _err("image folder does not exist", images_dir, "scene.images_dir")
     todo: list[tuple[str, Path, Path, str]] = []  # (name, file, naming file, field)
     if isinstance(src, ColmapSource):
-        try:
-            model = _find_model_dir(src, root)
-        except PatchflowInputError:
-            return 0
+        model = _find_model_dir(src, root)
         naming = imgs_file_of(model)
         todo = [(n, images_dir / n, naming, "NAME") for n in _colmap_image_names(model)]
-    elif images_dir.is_dir():
+    else:
+        if not _resolve_dir(root, src.cams_dir).is_dir():
+            raise _err("camera folder does not exist", _resolve_dir(root, src.cams_dir), "scene.cams_dir")
+        if not _resolve_dir(root, src.pair_file).is_file():
+            raise _err("pair file does not exist", _resolve_dir(root, src.pair_file), "scene.pair_file")
         todo = [(f.name, f, f, "image") for f in _mvsnet_images(images_dir).values() if f.stem.isdigit()]
     for name, path, naming, fld in todo:
         _confine_image(name, path, folders, naming, fld)

@@ -449,3 +449,304 @@ def test_cli_schema_and_template(tmp_path: Path):
     assert spec.scene.type == "mvsnet" and spec.patchmatch.iterations_per_scale == (4, 2, 1)
     code, out, err = _run_cli_inprocess(cli, ["spec", "--check", str(f)])
     assert code == 0 and "scene ok: 3 views" in out, err
+
+
+# --- path confinement (issue 13 item 4): every image a job opens lies in its scene folder
+def _outside_image(tmp_path: Path) -> Path:
+    """A readable image of the tiny scenes' size outside the scene folder."""
+    import cv2
+
+    out = tmp_path / "outside"
+    out.mkdir(exist_ok=True)
+    p = out / "secret.png"
+    cv2.imwrite(str(p), np.full((24, 32, 3), 77, np.uint8))
+    return p
+
+
+def _rename_image(root: Path, k: int, new: str) -> str:
+    line = _image_line(root, k)
+    old = line.split()[9]
+    _sub(root / "sparse" / "images.txt", line, line.replace(old, new))
+    return old
+
+
+def _escapes(tmp_path: Path):
+    """(id, kind, mutate(root), image named in the message, file in the message, field)."""
+    secret = _outside_image(tmp_path)
+
+    def absolute(r):
+        _rename_image(r, 1, str(secret))
+
+    def dotdot(r):
+        _rename_image(r, 1, "../../outside/secret.png")
+
+    def symlink(r):
+        (r / "images" / "im01.png").unlink()
+        (r / "images" / "im01.png").symlink_to(secret)
+
+    def mvsnet_symlink(r):
+        (r / "images" / "00000001.png").unlink()
+        (r / "images" / "00000001.png").symlink_to(secret)
+
+    def binary_absolute(r):
+        import pycolmap
+
+        absolute(r)
+        rec = pycolmap.Reconstruction(str(r / "sparse"))
+        rec.write_binary(str(r / "sparse"))
+        for f in ("cameras.txt", "images.txt", "points3D.txt"):
+            (r / "sparse" / f).unlink()
+
+    return [
+        ("absolute_name", "colmap", absolute, str(secret), "images.txt", "NAME"),
+        ("dotdot_name", "colmap", dotdot, "../../outside/secret.png", "images.txt", "NAME"),
+        ("symlinked_file", "colmap", symlink, "im01.png", "images.txt", "NAME"),
+        ("absolute_name_bin", "colmap", binary_absolute, str(secret), "images.bin", "NAME"),
+        ("mvsnet_symlinked_file", "mvsnet", mvsnet_symlink, "00000001.png", "00000001.png", "image"),
+    ]
+
+
+ESCAPE_IDS = ["absolute_name", "dotdot_name", "symlinked_file", "absolute_name_bin", "mvsnet_symlinked_file"]
+
+
+@pytest.mark.parametrize("case", ESCAPE_IDS)
+def test_image_outside_the_scene_folder_is_refused(tmp_path: Path, case: str):
+    """An image name (COLMAP images.txt/.bin) or image file (a symlink) that resolves outside
+    the scene folder: refused before it is opened, naming the image; nothing is imported; the
+    CLI exits 2. Before: the absolute name was read ('done'), the '..' one said 'does not
+    exist' only when the file was missing."""
+    from service.scene_paths import check_image_paths
+
+    (cid, kind, mutate, image, fname, field), = [c for c in _escapes(tmp_path) if c[0] == case]
+    root = _build(tmp_path, kind, mutate)
+    spec = load_spec(_spec_file(tmp_path, kind, root))
+    with pytest.raises(PatchflowInputError) as ei:
+        read_scene(spec)
+    msg = str(ei.value)
+    assert "outside the scene folder" in msg and f"image '{image}'" in msg, msg
+    assert fname in (ei.value.path or "") and ei.value.field == field, msg
+    with pytest.raises(PatchflowInputError, match="outside the scene folder") as ei2:
+        check_image_paths(spec)  # the cheap check the REST server runs at submission
+    assert image in str(ei2.value)
+    store = JobStore.create(spec.output.store, spec.model_dump_json(), spec_hash(spec))
+    with pytest.raises(PatchflowInputError):
+        import_scene(spec, store)
+    assert not store.completed()["scene"] and store.completed()["images"] == []
+    from service import cli
+
+    code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(tmp_path / "job.yaml")])
+    assert code == 2 and "outside the scene folder" in err and "Traceback" not in err, err
+
+
+def test_links_inside_the_scene_and_linked_image_folders_are_fine(tmp_path: Path):
+    """What confinement must not break: an image folder that is itself a link to elsewhere
+    (images/ -> /big/disk/photos), a file linked to another file of the scene, and an MVSNet
+    images_dir outside the scene folder given in the spec ('../dtu_scan24/images')."""
+    from service.scene_paths import check_image_paths
+
+    root = make_colmap_scene(tmp_path / "c", n=3)
+    (tmp_path / "photos").mkdir()
+    for f in (root / "images").iterdir():
+        f.rename(tmp_path / "photos" / f.name)
+    (root / "images").rmdir()
+    (root / "images").symlink_to(tmp_path / "photos")
+    (root / "extra").mkdir()
+    (tmp_path / "photos" / "im02.png").rename(root / "extra" / "im02.png")
+    (tmp_path / "photos" / "im02.png").symlink_to(root / "extra" / "im02.png")
+    spec = load_spec(_spec_file(tmp_path, "colmap", root))
+    assert read_scene(spec).meta.num_views == 3 and check_image_paths(spec) == 3
+
+    m = make_mvsnet_scene(tmp_path / "m" / "scene", n=3)
+    (m / "images").rename(tmp_path / "m" / "images")
+    spec = load_spec(_spec_file(tmp_path, "mvsnet", m, scene={"type": "mvsnet", "path": str(m),
+                                                              "images_dir": "../images"}))
+    assert read_scene(spec).meta.num_views == 3 and check_image_paths(spec) == 3
+
+
+# --- one view only, numbers for image names (issue 13 item 9)
+def test_single_view_scene_says_one_view_only(tmp_path: Path):
+    """Before: a model cut down to one image reported its leftover tracks (COLMAP text), or
+    went on to view selection; now each reader says 'one view only'."""
+    import pycolmap
+
+    root = _build(tmp_path / "t", "colmap", lambda r: None)
+    lines = (root / "sparse" / "images.txt").read_text().splitlines()
+    data = [ln for ln in lines if not ln.startswith("#")]
+    (root / "sparse" / "images.txt").write_text("\n".join(data[:2]) + "\n")  # image 1 only
+    spec = load_spec(_spec_file(tmp_path / "t", "colmap", root))
+    with pytest.raises(PatchflowInputError, match="one view only") as ei:
+        read_scene(spec)
+    assert ei.value.field == "IMAGE_ID" and "images.txt" in ei.value.path and "im00.png" in str(ei.value)
+
+    root = make_colmap_scene(tmp_path / "b" / "scene", n=1)
+    rec = pycolmap.Reconstruction(str(root / "sparse"))
+    rec.write_binary(str(root / "sparse"))
+    for f in ("cameras.txt", "images.txt", "points3D.txt"):
+        (root / "sparse" / f).unlink()
+    with pytest.raises(PatchflowInputError, match="one view only"):
+        read_scene(load_spec(_spec_file(tmp_path / "b", "colmap", root)))
+
+    root = _build(tmp_path / "m", "mvsnet", lambda r: None)
+    for i in (1, 2):
+        (root / "cams" / f"{i:08d}_cam.txt").unlink()
+    with pytest.raises(PatchflowInputError, match="one view only") as ei:
+        read_scene(load_spec(_spec_file(tmp_path / "m", "mvsnet", root)))
+    assert ei.value.field == "scene.cams_dir"
+    from service import cli
+
+    code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(tmp_path / "m" / "job.yaml")])
+    assert code == 2 and "one view only" in err
+
+
+def test_integer_ref_views_say_image_names_are_expected(tmp_path: Path):
+    """Before: 'Input should be a valid string'. Now the entry, the expectation and a hint."""
+    root = _build(tmp_path, "mvsnet", lambda r: None)
+    f = _spec_file(tmp_path, "mvsnet", root, ref_views=[3])
+    with pytest.raises(PatchflowInputError) as ei:
+        load_spec(f)
+    assert ei.value.field == "ref_views[0]"
+    assert "expected an image name such as '00000000.png'" in str(ei.value) and "got 3" in str(ei.value)
+    from service import cli
+
+    code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(f)])
+    assert code == 2 and "field 'ref_views[0]'" in err and "got 3" in err
+    # A number given as a string: the scene's image of that frame is suggested.
+    with pytest.raises(PatchflowInputError, match="did you mean '00000001.png'"):
+        read_scene(load_spec(_spec_file(tmp_path, "mvsnet", root, ref_views=["1"])))
+
+
+# --- odd strings in path fields (issue 13 item 5): a field error, never a crash or a 500
+PATH_FIELDS = [  # (field, scene type, where it goes in the spec dict)
+    ("scene.path", "colmap", ("scene", "path")),
+    ("scene.images_dir", "colmap", ("scene", "images_dir")),
+    ("scene.sparse_dir", "colmap", ("scene", "sparse_dir")),
+    ("scene.images_dir", "mvsnet", ("scene", "images_dir")),
+    ("scene.cams_dir", "mvsnet", ("scene", "cams_dir")),
+    ("scene.pair_file", "mvsnet", ("scene", "pair_file")),
+    ("output.store", "colmap", ("output", "store")),
+    ("ref_views[0]", "colmap", ("ref_views", 0)),
+]
+ODD_STRINGS = [  # (id, value, refused by the spec)
+    ("nul", "scene\x00evil", True),
+    ("nul_only", "\x00", True),
+    ("very_long", "d/" * 2500, True),
+    ("long_name", "x" * 300 + ".png", True),
+    ("empty", "", True),
+    ("blank", "   ", True),
+    ("newline", "a\nb", True),
+    ("tab", "a\tb", True),
+    ("surrogate", "a\ud800b", True),
+    ("unknown_user", "~no_such_user_pf13/x", True),
+    ("tilde", "~", False),
+    ("unicode", "scène-日本/ü.png", False),
+]
+
+
+def _spec_with(kind: str, where: tuple, value) -> dict:
+    d = {"name": "odd", "scene": {"type": kind, "path": "scene"}, "output": {"store": "out/o.zarr"}}
+    if where[0] == "ref_views":
+        d["ref_views"] = [value]
+    else:
+        d[where[0]] = {**d[where[0]], where[1]: value}
+    return d
+
+
+@pytest.mark.parametrize("field, kind, where", PATH_FIELDS, ids=[f"{f}-{k}" for f, k, _ in PATH_FIELDS])
+def test_odd_strings_in_path_fields(tmp_path: Path, field, kind, where):
+    """Each odd string in each path field: spec_from_dict (and load_spec of a YAML file, and
+    `patchflow spec --check`) refuse it naming the field, or accept it; never another error."""
+    from service import cli
+    from service.spec import spec_from_dict
+
+    for sid, value, refused in ODD_STRINGS:
+        d = _spec_with(kind, where, value)
+        try:
+            spec_from_dict(d, base_dir=tmp_path)
+        except PatchflowInputError as err:
+            assert refused, (sid, str(err))
+            assert err.field == field and f"field '{field}'" in str(err), (sid, str(err))
+        else:
+            assert not refused, (sid, "accepted")
+        if sid == "surrogate":
+            continue  # YAML files cannot hold a lone surrogate
+        f = tmp_path / f"{sid}.yaml"
+        f.write_text(yaml.safe_dump(d, allow_unicode=True), encoding="utf-8")
+        code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(f), "--no-scene"])
+        if refused:
+            assert code == 2 and f"field '{field}'" in err and "Traceback" not in err, (sid, err)
+        else:
+            assert code == 0, (sid, err)
+
+
+@pytest.fixture(scope="module")
+def odd_server(tmp_path_factory):
+    """A real `patchflow serve` (uvicorn on 127.0.0.1) over a scene root with one COLMAP and
+    one MVSNet scene, plus a COLMAP scene whose images.txt names a file outside the root."""
+    from tests.test_api import Server
+
+    root = tmp_path_factory.mktemp("odd_api")
+    (root / "stores").mkdir()
+    make_colmap_scene(root / "scenes" / "c", n=3)
+    make_mvsnet_scene(root / "scenes" / "m", n=3)
+    secret = _outside_image(root)
+    esc = make_colmap_scene(root / "scenes" / "escape_abs", n=3)
+    _rename_image(esc, 1, str(secret))
+    esc = make_colmap_scene(root / "scenes" / "escape_link", n=3)
+    (esc / "images" / "im02.png").unlink()
+    (esc / "images" / "im02.png").symlink_to(secret)
+    srv = Server(root, workers=1)
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def _rest_spec(kind: str, where: tuple, value) -> dict:
+    d = _spec_with(kind, where, value)
+    if where != ("scene", "path"):
+        d["scene"]["path"] = "c" if kind == "colmap" else "m"
+    if where != ("output", "store"):
+        d["output"] = {"store": "odd.zarr"}
+    return d
+
+
+def test_odd_strings_through_rest(odd_server):
+    """Every odd string in every path field through the real REST server: 422 naming the
+    field when the spec refuses it, 400 or 202 otherwise, never a 500 (a NUL byte in
+    scene.path or output.store was a 500: 'embedded null byte')."""
+    import httpx
+
+    from tests.test_api import auth
+
+    seen = []
+    with httpx.Client(base_url=odd_server.url, timeout=30) as c:
+        for field, kind, where in PATH_FIELDS:
+            for sid, value, refused in ODD_STRINGS:
+                body = json.dumps(_rest_spec(kind, where, value))  # ASCII: lone surrogates as \ud800
+                r = c.post("/jobs", content=body, headers={**auth(), "Content-Type": "application/json"})
+                seen.append((field, sid, r.status_code))
+                assert r.status_code != 500, (field, sid, r.text)
+                if refused:
+                    assert r.status_code == 422, (field, sid, r.status_code, r.text)
+                    assert field in {e["field"] for e in r.json()["detail"]}, (field, sid, r.text)
+                elif r.status_code == 202:  # a valid odd name (unicode store): cancel it
+                    c.delete(f"/jobs/{r.json()['id']}", headers=auth())
+                else:
+                    assert r.status_code == 400 and r.json()["detail"], (field, sid, r.text)
+    assert len(seen) == len(PATH_FIELDS) * len(ODD_STRINGS)
+
+
+def test_image_outside_the_root_through_rest(odd_server):
+    """A scene under --scene-root whose images.txt names an absolute path outside it, or
+    whose image file links out of it: 400 naming the image, no job queued (before: 'done')."""
+    import httpx
+
+    from tests.test_api import auth
+
+    with httpx.Client(base_url=odd_server.url, timeout=30) as c:
+        before = c.get("/jobs", headers=auth()).json()["total"]
+        for scene, image in (("escape_abs", "secret.png"), ("escape_link", "im02.png")):
+            spec = {"name": "esc", "scene": {"type": "colmap", "path": scene}, "output": {"store": f"{scene}.zarr"}}
+            r = c.post("/jobs", json=spec, headers=auth())
+            assert r.status_code == 400, r.text
+            assert "outside the scene folder" in r.json()["detail"] and image in r.json()["detail"], r.text
+        assert c.get("/jobs", headers=auth()).json()["total"] == before
