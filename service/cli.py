@@ -31,7 +31,10 @@ COMMANDS: dict[str, str] = {
 EPILOG = """\
 examples:
   patchflow demo --out outputs/demo        synthetic scene, local, ~1-3 minutes on 2 cores
-  patchflow run job.yaml --preset fast     local run of your own scene
+  patchflow spec --scene DIR --store out/job.zarr > job.yaml
+                                           a job spec: what you must set, defaults commented
+  patchflow run job.yaml --preset fast     local run of your own scene (the preset fills
+                                           every field job.yaml leaves commented)
   patchflow submit job.yaml --address http://HEAD:8265
   patchflow status raysubmit_XXXX --address http://HEAD:8265
 

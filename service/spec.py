@@ -448,11 +448,12 @@ def preset_warning(spec: JobSpec, name: str, source: str) -> str | None:
     lost, total = preset_overrides(spec, name)
     if not lost:
         return None
-    if len(lost) == total:
+    if apply_preset(spec, name) == spec:
         return (
-            f"warning: {source} sets every field that preset '{name}' sets ({', '.join(lost)}), "
-            f"so --preset {name} changes nothing. Remove those fields from the file to use the "
-            "preset (`patchflow spec --scene ... --store ...` writes a template that leaves them out)."
+            f"warning: {source} sets every field that preset '{name}' sets, so --preset {name} "
+            f"changes nothing (the file's values win for: {', '.join(lost)}). Remove those fields "
+            "from the file to use the preset (`patchflow spec --scene ... --store ...` writes a "
+            "template that leaves them out)."
         )
     return (
         f"warning: {source} sets {len(lost)} of the {total} fields that preset '{name}' sets; "

@@ -392,3 +392,95 @@ def test_export_makes_only_requested_folders_and_robust_previews(job_store, tmp_
     np.testing.assert_array_equal(png, ex.depth_preview(d, (0.1, 100.0)))
     assert not np.array_equal(png, ex.depth_preview(d))
     assert ex.robust_depth_range(np.zeros((3, 3))) == (0.0, 1.0)
+
+
+# --- templates and presets (issue 13 item 7)
+def _cli(argv):
+    import contextlib
+    import io
+
+    from service import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_template_leaves_preset_fields_to_the_preset(tmp_path: Path):
+    """`patchflow spec ... > job.yaml` then `--preset fast` must use fast's values. Before,
+    the template wrote every field, so the file's defaults won over the preset."""
+    code, out, err = _cli(["spec", "--scene-type", "mvsnet", "--scene", "scene", "--store", "o.zarr"])
+    assert code == 0, err
+    f = tmp_path / "job.yaml"
+    f.write_text(out)
+    spec = load_spec(f)
+    assert spec == spec_from_dict(
+        {"name": "my-job", "scene": {"type": "mvsnet", "path": str(tmp_path / "scene")},
+         "output": {"store": str(tmp_path / "o.zarr")}}
+    )
+    for name in PRESETS:
+        applied = apply_preset(spec, name)
+        pm = PRESETS[name]["patchmatch"]
+        assert applied.patchmatch.iterations_per_scale == tuple(pm["iterations_per_scale"]), name
+        assert applied.num_source_views == PRESETS[name].get("num_source_views", 6), name
+    # The commented defaults are true: uncommenting every field line gives the same spec.
+    import re
+
+    text = out[out.index("\nname:") + 1:]  # the header comment ends where the fields start
+    lines = [re.sub(r"^(\s*)# ", r"\1", ln) for ln in text.splitlines()]
+    g = tmp_path / "all.yaml"
+    g.write_text("\n".join(lines) + "\n")
+    assert load_spec(g) == spec
+    assert len(yaml.safe_load(g.read_text())["patchmatch"]) == len(PatchMatchOptions.model_fields)
+
+
+def test_template_with_a_preset_writes_its_fields(tmp_path: Path):
+    code, out, _ = _cli(["spec", "--preset", "fast", "--scene", "s", "--store", "o.zarr"])
+    assert code == 0
+    f = tmp_path / "job.yaml"
+    f.write_text(out)
+    spec = load_spec(f)
+    assert spec.patchmatch.iterations_per_scale == (4, 2, 1) and spec.num_source_views == 4
+    assert "\nnum_source_views: 4\n" in out and "\n# max_image_size_px: 1600\n" in out
+
+
+def test_preset_warns_when_the_file_overrides_it(tmp_path: Path):
+    """A file that sets every field (an old full template) makes --preset a no-op: `spec
+    --check --preset` and `run --preset` say so on stderr; a partial override is listed."""
+    full = tmp_path / "full.yaml"
+    full.write_text(spec_to_yaml(spec_from_dict(_d())))
+    code, out, err = _cli(["spec", "--check", str(full), "--preset", "fast", "--no-scene"])
+    assert code == 0 and "spec ok" in out
+    assert "warning:" in err and "--preset fast changes nothing" in err
+    assert "patchmatch.iterations_per_scale" in err and "num_source_views" in err
+    # `run` warns the same way before it starts (here it then stops: the scene is missing).
+    ghost = tmp_path / "ghost.yaml"
+    ghost.write_text(spec_to_yaml(spec_from_dict(_d(scene={"type": "colmap", "path": str(tmp_path / "none")},
+                                                    output={"store": str(tmp_path / "g.zarr")}))))
+    code, _, err = _cli(["run", str(ghost), "--preset", "fast", "--no-progress"])
+    assert code == 2 and "--preset fast changes nothing" in err and "field 'scene.path'" in err
+    part = tmp_path / "part.yaml"
+    part.write_text(yaml.safe_dump(_d(patchmatch={"iterations_per_scale": [2, 2, 2]})))
+    code, _, err = _cli(["spec", "--check", str(part), "--preset", "fast", "--no-scene"])
+    assert code == 0 and "1 of the 6 fields" in err and "patchmatch.iterations_per_scale" in err
+    assert "changes nothing" not in err
+    same = tmp_path / "same.yaml"  # setting a field to the preset's own value loses nothing
+    same.write_text(yaml.safe_dump(_d(num_source_views=4)))
+    code, _, err = _cli(["spec", "--check", str(same), "--preset", "fast", "--no-scene"])
+    assert code == 0 and "warning" not in err
+    from service.spec import preset_overrides
+
+    lost, total = preset_overrides(load_spec(full), "paper")
+    assert total == 12 and "patchmatch.scorer" in lost and "max_image_size_px" in lost
+
+
+def test_help_example_writes_a_template_that_the_preset_can_fill():
+    """`patchflow --help` shows `spec ... > job.yaml` before `run job.yaml --preset fast`
+    (tests/test_scene.py::test_mvsnet_frame_ids_end_to_end runs exactly that)."""
+    from service.cli import EPILOG
+
+    lines = [ln.strip() for ln in EPILOG.splitlines()]
+    spec_line = next(i for i, ln in enumerate(lines) if ln.startswith("patchflow spec ") and "> job.yaml" in ln)
+    run_line = next(i for i, ln in enumerate(lines) if ln.startswith("patchflow run job.yaml --preset fast"))
+    assert spec_line < run_line
