@@ -425,3 +425,167 @@ def test_import_scene_writes_and_resumes(tmp_path: Path):
     cam.write_text(cam.read_text().replace(line, " ".join(tok)))
     with pytest.raises(PatchflowInputError, match="differ"):
         import_scene(spec, store)
+
+
+# ------------------------------------------------------------------------------ MVSNet folders as tools write them
+def make_frame_mvsnet_scene(root: Path, frames=(3, 7, 12, 20), h: int = 24, w: int = 32, ext: str = ".jpg") -> Path:
+    """An MVSNet folder numbered by frame (00000003.jpg, 00000003_cam.txt, ...), whose
+    pair.txt lists all frames but the last and gives the third zero sources (as PatchmatchNet
+    and colmap2mvsnet writers do)."""
+    K, poses, _ = synthetic_rig(len(frames), h, w)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "cams").mkdir(exist_ok=True)
+    for k, (fid, T) in enumerate(zip(frames, poses)):
+        cv2.imwrite(str(root / "images" / f"{fid:08d}{ext}"), _texture(h, w, k))
+        ext_m = "\n".join(" ".join(f"{v:.10g}" for v in row) for row in T)
+        intr = "\n".join(" ".join(f"{v:.10g}" for v in row) for row in K)
+        (root / "cams" / f"{fid:08d}_cam.txt").write_text(f"extrinsic\n{ext_m}\n\nintrinsic\n{intr}\n\n3.0 0.05 64 6.15\n")
+    a, b, c, d = frames
+    (root / "pair.txt").write_text(
+        f"3\n{a}\n3 {b} 90 {c} 80 {d} 70\n{b}\n3 {a} 90 {c} 85 {d} 60\n{c}\n0\n"
+    )
+    return root
+
+
+def test_mvsnet_frame_ids_partial_pairs_and_zero_sources(tmp_path: Path):
+    """Frame-numbered views, a pair.txt listing a subset, a zero-source row: read (before,
+    the first two were refused), the zero-source and unlisted views are sources only."""
+    from service.steps import needed_views
+
+    root = make_frame_mvsnet_scene(tmp_path / "m")
+    spec = mvsnet_spec(root, num_source_views=3)
+    meta = read_scene(spec).meta
+    assert meta.names == ["00000003.jpg", "00000007.jpg", "00000012.jpg", "00000020.jpg"]
+    assert meta.ref_views == [0, 1]  # frame 12 has no sources, frame 20 is not listed
+    assert meta.sources(0) == [1, 2, 3] and meta.sources(1) == [0, 2, 3]
+    assert meta.sources(2) == [] and meta.sources(3) == []
+    # Geometric consistency never asks for maps of a view that cannot be reconstructed.
+    assert needed_views(meta, spec) == [[0, 1]] * len(spec.patchmatch.scales)
+    # ref_views naming them: the error names pair.txt (and its line), not sparse points.
+    with pytest.raises(PatchflowInputError) as ei:
+        read_scene(mvsnet_spec(root, ref_views=["00000003.jpg", "00000012.jpg"]))
+    msg = str(ei.value)
+    assert ei.value.field == "ref_views[1]" and ei.value.path.endswith("pair.txt"), msg
+    assert "pair.txt (line 7) lists no source views" in msg and "sparse points" not in msg, msg
+    with pytest.raises(PatchflowInputError, match="pair.txt does not list it") as ei:
+        read_scene(mvsnet_spec(root, ref_views=["00000020.jpg"]))
+    assert ei.value.field == "ref_views[0]"
+    # A pair.txt naming a frame without a camera file names the line.
+    (root / "pair.txt").write_text("1\n5\n1 3 10\n")
+    with pytest.raises(PatchflowInputError, match="line 2: view 5 has no camera file") as ei:
+        read_scene(spec)
+    assert ei.value.field == "view id"
+
+
+def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
+    """Before: a view with a zero-source pair.txt row that another view uses as a source got
+    stage tasks (geometric consistency wants its maps), which crashed in Ray with
+    'StageProblem needs at least one source view'."""
+    from service import dag, steps
+
+    root = make_mvsnet_scene(tmp_path / "m", n=3)
+    lines = (root / "pair.txt").read_text().splitlines()
+    lines[lines.index("2") + 1] = "0"  # view 2: no sources; views 0 and 1 still use it
+    (root / "pair.txt").write_text("\n".join(lines) + "\n")
+    spec = mvsnet_spec(root)
+    meta = read_scene(spec).meta
+    assert 2 in meta.sources(0) and meta.sources(2) == []
+    need = steps.needed_views(meta, spec)
+    assert all(2 not in views for views in need) and need[-1] == [0, 1]
+
+    class _Empty:  # a store with nothing complete
+        def features_done(self, v):
+            return False
+
+        def maps_done(self, k, v):
+            return False
+
+        def fused_parts(self):
+            return []
+
+    plan = dag.plan_job(spec, meta, _Empty())
+    deps = dag.task_deps(plan)
+    assert all(t.index != 2 for t in deps if t.kind == "stage")
+    assert all(not (d.kind == "stage" and d.index == 2) for ds in deps.values() for d in ds)
+
+
+def _dtu_frame_folder(shared_data: Path, out: Path) -> Path:
+    """Frames 10, 11, 12, 13, 27 of dtu_scan24 (real photos and cameras) as an MVSNet folder
+    numbered by frame: pair.txt lists 10, 11 and 13 (sources and scores as in the real
+    pair.txt), gives 12 zero sources and leaves 27 out."""
+    mv = require_scene(shared_data, "dtu_scan24_mvsnet")
+    imgs = require_scene(shared_data, "dtu_scan24") / "images"
+    (out / "images").mkdir(parents=True)
+    (out / "cams").mkdir()
+    for fid in (10, 11, 12, 13, 27):
+        shutil.copy(imgs / f"{fid:08d}.jpg", out / "images" / f"{fid:08d}.jpg")
+        shutil.copy(mv / "cams" / f"{fid:08d}_cam.txt", out / "cams" / f"{fid:08d}_cam.txt")
+    (out / "pair.txt").write_text(
+        "4\n10\n4 12 1094 11 767 13 730 27 674\n11\n4 12 1252 27 1053 10 767 13 629\n"
+        "13\n4 12 977 10 730 27 686 11 629\n12\n0\n"
+    )
+    return out
+
+
+def test_mvsnet_frame_ids_end_to_end(shared_data, tmp_path: Path):
+    """`patchflow spec ... > job.yaml` then `patchflow run job.yaml --preset fast` (the --help
+    example) on real DTU photos in a frame-numbered MVSNet folder with a partial pair.txt and
+    a zero-source view that the others use as a source (geometric consistency on): the run
+    ends 'done', the preset's values are used, the three listed views have maps and points,
+    the two others have no maps; `spec --check` with the zero-source view in ref_views exits 2
+    naming pair.txt."""
+    import os
+    import subprocess
+    import sys
+
+    from storage.store import JobStore
+
+    scene = _dtu_frame_folder(shared_data, tmp_path / "dtu_frames")
+    repo = Path(__file__).resolve().parents[1]
+    exe = repo / ".venv" / "bin" / "patchflow"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+
+    def cli(*args, timeout=600):
+        return subprocess.run(cmd + list(args), capture_output=True, text=True, env=env, cwd=tmp_path,
+                              timeout=timeout)
+
+    res = cli("spec", "--scene-type", "mvsnet", "--scene", "dtu_frames", "--store", "out/job.zarr")
+    assert res.returncode == 0, res.stderr
+    text = res.stdout.replace("# max_image_size_px: 1600", "max_image_size_px: 320")
+    # Set one nested field by uncommenting its block and line (no JIT build in a test).
+    text = text.replace("\n# patchmatch:\n", "\npatchmatch:\n").replace("#   fused_kernel: auto", "  fused_kernel: 'off'")
+    assert "max_image_size_px: 320" in text and "fused_kernel: 'off'" in text
+    (tmp_path / "job.yaml").write_text(text)
+    res = cli("run", "job.yaml", "--preset", "fast", "--no-progress", "--json")
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "Traceback" not in res.stderr and "warning: job.yaml" not in res.stderr, res.stderr
+    store = JobStore.open(tmp_path / "out" / "job.zarr")
+    assert store.get_state() == "done"
+    import json
+
+    job = json.loads(store.job_json)
+    assert job["patchmatch"]["iterations_per_scale"] == [4, 2, 1] and job["num_source_views"] == 4
+    assert job["patchmatch"]["geometric_consistency"] is True and job["max_image_size_px"] == 320
+    meta = store.read_scene()
+    assert list(meta.names) == [f"{i:08d}.jpg" for i in (10, 11, 12, 13, 27)]
+    assert list(meta.ref_views) == [0, 1, 3]
+    stages = range(len(job["patchmatch"]["scales"]))
+    assert all(store.maps_done(k, v) for k in stages for v in (0, 1, 3))
+    assert not any(store.maps_done(k, v) for k in stages for v in (2, 4))
+    last = stages[-1]
+    for v in (0, 1, 3):
+        depth = np.asarray(store.read_maps(last, v).depth)
+        lo, hi = meta.depth_ranges[v]
+        valid = depth[depth > 0]
+        assert valid.size > 0.5 * depth.size and lo <= np.median(valid) <= hi
+    summary = json.loads(res.stdout[res.stdout.index("{"):])
+    ply = Path(summary["ply"])
+    header = ply.read_bytes()[:400].decode("latin-1")
+    n_points = int(header.split("element vertex ")[1].split()[0])
+    assert n_points > 100, header
+    # ref_views naming the zero-source view: refused before any work, naming pair.txt.
+    (tmp_path / "bad.yaml").write_text(text + "ref_views: ['00000012.jpg']\n")
+    res = cli("spec", "--check", "bad.yaml", timeout=300)
+    assert res.returncode == 2 and "pair.txt" in res.stderr and "ref_views[0]" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
