@@ -147,7 +147,8 @@ class MvsnetSource(_Frozen):
         "images",
         min_length=1,
         description="Image folder relative to `path` (may leave it, e.g. '../dtu_scan24/images'); "
-        "view i is the file named %08d.<ext>.",
+        "the view of cams/<id>_cam.txt is the file <id as %08d>.<ext> (ids by frame number, not "
+        "necessarily 0..N-1).",
     )
     cams_dir: str = Field("cams", min_length=1, description="Camera file folder, relative to `path`.")
     pair_file: str = Field(
@@ -229,8 +230,9 @@ class JobSpec(_Frozen):
     ref_views: list[ImageName] | None = Field(
         None,
         min_length=1,
-        description="Image names (relative to the image folder) of the views to reconstruct; "
-        "unset reconstructs every view.",
+        description="Image names (relative to the image folder, e.g. '00000012.jpg' or "
+        "'im00.png', not view numbers) of the views to reconstruct; unset reconstructs every "
+        "view that has a source view.",
     )
     num_source_views: int = Field(
         6,

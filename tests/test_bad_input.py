@@ -515,8 +515,6 @@ def test_image_outside_the_scene_folder_is_refused(tmp_path: Path, case: str):
     the scene folder: refused before it is opened, naming the image; nothing is imported; the
     CLI exits 2. Before: the absolute name was read ('done'), the '..' one said 'does not
     exist' only when the file was missing."""
-    from service.scene_paths import check_image_paths
-
     (cid, kind, mutate, image, fname, field), = [c for c in _escapes(tmp_path) if c[0] == case]
     root = _build(tmp_path, kind, mutate)
     spec = load_spec(_spec_file(tmp_path, kind, root))
@@ -525,6 +523,8 @@ def test_image_outside_the_scene_folder_is_refused(tmp_path: Path, case: str):
     msg = str(ei.value)
     assert "outside the scene folder" in msg and f"image '{image}'" in msg, msg
     assert fname in (ei.value.path or "") and ei.value.field == field, msg
+    from service.scene_paths import check_image_paths
+
     with pytest.raises(PatchflowInputError, match="outside the scene folder") as ei2:
         check_image_paths(spec)  # the cheap check the REST server runs at submission
     assert image in str(ei2.value)
