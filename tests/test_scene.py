@@ -493,17 +493,13 @@ def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
     need = steps.needed_views(meta, spec)
     assert all(2 not in views for views in need) and need[-1] == [0, 1]
 
-    class _Empty:  # a store with nothing complete
-        def features_done(self, v):
-            return False
+    from service.importer import import_scene
+    from service.spec import spec_hash
+    from storage.store import JobStore
 
-        def maps_done(self, k, v):
-            return False
-
-        def fused_parts(self):
-            return []
-
-    plan = dag.plan_job(spec, meta, _Empty())
+    store = JobStore.create(spec.output.store, spec.model_dump_json(), spec_hash(spec))
+    meta = import_scene(spec, store)
+    plan = dag.plan_job(spec, meta, store)
     deps = dag.task_deps(plan)
     assert all(t.index != 2 for t in deps if t.kind == "stage")
     assert all(not (d.kind == "stage" and d.index == 2) for ds in deps.values() for d in ds)
