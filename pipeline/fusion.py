@@ -7,6 +7,18 @@ It never opens files: maps and images arrive as array-likes (numpy or zarr array
 slicing is used), read a block of reference rows at a time and only the bounding region of each
 source view that the block projects into, so memory does not grow with the number of views.
 
+Which views a reference is checked against: `fusion_views` picks, from every view that has maps
+(reference views and the sources computed only at coarser stages for geometric consistency),
+the reference's own source views first and then the views whose frusta overlap it most, so
+scattered reference views (key frames, a video with a stride) still find agreeing views.
+Coarser maps are upsampled to the same working resolution as the reference's.
+
+Confidence: per reference pixel, `cost_confidence` maps the final PatchMatch cost (photometric
+plus capped reprojection error, lower is better) to [0, 1], and fusion counts the agreeing
+views (geometric agreement). A pixel survives the photometric mask when its cost confidence is
+at least `FusionOptions.min_cost_confidence` and the geometric mask with
+`min_consistent_views` agreeing views (PatchmatchNet-style photometric / geometric masks).
+
 Duplicate policy: every reference view emits its own consistent pixels, each averaged with the
 points its agreeing source views see at the projected pixel. No state is shared between reference
 views (so views can be fused as independent tasks); a surface point seen by several reference
@@ -66,15 +78,32 @@ class ViewMaps:
     `region(r0, r1, c0, c1)` returns exactly the pixels the whole-image filter would give there.
     """
 
-    def __init__(self, depth: ArrayLike, normal: ArrayLike, out_hw: tuple[int, int], median_px: int):
+    def __init__(self, depth: ArrayLike, normal: ArrayLike, out_hw: tuple[int, int], median_px: int,
+                 score: ArrayLike | None = None):
         self.depth_arr = depth
         self.normal_arr = normal
+        self.score_arr = score
         self.in_hw = (int(depth.shape[0]), int(depth.shape[1]))
         if tuple(normal.shape) != (3, *self.in_hw):
             raise ValueError(f"normal map shape {tuple(normal.shape)} does not match depth {self.in_hw}")
         self.out_hw = (int(out_hw[0]), int(out_hw[1]))
         self.median_px = int(median_px)
         self.resample = self.out_hw != self.in_hw or self.median_px > 1
+        if score is not None and tuple(score.shape) != self.in_hw:
+            raise ValueError(f"score map shape {tuple(score.shape)} does not match depth {self.in_hw}")
+
+    def score_region(self, r0: int, r1: int, c0: int, c1: int) -> np.ndarray | None:
+        """Final cost (r1-r0, c1-c0) float32 of an output box, nearest upsampled (no median);
+        None without a score map."""
+        if self.score_arr is None:
+            return None
+        H, W = self.out_hw
+        h, w = self.in_hw
+        ri = nearest_index(r0, r1, H, h)
+        ci = nearest_index(c0, c1, W, w)
+        a0, b0 = int(ri[0]), int(ci[0])
+        block = np.asarray(self.score_arr[a0:int(ri[-1]) + 1, b0:int(ci[-1]) + 1], dtype=np.float32)
+        return block[ri - a0][:, ci - b0]
 
     def region(self, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
         """Depth (r1-r0, c1-c0) float32 and normal (3, r1-r0, c1-c0) float32 of an output box."""
@@ -190,8 +219,11 @@ class FusedChunk:
 
     depth: (r1-r0, W) float32 filtered reference depth (after upsampling + median), 0 = none.
     normal: (3, r1-r0, W) float32 filtered reference normals, reference camera frame.
-    keep: (r1-r0, W) bool pixels kept by fusion (enough agreeing source views).
+    keep: (r1-r0, W) bool pixels kept by fusion (geometric and photometric masks).
     points / normals: (M, 3) float32 world frame; colors: (M, 3) uint8 RGB (M = keep.sum()).
+    consistent: (r1-r0, W) uint8 agreeing views per pixel (geometric agreement), 0 = no depth.
+    cost_confidence: (r1-r0, W) float32 in [0, 1] from the final cost (`cost_confidence`), 0 where
+        there is no depth; None when the maps carry no score or no score_max was given.
     """
 
     r0: int
@@ -202,6 +234,81 @@ class FusedChunk:
     points: np.ndarray
     normals: np.ndarray
     colors: np.ndarray
+    consistent: np.ndarray | None = None
+    cost_confidence: np.ndarray | None = None
+
+
+#: Views whose optical axes differ from the reference's by more than this never count as
+#: overlapping (they see the other side of the object; fusion would reject them anyway).
+MAX_VIEW_ANGLE_DEG = 80.0
+#: At most this many views (nearest camera centres) are tested for overlap per reference.
+CANDIDATE_POOL = 64
+
+
+def view_overlap(meta: SceneMeta, ref: int, candidates: list[int], grid: tuple[int, int] = (6, 8),
+                 num_depths: int = 3) -> np.ndarray:
+    """How much of `ref`'s viewing frustum each candidate view sees: (C,) float64 in [0, 1].
+
+    Samples a grid (rows, cols) of reference pixels at `num_depths` depths spaced geometrically
+    over the reference's depth range (meta.depth_ranges), and counts the fraction that projects
+    in front of and inside each candidate's working image. Only cameras are used (no maps), so
+    the planner and the fusion step get the same answer. 0 for candidates whose optical axis is
+    more than MAX_VIEW_ANGLE_DEG from the reference's.
+    """
+    cand = np.asarray(candidates, dtype=np.int64)
+    if len(cand) == 0:
+        return np.zeros(0)
+    H, W = (int(x) for x in meta.sizes[ref])
+    gr, gc = grid
+    v, u = np.meshgrid((np.arange(gr) + 0.5) * H / gr - 0.5, (np.arange(gc) + 0.5) * W / gc - 0.5, indexing="ij")
+    d0, d1 = (float(x) for x in meta.depth_ranges[ref])
+    d0 = max(d0, 1e-6)
+    d1 = max(d1, d0 * (1 + 1e-6))
+    depths = np.geomspace(d0, d1, num_depths)
+    rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # 3 x G pixels
+    rays = np.linalg.inv(np.asarray(meta.K[ref], dtype=np.float64)) @ rays
+    X_ref = (rays[:, None, :] * depths[None, :, None]).reshape(3, -1)  # 3 x P, reference camera
+    T_ref = np.asarray(meta.cam_T_world[ref], dtype=np.float64)
+    X_world = T_ref[:3, :3].T @ (X_ref - T_ref[:3, 3:4])
+    T = np.asarray(meta.cam_T_world, dtype=np.float64)[cand]  # C x 4 x 4
+    X_c = np.einsum("cij,jp->cip", T[:, :3, :3], X_world) + T[:, :3, 3:4]  # C x 3 x P
+    K = np.asarray(meta.K, dtype=np.float64)[cand]
+    z = X_c[:, 2]
+    zs = np.where(z > 1e-12, z, 1.0)
+    uv = np.einsum("cij,cjp->cip", K[:, :2, :], X_c) / zs[:, None]  # C x 2 x P
+    hw = np.asarray(meta.sizes, dtype=np.float64)[cand]  # C x 2 (H, W)
+    inside = ((z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < hw[:, 1:2] - 0.5)
+              & (uv[:, 1] >= -0.5) & (uv[:, 1] < hw[:, 0:1] - 0.5))
+    frac = inside.mean(axis=1)
+    cos = np.einsum("ci,i->c", T[:, 2, :3], T_ref[2, :3])  # optical axes (rows z of R), world frame
+    return np.where(cos >= math.cos(math.radians(MAX_VIEW_ANGLE_DEG)), frac, 0.0)
+
+
+def fusion_views(meta: SceneMeta, ref: int, with_maps, max_views: int, min_overlap: float) -> list[int]:
+    """The views `ref` is fused against: its source views that have maps (pair order), then the
+    other views with maps by decreasing `view_overlap` (at least `min_overlap`), at most
+    `max_views` in all. `with_maps`: every view that has (or will have) maps."""
+    have = {int(j) for j in with_maps} - {int(ref)}
+    first = [j for j in meta.sources(ref) if j in have][:max_views]
+    rest = sorted(have - set(first))
+    extra: list[int] = []
+    if len(rest) > CANDIDATE_POOL:  # long sequences: only the nearest cameras can overlap much
+        T = np.asarray(meta.cam_T_world, dtype=np.float64)
+        centres = -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
+        dist = np.linalg.norm(centres[rest] - centres[int(ref)], axis=1)
+        rest = sorted(rest[i] for i in np.argsort(dist, kind="stable")[:CANDIDATE_POOL])
+    if rest and len(first) < max_views:
+        ov = view_overlap(meta, ref, rest)
+        order = np.argsort(-ov, kind="stable")
+        extra = [rest[i] for i in order if ov[i] >= min_overlap][: max_views - len(first)]
+    return first + extra
+
+
+def cost_confidence(score: np.ndarray, score_max: float) -> np.ndarray:
+    """Confidence (same shape) float32 in [0, 1] of a final PatchMatch cost: 1 - score / S_max,
+    clipped (score: visibility-weighted photometric cost in [0, S_max] plus the weighted, capped
+    reprojection error; S_max = PatchMatchOptions.score_max)."""
+    return np.clip(1.0 - np.asarray(score, dtype=np.float32) / float(score_max), 0.0, 1.0).astype(np.float32)
 
 
 def fusion_size(meta: SceneMeta, view: int, map_hw: tuple[int, int], options: FusionOptions) -> tuple[int, int]:
@@ -222,12 +329,17 @@ def _open_view(meta: SceneMeta, view: int, get_maps: MapsGetter, options: Fusion
     d, n = maps["depth"], maps["normal"]
     hw = fusion_size(meta, view, (int(d.shape[0]), int(d.shape[1])), options)
     k = options.median_kernel_px if options.upsample_median else 1
-    return ViewMaps(d, n, hw, k), _Camera(meta, view, hw)
+    return ViewMaps(d, n, hw, k, score=maps.get("score")), _Camera(meta, view, hw)
 
 
 def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageGetter | None,
-                   options: FusionOptions, sources: list[int] | None = None) -> Iterator[FusedChunk]:
-    """Fuse reference view `ref` block by block (options.rows_per_chunk rows); see `fuse_view`."""
+                   options: FusionOptions, sources: list[int] | None = None,
+                   score_max: float | None = None) -> Iterator[FusedChunk]:
+    """Fuse reference view `ref` block by block (options.rows_per_chunk rows); see `fuse_view`.
+
+    score_max: PatchMatchOptions.score_max of the maps; with it (and a 'score' map of `ref`)
+    chunks carry the cost confidence and fusion applies options.min_cost_confidence.
+    """
     opened = _open_view(meta, ref, get_maps, options)
     if opened is None:
         raise KeyError(f"no maps for reference view {ref}")
@@ -246,6 +358,11 @@ def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: I
     for r0 in range(0, Hf, step):
         r1 = min(Hf, r0 + step)
         D, N = ref_maps.region(r0, r1, 0, Wf)
+        conf = None
+        if score_max is not None:
+            S = ref_maps.score_region(r0, r1, 0, Wf)
+            if S is not None:
+                conf = np.where(D > 0, cost_confidence(S, score_max), 0.0).astype(np.float32)
         vv, uu = np.nonzero(D > 0)
         d = D[vv, uu].astype(np.float64)
         u = uu.astype(np.float64)
@@ -294,6 +411,8 @@ def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: I
             if get_image is not None:
                 col_sum[:, a] += _image_colors(get_image, cam_j, j, ui[agree], vi[agree])
         keep_pix = count >= options.min_consistent_views
+        if conf is not None and options.min_cost_confidence > 0:
+            keep_pix &= conf[vv, uu] >= options.min_cost_confidence
         w = (count[keep_pix] + 1).astype(np.float64)
         points = np.ascontiguousarray((pts_sum[:, keep_pix] / w).T, dtype=np.float32)
         nrm = nrm_sum[:, keep_pix]
@@ -302,18 +421,22 @@ def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: I
         colors = np.ascontiguousarray(np.clip(np.rint(col_sum[:, keep_pix] / w), 0, 255).T, dtype=np.uint8)
         keep = np.zeros(D.shape, dtype=bool)
         keep[vv[keep_pix], uu[keep_pix]] = True
-        yield FusedChunk(r0, r1, D, N, keep, points, nrm, colors)
+        consistent = np.zeros(D.shape, dtype=np.uint8)
+        consistent[vv, uu] = np.minimum(count, 255).astype(np.uint8)
+        yield FusedChunk(r0, r1, D, N, keep, points, nrm, colors, consistent, conf)
 
 
 def fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageGetter | FusionOptions | None = None,
-              options: FusionOptions | None = None, sources: list[int] | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              options: FusionOptions | None = None, sources: list[int] | None = None,
+              score_max: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fused points of one reference view.
 
     ref: reference view index into `meta`; its sources are `meta.sources(ref)` unless given.
     get_maps(view) -> {'depth': (h, w) float32 scene units, 0 = none; 'normal': (3, h, w) float32,
-        view camera frame} at the final stage resolution (array-likes; None or KeyError = missing
-        view, skipped as a source).
+        view camera frame; optional 'score': (h, w) float32 final cost} at any stage resolution
+        (array-likes; None or KeyError = missing view, skipped as a source).
+    sources: views to check against (default meta.sources(ref); see `fusion_views`).
+    score_max: enables the photometric mask (options.min_cost_confidence), see iter_fuse_view.
     get_image(view) -> (H, W, 3) uint8 RGB working image (array-like), or None for black colours.
     Returns points (M, 3) float32 world frame, normals (M, 3) float32 unit, world frame, facing
     the reference camera, colors (M, 3) uint8 RGB. Also accepts (ref, meta, get_maps, options).
@@ -322,7 +445,7 @@ def fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageG
         get_image, options = None, get_image
     options = options or FusionOptions()
     pts, nrm, col = [], [], []
-    for chunk in iter_fuse_view(ref, meta, get_maps, get_image, options, sources):
+    for chunk in iter_fuse_view(ref, meta, get_maps, get_image, options, sources, score_max):
         pts.append(chunk.points)
         nrm.append(chunk.normals)
         col.append(chunk.colors)
@@ -331,17 +454,65 @@ def fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageG
     return np.concatenate(pts), np.concatenate(nrm), np.concatenate(col)
 
 
-def consistency_mask(ref: int, meta: SceneMeta, get_maps: MapsGetter, options: FusionOptions | None = None
+def consistency_mask(ref: int, meta: SceneMeta, get_maps: MapsGetter, options: FusionOptions | None = None,
+                     sources: list[int] | None = None, score_max: float | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Filtered maps of one view at the fusion resolution (H, W), as fusion sees them.
 
     Returns depth (H, W) float32 and normal (3, H, W) float32 (after upsampling + median, before
     consistency), and keep (H, W) bool: pixels fusion keeps.
     """
-    options = options or FusionOptions()
     d, n, k = [], [], []
-    for chunk in iter_fuse_view(ref, meta, get_maps, None, options):
+    for chunk in iter_fuse_view(ref, meta, get_maps, None, options or FusionOptions(), sources, score_max):
         d.append(chunk.depth)
         n.append(chunk.normal)
         k.append(chunk.keep)
     return np.concatenate(d), np.concatenate(n, axis=1), np.concatenate(k)
+
+
+def fusion_input_maps(ref: int, meta: SceneMeta, get_maps: MapsGetter, options: FusionOptions | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (H, W) float32 and normal (3, H, W) float32 of one view at the fusion resolution,
+    as fusion reads them (upsampling + median), without any consistency check."""
+    opened = _open_view(meta, ref, get_maps, options or FusionOptions())
+    if opened is None:
+        raise KeyError(f"no maps for view {ref}")
+    maps, cam = opened
+    return maps.region(0, cam.hw[0], 0, cam.hw[1])
+
+
+@dataclass
+class FusedView:
+    """Everything fusion produces for one reference view (whole view, fusion resolution H x W).
+
+    points / normals (M, 3) float32 world, colors (M, 3) uint8; keep (H, W) bool;
+    consistent (H, W) uint8 agreeing views; cost_confidence (H, W) float32 or None;
+    confidence (H, W) float32 in [0, 1]: cost confidence (1 without one) times
+    min(1, consistent / options.min_consistent_views); pixels: reference pixels with a depth
+    (after upsampling + median), the pixels fusion could keep.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    keep: np.ndarray
+    consistent: np.ndarray
+    cost_confidence: np.ndarray | None
+    confidence: np.ndarray
+    pixels: int
+
+
+def fuse_view_full(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageGetter | None,
+                   options: FusionOptions, sources: list[int] | None = None,
+                   score_max: float | None = None) -> FusedView:
+    """`fuse_view` plus the per-pixel masks and confidence of the reference view."""
+    chunks = list(iter_fuse_view(ref, meta, get_maps, get_image, options, sources, score_max))
+    cat = np.concatenate
+    keep = cat([c.keep for c in chunks])
+    consistent = cat([c.consistent for c in chunks])
+    conf_cost = None if chunks[0].cost_confidence is None else cat([c.cost_confidence for c in chunks])
+    geo = np.minimum(1.0, consistent.astype(np.float32) / float(options.min_consistent_views))
+    confidence = (geo if conf_cost is None else geo * conf_cost).astype(np.float32)
+    return FusedView(cat([c.points for c in chunks]), cat([c.normals for c in chunks]),
+                     cat([c.colors for c in chunks]), keep, consistent, conf_cost, confidence,
+                     int(sum(np.count_nonzero(c.depth > 0) for c in chunks)))

@@ -148,7 +148,29 @@ class FusionOptions(_Frozen):
         10.0, gt=0, le=180, description="Normal angle below which a source view agrees, degrees."
     )
     min_consistent_views: int = Field(
-        2, ge=1, le=32, description="Agreeing source views needed to keep a pixel."
+        2, ge=1, le=32, description="Agreeing source views needed to keep a pixel (geometric mask)."
+    )
+    max_fusion_views: int = Field(
+        10,
+        ge=1,
+        le=64,
+        description="Views each reference is checked against: its source views with maps first, "
+        "then the other views with maps (at any stage, e.g. sources computed only for geometric "
+        "consistency) whose frusta overlap it most.",
+    )
+    min_view_overlap: float = Field(
+        0.2,
+        ge=0,
+        le=1,
+        description="Fraction of a reference's frustum samples another view must see to be fused "
+        "against it (its own source views always are).",
+    )
+    min_cost_confidence: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="Photometric mask: keep pixels whose cost confidence 1 - cost / score_max is at "
+        "least this (0 = off). The confidence is stored and exported either way.",
     )
     upsample_median: bool = Field(
         True,

@@ -13,7 +13,7 @@ by `max_interruptions`). The algorithm and the store format are not its business
 Endpoints (all under bearer auth except /healthz and the OpenAPI pages /docs, /openapi.json):
   POST   /jobs                       JobSpec JSON -> 202 {"id", "state", ...}; 422 field errors
   GET    /jobs                       newest first; ?state=&limit=&offset=
-  GET    /jobs/{id}                  state, per-stage progress, timings, error, summary
+  GET    /jobs/{id}                  state, per-stage progress, timings, error, warnings, summary
   DELETE /jobs/{id}                  cancel (queued: at once; running: the worker stops it)
   GET    /jobs/{id}/artifacts        PLY and depth previews (PNG)
   GET    /jobs/{id}/artifacts/{name} download one
@@ -539,6 +539,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         if full:
             summary = job.get("summary") or {}
             out["timings"] = summary.get("timings", {})
+            # e.g. a PLY with no points or under 1 % of the reconstructed pixels, and why
+            out["warnings"] = list(summary.get("warnings") or [])
             out["summary"] = summary or None
             out["spec"] = job.get("spec")
         return out

@@ -72,6 +72,10 @@ class JobPlan:
     sources: dict[int, list[int]]
     geometric_consistency: bool
     complete: set[TaskId] = field(default_factory=set)
+    # fusion: views each reference is fused against and each view's finest stage (see
+    # service.fusion_step.fusion_plan); empty = its pair sources at the finest stage
+    fusion_sources: dict[int, list[int]] = field(default_factory=dict)
+    finest_stage: dict[int, int] = field(default_factory=dict)
 
     def all_tasks(self) -> list[TaskId]:
         out = [TaskId("features", -1, v) for v in self.feature_views]
@@ -113,6 +117,7 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
         sources={v: meta.sources(v) for v in sorted(used)},
         geometric_consistency=bool(spec.patchmatch.geometric_consistency),
     )
+    plan.finest_stage, plan.fusion_sources = _fusion_plan(spec, meta)
     if overwrite:
         return plan
     # One listing of the store's done index per kind and stage (not one read per view).
@@ -132,6 +137,12 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
         if p in parts:
             plan.complete.add(TaskId("fusion", -1, p))
     return plan
+
+
+def _fusion_plan(spec: JobSpec, meta) -> tuple[dict[int, int], dict[int, list[int]]]:
+    from service.fusion_step import fusion_plan
+
+    return fusion_plan(spec, meta)
 
 
 # ----------------------------------------------------------------------------- resources
@@ -332,7 +343,8 @@ def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
     stage(k, v): features of v and its sources (learned scorer); stage(k-1, v); with
         geometric consistency also stage(k-1, j) for every source j of v that stage k-1
         computes (a view with no sources of its own has no maps).
-    fusion(p): the finest-stage tasks of its views and of their sources that are computed.
+    fusion(p): the finest-stage task of each of its views and of each view they are fused
+        against (plan.fusion_sources; without it, their sources computed at the finest stage).
     ply: every fusion part.
     """
     deps: dict[TaskId, list[TaskId]] = {}
@@ -352,6 +364,12 @@ def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
     finest = set(plan.stage_views[-1]) if plan.stage_views else set()
     for p, views in enumerate(plan.fusion_groups):
         needed = set(views)
+        if plan.fusion_sources:
+            for v in views:
+                needed.update(plan.fusion_sources.get(v, []))
+            deps[TaskId("fusion", -1, p)] = [TaskId("stage", plan.finest_stage.get(j, last), j)
+                                             for j in sorted(needed)]
+            continue
         for v in views:
             needed.update(j for j in plan.sources.get(v, []) if j in finest)
         deps[TaskId("fusion", -1, p)] = [TaskId("stage", last, j) for j in sorted(needed)]

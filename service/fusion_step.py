@@ -1,12 +1,16 @@
 """Fusion step: fuse a group of reference views from the job store into one fused part, and
 stream all parts into one binary PLY.
 
-Reads the final-stage maps through the store's zarr arrays (chunked reads; `pipeline.fusion`
-only slices them), writes the part and its done-marker last; a complete part is skipped
-unless `overwrite`. Memory per task is bounded by the part's own points plus a few images.
+Each reference is fused against the views `fusion_plan` picks among every view that has maps
+(see `pipeline.fusion.fusion_views`), each at its finest computed stage. Maps are read through
+the store's zarr arrays (chunked reads; `pipeline.fusion` only slices them). Per reference view
+the step writes its confidence and masks (store `confidence/`), then the part and its
+done-marker last; a complete part is skipped unless `overwrite`. Memory per task is bounded by
+the part's own points plus a few images.
 """
 from __future__ import annotations
 
+import json
 import logging
 import pprint
 import time
@@ -16,7 +20,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from pipeline.fusion import fuse_view
+from pipeline.fusion import fuse_view_full, fusion_views
 from pipeline.options import FusionOptions
 
 log = logging.getLogger(__name__)
@@ -53,8 +57,38 @@ def map_getter(store, stage: int):
     return get_maps
 
 
+def finest_map_getter(store, finest: dict[int, int]):
+    """get_maps(view) for fusion: depth/normal/score zarr arrays of the view's finest planned
+    stage (`finest[view]`), None when the view has none or they are not written."""
+
+    def get_maps(view: int) -> dict[str, Any] | None:
+        k = finest.get(int(view))
+        if k is None or not store.maps_done(k, view):
+            return None
+        return {n: store.map_array(k, view, n) for n in ("depth", "normal", "score")}
+
+    return get_maps
+
+
 def final_stage(spec) -> int:
     return len(spec.patchmatch.scales) - 1
+
+
+def fusion_plan(spec, meta) -> tuple[dict[int, int], dict[int, list[int]]]:
+    """(finest, sources) of a job: finest[v] = the finest stage at which view v gets maps (every
+    view of `steps.needed_views`), sources[ref] = the views reference `ref` is fused against
+    (`pipeline.fusion.fusion_views` over the views with maps). Cameras only, so the DAG and the
+    fusion step agree."""
+    from service.steps import needed_views
+
+    finest: dict[int, int] = {}
+    for k, views in enumerate(needed_views(meta, spec)):
+        for v in views:
+            finest[int(v)] = k
+    opts = fusion_options(spec)
+    refs = [int(v) for v in needed_views(meta, spec)[-1]]
+    sources = {r: fusion_views(meta, r, finest, opts.max_fusion_views, opts.min_view_overlap) for r in refs}
+    return finest, sources
 
 
 def fusion_options(spec) -> FusionOptions:
@@ -64,10 +98,12 @@ def fusion_options(spec) -> FusionOptions:
 
 def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[int], overwrite: bool = False,
                 run_id: str | None = None) -> dict:
-    """Fuse reference `views` (final-stage maps) into fused part `part` of `store`.
+    """Fuse reference `views` (finest-stage maps, against the views of `fusion_plan`) into fused
+    part `part` of `store`, writing each view's confidence first.
 
     Also accepts (spec, store, part, views). Returns {'part', 'views', 'computed', 'points',
-    'seconds'}; computed is False when the part was already complete and not overwritten.
+    'pixels', 'seconds'}: pixels = reconstructed (valid-depth) reference pixels at the fusion
+    resolution; computed is False when the part was already complete and not overwritten.
     """
     if isinstance(views, (int, np.integer)) and not isinstance(part, (int, np.integer)):
         views, part = part, views
@@ -81,25 +117,46 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
     stage = final_stage(spec)
     log.info("fusion part %d, views %s, stage %d, options:\n%s", part, views, stage, pprint.pformat(opts.model_dump()))
     meta = store.read_scene()
-    get_maps = map_getter(store, stage)
-    max_src = max((len(meta.sources(v)) for v in views), default=0)
+    finest, plan_sources = fusion_plan(spec, meta)
+    get_maps = finest_map_getter(store, finest)
+    score_max = float(spec.patchmatch.score_max)
+    max_src = max((len(plan_sources.get(v, [])) for v in views), default=0)
     get_image = _ImageCache(store, capacity=max_src + 2)
     pts, nrm, col = [], [], []
+    pixels = 0
+    used: dict[str, list[int]] = {}
     for v in views:
-        if not store.maps_done(stage, v):
-            raise KeyError(f"{store.path}: fusion part {part} needs stage {stage} maps of view {v}, not written yet")
-        p, n, c = fuse_view(v, meta, get_maps, get_image, opts)
-        pts.append(p)
-        nrm.append(n)
-        col.append(c)
+        k = finest.get(v, stage)
+        if not store.maps_done(k, v):
+            raise KeyError(f"{store.path}: fusion part {part} needs stage {k} maps of view {v}, not written yet")
+        srcs = [j for j in plan_sources.get(v, meta.sources(v)) if get_maps(j) is not None]
+        fv = fuse_view_full(v, meta, get_maps, get_image, opts, sources=srcs, score_max=score_max)
+        n_pix = fv.pixels
+        pixels += n_pix
+        used[str(v)] = srcs
+        store.write_confidence(
+            v,
+            {"confidence": fv.confidence, "keep": fv.keep, "consistent_views": fv.consistent,
+             "cost_confidence": fv.cost_confidence if fv.cost_confidence is not None
+             else np.zeros_like(fv.confidence)},
+            attrs={"stage": k, "sources": srcs, "stages": {str(j): finest[j] for j in srcs},
+                   "reconstructed_pixels": n_pix, "fused_points": int(len(fv.points)),
+                   "min_consistent_views": opts.min_consistent_views,
+                   "min_cost_confidence": opts.min_cost_confidence, "run_id": run_id or ""},
+            overwrite=True,
+        )
+        pts.append(fv.points)
+        nrm.append(fv.normals)
+        col.append(fv.colors)
     if pts:
         points, normals, colors = np.concatenate(pts), np.concatenate(nrm), np.concatenate(col)
     else:
         points, normals, colors = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
     seconds = time.perf_counter() - t0
-    attrs = {"views": views, "stage": stage, "seconds": seconds, "run_id": run_id or ""}
+    attrs = {"views": views, "stage": stage, "seconds": seconds, "run_id": run_id or "",
+             "reconstructed_pixels": pixels, "sources": used}
     store.write_fused_part(part, points, normals, colors, attrs=attrs, overwrite=overwrite)
-    out.update(computed=True, points=int(len(points)), seconds=seconds)
+    out.update(computed=True, points=int(len(points)), pixels=pixels, seconds=seconds)
     return out
 
 
@@ -175,3 +232,53 @@ def _write_remote_ply(store, url: str, overwrite: bool) -> dict:
                 w.write(points, normals, colors)
         fs.put_file(str(local), url)
     return {"ply": url, "points": count, "computed": True}
+
+
+#: A cloud with fewer points than this fraction of the reconstructed reference pixels gets a
+#: warning (issue: scattered reference views fuse to an almost empty PLY without one).
+MIN_POINT_FRACTION = 0.01
+
+
+def cloud_warnings(store) -> list[str]:
+    """Warnings about a job's fused cloud: none while no part is complete; one when it has no
+    points or fewer than MIN_POINT_FRACTION of the reconstructed reference pixels, with the
+    likely reason (reference views without enough overlapping views with maps, or fusion
+    thresholds too strict for these maps). Reads only the parts' markers and the job JSON."""
+    parts = store.fused_parts()
+    if not parts:
+        return []
+    points = int(store.fused_count())
+    pixels = 0
+    known = True
+    sources: dict[int, list[int]] = {}
+    for p in parts:
+        m = store.marker("fused", p) or {}
+        if "reconstructed_pixels" not in m:
+            known = False
+        pixels += int(m.get("reconstructed_pixels") or 0)
+        for v, srcs in (m.get("sources") or {}).items():
+            sources[int(v)] = list(srcs)
+    if points > 0 and (not known or points >= MIN_POINT_FRACTION * pixels):
+        return []
+    try:
+        d = json.loads(store.job_json or "{}").get("fusion") or {}
+        opts = FusionOptions(**d)
+    except Exception:  # noqa: BLE001 - another version's fields: report with the defaults
+        opts = FusionOptions()
+    share = f"{100.0 * points / pixels:.2f} % of the {pixels} reconstructed reference pixels" if pixels else \
+        "no reference pixel has a depth"
+    head = f"the fused point cloud has {points} points ({share}, under {100 * MIN_POINT_FRACTION:g} %)"
+    if known and pixels == 0:
+        return [head + "; likely reason: the depth maps are empty (check the scene's depth range "
+                "and calibration)"]
+    few = sorted(v for v, s in sources.items() if len(s) < opts.min_consistent_views)
+    if opts.min_consistent_views <= opts.max_fusion_views and sources and len(few) * 2 >= len(sources):
+        return [head + f"; likely reason: scattered reference views: {len(few)} of {len(sources)} "
+                f"reference views have fewer than fusion.min_consistent_views="
+                f"{opts.min_consistent_views} overlapping views with depth maps; reconstruct more "
+                "neighbouring views (ref_views), or lower fusion.min_consistent_views"]
+    return [head + "; likely reason: fusion thresholds too strict for these maps (fusion."
+            f"max_reprojection_px={opts.max_reprojection_px:g}, max_relative_depth="
+            f"{opts.max_relative_depth:g}, max_normal_deg={opts.max_normal_deg:g}, "
+            f"min_consistent_views={opts.min_consistent_views}, min_cost_confidence="
+            f"{opts.min_cost_confidence:g}); relax them, or check the calibration"]

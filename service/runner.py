@@ -124,7 +124,8 @@ def run_job(
         REST API uses it for per-stage progress).
 
     Summary keys: state, store, ply, run_id, timings (seconds per group and total), computed
-    and skipped (task counts per group), counts (totals per group).
+    and skipped (task counts per group), counts (totals per group), warnings (list of str: a
+    fused cloud with no points or under 1 % of the reconstructed pixels, with the likely reason).
     Raises PatchflowInputError for bad input; task failures re-raise the task's exception
     after setting the store state to 'failed'.
     """
@@ -234,6 +235,11 @@ def run_job(
         timings = {g: round(group_end[g] - t_graph, 3) for g in group_end}
         timings["import"] = round(t_import, 3)
         timings["total"] = round(time.perf_counter() - t_start, 3)
+        from service.fusion_step import cloud_warnings
+
+        warnings = cloud_warnings(store)
+        for w in warnings:
+            log.warning("job %s: %s", spec.name, w)
         return {
             "state": state,
             "name": spec.name,
@@ -247,12 +253,13 @@ def run_job(
             "skipped": skipped,
             "counts": totals,
             "ray": units_info,
+            "warnings": warnings,
         }
     except JobCancelled:
         state = "cancelled"
         return {"state": state, "name": spec.name, "run_id": run_id, "store": store_path,
                 "ply": None, "timings": {"total": round(time.perf_counter() - t_start, 3)},
-                "computed": {}, "skipped": {}, "counts": {}}
+                "computed": {}, "skipped": {}, "counts": {}, "warnings": []}
     finally:
         try:
             store.set_state(state)

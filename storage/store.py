@@ -27,6 +27,12 @@ Layout (view index `v` as `v%05d`, scale index `s<i>`, stage `stage<k>`, part `p
       fused/part00000/                 group;  done marker on the group
         points, normals                float32 (M, 3)                   chunks <= (65536, 3)
         colors                         uint8   (M, 3)
+      confidence/v00000/               group;  done marker on the group (written by fusion,
+                                               fusion resolution = working size)
+        confidence                     float32 (H, W) in [0, 1]: cost x geometric confidence
+        cost_confidence                float32 (H, W) in [0, 1] from the final cost (0 = no depth)
+        consistent_views               uint8   (H, W) agreeing views (geometric agreement)
+        keep                           uint8   (H, W) 1 = kept by fusion (both masks)
       _done/<node key>                 empty file per complete node (the done index), e.g.
                                        _done/stage2/v00017, _done/fused/part00003
 
@@ -82,6 +88,8 @@ POINT_CHUNK_ROWS = 65536
 NETWORK_SCALES = 3
 MAP_NAMES = ("depth", "normal", "visibility", "score")
 FUSED_NAMES = ("points", "normals", "colors")
+CONFIDENCE_NAMES = {"confidence": np.float32, "cost_confidence": np.float32, "consistent_views": np.uint8,
+                    "keep": np.uint8}
 _RESERVED_MARKER_KEYS = {"done_at"}
 DONE_INDEX = "_done"
 _CAMERA_ARRAYS = (
@@ -548,7 +556,7 @@ class JobStore:
     def done_indices(self, kind: str, *args: int) -> list[int]:
         """Indices of every complete output of one kind, ascending, from one listing.
 
-        kind/args: 'image'; 'features'|'coplanarity', scale_idx; 'maps', stage; 'fused'.
+        kind/args: 'image'; 'features'|'coplanarity', scale_idx; 'maps', stage; 'fused'; 'confidence'.
         With the done index this is one directory listing (one LIST request on S3) however
         many views the job has; stores without it are scanned node by node.
         """
@@ -564,8 +572,10 @@ class JobStore:
             folder, prefix = f"stage{int(args[0])}", "v"
         elif kind == "fused":
             folder, prefix = "fused", "part"
+        elif kind == "confidence":
+            folder, prefix = "confidence", "v"
         else:
-            raise ValueError(f"unknown kind {kind!r}: image, features, coplanarity, maps, fused")
+            raise ValueError(f"unknown kind {kind!r}: image, features, coplanarity, maps, fused, confidence")
         if self._has_index():
             return self._list(f"{DONE_INDEX}/{folder}", prefix)
         width = 5
@@ -642,15 +652,18 @@ class JobStore:
         if kind == "fused":
             need(1)
             return f"fused/{_pkey(args[0])}"
+        if kind == "confidence":
+            need(1)
+            return f"confidence/{_vkey(args[0])}"
         raise ValueError(
-            f"unknown marker kind {kind!r}: scene, image, features, coplanarity, maps, fused"
+            f"unknown marker kind {kind!r}: scene, image, features, coplanarity, maps, fused, confidence"
         )
 
     def marker(self, kind: str, *args: int) -> dict | None:
         """Attributes stored with a done-marker, or None when that output is not complete.
 
         kind/args: 'scene'; 'image', view; 'features'|'coplanarity', scale_idx, view;
-        'maps', stage, view; 'fused', part. Returns the `attrs` given to the write plus
+        'maps', stage, view; 'fused', part; 'confidence', view. Returns the `attrs` given to the write plus
         'done_at' (epoch seconds of completion).
         """
         a = self._node_attrs(self._marker_key(kind, args))
@@ -940,6 +953,49 @@ class JobStore:
         self._mark_done(group, attrs)
         return True
 
+    # ------------------------------------------------------------------ confidence
+    def write_confidence(self, view: int, arrays: dict, *, attrs: dict | None = None,
+                         overwrite: bool = False) -> bool:
+        """Store one view's fusion confidence and masks (CONFIDENCE_NAMES, each (H, W)); the
+        done-marker goes on the group last. Returns False when a complete one was kept."""
+        attrs = _check_attrs(attrs)
+        self._check_view(view)
+        missing = [n for n in CONFIDENCE_NAMES if n not in arrays]
+        if missing:
+            raise ValueError(f"confidence of view {view}: missing {missing}")
+        out = {}
+        for name, dtype in CONFIDENCE_NAMES.items():
+            a = _to_numpy(arrays[name], f"confidence.{name}")
+            if a.ndim != 2:
+                raise ValueError(f"confidence.{name} of view {view}: expected (H, W), got {a.shape}")
+            if np.issubdtype(dtype, np.floating):
+                _check_float(a, f"confidence.{name}")
+                if a.size and not (np.all(np.isfinite(a)) and a.min() >= 0 and a.max() <= 1):
+                    raise ValueError(f"confidence.{name} of view {view}: values must lie in [0, 1]")
+            out[name] = np.ascontiguousarray(a.astype(dtype))
+        shapes = {a.shape for a in out.values()}
+        if len(shapes) != 1:
+            raise ValueError(f"confidence of view {view}: arrays differ in shape {sorted(shapes)}")
+        key = f"confidence/{_vkey(view)}"
+        if not self._begin(key, overwrite):
+            return False
+        h, w = out["confidence"].shape
+        group = zarr.open_group(self.zstore, path=key, mode="w", attributes={"shape": [h, w]})
+        for name, a in out.items():
+            self._new_array(f"{key}/{name}", a, self._spatial_chunks(a.shape))
+        self._mark_done(group, attrs)
+        return True
+
+    def confidence_done(self, view: int) -> bool:
+        return self._is_done(f"confidence/{_vkey(view)}")
+
+    def read_confidence(self, view: int) -> dict[str, np.ndarray]:
+        """{name: (H, W) array} of CONFIDENCE_NAMES; KeyError if not complete."""
+        key = f"confidence/{_vkey(view)}"
+        if not self._is_done(key):
+            raise KeyError(f"{self.path}: confidence of view {view} is not written yet")
+        return {n: self._array(f"{key}/{n}")[...] for n in CONFIDENCE_NAMES}
+
     def _list(self, key: str, prefix: str) -> list[int]:
         names = self._files.listdir(key)
         out = []
@@ -973,7 +1029,8 @@ class JobStore:
 
         Returns {"state", "scene": bool, "num_views", "num_ref_views", "images": [views],
         "features": {scale_idx: [views]}, "coplanarity": {scale_idx: [views]},
-        "stages": {stage: [views]}, "fused_parts": [parts], "fused_points": int}.
+        "stages": {stage: [views]}, "fused_parts": [parts], "fused_points": int,
+        "confidence": [views]}.
         """
         light = self._scene_light()
         out: dict[str, Any] = {
@@ -992,6 +1049,7 @@ class JobStore:
         out["stages"] = {k: self.done_indices("maps", k) for k in stages}
         out["fused_parts"] = self.fused_parts()
         out["fused_points"] = self.fused_count()
+        out["confidence"] = self.done_indices("confidence")
         return out
 
 
@@ -1050,6 +1108,7 @@ def inspect_store(path: str | os.PathLike, max_views: int = 50) -> str:
     for k, views in sorted(done["stages"].items()):
         lines.append(f"stage{k}    {len(views)}/{len(meta.ref_views)} reference views  [{_fmt_list(views)}]")
     lines.append(f"fused     {len(done['fused_parts'])} parts, {done['fused_points']} points  [{_fmt_list(done['fused_parts'])}]")
+    lines.append(f"confidence {len(done['confidence'])}/{len(meta.ref_views)} reference views  [{_fmt_list(done['confidence'])}]")
     lines.append("")
     ref = set(meta.ref_views)
     img_done = set(done["images"])

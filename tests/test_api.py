@@ -472,3 +472,21 @@ def test_worker_tells_ray_failures_from_job_errors():
     assert _infra_error(rx.LocalRayletDiedError())
     assert _infra_error(rx.GetTimeoutError("slow"))
     assert _infra_error(rx.RayTaskError("stage_task", "tb", rx.WorkerCrashedError()))
+
+
+def test_job_status_warns_about_an_empty_cloud(server):
+    """A job whose PLY has no points (one reference view, no geometric consistency: no other
+    view has maps) says so in its status, with the likely reason, in `warnings`."""
+    spec = tiny_spec("lonely", "lonely.zarr")
+    spec["ref_views"] = ["00000001.png"]
+    spec["patchmatch"]["geometric_consistency"] = False
+    spec["fusion"] = {"min_consistent_views": 2}
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        job_id = submit(c, spec)
+        final = wait_final(c, [job_id], timeout=600)[job_id]
+        assert final["state"] == "done", final
+        status = c.get(f"/jobs/{job_id}", headers=auth()).json()
+        assert isinstance(status["warnings"], list) and len(status["warnings"]) == 1
+        w = status["warnings"][0]
+        assert "0 points" in w and "scattered reference views" in w
+        assert status["summary"]["warnings"] == status["warnings"]

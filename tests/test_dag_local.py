@@ -310,3 +310,99 @@ def test_windowed_run_holds_at_most_window_refs(scene_dir, tmp_path, shared_ray,
         for v in range(4):
             np.testing.assert_array_equal(A.read_maps(k, v).depth.numpy(), B.read_maps(k, v).depth.numpy())
     assert A.fused_count() == B.fused_count()
+
+
+@pytest.fixture(scope="module")
+def sequence_dir(tmp_path_factory) -> Path:
+    """A 30-view synthetic sequence (cameras on an arc), 128 x 96 px."""
+    return write_tiny_scene(tmp_path_factory.mktemp("sequence"), num_views=30, height=96, width=128)
+
+
+def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, shared_ray):
+    """10 reference views spread over a 30-view sequence (1, 4, .., 28): their pair sources are
+    computed only at the coarser stages (geometric consistency). Fusion reads every view with
+    maps at its finest stage, so the cloud is not empty (fused as before, against the pair
+    sources' final-stage maps only, it is: no reference has 2 reference views among its
+    sources), and each reference's confidence is stored."""
+    from pipeline.fusion import fuse_view
+    from service.fusion_step import cloud_warnings, fusion_options, fusion_plan, map_getter
+    from service.scene import read_scene
+
+    names = read_scene(tiny_spec(sequence_dir, tmp_path / "job.zarr")).meta.names
+    refs = [names[i] for i in range(1, 30, 3)]
+    spec = tiny_spec(sequence_dir, tmp_path / "job.zarr", ref_views=refs, max_image_size_px=128,
+                     fusion={"min_consistent_views": 2})
+    store = JobStore.create(spec.output.store, spec.model_dump_json())
+    steps.import_step(spec, store)
+    meta = store.read_scene()
+    finest, sources = fusion_plan(spec, meta)
+    ref_ids = [int(v) for v in meta.ref_views]
+    assert len(ref_ids) == 10 and all(finest[v] == 2 for v in ref_ids)
+    assert all(len(set(meta.sources(v)) & set(ref_ids)) < 2 for v in ref_ids)
+    assert all(set(meta.sources(v)) <= set(sources[v]) for v in ref_ids)
+    plan = dag.plan_job(spec, meta, store)
+    fusion_deps = {t for p in range(len(plan.fusion_groups)) for t in dag.task_deps(plan)[dag.TaskId("fusion", -1, p)]}
+    assert any(t.stage == 1 for t in fusion_deps)  # waits for sources' coarser (finest) stage
+
+    summary = run_job(spec, progress=False)
+    assert summary["state"] == "done"
+    points = store.fused_count()
+    pixels = sum(store.marker("fused", p)["reconstructed_pixels"] for p in store.fused_parts())
+    print(f"\n[scattered refs, 10 of 30 views] {points} points of {pixels} reconstructed pixels")
+    assert points > 0 and pixels == 10 * 96 * 128
+    assert bool(summary["warnings"]) == (points < 0.01 * pixels) and summary["warnings"] == cloud_warnings(store)
+    old = map_getter(store, 2)  # what fusion read before: final-stage maps of the pair sources
+    assert sum(len(fuse_view(v, meta, old, None, fusion_options(spec))[0]) for v in ref_ids) == 0
+    for v in ref_ids:
+        assert store.confidence_done(v)
+        c = store.read_confidence(v)
+        assert c["confidence"].shape == tuple(meta.sizes[v])
+        assert 0 <= c["confidence"].min() and c["confidence"].max() <= 1
+        keep = c["keep"].astype(bool)
+        assert np.all(c["consistent_views"][keep] >= 2)
+        assert store.marker("confidence", v)["sources"] == sources[v]
+
+
+def test_empty_cloud_warns_in_summary_and_inspect(sequence_dir, tmp_path):
+    """One reference view, no geometric consistency: no other view has maps, so its PLY has no
+    points; `patchflow run` says so in its summary, with the reason, and so does `inspect`."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from service.scene import read_scene
+
+    spec0 = tiny_spec(sequence_dir, tmp_path / "job.zarr")
+    d = json.loads(spec0.model_dump_json())
+    d["ref_views"] = [read_scene(spec0).meta.names[5]]
+    d["patchmatch"]["geometric_consistency"] = False
+    d["fusion"]["min_consistent_views"] = 2
+    job = tmp_path / "job.json"
+    job.write_text(json.dumps(d))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    cli = [sys.executable, "-m", "service.cli"]
+    r = subprocess.run(cli + ["run", str(job), "--no-progress"], capture_output=True, text=True, env=env,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "warning: the fused point cloud has 0 points" in r.stdout
+    assert "scattered reference views" in r.stdout and "min_consistent_views" in r.stdout
+    r = subprocess.run(cli + ["inspect", str(tmp_path / "job.zarr")], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "warning   the fused point cloud has 0 points" in r.stdout and "scattered" in r.stdout
+    r = subprocess.run(cli + ["inspect", "--json", str(tmp_path / "job.zarr")], capture_output=True,
+                       text=True, env=env, timeout=300)
+    out = json.loads(r.stdout)
+    assert len(out["warnings"]) == 1 and out["confidence"] == [5]
+    # too strict thresholds: a dense job whose fusion asks for more agreeing views than it has
+    d["ref_views"] = list(read_scene(spec0).meta.names[4:7])
+    d["patchmatch"]["geometric_consistency"] = True
+    d["fusion"] = {"min_consistent_views": 12, "max_fusion_views": 10}
+    d["output"]["store"] = str(tmp_path / "strict.zarr")
+    job.write_text(json.dumps(d))
+    r = subprocess.run(cli + ["run", str(job), "--no-progress", "--json"], capture_output=True, text=True,
+                       env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    w = json.loads(r.stdout)["warnings"]
+    assert len(w) == 1 and "thresholds too strict" in w[0] and "min_consistent_views=12" in w[0]

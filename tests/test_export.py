@@ -226,3 +226,86 @@ def test_export_cli(job_store, tmp_path, capsys):
     assert cli.main(["export", str(store.path), "--out", str(tmp_path / "e3"), "--formats", "obj"]) == 2
     assert cli.main(["export", str(tmp_path / "nope.zarr"), "--out", str(tmp_path / "e4")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_confidence_export_and_eval_raw_vs_filtered(tmp_path, capsys):
+    """Maps with a wrong depth on a random quarter of the pixels: the fusion step stores each
+    view's confidence and masks (done-marker), the export writes them next to the raw and
+    filtered maps, and `patchflow eval --depth-dir EXPORT` scores both: filtering loses
+    completeness and gains accuracy."""
+    import json
+
+    from pipeline.synthetic import make_scene
+    from pipeline.types import StageMaps
+    from service import cli
+    from service.fusion_step import fusion_step
+    from service.spec import spec_from_dict
+    from storage.store import JobStore
+    from tests.test_fusion import synthetic_meta
+
+    sc = make_scene("demo", num_views=6, height=72, width=96, seed=1, num_surface_points=2000)
+    meta = synthetic_meta(sc)
+    spec = spec_from_dict({"name": "t", "scene": {"type": "colmap", "path": str(tmp_path / "scene")},
+                           "output": {"store": str(tmp_path / "job.zarr")},
+                           "patchmatch": {"scales": [0.5, 1.0], "iterations_per_scale": [1, 1]}})
+    store = JobStore.create(tmp_path / "job.zarr", json.dumps(spec.model_dump(mode="json")))
+    store.write_scene(meta)
+    rng = np.random.default_rng(0)
+    gt_dir = tmp_path / "gt"
+    gt_dir.mkdir()
+    for v in range(sc.num_views):
+        store.write_image(v, sc.images[v])
+        bad = rng.random((72, 96)) < 0.25
+        depth = np.where(bad, sc.depth[v] * rng.uniform(0.7, 1.3, (72, 96)), sc.depth[v]).astype(np.float32)
+        smax = spec.patchmatch.score_max
+        score = np.where(bad, 0.75 * smax, 0.1 * smax).astype(np.float32)  # confidence 0.25 / 0.9
+        store.write_maps(1, v, StageMaps(depth=depth, normal=np.ascontiguousarray(sc.normal[v].transpose(2, 0, 1)),
+                                         visibility=np.ones((len(meta.sources(v)), 72, 96), np.float32),
+                                         score=score))
+        np.save(gt_dir / f"{sc.names[v].rsplit('.', 1)[0]}.npy", sc.depth[v])
+    assert not store.confidence_done(0) and store.marker("confidence", 0) is None
+    fusion_step(spec, store, list(range(6)), 0)
+    for v in range(6):
+        assert store.confidence_done(v) and store.marker("confidence", v)["stage"] == 1
+        c = store.read_confidence(v)
+        valid = sc.depth[v] > 0
+        assert set(c) == {"confidence", "cost_confidence", "consistent_views", "keep"}
+        np.testing.assert_array_equal(c["keep"].astype(bool), c["consistent_views"] >= 2)
+        cc = c["cost_confidence"][valid & (c["cost_confidence"] > 0)]
+        assert np.all(np.isclose(cc, 0.25, atol=1e-6) | np.isclose(cc, 0.9, atol=1e-6))
+        assert np.all(c["confidence"] <= c["cost_confidence"] + 1e-6)
+    assert store.completed()["confidence"] == list(range(6))
+
+    out = tmp_path / "export"
+    assert cli.main(["export", str(store.path), "--out", str(out), "--quiet", "--formats", "npy"]) == 0
+    printed = capsys.readouterr().out
+    assert "pixels with depth: raw" in printed and "filtered" in printed
+    for v, name in enumerate(sc.names):
+        stem = name.rsplit(".", 1)[0]
+        conf = np.load(out / "confidence" / f"{stem}.npy")
+        filt = np.load(out / "depth" / f"{stem}.npy")
+        np.testing.assert_array_equal(conf, store.read_confidence(v)["confidence"])
+        np.testing.assert_array_equal(filt > 0, store.read_confidence(v)["keep"].astype(bool) & (filt > 0))
+        assert conf.dtype == np.float32 and 0 <= conf.min() and conf.max() <= 1
+
+    js = tmp_path / "m.json"
+    rc = cli.main(["eval", "--depth-dir", str(out), "--gt-depth-dir", str(gt_dir), "--json", str(js),
+                   "--depth-thresholds", "0.01,0.05"])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "raw" in table and "filtered" in table and "accuracy < 0.01 %" in table
+    m = json.loads(js.read_text())
+    raw, filt = m["depth_raw"], m["depth"]
+    assert raw["num_views"] == filt["num_views"] == 6
+    assert raw["completeness"] > filt["completeness"] > 0.3
+    assert filt["abs_rel"] < 0.5 * raw["abs_rel"]
+    # accuracy: the share of predicted pixels within 5 cm rises with filtering (within 1 cm the
+    # 5x5 median fusion applies moves the exact pixels next to outliers)
+    assert filt["within"]["0.05"] / filt["completeness"] > raw["within"]["0.05"] / raw["completeness"] + 0.1
+    # the depth/ folder next to depth_raw/ scores both too; a plain folder only itself
+    assert cli.main(["eval", "--depth-dir", str(out / "depth"), "--gt-depth-dir", str(gt_dir),
+                     "--json", str(js)]) == 0
+    assert set(json.loads(js.read_text())) == {"depth", "depth_raw"}
+    assert cli.main(["eval", "--depth-dir", str(out / "depth_raw"), "--gt-depth-dir", str(gt_dir),
+                     "--json", str(js)]) == 0
+    assert set(json.loads(js.read_text())) == {"depth"}

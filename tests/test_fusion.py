@@ -298,3 +298,80 @@ def test_synthetic_demo_scene_accuracy():
         print(f"\n[fusion synthetic demo, 8 views 96x72] threshold {t}: accuracy {100 * r['accuracy']:.1f}% "
               f"completeness {100 * r['completeness']:.1f}% F1 {100 * r['f1']:.1f}")
     assert m["thresholds"]["0.05"]["f1"] > 0.5
+
+
+def test_view_overlap_and_fusion_views():
+    """Ring of 16 cameras around the sphere: neighbours see most of a view's frustum, overlap
+    falls round the ring and is 0 from 90 degrees on (optical axes > 80 deg apart); fusion_views
+    keeps the pair sources first, then the most overlapping views with maps, capped."""
+    from pipeline.fusion import fusion_views, view_overlap
+
+    meta, _, _ = ring_scene(n_views=16)
+    ov = view_overlap(meta, 0, list(range(1, 16)))
+    assert ov.shape == (15,) and np.all((ov >= 0) & (ov <= 1))
+    assert ov[0] > 0.5 and ov[14] > 0.5  # views 1 and 15
+    assert ov[0] > ov[1] > ov[2] > 0  # views 1, 2, 3: farther round the ring, less overlap
+    assert np.all(ov[3:12] == 0)  # views 4..12: 90 degrees or more away
+    # pairs of view 0 are 1, 15, 2, 14; only 2 and 14 have maps, plus views 3, 8, 13
+    got = fusion_views(meta, 0, [2, 3, 8, 13, 14], max_views=10, min_overlap=0.2)
+    assert got == [2, 14, 3, 13]
+    assert fusion_views(meta, 0, [2, 3, 8, 13, 14], max_views=3, min_overlap=0.2) == [2, 14, 3]
+    assert fusion_views(meta, 0, [2, 3, 8, 13, 14], max_views=10, min_overlap=0.6) == [2, 14]
+    assert fusion_views(meta, 0, [0], max_views=10, min_overlap=0.2) == []
+
+
+def test_scattered_refs_fuse_against_coarser_source_maps():
+    """Reference views 0, 4, 8 of a 12-view ring whose pair sources (the neighbours) have only
+    half-resolution maps (a coarser stage computed for geometric consistency): fused against
+    their sources' final maps alone (what fusion did before) they give no point; against every
+    view with maps, at its own resolution, a cloud on the surface."""
+    from pipeline.fusion import fusion_views
+
+    meta, full, _ = ring_scene(n_views=12)
+    _, half, _ = ring_scene(n_views=12, map_scale=0.5)
+    refs = [0, 4, 8]
+    maps = {j: (full[j] if j in refs else half[j]) for j in range(12)}
+    final_only = {j: full[j] for j in refs}
+    opts = FusionOptions(min_consistent_views=2)
+    for r in refs:
+        assert len(fuse_view(r, meta, final_only.get, None, opts)[0]) == 0
+    total = 0
+    for r in refs:
+        srcs = fusion_views(meta, r, range(12), opts.max_fusion_views, opts.min_view_overlap)
+        assert set(meta.sources(r)) <= set(srcs)
+        pts, _, _ = fuse_view(r, meta, maps.get, None, opts, sources=srcs)
+        assert len(pts) > 500
+        assert np.percentile(relative_errors(meta, r, pts), 95) < 0.01
+        total += len(pts)
+    assert total > 3000
+
+
+def test_confidence_masks():
+    """fuse_view_full: the cost confidence follows the score map, the photometric mask drops the
+    pixels below min_cost_confidence, the geometric count is what keeps a pixel, and the
+    confidence is 0 where there is no depth."""
+    from pipeline.fusion import cost_confidence, fuse_view_full
+
+    meta, maps, _ = ring_scene(n_views=6)
+    H, W = maps[0]["depth"].shape
+    score = np.zeros((H, W), np.float32)
+    score[:, : W // 2] = 0.9 * 2.0  # left half: cost close to S_max = 2 -> confidence 0.1
+    with_score = {j: {**m, "score": score} for j, m in maps.items()}
+    np.testing.assert_allclose(cost_confidence(np.array([0.0, 1.0, 3.0]), 2.0), [1.0, 0.5, 0.0])
+    opts = FusionOptions(min_consistent_views=2, upsample_median=False)
+    a = fuse_view_full(0, meta, with_score.get, None, opts, score_max=2.0)
+    valid = maps[0]["depth"] > 0
+    assert a.pixels == int(valid.sum())
+    assert np.all(a.confidence[~valid] == 0) and np.all(a.consistent[~valid] == 0)
+    np.testing.assert_allclose(a.cost_confidence[valid & (np.arange(W) < W // 2)], 0.1, atol=1e-6)
+    np.testing.assert_array_equal(a.keep, valid & (a.consistent >= 2))  # mask off by default
+    assert a.keep[:, : W // 2].any()
+    b = fuse_view_full(0, meta, with_score.get, None,
+                       FusionOptions(min_consistent_views=2, upsample_median=False, min_cost_confidence=0.5),
+                       score_max=2.0)
+    assert not b.keep[:, : W // 2].any()
+    np.testing.assert_array_equal(b.keep[:, W // 2:], a.keep[:, W // 2:])
+    assert len(b.points) == int(b.keep.sum()) < len(a.points)
+    # geometric part: min(1, consistent / 2); times the cost confidence
+    expect = np.minimum(1.0, a.consistent / 2.0) * a.cost_confidence
+    np.testing.assert_allclose(a.confidence, expect, atol=1e-6)

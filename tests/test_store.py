@@ -423,3 +423,32 @@ def test_inspect_report_and_command(store, capsys):
     assert summary["stages"] == {"0": [0, 2]}
     with pytest.raises(StoreError):
         cmd.main(parser.parse_args([str(store.path.parent / "nothing")]))
+
+
+def test_confidence_roundtrip_marker_and_bad_input(store):
+    """confidence/v<i>: four (H, W) arrays, done-marker with attrs written last; a bad write
+    (missing array, wrong shape, NaN) raises before anything on disk changes."""
+    store.write_scene(make_meta())
+    rng = np.random.default_rng(0)
+    arrays = {"confidence": rng.random((24, 32)).astype(np.float32),
+              "cost_confidence": rng.random((24, 32)).astype(np.float32),
+              "consistent_views": rng.integers(0, 5, (24, 32)).astype(np.uint8),
+              "keep": rng.random((24, 32)) > 0.5}
+    assert not store.confidence_done(1)
+    with pytest.raises(KeyError, match="confidence of view 1"):
+        store.read_confidence(1)
+    assert store.write_confidence(1, arrays, attrs={"sources": [0, 2]})
+    assert store.confidence_done(1) and store.marker("confidence", 1)["sources"] == [0, 2]
+    back = store.read_confidence(1)
+    np.testing.assert_array_equal(back["confidence"], arrays["confidence"])
+    assert back["keep"].dtype == np.uint8 and np.array_equal(back["keep"].astype(bool), arrays["keep"])
+    assert back["consistent_views"].dtype == np.uint8
+    assert store.write_confidence(1, arrays) is False  # complete: kept
+    for bad, match in (({k: v for k, v in arrays.items() if k != "keep"}, "missing"),
+                       ({**arrays, "confidence": np.zeros((3, 24, 32), np.float32)}, "expected"),
+                       ({**arrays, "confidence": np.zeros((24, 31), np.float32)}, "differ in shape"),
+                       ({**arrays, "confidence": np.full((24, 32), np.nan, np.float32)}, r"\[0, 1\]")):
+        with pytest.raises(ValueError, match=match):
+            store.write_confidence(1, bad, overwrite=True)
+    np.testing.assert_array_equal(store.read_confidence(1)["confidence"], arrays["confidence"])
+    assert store.completed()["confidence"] == [1]

@@ -6,6 +6,10 @@ Depth maps, matched by file stem (.npy, .pfm, COLMAP .bin, 16-bit .png); a groun
 without a prediction counts as a miss; predictions are resized (nearest) to the gt grid:
   patchflow eval --depth-dir export/depth --gt-depth-dir scene/depth_gt --gt-scale 0.001
 (--gt-scale 0.001: HoloLens depth_gt is uint16 millimetres, predictions in metres.)
+Given an export folder (or its depth/ folder next to depth_raw/), both the raw maps (depth_raw/,
+final PatchMatch stage) and the filtered ones (depth/, the pixels fusion kept) are scored, side
+by side: filtering gives up completeness for accuracy.
+  patchflow eval --depth-dir export --gt-depth-dir scene/depth_gt --gt-scale 0.001
 """
 from __future__ import annotations
 
@@ -29,7 +33,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--max-points", type=int, default=0,
                    help="randomly keep at most this many points of each cloud (0: all)")
     d = parser.add_argument_group("depth maps")
-    d.add_argument("--depth-dir", help="folder of predicted depth maps")
+    d.add_argument("--depth-dir", help="folder of predicted depth maps, or a `patchflow export` folder "
+                   "(scores depth_raw/ and depth/)")
     d.add_argument("--gt-depth-dir", help="folder of ground-truth depth maps (same stems)")
     d.add_argument("--gt-scale", type=float, default=1.0, help="multiply gt values by this (0.001: mm -> m)")
     d.add_argument("--pred-scale", type=float, default=1.0, help="multiply predicted values by this")
@@ -120,15 +125,27 @@ def _depth_files(folder: Path, field: str) -> dict[str, Path]:
     return out
 
 
-def eval_depth(args) -> dict:
+def depth_dirs(depth_dir: str | Path) -> dict[str, Path]:
+    """Which predicted maps to score: {'filtered': depth/, 'raw': depth_raw/} for an export
+    folder or its depth/ folder (when depth_raw/ lies beside it), else {'depth': the folder}."""
+    d = Path(depth_dir)
+    if (d / "depth").is_dir() and (d / "depth_raw").is_dir():
+        return {"raw": d / "depth_raw", "filtered": d / "depth"}
+    if d.name == "depth" and (d.parent / "depth_raw").is_dir():
+        return {"raw": d.parent / "depth_raw", "filtered": d}
+    return {"depth": d}
+
+
+def eval_depth(args, depth_dir: str | Path | None = None) -> dict:
     from pipeline.evaluation import DepthMetrics
     from storage.export import resize_nearest
 
-    pred_files = _depth_files(Path(args.depth_dir), "--depth-dir")
+    depth_dir = args.depth_dir if depth_dir is None else depth_dir
+    pred_files = _depth_files(Path(depth_dir), "--depth-dir")
     gt_files = _depth_files(Path(args.gt_depth_dir), "--gt-depth-dir")
     common = sorted(set(pred_files) & set(gt_files))
     if not common:
-        raise PatchflowInputError(f"no file stem in common with {args.gt_depth_dir}", path=args.depth_dir,
+        raise PatchflowInputError(f"no file stem in common with {args.gt_depth_dir}", path=str(depth_dir),
                                   field="--depth-dir")
     acc = DepthMetrics(_floats(args.depth_thresholds, "--depth-thresholds"),
                        _floats(args.rel_thresholds, "--rel-thresholds"))
@@ -180,6 +197,29 @@ def format_depth_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def format_raw_filtered_table(raw: dict, filtered: dict) -> str:
+    """Raw and filtered depth metrics side by side."""
+    rows = [("completeness %", 100 * raw["completeness"], 100 * filtered["completeness"], ".2f"),
+            ("AbsRel", raw["abs_rel"], filtered["abs_rel"], ".5f"),
+            ("median abs error", raw["median_abs_error"], filtered["median_abs_error"], ".5g"),
+            ("mean abs error", raw["mean_abs_error"], filtered["mean_abs_error"], ".5g")]
+    rows += [(f"|err| < {t} %", 100 * raw["within"][t], 100 * filtered["within"][t], ".2f") for t in raw["within"]]
+    rows += [(f"|err|/gt < {t} %", 100 * raw["within_rel"][t], 100 * filtered["within_rel"][t], ".2f")
+             for t in raw["within_rel"]]
+
+    def precision(r: dict, t: str) -> float:  # of the predicted pixels (with gt), within t
+        return 100 * r["within"][t] / r["completeness"] if r["completeness"] > 0 else 0.0
+
+    rows += [(f"accuracy < {t} %", precision(raw, t), precision(filtered, t), ".2f") for t in raw["within"]]
+    lines = [f"depth: {filtered['num_views']} views, {filtered['num_gt_pixels']} gt pixels; raw = depth_raw/ "
+             "(final stage), filtered = depth/ (kept by fusion)",
+             f"  {'':<20} {'raw':>10} {'filtered':>10}"]
+    lines += [f"  {name:<20} {a:>10{fmt}} {b:>10{fmt}}" for name, a, b, fmt in rows]
+    lines.append("  (|err| rows count a missing prediction as a miss; AbsRel, errors and 'accuracy' "
+                 "(predicted pixels within the threshold) are over predicted pixels)")
+    return "\n".join(lines)
+
+
 def main(args: argparse.Namespace) -> int:
     want_cloud = bool(args.cloud or args.gt_cloud)
     want_depth = bool(args.depth_dir or args.gt_depth_dir)
@@ -196,8 +236,14 @@ def main(args: argparse.Namespace) -> int:
         out["cloud"] = eval_cloud(args)
         print(format_cloud_table(out["cloud"]), flush=True)
     if want_depth:
-        out["depth"] = eval_depth(args)
-        print(format_depth_table(out["depth"]), flush=True)
+        dirs = depth_dirs(args.depth_dir)
+        if "raw" in dirs:
+            out["depth"] = eval_depth(args, dirs["filtered"])
+            out["depth_raw"] = eval_depth(args, dirs["raw"])
+            print(format_raw_filtered_table(out["depth_raw"], out["depth"]), flush=True)
+        else:
+            out["depth"] = eval_depth(args)
+            print(format_depth_table(out["depth"]), flush=True)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))

@@ -4,8 +4,12 @@ and after fusion filtering, and PNG previews.
 Layout of --out DIR (stem = image file name without extension; maps at the ORIGINAL image
 resolution, float32, scene units, 0 where no depth; normals (H, W, 3), camera frame):
   fused.ply                                   binary PLY: x y z nx ny nz red green blue
-  depth/<stem>.npy|.pfm, normal/<stem>.npy|.pfm          after fusion (pixels fusion kept)
+  depth/<stem>.npy|.pfm, normal/<stem>.npy|.pfm          filtered: the pixels fusion kept
+                                (geometric mask: enough agreeing views; photometric mask: cost
+                                confidence >= fusion.min_cost_confidence)
   depth_raw/<stem>.npy|.pfm, normal_raw/<stem>.npy|.pfm  final PatchMatch stage, unfiltered
+  confidence/<stem>.npy|.pfm    per-pixel confidence in [0, 1] (final cost x geometric agreement,
+                                as fusion stored it; only for views fused by the job)
   colmap/  COLMAP dense workspace: images/, sparse/ (text, PINHOLE), stereo/fusion.cfg,
            stereo/{depth,normal}_maps/<name>.{photometric,geometric}.bin (raw, filtered)
   preview/<stem>_depth.png, <stem>_depth_raw.png, <stem>_normal.png   colours span the 2nd-98th
@@ -85,7 +89,7 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
     depth_range: (lo, hi) the depth previews colour over; None uses each map's 2nd-98th
     percentile of valid depths (the view's search range is wider than the object).
     """
-    from pipeline.fusion import consistency_mask
+    from pipeline.fusion import consistency_mask, fusion_input_maps
     from service.fusion_step import map_getter, write_ply
     from storage import export as ex
 
@@ -132,13 +136,22 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
 
         iterator = tqdm(views, desc="export", unit="view", file=sys.stderr)
     count = summary["files"]
+    density: dict[str, list[float]] = {"raw": [], "filtered": []}
     for v in iterator:
         name = meta.names[v]
         stem = _stem(name)
         Ho, Wo = (int(x) for x in meta.original_sizes[v])
         raw_d = np.asarray(store.map_array(stage, v, "depth")[...], dtype=np.float32)
         raw_n = np.asarray(store.map_array(stage, v, "normal")[...], dtype=np.float32).transpose(1, 2, 0)
-        f_d, f_n, keep = consistency_mask(v, meta, get_maps, fusion_opts)
+        conf = None
+        if stage == num_stages - 1 and store.confidence_done(v):  # what fusion decided and stored
+            c = store.read_confidence(v)
+            f_d, f_n = fusion_input_maps(v, meta, get_maps, fusion_opts)
+            keep, conf = c["keep"].astype(bool), c["confidence"]
+        else:
+            f_d, f_n, keep = consistency_mask(v, meta, get_maps, fusion_opts)
+        density["raw"].append(float(np.mean(raw_d > 0)))
+        density["filtered"].append(float(np.mean(keep & (f_d > 0))))
         f_d = np.where(keep, f_d, 0).astype(np.float32)
         f_n = np.where(keep[..., None], f_n.transpose(1, 2, 0), 0).astype(np.float32)
         maps = {
@@ -147,6 +160,8 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
             "depth": ex.resize_nearest(f_d, (Ho, Wo)),
             "normal": ex.resize_nearest(f_n, (Ho, Wo)),
         }
+        if conf is not None:
+            maps["confidence"] = ex.resize_nearest(np.asarray(conf, dtype=np.float32), (Ho, Wo))
         for kind, arr in maps.items():
             if "npy" not in formats and "pfm" not in formats:
                 break  # depth/, normal/... exist only for the array formats
@@ -181,6 +196,9 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
         (colmap / "stereo").mkdir(parents=True, exist_ok=True)
         (colmap / "stereo" / "fusion.cfg").write_text("".join(f"{meta.names[v]}\n" for v in views))
     summary["views"] = len(views)
+    # fraction of pixels with a depth, raw and filtered (mean over views): completeness given up
+    # for accuracy (`patchflow eval --depth-dir OUT` scores both)
+    summary["density"] = {k: float(np.mean(x)) for k, x in density.items()}
     return summary
 
 
@@ -253,4 +271,8 @@ def main(args: argparse.Namespace) -> int:
     files = ", ".join(f"{k}: {n}" for k, n in summary["files"].items())
     pts = f", {summary['points']} points" if "points" in summary else ""
     print(f"exported {summary.get('views', 0)} views (stage {summary['stage']}){pts} to {summary['out']} ({files})")
+    if "density" in summary:
+        d = summary["density"]
+        print(f"pixels with depth: raw {100 * d['raw']:.1f} %, filtered {100 * d['filtered']:.1f} % "
+              "(depth_raw/ vs depth/)")
     return 0

@@ -14,7 +14,8 @@ from storage.store import JobStore, inspect_store
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Summarise a job store: the job, cameras, view pairs and depth ranges per view, and "
-        "which images, features, stage maps and fused parts are complete."
+        "which images, features, stage maps, fused parts and confidence maps are complete, and a "
+        "warning when the fused cloud is (almost) empty, with the likely reason."
     )
     parser.add_argument("store", help="path of the job's Zarr store (the spec's output.store)")
     parser.add_argument(
@@ -28,9 +29,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from service.fusion_step import cloud_warnings
+
     if args.json:
         store = JobStore.open(args.store, read_only=True)
-        print(json.dumps(store.completed(), indent=2))
+        print(json.dumps({**store.completed(), "warnings": cloud_warnings(store)}, indent=2))
     else:
-        print(inspect_store(args.store, max_views=max(0, args.max_views)), end="")
+        report = inspect_store(args.store, max_views=max(0, args.max_views))
+        warnings = cloud_warnings(JobStore.open(args.store, read_only=True))
+        head, sep, rest = report.partition("\n\n")
+        print(head + "".join(f"\nwarning   {w}" for w in warnings) + sep + rest, end="")
     return 0
