@@ -158,13 +158,12 @@ def sparse_depth_range(meta, v: int, hw: tuple[int, int]) -> tuple[float, float]
 
 def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str]:
     """[photo | raw depth | depth kept by fusion] and [raw normal | fused normal] per view."""
-    from pipeline.fusion import consistency_mask
-    from service.fusion_step import final_stage, fusion_options, map_getter
+    from service.commands.export import filtered_maps
+    from service.fusion_step import final_stage, fusion_options
     from storage import export as ex
 
     meta = store.read_scene()
     stage = final_stage(spec)
-    get_maps = map_getter(store, stage)
     files = []
     for v in views:
         if not store.maps_done(stage, v):
@@ -172,7 +171,7 @@ def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str
             continue
         raw_d = np.asarray(store.map_array(stage, v, "depth")[...], np.float32)
         raw_n = np.asarray(store.map_array(stage, v, "normal")[...], np.float32).transpose(1, 2, 0)
-        f_d, f_n, keep = consistency_mask(v, meta, get_maps, fusion_options(spec))
+        f_d, f_n, keep, _ = filtered_maps(store, meta, v, stage, stage + 1, fusion_options(spec))
         h, w = raw_d.shape
         f_d = ex.resize_nearest(np.where(keep, f_d, 0).astype(np.float32), (h, w))
         f_n = ex.resize_nearest(np.where(keep[..., None], f_n.transpose(1, 2, 0), 0).astype(np.float32), (h, w))

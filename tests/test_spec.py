@@ -375,7 +375,8 @@ def test_export_makes_only_requested_folders_and_robust_previews(job_store, tmp_
 
     out = tmp_path / "b"
     export_store(store, out, ["npy", "png"], views=[0], progress=False)
-    assert sorted(p.name for p in out.iterdir()) == ["depth", "depth_raw", "normal", "normal_raw", "preview"]
+    assert sorted(p.name for p in out.iterdir()) == ["confidence", "depth", "depth_raw", "normal", "normal_raw",
+                                                     "preview"]
     stem = sc.names[0].rsplit(".", 1)[0]
     for kind in ("depth", "depth_raw"):
         d = np.load(out / kind / f"{stem}.npy")

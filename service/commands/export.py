@@ -89,8 +89,7 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
     depth_range: (lo, hi) the depth previews colour over; None uses each map's 2nd-98th
     percentile of valid depths (the view's search range is wider than the object).
     """
-    from pipeline.fusion import consistency_mask, fusion_input_maps
-    from service.fusion_step import map_getter, write_ply
+    from service.fusion_step import write_ply
     from storage import export as ex
 
     out = Path(out)
@@ -120,7 +119,6 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
     if not views:
         print(f"warning: no view has stage {stage} maps; no maps exported", file=sys.stderr)
         return summary
-    get_maps = map_getter(store, stage)
     colmap = out / "colmap"
     if "bin" in formats:
         from pipeline.camera import scale_intrinsics
@@ -143,13 +141,7 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
         Ho, Wo = (int(x) for x in meta.original_sizes[v])
         raw_d = np.asarray(store.map_array(stage, v, "depth")[...], dtype=np.float32)
         raw_n = np.asarray(store.map_array(stage, v, "normal")[...], dtype=np.float32).transpose(1, 2, 0)
-        conf = None
-        if stage == num_stages - 1 and store.confidence_done(v):  # what fusion decided and stored
-            c = store.read_confidence(v)
-            f_d, f_n = fusion_input_maps(v, meta, get_maps, fusion_opts)
-            keep, conf = c["keep"].astype(bool), c["confidence"]
-        else:
-            f_d, f_n, keep = consistency_mask(v, meta, get_maps, fusion_opts)
+        f_d, f_n, keep, conf = filtered_maps(store, meta, v, stage, num_stages, fusion_opts)
         density["raw"].append(float(np.mean(raw_d > 0)))
         density["filtered"].append(float(np.mean(keep & (f_d > 0))))
         f_d = np.where(keep, f_d, 0).astype(np.float32)
@@ -200,6 +192,23 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
     # for accuracy (`patchflow eval --depth-dir OUT` scores both)
     summary["density"] = {k: float(np.mean(x)) for k, x in density.items()}
     return summary
+
+
+def filtered_maps(store, meta, view: int, stage: int, num_stages: int, fusion_opts):
+    """(depth (H, W), normal (3, H, W), keep (H, W) bool, confidence (H, W) or None) of one view
+    at the fusion resolution. The final stage's keep mask and confidence are the ones the job's
+    fusion stored; other stages (or a store fused by an older version) are checked against
+    their pair sources' maps of that stage, as fusion would."""
+    from pipeline.fusion import consistency_mask, fusion_input_maps
+    from service.fusion_step import map_getter
+
+    get_maps = map_getter(store, stage)
+    if stage == num_stages - 1 and store.confidence_done(view):
+        c = store.read_confidence(view)
+        f_d, f_n = fusion_input_maps(view, meta, get_maps, fusion_opts)
+        return f_d, f_n, c["keep"].astype(bool), c["confidence"]
+    f_d, f_n, keep = consistency_mask(view, meta, get_maps, fusion_opts)
+    return f_d, f_n, keep, None
 
 
 def _tie_points(store, meta, max_points: int = 20000) -> np.ndarray:
