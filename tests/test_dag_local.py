@@ -395,6 +395,9 @@ def test_empty_cloud_warns_in_summary_and_inspect(sequence_dir, tmp_path):
                        text=True, env=env, timeout=300)
     out = json.loads(r.stdout)
     assert len(out["warnings"]) == 1 and out["confidence"] == [5]
+    r = subprocess.run(cli + ["export", str(tmp_path / "job.zarr"), "--out", str(tmp_path / "export"),
+                              "--formats", "ply", "--quiet"], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0 and "warning: the fused point cloud has 0 points" in r.stderr
     # too strict thresholds: a dense job whose fusion asks for more agreeing views than it has
     d["ref_views"] = list(read_scene(spec0).meta.names[4:7])
     d["patchmatch"]["geometric_consistency"] = True

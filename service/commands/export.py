@@ -280,6 +280,11 @@ def main(args: argparse.Namespace) -> int:
     files = ", ".join(f"{k}: {n}" for k, n in summary["files"].items())
     pts = f", {summary['points']} points" if "points" in summary else ""
     print(f"exported {summary.get('views', 0)} views (stage {summary['stage']}){pts} to {summary['out']} ({files})")
+    if "points" in summary:
+        from service.fusion_step import cloud_warnings
+
+        for w in cloud_warnings(store):
+            print(f"warning: {w}", file=sys.stderr)
     if "density" in summary:
         d = summary["density"]
         print(f"pixels with depth: raw {100 * d['raw']:.1f} %, filtered {100 * d['filtered']:.1f} % "
