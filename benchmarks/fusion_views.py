@@ -7,6 +7,7 @@ part, overwrite)`, so the same command measures older checkouts (PYTHONPATH=<che
 A/B on one machine:
 
     .venv/bin/python benchmarks/fusion_views.py /tmp/patchflow_real/temple.zarr [--in-place]
+    .venv/bin/python benchmarks/fusion_views.py STORE --set min_cost_confidence=0.5 --export /tmp/e
 """
 from __future__ import annotations
 
@@ -24,6 +25,12 @@ def main(argv=None) -> int:
     ap.add_argument("store", type=Path, help="a job store whose PatchMatch stages are complete")
     ap.add_argument("--in-place", action="store_true", help="rewrite the store's fused parts instead of a copy's")
     ap.add_argument("--json", type=Path, help="also write the figures as JSON here")
+    ap.add_argument("--export", type=Path, metavar="DIR",
+                    help="then export the maps (npy: depth_raw/, depth/, confidence/) here, for "
+                    "`patchflow eval --depth-dir DIR`")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a fusion option for this measurement (JSON value), e.g. "
+                    "--set min_cost_confidence=0.5; repeatable")
     args = ap.parse_args(argv)
 
     from service import dag
@@ -44,6 +51,9 @@ def main(argv=None) -> int:
         from pipeline.options import FusionOptions
 
         d["fusion"] = {k: v for k, v in (d.get("fusion") or {}).items() if k in FusionOptions.model_fields}
+        for item in args.set:
+            key, _, value = item.partition("=")
+            d["fusion"][key.strip()] = json.loads(value)
         spec = spec_from_dict(d, source=str(path))
         meta = store.read_scene()
         refs = sorted(int(v) for v in meta.ref_views)
@@ -57,6 +67,10 @@ def main(argv=None) -> int:
         seconds = time.perf_counter() - t0
         res = {"store": str(args.store), "ref_views": len(refs), "parts": len(groups), "points": points,
                "reconstructed_pixels": pixels or None, "seconds": round(seconds, 2)}
+        if args.export:
+            from service.commands.export import export_store
+
+            export_store(store, args.export, ["npy"], progress=False)
         print(json.dumps(res))
         if args.json:
             args.json.write_text(json.dumps(res, indent=2))
