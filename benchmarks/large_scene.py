@@ -141,19 +141,213 @@ def print_store(r: dict) -> None:
           f"{r['store_bytes'] / 2**20:.1f} MiB on disk")
 
 
+# ----------------------------------------------------------------------------- job
+def write_job(root: Path, views: int, width: int, height: int, *, views_per_tile: int = 20,
+              sparse_per_tile: int = 300, mode: str = "local", partition_views: int = 0,
+              num_cpus: int = 2) -> Path:
+    """A tiled synthetic COLMAP scene (sites of `views_per_tile` views, 25 m apart) and a job
+    with preset `fast` on it; returns the job file."""
+    from pipeline.synthetic import make_tiled_scene
+    from service.demo_scene import write_colmap_scene
+    from service.spec import apply_preset, spec_from_dict, spec_to_yaml
+
+    scene_dir = root / f"scene{views}_{width}x{height}"
+    if not (scene_dir / "sparse").is_dir():
+        scene = make_tiled_scene(views, views_per_tile, height, width,
+                                 num_sparse_points=sparse_per_tile)
+        write_colmap_scene(scene, scene_dir)
+    d = {"name": f"large{views}", "scene": {"type": "colmap", "path": str(scene_dir)},
+         "max_image_size_px": max(width, height), "output": {"store": str(root / "job.zarr")}}
+    if mode == "local":
+        d["compute"] = {"mode": "local", "num_cpus": num_cpus}
+    else:
+        d["compute"] = {"mode": "ray", "address": "auto", "num_cpus_per_task": 1}
+    if partition_views:
+        d["partition"] = {"max_views": partition_views}
+    spec = apply_preset(spec_from_dict(d, source="<benchmark>"), "fast")
+    spec = spec.model_copy(update={"max_image_size_px": max(width, height)})
+    job = root / "job.yaml"
+    job.write_text(spec_to_yaml(spec))
+    return job
+
+
+def _tree_rss(pid: int) -> tuple[int, int]:
+    """(RSS of pid, largest RSS of a Ray worker below it) in bytes."""
+    import psutil
+
+    try:
+        p = psutil.Process(pid)
+        own = p.memory_info().rss
+        worst = 0
+        for c in p.children(recursive=True):
+            try:
+                cmd = " ".join(c.cmdline())
+                if "default_worker" in cmd or c.name().startswith("ray::"):
+                    worst = max(worst, c.memory_info().rss)
+            except psutil.Error:
+                pass
+        return own, worst
+    except psutil.Error:
+        return 0, 0
+
+
+def run_cli(job: Path, env: dict | None = None, address: str | None = None,
+            sample_pids: list[int] | None = None) -> dict:
+    """`patchflow run job --json` in a subprocess; wall time, peak RSS of the driver and of the
+    Ray workers below it (or below `sample_pids`, the raylets of a cluster), its summary."""
+    import psutil
+
+    cmd = [sys.executable, "-m", "service.cli", "run", str(job), "--no-progress", "--json"]
+    if address:
+        cmd += ["--address", address]
+    env = {**os.environ, **(env or {}), "PYTHONPATH": str(REPO)}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=REPO)
+    peak_driver = peak_worker = 0
+    import threading
+
+    out: dict = {}
+
+    def reader():
+        out["stdout"], out["stderr"] = proc.communicate()
+
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    while th.is_alive():
+        d, w = _tree_rss(proc.pid)
+        for sp in sample_pids or []:
+            w = max(w, _tree_rss(sp)[1])
+        peak_driver, peak_worker = max(peak_driver, d), max(peak_worker, w)
+        th.join(0.5)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"job failed:\n{out['stdout'][-2000:]}\n{out['stderr'][-4000:]}")
+    summary = json.loads(out["stdout"][out["stdout"].index("{"):])
+    del psutil
+    return {"wall_s": wall, "driver_peak_rss": peak_driver, "worker_peak_rss": peak_worker,
+            "summary": summary}
+
+
+def task_costs(store_path: Path) -> dict:
+    """Seconds of work per (stage, view) task and per fusion part, from the done-markers."""
+    from storage.store import JobStore
+
+    st = JobStore.open(store_path)
+    c = st.completed()
+    per_stage = {}
+    for k, views in c["stages"].items():
+        secs = [float((st.marker("maps", k, v) or {}).get("seconds", 0.0)) for v in views]
+        per_stage[int(k)] = {"n": len(secs), "mean_s": float(np.mean(secs)) if secs else 0.0,
+                             "sum_s": float(np.sum(secs))}
+    fus = [float((st.marker("fused", p) or {}).get("seconds", 0.0)) for p in c["fused_parts"]]
+    return {"stages": per_stage, "fusion": {"n": len(fus), "mean_s": float(np.mean(fus)) if fus else 0.0,
+                                           "sum_s": float(np.sum(fus))},
+            "fused_points": int(c["fused_points"])}
+
+
+def ray_overhead(num_tasks: int = 300, num_cpus: int = 2) -> dict:
+    """Ray's own cost per task on this machine: `num_tasks` tasks that only receive the same
+    arguments as a stage task (spec ref, store path, indices) and return a small dict,
+    submitted and collected like the driver does (window of 4 per CPU). Seconds of one CPU
+    per task = wall x CPUs / tasks."""
+    import ray
+
+    from service.spec import spec_from_dict
+
+    spec = spec_from_dict({"name": "o", "scene": {"type": "colmap", "path": "/x"},
+                           "output": {"store": "/tmp/x.zarr"}}, source="<benchmark>")
+
+    @ray.remote(num_cpus=1)
+    def noop(spec, store, stage, view, overwrite, run_id, *deps):
+        return {"step": "stage", "stage": stage, "view": view}
+
+    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, logging_level="ERROR")
+    try:
+        ref = ray.put(spec)
+        ray.get([noop.remote(ref, "/tmp/x.zarr", 0, i, False, "r") for i in range(2 * num_cpus)])
+        t0 = time.perf_counter()
+        pending, prev, i = [], None, 0
+        window = 4 * num_cpus
+        while i < num_tasks or pending:
+            while i < num_tasks and len(pending) < window:
+                deps = [prev] if prev is not None and i % 3 == 0 else []
+                r = noop.remote(ref, "/tmp/x.zarr", 1, i, False, "r", *deps)
+                pending.append(r)
+                prev = r
+                i += 1
+            ready, pending = ray.wait(pending, num_returns=1)
+            ray.get(ready)
+        wall = time.perf_counter() - t0
+    finally:
+        ray.shutdown()
+    return {"tasks": num_tasks, "wall_s": wall, "cpu_s_per_task": wall * num_cpus / num_tasks}
+
+
+def bench_job(views: int, width: int, height: int, work: Path, partition_views: int = 0) -> dict:
+    job = write_job(work, views, width, height, partition_views=partition_views)
+    shutil.rmtree(work / "job.zarr", ignore_errors=True)
+    (work / "job.ply").unlink(missing_ok=True)
+    r = run_cli(job)
+    s = r["summary"]
+    alloc, logical, files = du_bytes(work / "job.zarr")
+    costs = task_costs(work / "job.zarr")
+    tasks = sum(s["counts"].values())
+    return {"views": views, "size": [width, height], "wall_s": r["wall_s"],
+            "s_per_view": r["wall_s"] / views, "driver_peak_rss": r["driver_peak_rss"],
+            "worker_peak_rss": r["worker_peak_rss"], "store_bytes": alloc,
+            "store_logical_bytes": logical, "store_files": files, "bytes_per_view": alloc / views,
+            "tasks": tasks, "ray_units": s.get("ray", {}).get("units"),
+            "window": s.get("ray", {}).get("window"), "timings": s["timings"],
+            "counts": s["counts"], "costs": costs, "fused_points": costs["fused_points"]}
+
+
+def print_job(r: dict, ov: dict | None) -> None:
+    mib = 2 ** 20
+    print(f"\njob: {r['views']} views {r['size'][0]}x{r['size'][1]}, preset fast, local mode, 2 CPUs")
+    print(f"  wall {r['wall_s']:.1f} s   {r['s_per_view'] * 1e3:.0f} ms/view   "
+          f"(import {r['timings'].get('import', 0):.1f} s)")
+    print(f"  driver peak RSS {r['driver_peak_rss'] / mib:.0f} MiB   worker peak RSS "
+          f"{r['worker_peak_rss'] / mib:.0f} MiB")
+    print(f"  store {r['store_bytes'] / mib:.1f} MiB on disk ({r['bytes_per_view'] / 1024:.0f} KiB/view, "
+          f"{r['store_files']} files)")
+    print(f"  tasks {r['tasks']} in {r['ray_units']} Ray units (window {r['window']}), "
+          f"fused points {r['fused_points']}")
+    for k, c in sorted(r["costs"]["stages"].items()):
+        print(f"  stage{k}: {c['n']} tasks, {c['mean_s'] * 1e3:.1f} ms work each")
+    f = r["costs"]["fusion"]
+    print(f"  fusion: {f['n']} parts, {f['mean_s'] * 1e3:.1f} ms each")
+    if ov:
+        per = ov["cpu_s_per_task"]
+        work = [c["mean_s"] for c in r["costs"]["stages"].values()]
+        print(f"  Ray overhead {per * 1e3:.1f} ms CPU per task ({ov['tasks']} no-op tasks); share "
+              "of a task: " + ", ".join(f"stage{k} {per / (per + w):.0%}" for k, w in enumerate(work)))
+        units = r["ray_units"] or r["tasks"]
+        total_work = sum(c["sum_s"] for c in r["costs"]["stages"].values()) + f["sum_s"]
+        print(f"  whole job: {units} units x {per * 1e3:.1f} ms = {units * per:.1f} CPU s of Ray "
+              f"overhead against {total_work:.1f} CPU s of task work ({units * per / (units * per + total_work):.1%})")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("section", choices=["store", "job", "nodes", "model", "all"])
     ap.add_argument("--views", type=int, default=None)
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--size", default="40x30", help="WxH of the rendered views")
+    ap.add_argument("--partition-views", type=int, default=0, help="partition.max_views of the job")
     args = ap.parse_args(argv)
+    w, h = (int(x) for x in args.size.split("x"))
     work = args.workdir or Path(tempfile.mkdtemp(prefix="pf_large_"))
     work.mkdir(parents=True, exist_ok=True)
     results: dict = {}
     if args.section in ("store", "all"):
         results["store"] = bench_store(args.views or 10000, work)
         print_store(results["store"])
+    if args.section in ("job", "all"):
+        results["overhead"] = ray_overhead()
+        results["job"] = bench_job(args.views or 2000, w, h, work, args.partition_views)
+        print_job(results["job"], results["overhead"])
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0

@@ -11,6 +11,7 @@ plane is z = 0. Units are arbitrary "metres" (objects ~0.3-1 unit, cameras ~4 un
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -732,3 +733,52 @@ def view_pairs(scene: SyntheticScene, num_sources: int = 10,
         pairs[i, : len(order)] = order
         scores[i, : len(order)] = sc[order]
     return pairs, scores
+
+
+def make_tiled_scene(num_views: int, views_per_tile: int = 40, height: int = 30, width: int = 40,
+                     spacing_m: float = 25.0, seed: int = 0, kind: str = "demo",
+                     num_sparse_points: int = 1500) -> SyntheticScene:
+    """A large scene of separate sites: one `make_scene(kind, views_per_tile, ...)` rendered
+    once and repeated along world x every `spacing_m` metres (cameras, points and sparse
+    tracks moved with it) until `num_views` views exist (the last site may have fewer).
+
+    Memory and time grow with one site, not with `num_views` (rendering 2 000 views of one
+    site at once needs gigabytes). Images of the same position in every site are identical;
+    `primitives` describe site 0 only (cast_rays does not see the copies).
+    """
+    if num_views < 1 or views_per_tile < 1:
+        raise ValueError("num_views >= 1 and views_per_tile >= 1 required")
+    tile = make_scene(kind, num_views=min(views_per_tile, num_views), height=height, width=width,
+                      seed=seed, num_sparse_points=num_sparse_points)
+    n_tile = tile.num_views
+    tiles = -(-num_views // n_tile)
+    counts = [min(n_tile, num_views - t * n_tile) for t in range(tiles)]
+    offsets = [np.array([t * spacing_m, 0.0, 0.0]) for t in range(tiles)]
+
+    def cat(name: str) -> np.ndarray:
+        a = getattr(tile, name)
+        return np.concatenate([a[:c] for c in counts])
+
+    cams = []
+    for off, c in zip(offsets, counts):
+        shift = np.eye(4)
+        shift[:3, 3] = -off  # world point x + off -> x, then the tile's camera
+        cams.append(tile.cam_T_world[:c] @ shift)
+    m = len(tile.sparse_points)
+    obs_ids, obs_uv, sparse = [], [], []
+    for t, (off, c) in enumerate(zip(offsets, counts)):
+        obs_ids += [ids + t * m for ids in tile.obs_ids[:c]]
+        obs_uv += list(tile.obs_uv[:c])
+        sparse.append(tile.sparse_points + off)
+    return dataclasses.replace(
+        tile,
+        names=[f"{i:08d}.png" for i in range(num_views)],
+        images=cat("images"), K=cat("K"), cam_T_world=np.concatenate(cams),
+        depth=cat("depth"), normal=cat("normal"), primitive_id=cat("primitive_id"),
+        points=np.concatenate([tile.points + off.astype(np.float32) for off in offsets]),
+        point_normals=np.concatenate([tile.point_normals] * tiles),
+        sparse_points=np.concatenate(sparse),
+        sparse_colors=np.concatenate([tile.sparse_colors] * tiles),
+        obs_ids=obs_ids, obs_uv=obs_uv, depth_ranges=cat("depth_ranges"),
+        gains=cat("gains"), biases=cat("biases"),
+    )

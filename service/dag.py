@@ -76,12 +76,20 @@ class JobPlan:
     # service.fusion_step.fusion_plan); empty = its pair sources at the finest stage
     fusion_sources: dict[int, list[int]] = field(default_factory=dict)
     finest_stage: dict[int, int] = field(default_factory=dict)
+    # fused parts this run builds (some partitions only); None = every group
+    fusion_part_ids: list[int] | None = None
+
+    def part_ids(self) -> list[int]:
+        """Fused parts this run builds: indices into fusion_groups."""
+        if self.fusion_part_ids is None:
+            return list(range(len(self.fusion_groups)))
+        return list(self.fusion_part_ids)
 
     def all_tasks(self) -> list[TaskId]:
         out = [TaskId("features", -1, v) for v in self.feature_views]
         for k, views in enumerate(self.stage_views):
             out += [TaskId("stage", k, v) for v in views]
-        out += [TaskId("fusion", -1, p) for p in range(len(self.fusion_groups))]
+        out += [TaskId("fusion", -1, p) for p in self.part_ids()]
         out.append(TaskId("ply"))
         return out
 
@@ -109,7 +117,7 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
             used.update(meta.sources(v))
     feature_views = sorted(used) if learned else []
     refs = list(stage_views[-1])
-    groups = [refs[i:i + FUSION_GROUP_SIZE] for i in range(0, len(refs), FUSION_GROUP_SIZE)]
+    groups, part_ids = _partition_plan(spec, meta, refs)
     plan = JobPlan(
         feature_views=feature_views,
         stage_views=stage_views,
@@ -118,6 +126,17 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
         geometric_consistency=bool(spec.patchmatch.geometric_consistency),
     )
     plan.finest_stage, plan.fusion_sources = _fusion_plan(spec, meta)
+    if part_ids is not None:  # some partitions only: their fused parts and the maps these need
+        plan.fusion_part_ids = part_ids
+        mine = sorted({v for p in part_ids for v in groups[p]})
+        from service.partition import partition_stage_views
+
+        plan.stage_views = stage_views = partition_stage_views(
+            spec, meta, stage_views, mine, plan.finest_stage, plan.fusion_sources)
+        used = {v for views in stage_views for v in views}
+        used |= {j for v in used for j in meta.sources(v)}
+        if learned:
+            plan.feature_views = feature_views = sorted(used)
     if overwrite:
         return plan
     # One listing of the store's done index per kind and stage (not one read per view).
@@ -133,10 +152,21 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
         done = set(store.done_indices("maps", k))
         plan.complete.update(TaskId("stage", k, v) for v in views if v in done)
     parts = set(int(p) for p in store.fused_parts())
-    for p in range(len(groups)):
+    for p in plan.part_ids():
         if p in parts:
             plan.complete.add(TaskId("fusion", -1, p))
     return plan
+
+
+def _partition_plan(spec: JobSpec, meta, refs: list[int]) -> tuple[list[list[int]], list[int] | None]:
+    """(fusion groups over the whole job, part ids of the selected partitions or None = all)."""
+    from service.partition import fusion_layout, scene_partitions, selected_partitions
+
+    groups, owner = fusion_layout(spec, meta, refs)
+    if spec.partition.only is None:
+        return groups, None
+    chosen = set(selected_partitions(spec, scene_partitions(spec, meta)))
+    return groups, [p for p, o in enumerate(owner) if o in chosen]
 
 
 def _fusion_plan(spec: JobSpec, meta) -> tuple[dict[int, int], dict[int, list[int]]]:
@@ -362,7 +392,8 @@ def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
             deps[TaskId("stage", k, v)] = list(dict.fromkeys(d))
     last = len(plan.stage_views) - 1
     finest = set(plan.stage_views[-1]) if plan.stage_views else set()
-    for p, views in enumerate(plan.fusion_groups):
+    for p in plan.part_ids():
+        views = plan.fusion_groups[p]
         needed = set(views)
         if plan.fusion_sources:
             for v in views:
@@ -373,7 +404,7 @@ def task_deps(plan: JobPlan) -> dict[TaskId, list[TaskId]]:
         for v in views:
             needed.update(j for j in plan.sources.get(v, []) if j in finest)
         deps[TaskId("fusion", -1, p)] = [TaskId("stage", last, j) for j in sorted(needed)]
-    deps[TaskId("ply")] = [TaskId("fusion", -1, p) for p in range(len(plan.fusion_groups))]
+    deps[TaskId("ply")] = [TaskId("fusion", -1, p) for p in plan.part_ids()]
     return deps
 
 

@@ -182,6 +182,38 @@ class OutputSpec(_Frozen):
         return _nonblank(v, "store")
 
 
+class PartitionSpec(_Frozen):
+    """Scene partitioning for large scenes (the unit of fusion and scheduling)."""
+
+    max_views: int = Field(
+        0, ge=0, le=1_000_000,
+        description="Most views a partition owns; 0 = one partition holding every view. "
+        "Partitions are bounded-size clusters of cameras (positions and viewing directions) "
+        "that also read their core views' sources (overlap); each view is owned by exactly one.",
+    )
+    overlap_rings: int = Field(
+        1, ge=0, le=4,
+        description="Rings of source views (pair graph: sparse covisibility) a partition adds "
+        "to its core as overlap.",
+    )
+    only: list[int] | None = Field(
+        None,
+        description="Partition indices to reconstruct (e.g. [0]); unset = all. A later run on "
+        "the same store with other or all partitions keeps what is done.",
+    )
+
+    @field_validator("only")
+    @classmethod
+    def _only_valid(cls, v: list[int] | None) -> list[int] | None:
+        if v is None:
+            return v
+        if not v:
+            raise ValueError("only must name at least one partition (or be left unset)")
+        if any(i < 0 for i in v):
+            raise ValueError("only holds partition indices >= 0")
+        return v
+
+
 class LocalCompute(_Frozen):
     """Single-machine run on an embedded Ray instance."""
 
@@ -257,6 +289,10 @@ class JobSpec(_Frozen):
     )
     fusion: FusionOptions = Field(
         default_factory=FusionOptions, description="Point cloud fusion options."
+    )
+    partition: PartitionSpec = Field(
+        default_factory=PartitionSpec,
+        description="Scene partitioning (unset: one partition).",
     )
     output: OutputSpec = Field(..., description="Output store.")
     compute: Compute = Field(
@@ -641,5 +677,8 @@ def spec_hash(spec: JobSpec) -> str:
     same job; a different scene, view choice, size or option is not.
     """
     data = spec.model_dump(mode="json", include=set(_RESULT_FIELDS))
+    if spec.partition.max_views > 0:  # the fused parts follow the partitions (not `only`)
+        data["partition"] = {"max_views": spec.partition.max_views,
+                             "overlap_rings": spec.partition.overlap_rings}
     canon = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canon.encode("utf-8")).hexdigest()

@@ -1,0 +1,89 @@
+"""Partitions of a job: which views each partition owns, which fused parts and (stage, view)
+tasks a job that reconstructs some partitions needs.
+
+Wires `pipeline.partition` to the job spec (`partition.max_views`, `overlap_rings`, `only`).
+Everything here is a function of the cameras, pairs and spec, so the driver, the DAG and a
+later run over the same store agree on part numbers. Computes nothing itself.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pipeline.partition import Partition, partition_views
+from service.errors import PatchflowInputError
+from service.spec import JobSpec
+
+__all__ = ["scene_partitions", "fusion_layout", "selected_partitions", "partition_stage_views"]
+
+def scene_partitions(spec: JobSpec, meta) -> list[Partition]:
+    """Partitions of all views of the scene: one holding every view when partition.max_views
+    is 0 (the default), else bounded-size clusters with overlap (pipeline.partition)."""
+    p = spec.partition
+    n = meta.num_views
+    if p.max_views <= 0 or n <= p.max_views:
+        return [Partition(0, tuple(range(n)), ())]
+    return _cached(meta.cam_T_world.tobytes(), meta.pairs.tobytes(), meta.cam_T_world.shape,
+                   meta.pairs.shape, int(p.max_views), int(p.overlap_rings))
+
+
+@lru_cache(maxsize=8)
+def _cached(T: bytes, P: bytes, tshape, pshape, max_views: int, rings: int) -> list[Partition]:
+    import numpy as np
+
+    cam = np.frombuffer(T, dtype=np.float64).reshape(tshape)
+    pairs = np.frombuffer(P, dtype=np.int64).reshape(pshape)
+    return partition_views(cam, pairs, max_views, rings)
+
+
+def selected_partitions(spec: JobSpec, parts: list[Partition]) -> list[int]:
+    """Indices of the partitions this job reconstructs (partition.only, default all)."""
+    only = spec.partition.only
+    if only is None:
+        return [p.index for p in parts]
+    bad = [i for i in only if i >= len(parts)]
+    if bad:
+        raise PatchflowInputError(
+            f"partition.only names partition {bad[0]} but the scene has {len(parts)} "
+            f"partition(s) of at most {spec.partition.max_views} views (0..{len(parts) - 1})",
+            field="partition.only")
+    return sorted(set(int(i) for i in only))
+
+
+def fusion_layout(spec: JobSpec, meta, refs: list[int]) -> tuple[list[list[int]], list[int]]:
+    """(groups, part_of_partition): fused parts over the whole job, partition by partition;
+    groups[p] = the reference views of part p (FUSION_GROUP_SIZE at a time, all from one
+    partition's core); part_of_partition[p] = that partition. A reference view is in exactly
+    one part: the border rule (pipeline.partition)."""
+    from service.dag import FUSION_GROUP_SIZE
+
+    refset = set(int(v) for v in refs)
+    groups: list[list[int]] = []
+    owner: list[int] = []
+    for part in scene_partitions(spec, meta):
+        core = [v for v in part.core if v in refset]
+        for i in range(0, len(core), FUSION_GROUP_SIZE):
+            groups.append(core[i:i + FUSION_GROUP_SIZE])
+            owner.append(part.index)
+    return groups, owner
+
+
+def partition_stage_views(spec: JobSpec, meta, full: list[list[int]], refs: list[int],
+                          finest: dict[int, int], fusion_sources: dict[int, list[int]]) -> list[list[int]]:
+    """Views each stage computes when only reference views `refs` are fused: the closure (own
+    and, with geometric consistency, source maps one stage down) of `refs` at the finest stage
+    and of every view they are fused against at that view's finest stage in the whole job.
+    Every map is the one the whole job computes (same inputs, same seed)."""
+    num = len(full)
+    need = [set() for _ in range(num)]
+    for r in refs:
+        need[num - 1].add(int(r))
+        for j in fusion_sources.get(int(r), []):
+            need[finest.get(int(j), num - 1)].add(int(j))
+    gc = spec.patchmatch.geometric_consistency
+    for k in range(num - 1, 0, -1):
+        below = set(need[k])
+        if gc:
+            for v in need[k]:
+                below.update(meta.sources(v))
+        need[k - 1] |= below
+    return [sorted(s & set(full[k])) for k, s in enumerate(need)]
