@@ -39,7 +39,9 @@ examples:
   patchflow status raysubmit_XXXX --address http://HEAD:8265
 
 A job writes everything to one Zarr store (spec field output.store); rerunning a job skips
-work whose outputs are complete. Exit codes: 0 ok, 1 failure, 2 bad input.
+work whose outputs are complete. Exit codes: 0 ok, 1 failure (also: the Ray cluster could not
+be reached or refused a request), 2 bad input; `patchflow status` adds 3 FAILED, 4 STOPPED,
+5 PENDING/RUNNING (see `patchflow status --help`).
 """
 
 
@@ -131,9 +133,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         code = args._main(args)
     except Exception as err:
+        from service.errors import PatchflowClusterError
+
         if isinstance(err, _user_error_types()):
             print(f"error: {err}", file=sys.stderr)
             return 2
+        if isinstance(err, PatchflowClusterError):
+            print(f"error: {err}", file=sys.stderr)
+            return 1
         raise
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -1,6 +1,13 @@
 """Ray cluster helpers: the Jobs API client used by submit/status/cancel/logs, and
 `LocalCluster`, a real multi-node Ray cluster on this machine for tests and benchmarks.
 
+`PrivateRay` is the one-node Ray of a REST job worker (`patchflow serve`): `ray start --head`
+on free ports with its own temp dir and token, so it never takes a port or the
+`ray_current_cluster` file of another Ray on the host (Ray's `ray.init()` local mode always
+binds the dashboard agent to 52365, the port a separately started head needs for job
+submission). It runs in its starter's process group and dies with its starter (Linux
+PR_SET_PDEATHSIG), so killing the worker's group stops it.
+
 `LocalCluster` starts `ray start --head ... --block` and worker `ray start --address ...
 --block` as subprocesses in their own process groups and temp dir, and stops exactly those
 processes (and their descendants) by PID: SIGTERM, then SIGKILL after a grace period
@@ -9,6 +16,7 @@ processes (and their descendants) by PID: SIGTERM, then SIGKILL after a grace pe
 from __future__ import annotations
 
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -20,9 +28,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from service.errors import PatchflowInputError
+from service.errors import PatchflowClusterError, PatchflowInputError
 
-__all__ = ["jobs_client", "resolve_address", "LocalCluster", "free_port"]
+__all__ = ["jobs_client", "resolve_address", "LocalCluster", "PrivateRay", "free_port",
+           "RAY_DEFAULT_PORTS"]
+
+# Ports a Ray node binds by default (`ray start` / `ray.init()`): GCS, dashboard, Ray client
+# server, dashboard agent. Two Ray instances on one host collide on them unless told otherwise.
+RAY_DEFAULT_PORTS = (6379, 8265, 10001, 52365)
 
 
 # ----------------------------------------------------------------------------- Jobs API
@@ -40,31 +53,101 @@ def resolve_address(address: str | None) -> str:
     return addr
 
 
+def _one_line(err: BaseException) -> str:
+    """The gist of a Jobs API client error as one line: the HTTP status and the last line of a
+    server-side traceback (the dashboard sends its Python traceback as the body of a 500)."""
+    text = str(err).strip()
+    status = ""
+    m = re.match(r"Request failed with status code (\d+):\s*(.*)", text, re.S)
+    if m:
+        status, text = m.group(1), m.group(2).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        gist = type(err).__name__
+    elif "Traceback (most recent call last)" in text:
+        tail = [ln for ln in lines if ln not in (".",)]
+        gist = tail[-1] if tail else lines[-1]
+    else:
+        gist = " ".join(lines)
+    gist = gist.rstrip(".").strip() or type(err).__name__
+    if len(gist) > 300:
+        gist = gist[:297] + "..."
+    return f"HTTP {status}: {gist}" if status else gist
+
+
+def _auth_message(addr: str, err: BaseException) -> str:
+    text = str(err)
+    if "403" in text or "Authentication failed" in text:
+        return (f"the Ray cluster at {addr} rejected the token (403): check RAY_AUTH_TOKEN "
+                "(or RAY_AUTH_TOKEN_PATH) against the cluster's token")
+    return (f"the Ray cluster at {addr} needs a token (401): export RAY_AUTH_MODE=token and "
+            "RAY_AUTH_TOKEN=<the cluster's token> (or RAY_AUTH_TOKEN_PATH)")
+
+
+def _is_auth_error(err: BaseException) -> bool:
+    try:
+        from ray.exceptions import AuthenticationError
+    except ImportError:  # pragma: no cover - older Ray
+        return False
+    return isinstance(err, AuthenticationError)
+
+
 def jobs_client(address: str | None):
-    """A `JobSubmissionClient` for the cluster's dashboard; PatchflowInputError when unreachable."""
+    """A `JobSubmissionClient` for the cluster's dashboard; PatchflowClusterError (one line)
+    when it cannot be reached, the address is malformed or the cluster refuses the client."""
+    import logging
+
     from ray.job_submission import JobSubmissionClient
 
+    # Ray's client logs each package upload at INFO on stderr; keep stderr for our own lines.
+    for name in ("ray", "ray.dashboard.modules.dashboard_sdk", "ray._private.runtime_env.packaging"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     addr = resolve_address(address)
     try:
         return JobSubmissionClient(addr)
-    except Exception as err:  # ConnectionError, ValueError for a bad scheme
-        raise PatchflowInputError(
-            f"cannot reach the Ray Jobs API at {addr} ({type(err).__name__}: {err}); pass the "
-            "head's dashboard address, e.g. http://HEAD:8265",
-            field="--address",
+    except Exception as err:  # ConnectionError, ValueError / requests errors for a bad URL, auth
+        if _is_auth_error(err):
+            raise PatchflowClusterError(_auth_message(addr, err)) from None
+        raise PatchflowClusterError(
+            f"cannot reach the Ray Jobs API at {addr} ({type(err).__name__}: {_one_line(err)}); "
+            "pass the head's dashboard address, e.g. --address http://HEAD:8265",
         ) from None
 
 
-def job_call(fn, job_id: str, *args, **kwargs):
-    """Run a client call, turning 'no such job' into a PatchflowInputError."""
+def call(fn, *args, what: str, job_id: str | None = None, **kwargs):
+    """Run one Jobs API client call (`fn` a bound method of the client).
+
+    'No such job' (HTTP 404) becomes a PatchflowInputError (exit 2); every other failure
+    (connection lost or refused, authentication, an HTTP error such as the dashboard's 500
+    "No available agent to submit job") a one-line PatchflowClusterError (exit 1).
+    """
+    owner = getattr(fn, "__self__", None) or (args[0] if args else None)
+    addr = getattr(owner, "_address", "") or "the cluster"
     try:
-        return fn(job_id, *args, **kwargs)
-    except RuntimeError as err:
+        return fn(*args, **kwargs)
+    except PatchflowInputError:
+        raise
+    except Exception as err:  # noqa: BLE001 - every client-side failure becomes one line
         text = str(err)
-        if "404" in text or "does not exist" in text or "not found" in text.lower():
+        if job_id is not None and isinstance(err, RuntimeError) and (
+                "404" in text or "does not exist" in text or "not found" in text.lower()):
             raise PatchflowInputError(f"no Ray job with id '{job_id}' on this cluster",
                                       field="job id") from None
-        raise
+        if _is_auth_error(err):
+            raise PatchflowClusterError(_auth_message(addr, err)) from None
+        hint = ""
+        if "No available agent" in text:
+            hint = ("; the head's dashboard agent is not running (see the head's "
+                    "logs/dashboard_agent.log; a port taken by another Ray on the host, e.g. "
+                    "--dashboard-agent-listen-port, is a common cause)")
+        raise PatchflowClusterError(
+            f"could not {what} at {addr} ({type(err).__name__}: {_one_line(err)}){hint}"
+        ) from None
+
+
+def job_call(fn, job_id: str, *args, what: str = "query the job", **kwargs):
+    """`call` for a request about one job: an unknown id is a PatchflowInputError."""
+    return call(fn, job_id, *args, what=what, job_id=job_id, **kwargs)
 
 
 # ----------------------------------------------------------------------------- local cluster
@@ -122,16 +205,19 @@ def _alive(pid: int) -> bool:
             return False
 
 
-def stop_process_tree(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """Stop a process we started and everything below it: SIGTERM, then SIGKILL."""
+def stop_process_tree(proc: subprocess.Popen, grace_s: float = 5.0, own_group: bool = True) -> None:
+    """Stop a process we started and everything below it: SIGTERM, then SIGKILL.
+
+    own_group: it was started with start_new_session=True (its group is signalled too)."""
     pids = [proc.pid] + descendants(proc.pid)
-    pgid = proc.pid  # started with start_new_session=True
+    pgid = proc.pid
     for sig in (signal.SIGTERM, signal.SIGKILL):
         pids = list(dict.fromkeys(pids + descendants(proc.pid)))
-        try:
-            os.killpg(pgid, sig)
-        except OSError:
-            pass
+        if own_group:
+            try:
+                os.killpg(pgid, sig)
+            except OSError:
+                pass
         for p in pids:
             try:
                 os.kill(p, sig)
@@ -172,9 +258,12 @@ class LocalCluster:
         self._own_tmp = temp_dir is None
         self.temp_dir = temp_dir or tempfile.mkdtemp(prefix="pfray", dir="/tmp")
         self.env = {**os.environ, **(env or {})}
-        # Make `patchflow` and the venv's python visible to job entrypoints.
+        # Like a node where the submitter's virtualenv is not activated: its bin folder is not
+        # on the nodes' PATH, so `patchflow submit`'s default entrypoint must not need it.
         bindir = str(Path(sys.executable).parent)
-        self.env["PATH"] = bindir + os.pathsep + self.env.get("PATH", "")
+        self.env["PATH"] = os.pathsep.join(
+            d for d in self.env.get("PATH", "").split(os.pathsep) if d and d != bindir
+        ) or "/usr/bin:/bin"
         self.env.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         self.env.pop("RAY_ADDRESS", None)
         # `ray start` turns token auth on by itself when ~/.ray/auth_token exists (any earlier
@@ -300,3 +389,78 @@ class LocalCluster:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()
+
+
+def _die_with_parent() -> None:  # preexec_fn: runs in the child before exec
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except Exception:  # noqa: BLE001 - not Linux: the process group still carries the kill
+        pass
+
+
+class PrivateRay:
+    """A one-node Ray on 127.0.0.1 on free ports, for one process (a REST job worker).
+
+    start() runs `ray start --head --block` (no dashboard, its own temp dir and auth token,
+    every port that has a fixed default picked free) and waits until it is up; `address` is
+    then its GCS address and `env` the variables a driver needs to connect
+    (RAY_AUTH_MODE/RAY_AUTH_TOKEN). The process stays in the caller's process group and gets
+    SIGKILL when the caller dies. stop() stops it by PID.
+    """
+
+    def __init__(self, num_cpus: int | None = None, start_timeout_s: float = 300.0):
+        self.num_cpus = num_cpus
+        self.start_timeout_s = start_timeout_s
+        self.temp_dir = ""
+        self.port = 0
+        self.proc: subprocess.Popen | None = None
+        self.env: dict[str, str] = {}
+        self.ports: dict[str, int] = {}
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def start(self) -> "PrivateRay":
+        self.temp_dir = tempfile.mkdtemp(prefix="pfw", dir="/tmp")  # short: AF_UNIX path limit
+        token = secrets.token_hex(16)
+        self.env = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}
+        env = {**os.environ, **self.env, "RAY_USAGE_STATS_ENABLED": "0"}
+        for k in ("RAY_ADDRESS", "RAY_AUTH_TOKEN_PATH"):
+            env.pop(k, None)
+        self.ports = {name: free_port() for name in
+                      ("port", "ray-client-server-port", "dashboard-agent-listen-port",
+                       "dashboard-port")}
+        self.port = self.ports["port"]
+        args = [f"--{k}={v}" for k, v in self.ports.items()]
+        if self.num_cpus:
+            args.append(f"--num-cpus={int(self.num_cpus)}")
+        log = Path(self.temp_dir) / "ray-start.log"
+        with open(log, "wb") as fh:
+            self.proc = subprocess.Popen(
+                [_ray_exe(), "start", "--head", "--node-ip-address=127.0.0.1",
+                 "--include-dashboard=false", f"--temp-dir={self.temp_dir}",
+                 "--disable-usage-stats", *args, "--block"],
+                stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                cwd=self.temp_dir, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        deadline = time.monotonic() + self.start_timeout_s
+        while time.monotonic() < deadline:
+            text = log.read_text(errors="replace") if log.exists() else ""
+            if self.proc.poll() is not None:
+                self.stop()
+                raise RuntimeError(f"ray start exited with {self.proc.returncode}:\n{text[-3000:]}")
+            if "Ray runtime started" in text:
+                return self
+            time.sleep(0.2)
+        self.stop()
+        raise TimeoutError(f"the worker's Ray did not start in {self.start_timeout_s:.0f} s")
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        if self.proc is not None:
+            stop_process_tree(self.proc, grace_s=grace_s, own_group=False)
+            self.proc = None
+        if self.temp_dir:
+            shutil.rmtree(self.temp_dir, ignore_errors=True)
+            self.temp_dir = ""

@@ -26,3 +26,9 @@ class PatchflowInputError(Exception):
 # The store's own errors (a store path that holds a different job, a path that is not a
 # store) are defined next to the store, which may not import `service`; the CLI and the REST
 # API treat them as user errors too.
+
+
+class PatchflowClusterError(Exception):
+    """A client-side failure talking to a Ray cluster (unreachable or bad address, refused
+    request, authentication, an HTTP 5xx of its dashboard). The CLI prints `str(err)` as one
+    line and exits with code 1, without a traceback."""

@@ -3,8 +3,10 @@
 `run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/api.py) call.
 Local mode starts an in-process Ray instance (no dashboard); cluster mode connects to an
 address. The driver alone sets the store's state attribute (running / done / failed /
-cancelled); tasks only write their own arrays. Progress is one tqdm bar per stage, updated
-as tasks finish.
+cancelled); tasks only write their own arrays. A job stopped from outside ends 'cancelled'
+like one whose cancel_event is set: SIGTERM (what `patchflow cancel`, i.e. Ray's job stop,
+sends; Ray's driver turns it into SystemExit) and Ctrl-C. Progress is one tqdm bar per stage,
+updated as tasks finish.
 """
 from __future__ import annotations
 
@@ -111,6 +113,7 @@ def run_job(
     cancel_event: threading.Event | None = None,
     overwrite: bool = False,
     on_event: Callable[[dict], None] | None = None,
+    on_plan: Callable[[dict], None] | None = None,
 ) -> dict:
     """Run `spec` to completion and return a summary dict.
 
@@ -122,6 +125,9 @@ def run_job(
     overwrite: recompute outputs that are already complete.
     on_event: called with {'task', 'group', 'done', 'total'} after each finished task (the
         REST API uses it for per-stage progress).
+    on_plan: called once the scene is imported and the task graph planned, before Ray starts
+        any task, with {'counts': tasks per group, 'skipped': complete ones per group} (the
+        REST API shows them while the job is 'starting').
 
     Summary keys: state, store, ply, run_id, timings (seconds per group and total), computed
     and skipped (task counts per group), counts (totals per group), warnings (list of str: a
@@ -153,6 +159,8 @@ def run_job(
             g = plan.group_name(tid)
             skipped[g] = skipped.get(g, 0) + 1
         done_count = dict(skipped)
+        if on_plan is not None:
+            on_plan({"counts": dict(totals), "skipped": dict(skipped)})
         computed: dict[str, int] = {}
         group_end: dict[str, float] = {}
         results: dict[str, Any] = {}
@@ -221,6 +229,11 @@ def run_job(
                 # their arrays done as usual (kept for a rerun); one killed half-way (Ctrl-C in
                 # local mode: shutdown stops the workers) leaves its arrays without a
                 # done-marker, so nothing is mistaken for a result.
+                if isinstance(exc, _STOPS):
+                    # Record it now: Ray's job stop SIGKILLs the driver a few seconds after
+                    # its SIGTERM, possibly before the drain below has ended.
+                    state = "cancelled"
+                    _set_state(store, state)
                 dag.request_cancel(store_path, run_id)
                 interrupted = isinstance(exc, KeyboardInterrupt) and started  # shutdown stops them
                 if not interrupted and not _drain(sub.pending(), DRAIN_TIMEOUT_S):
@@ -260,16 +273,27 @@ def run_job(
         return {"state": state, "name": spec.name, "run_id": run_id, "store": store_path,
                 "ply": None, "timings": {"total": round(time.perf_counter() - t_start, 3)},
                 "computed": {}, "skipped": {}, "counts": {}, "warnings": []}
+    except (SystemExit, KeyboardInterrupt):
+        state = "cancelled"  # stopped from outside (SIGTERM, Ctrl-C): not a failure of the job
+        raise
     finally:
-        try:
-            store.set_state(state)
-        except Exception:  # noqa: BLE001 - do not hide the real error
-            log.exception("could not record job state %s", state)
+        _set_state(store, state)
         if started:
             ray.shutdown()
 
 
 DRAIN_TIMEOUT_S = 300.0
+
+# Exceptions that mean "the job was stopped", not "the job failed": the cancel event, SIGTERM
+# (SystemExit from Ray's driver handler or `patchflow run`'s own) and Ctrl-C.
+_STOPS = (JobCancelled, SystemExit, KeyboardInterrupt)
+
+
+def _set_state(store, state: str) -> None:
+    try:
+        store.set_state(state)
+    except Exception:  # noqa: BLE001 - do not hide the real error
+        log.exception("could not record job state %s", state)
 
 
 def _drain(refs: list, timeout_s: float) -> bool:

@@ -1,5 +1,7 @@
 """Stop a Ray job submitted with `patchflow submit`; complete outputs stay in the store, so
-submitting the same spec again resumes where it stopped."""
+submitting the same spec again resumes where it stopped. Ray sends the driver SIGTERM: tasks
+not started yet are skipped, the store's state becomes 'cancelled' (as for DELETE /jobs/ID of
+the REST trigger) and the Ray job ends STOPPED."""
 from __future__ import annotations
 
 import argparse
@@ -16,7 +18,7 @@ def main(args: argparse.Namespace) -> int:
     from service.cluster import job_call, jobs_client
 
     client = jobs_client(args.address)
-    stopped = job_call(client.stop_job, args.job_id)
+    stopped = job_call(client.stop_job, args.job_id, what="stop the job")
     if stopped:
         print(f"{args.job_id}: stop requested")
     else:

@@ -21,13 +21,18 @@ async def _follow(client, job_id: str) -> None:
         sys.stdout.flush()
 
 
+def _follow_sync(client, job_id: str) -> None:
+    asyncio.run(_follow(client, job_id))
+    sys.stdout.flush()
+
+
 def main(args: argparse.Namespace) -> int:
-    from service.cluster import job_call, jobs_client
+    from service.cluster import call, job_call, jobs_client
 
     client = jobs_client(args.address)
     if args.follow:
         job_call(client.get_job_status, args.job_id)  # clean error for an unknown id
-        asyncio.run(_follow(client, args.job_id))
+        call(_follow_sync, client, args.job_id, what="follow the job's logs")
     else:
-        sys.stdout.write(job_call(client.get_job_logs, args.job_id))
+        sys.stdout.write(job_call(client.get_job_logs, args.job_id, what="read the job's logs"))
     return 0

@@ -3,12 +3,16 @@
 Reads the spec (YAML or JSON), applies an optional preset, imports the scene into the job's
 store, runs every feature / PatchMatch stage / fusion task and writes the PLY. Work whose
 outputs are already complete in the store is skipped, so rerunning after a crash resumes.
+SIGTERM (what `patchflow cancel` sends through Ray's job stop) or Ctrl-C stops the job
+cooperatively: the store's state becomes 'cancelled' and a rerun resumes.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -48,6 +52,10 @@ def print_summary(summary: dict, as_json: bool = False) -> None:
         print(f"  warning: {w}")
 
 
+def _sigterm(signum, frame) -> None:
+    sys.exit(128 + signum)
+
+
 def main(args: argparse.Namespace) -> int:
     from service.runner import run_job
     from service.spec import apply_preset, load_spec, preset_warning
@@ -58,8 +66,17 @@ def main(args: argparse.Namespace) -> int:
         if warning:
             print(warning, file=sys.stderr)
         spec = apply_preset(spec, args.preset)
-    summary = run_job(spec, address=args.address, progress=not args.no_progress,
-                      overwrite=args.overwrite)
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM before Ray is up (Ray's driver then installs the same behaviour): raise
+        # SystemExit, so that run_job records 'cancelled' instead of dying without a word.
+        signal.signal(signal.SIGTERM, _sigterm)
+    try:
+        summary = run_job(spec, address=args.address, progress=not args.no_progress,
+                          overwrite=args.overwrite)
+    except SystemExit:
+        print(f"job {spec.name}: cancelled (stopped by a signal); the store keeps finished work "
+              f"and a rerun resumes: {spec.output.store}", file=sys.stderr, flush=True)
+        raise
     sys.stderr.flush()
     print_summary(summary, as_json=args.json)
     return 0 if summary.get("state") == "done" else 1
