@@ -10,10 +10,14 @@ exception of its code); a run cut short by a server restart, its worker dying or
 failing is re-queued and resumes from its store (worker deaths and Ray failures are bounded
 by `max_interruptions`). The algorithm and the store format are not its business.
 
-Endpoints (all under bearer auth except /healthz and the OpenAPI pages /docs, /openapi.json):
+Endpoints (all under bearer auth except /healthz and the OpenAPI pages /docs, /redoc,
+/openapi.json; the pages' Swagger UI / ReDoc assets are served from the `fastapi-offline`
+package under /docs-assets, so they render without network):
   POST   /jobs                       JobSpec JSON -> 202 {"id", "state", ...}; 422 field errors
   GET    /jobs                       newest first; ?state=&limit=&offset=
-  GET    /jobs/{id}                  state, per-stage progress, timings, error, warnings, summary
+  GET    /jobs/{id}                  state (queued, starting, running, cancelling, done, failed,
+                                     cancelled), per-stage progress, timings, error, warnings,
+                                     summary
   DELETE /jobs/{id}                  cancel (queued: at once; running: the worker stops it)
   GET    /jobs/{id}/artifacts        PLY and depth previews (PNG)
   GET    /jobs/{id}/artifacts/{name} download one
@@ -35,6 +39,8 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.openapi.utils import get_openapi
+from fastapi_offline import FastAPIOffline
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -44,6 +50,38 @@ from service.spec import _loc_to_field  # one rule for field paths: CLI and REST
 
 log = logging.getLogger("patchflow.api")
 
+
+
+class ErrorMessage(BaseModel):
+    """Body of a 400/401/404/409/413 answer."""
+
+    detail: str = Field(..., description="What was wrong, naming the field where there is one.")
+
+
+class FieldError(BaseModel):
+    field: str = Field(..., description="Dotted field path, e.g. 'patchmatch.scales'.")
+    msg: str = Field(..., description="What is wrong with it.")
+    type: str | None = Field(None, description="Pydantic error type.")
+    loc: list[str | int] = Field(default_factory=list, description="Location as a list.")
+
+
+class FieldErrors(BaseModel):
+    """Body of a 422 answer: one entry per bad field."""
+
+    detail: list[FieldError]
+
+
+_AUTH = {401: {"model": ErrorMessage, "description": "Missing or invalid bearer token."}}
+_NOT_FOUND = {404: {"model": ErrorMessage, "description": "No such job."}}
+_SUBMIT_RESPONSES = {
+    **_AUTH,
+    400: {"model": ErrorMessage, "description": "A path outside the server's scene/store roots, "
+          "a scene folder that does not exist, a store that is not a job store, or "
+          "compute.mode 'ray' on a server without --ray-address."},
+    409: {"model": ErrorMessage, "description": "output.store already holds a different job."},
+    413: {"model": ErrorMessage, "description": "Request body over the server's --max-request-kb."},
+    422: {"model": FieldErrors, "description": "Not a valid JobSpec: one entry per bad field."},
+}
 
 
 class ServerSettings(BaseModel):
@@ -339,7 +377,9 @@ class Executor:
             with self._cond:
                 if self._stopping:
                     return  # stop() re-queued the job; a late result must not finish it
-            if kind == "progress":
+            if kind == "plan":
+                self.db.set_plan(job_id, ev.get("counts") or {}, ev.get("skipped") or {})
+            elif kind == "progress":
                 self.db.set_progress(job_id, str(ev.get("group")), int(ev.get("done") or 0),
                                      int(ev.get("total") or 0))
             elif kind == "result":
@@ -494,7 +534,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
         finally:
             executor.stop()
 
-    app = FastAPI(
+    app = FastAPIOffline(
+        static_url="/docs-assets",
+        swagger_ui_parameters={"validatorUrl": None},  # Swagger UI's online validator badge: off
         title="patchflow",
         version=_version(),
         description="REST trigger of patchflow, learned PatchMatch multi-view stereo as a batch "
@@ -524,6 +566,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         state = job["state"]
         if state == "running" and job.get("cancel_requested"):
             state = "cancelling"
+        elif state == "running" and job.get("phase") == "starting":
+            state = "starting"  # claimed; scene import, Ray workers, kernels: no task done yet
         prog = {
             g: {**p, "fraction": round(p["done"] / p["total"], 4) if p.get("total") else None}
             for g, p in (job.get("progress") or {}).items()
@@ -551,7 +595,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return {"status": "ok", "jobs": db.counts(), "workers": settings.workers,
                 "ready_workers": executor.ready(), "busy_workers": executor.busy()}
 
-    @app.get("/schema", tags=["jobs"], dependencies=[Depends(auth)])
+    @app.get("/schema", tags=["jobs"], dependencies=[Depends(auth)],
+             responses=_AUTH)
     def schema() -> dict:
         """JSON schema of the JobSpec body of POST /jobs."""
         from service.spec import json_schema
@@ -561,20 +606,38 @@ def create_app(settings: ServerSettings) -> FastAPI:
     spec_body = {
         "requestBody": {
             "required": True,
-            "content": {"application/json": {"schema": {
-                "type": "object",
-                "description": "A JobSpec (see GET /schema). Relative scene.path resolves "
-                "under the server's scene root, relative output.store under its store root; "
-                "output may be left out (a store per job is chosen).",
-            }}},
+            "description": "A JobSpec (as `patchflow spec --schema`, also GET /schema). Relative "
+            "scene.path resolves under the server's scene root, relative output.store under its "
+            "store root; output may be left out (a store per job is chosen).",
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/JobSpec"}}},
         }
     }
 
+    def openapi() -> dict:
+        """FastAPI's OpenAPI document plus the JobSpec schema (and its parts) as components,
+        since POST /jobs reads its body itself (path confinement comes before validation)."""
+        if app.openapi_schema:
+            return app.openapi_schema
+        from service.spec import JobSpec
+
+        doc = get_openapi(title=app.title, version=app.version, description=app.description,
+                          routes=app.routes)
+        spec_schema = JobSpec.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        schemas.update(spec_schema.pop("$defs", {}))
+        # the server picks a store when output is left out
+        spec_schema["required"] = [f for f in spec_schema.get("required", []) if f != "output"]
+        schemas["JobSpec"] = spec_schema
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi
+
     @app.post("/jobs", status_code=202, tags=["jobs"], dependencies=[Depends(auth)],
-              openapi_extra=spec_body)
+              openapi_extra=spec_body, responses=_SUBMIT_RESPONSES)
     async def submit(request: Request) -> JSONResponse:
         """Queue a job. 202 with its id; 422 lists each bad field; 400 for paths outside the
-        roots or a store that holds another job."""
+        roots; 409 for a store that holds another job; 413 for an oversized body."""
         from service.spec import JobSpec, spec_hash
 
         raw = await request.body()
@@ -639,14 +702,15 @@ def create_app(settings: ServerSettings) -> FastAPI:
                     raise HTTPException(400, detail=f"output.store: {err}") from None
                 old = None
             if old is not None and old != spec_hash(spec):
-                raise HTTPException(400, detail=f"output.store: {spec.output.store} holds a different "
+                raise HTTPException(409, detail=f"output.store: {spec.output.store} holds a different "
                                     "job; choose another store")
         job = db.add(job_id, spec.name, spec.output.store, spec.model_dump_json())
         executor.notify()
         return JSONResponse(public(job, full=False), status_code=202,
                             headers={"Location": f"/jobs/{job_id}"})
 
-    @app.get("/jobs", tags=["jobs"], dependencies=[Depends(auth)])
+    @app.get("/jobs", tags=["jobs"], dependencies=[Depends(auth)],
+             responses=_AUTH)
     def list_jobs(state: str | None = None, limit: int = 100, offset: int = 0) -> dict:
         """Jobs, newest first."""
         if state is not None and state not in ("queued", "running") + FINAL_STATES:
@@ -658,12 +722,15 @@ def create_app(settings: ServerSettings) -> FastAPI:
         jobs, total = db.list(state=state, limit=limit, offset=offset)
         return {"jobs": [public(j, full=False) for j in jobs], "total": total}
 
-    @app.get("/jobs/{job_id}", tags=["jobs"], dependencies=[Depends(auth)])
+    @app.get("/jobs/{job_id}", tags=["jobs"], dependencies=[Depends(auth)],
+             responses={**_AUTH, **_NOT_FOUND})
     def job_status(job_id: str) -> dict:
         """State, per-stage progress (tasks done/total per group), timings, error, summary."""
         return public(get_job(job_id))
 
-    @app.delete("/jobs/{job_id}", status_code=202, tags=["jobs"], dependencies=[Depends(auth)])
+    @app.delete("/jobs/{job_id}", status_code=202, tags=["jobs"], dependencies=[Depends(auth)],
+                responses={**_AUTH, **_NOT_FOUND, 409: {"model": ErrorMessage,
+                           "description": "The job already finished."}})
     def cancel(job_id: str) -> dict:
         """Cancel a queued or running job (409 when it already finished)."""
         job = get_job(job_id)
@@ -700,7 +767,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
                 log.warning("job %s: cannot list previews: %s", job["id"], err)
         return out
 
-    @app.get("/jobs/{job_id}/artifacts", tags=["artifacts"], dependencies=[Depends(auth)])
+    @app.get("/jobs/{job_id}/artifacts", tags=["artifacts"], dependencies=[Depends(auth)],
+             responses={**_AUTH, **_NOT_FOUND})
     def list_artifacts(job_id: str) -> dict:
         """Downloadable outputs: the fused PLY and a depth preview PNG per reconstructed view."""
         job = get_job(job_id)
@@ -709,7 +777,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
             {"name": n, "media_type": a["media_type"], "size_bytes": a["size_bytes"],
              "url": f"/jobs/{job_id}/artifacts/{n}"} for n, a in sorted(arts.items())]}
 
-    @app.get("/jobs/{job_id}/artifacts/{name}", tags=["artifacts"], dependencies=[Depends(auth)])
+    @app.get("/jobs/{job_id}/artifacts/{name}", tags=["artifacts"], dependencies=[Depends(auth)],
+             responses={**_AUTH, **_NOT_FOUND})
     def get_artifact(job_id: str, name: str) -> Response:
         """Download one artifact by name (see the listing)."""
         job = get_job(job_id)

@@ -4,6 +4,7 @@ the jobs the server sends it, one at a time, through `service.runner.run_job`.
 Protocol (JSON lines). Commands arrive on stdin: {"op": "run", "job_id", "spec": {...}},
 {"op": "cancel", "job_id"}, {"op": "stop"}. Events leave on the file descriptor given by
 --event-fd (stdout/stderr carry Ray's logs and go to a log file): {"event": "ready"},
+{"event": "plan", "job_id", "counts", "skipped"} (task graph planned, no task finished yet),
 {"event": "progress", "job_id", "group", "done", "total"},
 {"event": "result", "job_id", "state", "summary"} or
 {"event": "error", "job_id", "kind": "input"|"internal"|"infra", "message", "traceback"}:
@@ -13,7 +14,9 @@ memory or CPU pressure; "ray_ok" says whether this worker's Ray still runs a pro
 after which the server re-queues the job (on a fresh worker unless ray_ok).
 A worker whose Ray cannot run its warm-up task reports "fatal" instead of "ready".
 When stdin closes (the server died) the running job is cancelled and the worker exits. The
-server runs it in its own session, so killing that process group also stops its Ray.
+server runs it in its own session; without --address the worker starts its own one-node Ray
+(`service.cluster.PrivateRay`, free ports, so it never collides with a Ray cluster started
+on the same host), which dies with the worker.
 """
 from __future__ import annotations
 
@@ -58,15 +61,27 @@ def _read_commands(cmds: queue.Queue) -> None:
     os.killpg(os.getpgrp(), signal.SIGKILL)
 
 
-def _ray_connect(address: str | None, num_cpus: int | None) -> None:
+def _ray_connect(address: str | None, num_cpus: int | None):
+    """Connect to `address`, or start this worker's own one-node Ray (`PrivateRay`: free ports,
+    own temp dir, so it cannot collide with a Ray cluster started separately on this host) and
+    connect to it. Returns the PrivateRay (to stop at exit) or None."""
     import ray
 
     kwargs = dict(logging_level=logging.WARNING, log_to_driver=True)
     if address:
         ray.init(address=address, **kwargs)
-    else:
-        ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
-                 include_dashboard=False, **kwargs)
+        return None
+    from service.cluster import PrivateRay
+
+    own = PrivateRay(num_cpus=num_cpus or os.cpu_count() or 1).start()
+    os.environ.update(own.env)  # the driver's token for this Ray; tasks inherit it from the node
+    os.environ.pop("RAY_ADDRESS", None)
+    try:
+        ray.init(address=own.address, **kwargs)
+    except BaseException:
+        own.stop()
+        raise
+    return own
 
 
 def _infra_error(err: BaseException) -> bool:
@@ -139,7 +154,12 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
             events.send(event="progress", job_id=job_id, group=ev.get("group"),
                         done=ev.get("done"), total=ev.get("total"))
 
-        summary = run_job(spec, progress=False, cancel_event=cancel, on_event=on_event)
+        def on_plan(plan: dict) -> None:
+            events.send(event="plan", job_id=job_id, counts=plan.get("counts"),
+                        skipped=plan.get("skipped"))
+
+        summary = run_job(spec, progress=False, cancel_event=cancel, on_event=on_event,
+                          on_plan=on_plan)
         events.send(event="result", job_id=job_id, state=summary.get("state", "done"), summary=summary)
     except user_errors as err:
         events.send(event="error", job_id=job_id, kind="input", message=str(err), traceback="")
@@ -163,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     cmds: queue.Queue = queue.Queue()
     threading.Thread(target=_read_commands, args=(cmds,), name="stdin", daemon=True).start()
     try:
-        _ray_connect(args.address, args.num_cpus)
+        own_ray = _ray_connect(args.address, args.num_cpus)
     except BaseException as err:  # noqa: BLE001
         events.send(event="fatal", message=f"could not start Ray: {type(err).__name__}: {err}")
         return 1
@@ -171,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         _warm_up()
     except BaseException as err:  # noqa: BLE001
         events.send(event="fatal", message=f"Ray could not run a task: {type(err).__name__}: {err}")
+        if own_ray is not None:
+            own_ray.stop()
         return 1
     events.send(event="ready", pid=os.getpid())
 
@@ -212,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         ray.shutdown()
     except Exception:  # noqa: BLE001
         pass
+    if own_ray is not None:
+        own_ray.stop()
     return 0
 
 

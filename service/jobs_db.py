@@ -1,7 +1,9 @@
 """Persistent job table of the REST trigger (one SQLite file), so a restart loses no job.
 
 Owns job records and their state transitions: queued -> running -> done | failed | cancelled
-(a queued job may go straight to cancelled). A job is failed only for its own errors: a run
+(a queued job may go straight to cancelled). A running job's `phase` is 'starting' from its
+claim until its first task finishes (scene import, Ray workers and kernels starting up), then
+'running'. A job is failed only for its own errors: a run
 cut short by a server restart goes back to the queue without cost, and one cut short by its
 worker dying (or its Ray failing) is counted in `interruptions`, bounded so that a job that
 kills every worker it gets still ends. `attempts` counts runs started (for the record). It knows nothing about HTTP or Ray; the
@@ -39,7 +41,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     error TEXT,
     summary_json TEXT,
     progress_json TEXT NOT NULL DEFAULT '{}',
-    note TEXT
+    note TEXT,
+    phase TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs (state, seq);
 """
@@ -68,6 +71,8 @@ class JobsDB:
             if "interruptions" not in cols:  # a table written by an older server
                 self._conn.execute(
                     "ALTER TABLE jobs ADD COLUMN interruptions INTEGER NOT NULL DEFAULT 0")
+            if "phase" not in cols:  # a table written by an older server
+                self._conn.execute("ALTER TABLE jobs ADD COLUMN phase TEXT")
 
     def close(self) -> None:
         with self._lock:
@@ -105,7 +110,7 @@ class JobsDB:
         """Jobs newest first (without their spec), and the total count."""
         where, args = ("WHERE state=?", (state,)) if state else ("", ())
         cols = ("seq, id, name, state, store, created_at, started_at, finished_at, attempts, "
-                "interruptions, cancel_requested, error, note, progress_json")
+                "interruptions, cancel_requested, error, note, progress_json, phase")
         with self._lock:
             rows = self._exec(
                 f"SELECT {cols} FROM jobs {where} ORDER BY seq DESC LIMIT ? OFFSET ?",
@@ -138,8 +143,8 @@ class JobsDB:
                 if r["store"] in busy_stores:
                     continue
                 cur = self._exec(
-                    "UPDATE jobs SET state='running', started_at=?, attempts=attempts+1, "
-                    "progress_json='{}' WHERE id=? AND state='queued'",
+                    "UPDATE jobs SET state='running', phase='starting', started_at=?, "
+                    "attempts=attempts+1, progress_json='{}' WHERE id=? AND state='queued'",
                     (time.time(), r["id"]),
                 )
                 if cur.rowcount == 1:
@@ -153,7 +158,16 @@ class JobsDB:
                 return
             prog = json.loads(r[0] or "{}")
             prog[group] = {"done": int(done), "total": int(total)}
-            self._exec("UPDATE jobs SET progress_json=? WHERE id=?", (json.dumps(prog), job_id))
+            self._exec("UPDATE jobs SET progress_json=?, phase='running' WHERE id=?",
+                       (json.dumps(prog), job_id))
+
+    def set_plan(self, job_id: str, counts: dict[str, int], skipped: dict[str, int]) -> None:
+        """Progress of a job whose task graph is planned but none of whose tasks has finished
+        yet: every group with its complete (skipped) tasks as done; the phase stays."""
+        prog = {str(g): {"done": int(skipped.get(g, 0)), "total": int(n)} for g, n in counts.items()}
+        with self._lock:
+            self._exec("UPDATE jobs SET progress_json=? WHERE id=? AND state='running'",
+                       (json.dumps(prog), job_id))
 
     def finish(self, job_id: str, state: str, *, summary: dict | None = None, error: str | None = None) -> None:
         """Record the end of a running job (a job re-queued meanwhile is left alone)."""
@@ -174,7 +188,7 @@ class JobsDB:
         """
         with self._lock:
             self._exec(
-                "UPDATE jobs SET state='queued', note=?, started_at=NULL, "
+                "UPDATE jobs SET state='queued', phase=NULL, note=?, started_at=NULL, "
                 "interruptions=interruptions+? WHERE id=? AND state='running'",
                 (note, 1 if interrupted else 0, job_id),
             )
@@ -212,7 +226,8 @@ class JobsDB:
                     out["cancelled"] += 1
                 else:
                     self._exec(
-                        "UPDATE jobs SET state='queued', started_at=NULL, note=? WHERE id=?",
+                        "UPDATE jobs SET state='queued', phase=NULL, started_at=NULL, note=? "
+                        "WHERE id=?",
                         ("re-queued after a server restart; completed work in the store is reused",
                          r["id"]),
                     )

@@ -4,6 +4,7 @@ jobs, cancel (queued and running), no job lost across a server kill and restart,
 worker dies resumes on a fresh one."""
 from __future__ import annotations
 
+import html.parser
 import json
 import os
 import signal
@@ -182,6 +183,62 @@ def test_auth_and_openapi(server):
         assert "properties" in c.get("/schema", headers=auth()).json()
 
 
+class _Refs(html.parser.HTMLParser):
+    """Every src/href of a page."""
+
+    def __init__(self):
+        super().__init__()
+        self.refs: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        self.refs += [v for k, v in attrs if k in ("src", "href") and v]
+
+
+def test_docs_render_offline(server):
+    """/docs and /redoc load Swagger UI / ReDoc from this server only (no CDN), and the
+    OpenAPI document types POST /jobs as a JobSpec with its error answers."""
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        for page in ("/docs", "/redoc"):
+            r = c.get(page)
+            assert r.status_code == 200 and "patchflow" in r.text
+            assert "http://" not in r.text and "https://" not in r.text, r.text
+            parser = _Refs()
+            parser.feed(r.text)
+            scripts = [u for u in parser.refs if u.endswith(".js")]
+            assert scripts and all(u.startswith("/") and not u.startswith("//") for u in parser.refs), parser.refs
+            for url in parser.refs:
+                asset = c.get(url)
+                assert asset.status_code == 200 and len(asset.content) > 1000, (url, asset.status_code)
+        assert "SwaggerUIBundle" in c.get("/docs-assets/swagger-ui-bundle.js").text
+        api = c.get("/openapi.json").json()
+        post = api["paths"]["/jobs"]["post"]
+        body = post["requestBody"]["content"]["application/json"]["schema"]
+        assert body == {"$ref": "#/components/schemas/JobSpec"}
+        schemas = api["components"]["schemas"]
+        assert {"scene", "patchmatch", "fusion", "output"} <= set(schemas["JobSpec"]["properties"])
+        assert "output" not in schemas["JobSpec"]["required"]  # the server picks a store
+        for ref in json.dumps(schemas["JobSpec"]).split('"$ref": "#/components/schemas/')[1:]:
+            assert ref.split('"')[0] in schemas  # every referenced part is in the document
+        assert {"202", "400", "401", "409", "413", "422"} <= set(post["responses"])
+        err = post["responses"]["422"]["content"]["application/json"]["schema"]["$ref"]
+        assert err.endswith("/FieldErrors")
+        assert "409" in api["paths"]["/jobs/{job_id}"]["delete"]["responses"]
+
+
+def test_store_of_another_job_is_409(server):
+    from service.spec import spec_from_dict, spec_hash
+    from storage.store import JobStore
+
+    other = tiny_spec("other", "taken.zarr")
+    path = server.root / "stores" / "taken.zarr"
+    spec = spec_from_dict({**other, "scene": {"type": "colmap", "path": str(server.root / "scenes" / "tiny")},
+                           "output": {"store": str(path)}, "num_source_views": 1}, source="<test>")
+    JobStore.create(path, spec.model_dump_json(), spec_hash=spec_hash(spec))
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        r = c.post("/jobs", json=other, headers=auth())
+        assert r.status_code == 409 and "holds a different job" in r.json()["detail"], r.text
+
+
 def test_bad_spec_gets_field_errors(server):
     with httpx.Client(base_url=server.url, timeout=10) as c:
         bad = tiny_spec("bad", "bad.zarr")
@@ -310,8 +367,63 @@ def test_cancel_running_and_queued(server):
         assert r.status_code == 202 and r.json()["state"] in ("cancelling", "cancelled")
         final = wait_final(c, [a, b], timeout=30)
         assert final[a]["state"] == "cancelled" and final[b]["state"] == "cancelled"
+        from storage.store import JobStore
+
+        # the same store state as a Ray job stopped with `patchflow cancel` (test_cluster.py)
+        assert JobStore.open(final[a]["store"], read_only=True).get_state() == "cancelled"
         assert time.time() - t0 < 20  # cooperative cancel, not the kill after the grace period
         assert c.delete(f"/jobs/{a}", headers=auth()).status_code == 409
+
+
+def test_a_job_is_starting_until_its_first_task_finishes(server):
+    """Claimed but no task done (scene import, Ray workers and kernels starting): 'starting'
+    with every stage's task count known; then 'running' once a task has finished."""
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        job_id = submit(c, {**slow_spec("starting.zarr"), "name": "starting"})
+        seen: list[dict] = []
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            j = c.get(f"/jobs/{job_id}", headers=auth()).json()
+            if not seen or seen[-1]["state"] != j["state"] or seen[-1]["progress"] != j["progress"]:
+                seen.append(j)
+            if j["state"] not in ("queued", "starting"):
+                break
+            time.sleep(0.05)
+        states = [j["state"] for j in seen]
+        assert "starting" in states and states[-1] == "running", states
+        assert states.index("starting") < states.index("running")
+        starting = [j for j in seen if j["state"] == "starting"]
+        assert all(all(p["done"] == 0 for p in j["progress"].values()) for j in starting), starting
+        assert any({"stage0", "stage1", "stage2", "fusion"} <= set(j["progress"]) for j in starting), starting
+        assert all(p["total"] > 0 for p in starting[-1]["progress"].values())
+        assert any(p["done"] > 0 for p in seen[-1]["progress"].values()), seen[-1]
+        assert c.delete(f"/jobs/{job_id}", headers=auth()).status_code == 202
+        wait_final(c, [job_id], timeout=60)
+
+
+def test_worker_ray_takes_no_default_port(server):
+    """Each worker's own Ray binds only free-picked ports, never one a Ray head started
+    separately on this host needs (GCS 6379, dashboard 8265, client 10001, agent 52365)."""
+    import psutil
+
+    from service.cluster import RAY_DEFAULT_PORTS
+
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        deadline = time.time() + 300
+        while c.get("/healthz").json()["ready_workers"] < server.workers and time.time() < deadline:
+            time.sleep(0.5)
+    pids = server.worker_pids()
+    assert len(pids) == server.workers
+    for pid in pids:
+        ports = set()
+        for p in [psutil.Process(pid)] + psutil.Process(pid).children(recursive=True):
+            try:
+                conns = p.net_connections(kind="tcp")
+            except (psutil.NoSuchProcess, psutil.AccessDenied):
+                continue
+            ports |= {cn.laddr.port for cn in conns if cn.status == psutil.CONN_LISTEN}
+        assert len(ports) >= 3, ports  # GCS, raylet, agent at least: the check is not vacuous
+        assert not ports & set(RAY_DEFAULT_PORTS), sorted(ports & set(RAY_DEFAULT_PORTS))
 
 
 def test_jobs_survive_a_server_kill_and_restart(server):
@@ -322,10 +434,10 @@ def test_jobs_survive_a_server_kill_and_restart(server):
         deadline = time.time() + 60
         while time.time() < deadline:
             states = [c.get(f"/jobs/{i}", headers=auth()).json()["state"] for i in ids]
-            if "running" in states:
+            if "running" in states or "starting" in states:
                 break
             time.sleep(0.1)
-    assert "running" in states and "queued" in states, states
+    assert {"running", "starting"} & set(states) and "queued" in states, states
     server.kill(signal.SIGKILL)  # no shutdown hook: the database must carry the queue
     deadline = time.time() + 30
     while server.worker_pids() and time.time() < deadline:
@@ -356,8 +468,13 @@ def test_jobs_db_transitions(tmp_path):
     assert first["spec"] == {"i": 0}
     # j1 shares j0's store: skipped while that store is busy
     assert db.claim_next({"/s/a"})["id"] == "j2"
+    assert first["phase"] == "starting"  # claimed, no task finished yet
+    db.set_plan("j0", {"stage0": 3, "fusion": 1}, {"stage0": 1})
+    assert db.get("j0")["phase"] == "starting"
+    assert db.get("j0")["progress"] == {"stage0": {"done": 1, "total": 3}, "fusion": {"done": 0, "total": 1}}
     db.set_progress("j0", "stage0", 2, 3)
-    assert db.get("j0")["progress"] == {"stage0": {"done": 2, "total": 3}}
+    assert db.get("j0")["phase"] == "running"
+    assert db.get("j0")["progress"] == {"stage0": {"done": 2, "total": 3}, "fusion": {"done": 0, "total": 1}}
     db.finish("j0", "done", summary={"ok": 1})
     assert db.get("j0")["state"] == "done" and db.get("j0")["summary"] == {"ok": 1}
     db.finish("j0", "failed")  # a finished job stays finished
@@ -380,6 +497,7 @@ def test_jobs_db_transitions(tmp_path):
     # a worker death is counted; a server shutdown is not
     assert db.claim_next(set())["id"] == "j1"
     db.requeue("j1", "re-queued: its worker exited", interrupted=True)
+    assert db.get("j1")["phase"] is None
     assert db.claim_next(set())["id"] == "j1"
     db.requeue("j1", "re-queued: the server shut down")
     assert db.get("j1")["interruptions"] == 1 and db.get("j1")["state"] == "queued"
@@ -410,6 +528,7 @@ def test_jobs_db_opens_a_table_of_an_older_server(tmp_path):
     assert db.recover() == {"requeued": 1, "cancelled": 0}  # 3 earlier runs: still re-queued
     j = db.get("j0")
     assert j["state"] == "queued" and j["interruptions"] == 0 and j["attempts"] == 3
+    assert j["phase"] is None  # the column an older table lacked was added
     db.close()
 
 
