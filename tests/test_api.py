@@ -403,7 +403,8 @@ def test_a_job_is_starting_until_its_first_task_finishes(server):
 
 def test_worker_ray_takes_no_default_port(server):
     """Each worker's own Ray binds only free-picked ports, never one a Ray head started
-    separately on this host needs (GCS 6379, dashboard 8265, client 10001, agent 52365)."""
+    separately on this host needs (GCS 6379, dashboard 8265, client 10001, agent 52365), and
+    keeps its session out of Ray's shared /tmp/ray (session_latest, logs) of such a head."""
     import psutil
 
     from service.cluster import RAY_DEFAULT_PORTS
@@ -416,12 +417,16 @@ def test_worker_ray_takes_no_default_port(server):
     assert len(pids) == server.workers
     for pid in pids:
         ports = set()
+        raylets = []
         for p in [psutil.Process(pid)] + psutil.Process(pid).children(recursive=True):
             try:
                 conns = p.net_connections(kind="tcp")
+                if p.name() == "raylet":
+                    raylets.append(" ".join(p.cmdline()))
             except (psutil.NoSuchProcess, psutil.AccessDenied):
                 continue
             ports |= {cn.laddr.port for cn in conns if cn.status == psutil.CONN_LISTEN}
+        assert len(raylets) == 1 and "/tmp/ray/" not in raylets[0], raylets
         assert len(ports) >= 3, ports  # GCS, raylet, agent at least: the check is not vacuous
         assert not ports & set(RAY_DEFAULT_PORTS), sorted(ports & set(RAY_DEFAULT_PORTS))
 
