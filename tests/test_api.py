@@ -234,7 +234,8 @@ def test_store_of_another_job_is_409(server):
     spec = spec_from_dict({**other, "scene": {"type": "colmap", "path": str(server.root / "scenes" / "tiny")},
                            "output": {"store": str(path)}, "num_source_views": 1}, source="<test>")
     JobStore.create(path, spec.model_dump_json(), spec_hash=spec_hash(spec))
-    with httpx.Client(base_url=server.url, timeout=10) as c:
+    # generous: the server's first store check imports the store module (torch) under load
+    with httpx.Client(base_url=server.url, timeout=120) as c:
         r = c.post("/jobs", json=other, headers=auth())
         assert r.status_code == 409 and "holds a different job" in r.json()["detail"], r.text
 
