@@ -151,6 +151,7 @@ def write_job(root: Path, views: int, width: int, height: int, *, views_per_tile
     from service.demo_scene import write_colmap_scene
     from service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
+    root.mkdir(parents=True, exist_ok=True)
     scene_dir = root / f"scene{views}_{width}x{height}"
     if not (scene_dir / "sparse").is_dir():
         scene = make_tiled_scene(views, views_per_tile, height, width,
@@ -328,9 +329,151 @@ def print_job(r: dict, ov: dict | None) -> None:
               f"overhead against {total_work:.1f} CPU s of task work ({units * per / (units * per + total_work):.1%})")
 
 
+# ----------------------------------------------------------------------------- plan (driver)
+def bench_plan(views: int, width: int, height: int, work: Path, window_cpus: int = 64) -> dict:
+    """The driver's side of a `views`-view job without running its tasks: import the scene
+    into a store, plan the DAG, form the Ray units and the windowed submitter's queue; time
+    and peak RSS of this process (the driver holds nothing more while tasks run: at most a
+    window of refs and one small result per finished task)."""
+    import resource
+
+    from service import dag, steps
+    from service.runner import open_or_create_store
+    from service.spec import load_spec
+
+    job = write_job(work, views, width, height)
+    shutil.rmtree(work / "job.zarr", ignore_errors=True)
+    spec = load_spec(job)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    t0 = time.perf_counter()
+    store = open_or_create_store(spec)
+    imp = steps.import_step(spec, store)
+    t_import = time.perf_counter() - t0
+    meta = store.read_scene()
+    t0 = time.perf_counter()
+    plan = dag.plan_job(spec, meta, store)
+    units = dag.plan_units(plan, dag.stage_batch_sizes(spec, meta, plan))
+    unbatched = dag.plan_units(plan, None)
+    t_plan = time.perf_counter() - t0
+    deps = dag.task_deps(plan)
+    depth: dict = {}
+    for t, ds in deps.items():  # longest chain of tasks (topological order)
+        depth[t] = 1 + max((depth[d] for d in ds), default=0)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    alloc, _, files = du_bytes(work / "job.zarr")
+    return {"views": views, "import_s": t_import, "import_s_per_view": t_import / views,
+            "plan_s": t_plan, "tasks": len(deps), "units": len(units), "units_unbatched": len(unbatched),
+            "critical_path_tasks": max(depth.values()), "driver_peak_rss": rss,
+            "driver_rss_before": rss0, "store_bytes_after_import": alloc, "files": files,
+            "window_at_cpus": dag.default_window({"num_cpus": 1}, cluster_cpus=window_cpus),
+            "num_views_imported": imp["num_views"]}
+
+
+def print_plan(r: dict) -> None:
+    mib = 2 ** 20
+    print(f"\ndriver for {r['views']} views (import + plan, no tasks run)")
+    print(f"  import {r['import_s']:.1f} s ({r['import_s_per_view'] * 1e3:.1f} ms/view), plan + units "
+          f"{r['plan_s']:.2f} s")
+    print(f"  {r['tasks']} tasks -> {r['units']} Ray units with batching ({r['units_unbatched']} without); "
+          f"critical path {r['critical_path_tasks']} tasks")
+    print(f"  driver peak RSS {r['driver_peak_rss'] / mib:.0f} MiB (imports and scene included); "
+          f"window on 64 CPUs: {r['window_at_cpus']} units in flight")
+
+
+# ----------------------------------------------------------------------------- nodes
+def bench_nodes(views: int, width: int, height: int, work: Path, nodes=(1, 2)) -> dict:
+    """The same job on `ray start` clusters of 1 and 2 nodes (1 CPU each) on 127.0.0.1."""
+    from service.cluster import LocalCluster
+
+    job = write_job(work, views, width, height, mode="ray")
+    rows = []
+    for n in nodes:
+        shutil.rmtree(work / "job.zarr", ignore_errors=True)
+        (work / "job.ply").unlink(missing_ok=True)
+        with LocalCluster(num_nodes=n, num_cpus_per_node=1) as cluster:
+            raylets = [p.pid for p in cluster.procs]
+            r = run_cli(job, env=cluster.env, address=cluster.gcs_address, sample_pids=raylets)
+        s = r["summary"]
+        graph = max(v for k, v in s["timings"].items() if k not in ("import", "total"))
+        rows.append({"nodes": n, "wall_s": r["wall_s"], "graph_s": graph,
+                     "tasks": sum(s["computed"].values())})
+        print(f"  {n} node(s): wall {r['wall_s']:.1f} s, task graph {graph:.1f} s", flush=True)
+    base = rows[0]
+    for row in rows:
+        row["speedup_wall"] = base["wall_s"] / row["wall_s"]
+        row["speedup_graph"] = base["graph_s"] / row["graph_s"]
+    return {"views": views, "size": [width, height], "rows": rows}
+
+
+def print_nodes(r: dict) -> None:
+    print(f"\nnodes: {r['views']} views {r['size'][0]}x{r['size'][1]}, preset fast, 1 CPU per node")
+    print(f"{'nodes':>7} {'wall s':>8} {'graph s':>8} {'speed-up wall':>14} {'speed-up graph':>15}")
+    for row in r["rows"]:
+        print(f"{row['nodes']:>7} {row['wall_s']:>8.1f} {row['graph_s']:>8.1f} "
+              f"{row['speedup_wall']:>14.2f} {row['speedup_graph']:>15.2f}")
+
+
+# ----------------------------------------------------------------------------- model
+def model(job: dict, overhead: dict, plan: dict, nodes=(1, 2, 10, 32, 64, 100),
+          cpus_per_node: int = 16, driver_s_per_unit: float = 0.002) -> dict:
+    """Predicted wall time of the `plan['views']`-view job on N nodes.
+
+    T(N) = import + max(W / (N c), ceil(U / (N c)) W / U, L, U d) + ply, with W the CPU seconds of all tasks (measured
+    per-task work x tasks, plus Ray's measured per-unit cost x units), c CPUs per node, L the
+    critical path (one task per stage plus one fusion part: the longest chain), U units and d
+    the driver's serial cost per unit. Import and PLY run in the driver (serial).
+    Efficiency E(N) = T(1) / (N T(N)).
+    """
+    v_meas = job["views"]
+    v = plan["views"]
+    st = job["costs"]["stages"]
+    fus = job["costs"]["fusion"]
+    per_view_work = sum(c["mean_s"] for c in st.values()) + fus["mean_s"] * fus["n"] / v_meas
+    W = per_view_work * v + overhead["cpu_s_per_task"] * plan["units"]
+    L = sum(c["mean_s"] for c in st.values()) * 1.0 + fus["mean_s"]
+    U = plan["units"]
+    t_import = plan["import_s_per_view"] * v
+    t_ply = 0.05 + 1e-6 * job["fused_points"] * v / v_meas
+    rows = []
+    t1 = b1 = None
+    for n in nodes:
+        slots = n * cpus_per_node
+        waves = math.ceil(U / slots) * (W / U)  # whole units: the last wave may be part-empty
+        body = max(W / slots, waves, L, U * driver_s_per_unit)
+        t = t_import + body + t_ply
+        t1 = t if t1 is None else t1
+        b1 = body if b1 is None else b1
+        rows.append({"nodes": n, "wall_s": t, "graph_s": body, "efficiency": t1 / (n * t),
+                     "graph_efficiency": b1 / (n * body)})
+    return {"views": v, "cpus_per_node": cpus_per_node, "work_cpu_s": W, "critical_path_s": L,
+            "units": U, "driver_s_per_unit": driver_s_per_unit, "import_s": t_import,
+            "rows": rows, "task_work_per_view_s": per_view_work}
+
+
+def print_model(m: dict) -> None:
+    print(f"\nmodel: {m['views']} views, {m['cpus_per_node']} CPUs per node")
+    print(f"  assumptions: task work {m['task_work_per_view_s']:.2f} CPU s/view as measured "
+          f"(all stages + fusion), W = {m['work_cpu_s']:.0f} CPU s incl. Ray's per-unit cost; "
+          f"critical path {m['critical_path_s']:.2f} s; {m['units']} units x "
+          f"{m['driver_s_per_unit'] * 1e3:.0f} ms driver time; import {m['import_s']:.0f} s serial "
+          "in the driver; units of equal size run in waves over N x c slots; store bandwidth and "
+          "scheduler latency do not saturate")
+    print(f"{'nodes':>7} {'predicted s':>12} {'efficiency':>11} {'graph s':>8} {'graph efficiency':>17}")
+    for r in m["rows"]:
+        print(f"{r['nodes']:>7} {r['wall_s']:>12.1f} {r['efficiency']:>11.0%} {r['graph_s']:>8.1f} "
+              f"{r['graph_efficiency']:>17.0%}")
+    r32 = next((r for r in m["rows"] if r["nodes"] == 32), None)
+    if r32 is not None:
+        print(f"  predicted efficiency at 32 nodes: {r32['efficiency']:.0%} for the whole job "
+              f"(serial import included), {r32['graph_efficiency']:.0%} for the task graph")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("section", choices=["store", "job", "nodes", "model", "all"])
+    ap.add_argument("section", choices=["store", "job", "plan", "nodes", "model", "all"])
+    ap.add_argument("--plan-views", type=int, default=2000, help="views of the driver/model job")
+    ap.add_argument("--node-views", type=int, default=24, help="views of the nodes job")
+    ap.add_argument("--from-json", type=Path, default=None, help="earlier results (model input)")
     ap.add_argument("--views", type=int, default=None)
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
@@ -340,7 +483,7 @@ def main(argv=None) -> int:
     w, h = (int(x) for x in args.size.split("x"))
     work = args.workdir or Path(tempfile.mkdtemp(prefix="pf_large_"))
     work.mkdir(parents=True, exist_ok=True)
-    results: dict = {}
+    results: dict = json.loads(args.from_json.read_text()) if args.from_json else {}
     if args.section in ("store", "all"):
         results["store"] = bench_store(args.views or 10000, work)
         print_store(results["store"])
@@ -348,6 +491,17 @@ def main(argv=None) -> int:
         results["overhead"] = ray_overhead()
         results["job"] = bench_job(args.views or 2000, w, h, work, args.partition_views)
         print_job(results["job"], results["overhead"])
+    if args.section in ("plan", "all"):
+        results["plan"] = bench_plan(args.plan_views, w, h, work / "plan")
+        print_plan(results["plan"])
+    if args.section in ("nodes", "all"):
+        results["nodes"] = bench_nodes(args.node_views, w, h, work / "nodes")
+        print_nodes(results["nodes"])
+    if args.section in ("model", "all") and {"job", "overhead", "plan"} <= set(results):
+        ov = results["overhead"]
+        results["model"] = model(results["job"], ov, results["plan"],
+                                 driver_s_per_unit=ov["wall_s"] / ov["tasks"])
+        print_model(results["model"])
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
