@@ -450,10 +450,12 @@ def stage_work(spec: JobSpec, meta, stage: int, view: int) -> float:
 
 
 def stage_batch_sizes(spec: JobSpec, meta, plan: JobPlan,
-                      target: float | None = None) -> list[int]:
+                      target: float | None = None, slots: float = 1.0) -> list[int]:
     """(stage, view) tasks per Ray task at each stage: 1 when a task is expensive enough, else
     enough of them to reach `target` (default BATCH_TARGET_WORK; at most MAX_STAGE_BATCH).
-    Uses the median view of each stage."""
+    Uses the median view of each stage. A batch never holds more than ceil(views / slots)
+    tasks, so a stage still spreads over every task slot of the cluster (`slots` = CPUs / CPUs
+    per task) instead of running on one node."""
     target = BATCH_TARGET_WORK if target is None else target
     out = []
     for k, views in enumerate(plan.stage_views):
@@ -461,8 +463,14 @@ def stage_batch_sizes(spec: JobSpec, meta, plan: JobPlan,
             out.append(1)
             continue
         work = stage_work(spec, meta, k, views[len(views) // 2])
-        out.append(int(min(MAX_STAGE_BATCH, max(1, math.ceil(target / max(work, 1.0))))))
+        per_slot = math.ceil(len(views) / max(1.0, float(slots)))
+        out.append(int(min(MAX_STAGE_BATCH, per_slot, max(1, math.ceil(target / max(work, 1.0))))))
     return out
+
+
+def task_slots(options: dict[str, Any], cluster_cpus: float) -> float:
+    """How many tasks with `options` the cluster runs at once (CPUs / CPUs per task, >= 1)."""
+    return max(1.0, float(cluster_cpus) / max(float(options.get("num_cpus", 1.0)), 1e-3))
 
 
 def plan_units(plan: JobPlan, batch_sizes: list[int] | None = None) -> list[Unit]:
@@ -620,8 +628,7 @@ def default_window(options: dict[str, Any], cluster_cpus: float | None = None) -
             cluster_cpus = float(ray.cluster_resources().get("CPU", 1.0))
         except Exception:  # noqa: BLE001 - not connected
             cluster_cpus = 1.0
-    slots = max(1.0, cluster_cpus / max(float(options.get("num_cpus", 1.0)), 1e-3))
-    return max(MIN_WINDOW, int(DEFAULT_WINDOW_PER_SLOT * slots))
+    return max(MIN_WINDOW, int(DEFAULT_WINDOW_PER_SLOT * task_slots(options, cluster_cpus)))
 
 
 def submit_plan(plan: JobPlan, spec: JobSpec, store_path: str, *, run_id: str, overwrite: bool,

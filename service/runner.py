@@ -193,12 +193,14 @@ def run_job(
             if cancel_event is not None and cancel_event.is_set():
                 raise JobCancelled()  # before any task exists: nothing to cancel in Ray
             started = _ray_init(spec, address)
-            opts = dag.task_options(spec, ray.cluster_resources())
+            resources = ray.cluster_resources()
+            opts = dag.task_options(spec, resources)
             dag.check_resources(opts, ray.nodes())
             t_graph = time.perf_counter()
+            slots = dag.task_slots(opts, resources.get("CPU", 1.0))
             sub = dag.WindowedSubmitter(
                 plan, spec, store_path, run_id=run_id, overwrite=overwrite, options=opts,
-                batch_sizes=dag.stage_batch_sizes(spec, meta, plan))
+                batch_sizes=dag.stage_batch_sizes(spec, meta, plan, slots=slots))
             log.info("job %s run %s: %d tasks in %d Ray units (window %d), %d complete",
                      spec.name, run_id, len(todo) + 1, sub.num_units, sub.window,
                      len(plan.complete))

@@ -2,6 +2,7 @@
 task graph's structure (closure of views, dependencies without stage barriers)."""
 from __future__ import annotations
 
+import math
 import threading
 from pathlib import Path
 
@@ -288,7 +289,12 @@ def test_stage_batch_sizes_follow_the_work_per_task(scene_dir, tmp_path):
     sizes = dag.stage_batch_sizes(spec, meta, plan, target=work[1] * 2)
     assert sizes[0] > sizes[1] >= sizes[2] >= 1 and sizes[1] == 2
     assert dag.stage_batch_sizes(spec, meta, plan, target=0) == [1, 1, 1]
-    assert max(dag.stage_batch_sizes(spec, meta, plan, target=1e12)) == dag.MAX_STAGE_BATCH
+    n = len(plan.stage_views[0])
+    assert max(dag.stage_batch_sizes(spec, meta, plan, target=1e12)) == min(n, dag.MAX_STAGE_BATCH)
+    # Two task slots: no batch takes more than half a stage, so both nodes of a cluster get work.
+    two = dag.stage_batch_sizes(spec, meta, plan, target=1e12, slots=2.0)
+    assert max(two) == min(math.ceil(n / 2), dag.MAX_STAGE_BATCH) and max(two) < n
+    assert dag.task_slots({"num_cpus": 1.0}, 2.0) == 2.0 and dag.task_slots({"num_cpus": 4.0}, 2.0) == 1.0
 
 
 def test_windowed_run_holds_at_most_window_refs(scene_dir, tmp_path, shared_ray, monkeypatch):
