@@ -9,7 +9,11 @@ margin over the PatchmatchNet reference (36.0 % within 5 cm, 58.5 % within 10 cm
 
 Configs: ncc, ncc+gc (paper stages 1/8, 1/4, 1/2 with 8/3/3 iterations), ncc+gc+refine (the
 `quality` preset: plus 2 iterations at 1/2 with geometric consistency on the sources' 1/2 maps),
-learned, learned+gc.
+issue-11 ablations on top of ncc+gc (ncc+gc+checker: adaptive checkerboard propagation and
+separate refinement; ncc+gc+joint: joint view selection; ncc+gc+prior: planar prior;
+ncc+gc+bilateral: bilateral plane upsampling; ncc+gc+full: a final 1-iteration stage at the
+working resolution), default (PatchMatchOptions() as is), learned, learned+gc.
+Timing: wall s/view and process CPU s/view (all threads), the latter steadier on a shared machine.
 
 Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc]
        [--frames 19,34,...] [--set key=value ...] (PatchMatchOptions overrides, JSON values)
@@ -139,6 +143,17 @@ CONFIGS = {
     # 1/2-scale maps (ACMM-style final pass)
     "ncc+gc+refine": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 0.5),
                           iterations_per_scale=(8, 3, 3, 2)),
+    # issue 11 ablations, each on top of ncc+gc (paper stages 1/8, 1/4, 1/2, 8/3/3)
+    "ncc+gc+checker": dict(scorer="ncc", geometric_consistency=True, propagation="checkerboard",
+                           refinement="separate"),
+    "ncc+gc+joint": dict(scorer="ncc", geometric_consistency=True, view_selection="joint"),
+    "ncc+gc+prior": dict(scorer="ncc", geometric_consistency=True, planar_prior=True),
+    "ncc+gc+bilateral": dict(scorer="ncc", geometric_consistency=True, upsampling="bilateral"),
+    # a final stage at the working resolution
+    "ncc+gc+full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
+                        iterations_per_scale=(8, 3, 3, 1)),
+    # PatchMatchOptions' defaults as they are (the default preset's engine settings)
+    "default": dict(),
     "learned": dict(scorer="learned", geometric_consistency=False),
     "learned+gc": dict(scorer="learned", geometric_consistency=True),
 }
@@ -180,8 +195,10 @@ def main(argv=None) -> int:
                 print(f"[{cfg}] skipped: no learned model ({e})")
                 continue
         t0 = time.perf_counter()
+        c0 = time.process_time()
         maps = reconstruct_views(opts, meta, images, model=model, views=needed)
         dt = time.perf_counter() - t0
+        dc = time.process_time() - c0
         # Two readings of the same maps: nearest upsampling alone, and nearest + median as
         # fusion upsamples (paper Sec. 4.1), which is what the fused cloud is built from.
         for suffix, median_px in (("", 0), ("+med", args.median_px)):
@@ -200,15 +217,18 @@ def main(argv=None) -> int:
                 acc["gt"].append(gt)
             allm = metrics(np.concatenate([p.ravel() for p in acc["pred"]]), np.concatenate([g.ravel() for g in acc["gt"]]))
             allm["seconds_per_view"] = dt / len(needed)
+            allm["cpu_seconds_per_view"] = dc / len(needed)
             results[cfg + suffix] = {"all": allm, "per_frame": dict(zip(frames, per))}
-            print(f"[{cfg + suffix}] {len(needed)} views in {dt:.1f} s ({dt / len(needed):.2f} s/view); "
+            print(f"[{cfg + suffix}] {len(needed)} views in {dt:.1f} s ({dt / len(needed):.2f} s/view, "
+                  f"{dc / len(needed):.2f} CPU s/view); "
                   f"per frame within 5cm: " + " ".join(f"{f}:{m['within_5cm']:.2f}" for f, m in zip(frames, per)), flush=True)
     print()
-    print(f"{'config':<12} {'<2cm':>7} {'<5cm':>7} {'<10cm':>7} {'AbsRel':>7} {'med[m]':>7} {'s/view':>7}")
+    print(f"{'config':<12} {'<2cm':>7} {'<5cm':>7} {'<10cm':>7} {'AbsRel':>7} {'med[m]':>7} {'s/view':>7} {'CPU s/v':>7}")
     for cfg, r in results.items():
         a = r["all"]
         print(f"{cfg:<14} {a['within_2cm']:7.3f} {a['within_5cm']:7.3f} {a['within_10cm']:7.3f} "
-              f"{a['abs_rel']:7.3f} {a['median_abs_m']:7.3f} {a['seconds_per_view']:7.2f}")
+              f"{a['abs_rel']:7.3f} {a['median_abs_m']:7.3f} {a['seconds_per_view']:7.2f} "
+              f"{a['cpu_seconds_per_view']:7.2f}")
     ref = REFERENCE
     print(f"{ref['name']:<14} {'':>7} {ref['within_5cm']:7.3f} {ref['within_10cm']:7.3f} {ref['abs_rel']:7.3f}")
     for key in ("ncc+gc", "ncc+gc+med", "ncc+gc+refine", "ncc+gc+refine+med"):

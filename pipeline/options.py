@@ -103,6 +103,47 @@ class PatchMatchOptions(_Frozen):
     ncc_window_step_px: int = Field(
         2, ge=1, le=8, description="ncc scorer: spacing of the window samples when ncc_window_radius > 1, pixels."
     )
+    propagation: Literal["fixed", "checkerboard"] = Field(
+        "fixed",
+        description="Candidate propagation: 'fixed' (PatchMatch-RL: the neighbours at +-1, 3, 5 on "
+        "the row and column) or 'checkerboard' (ACMH-style adaptive sampling: of the other "
+        "checkerboard colour, the lowest-cost plane of each of 8 regions, 4 near V-shaped ones "
+        "and 4 far strips up to 23 px away).",
+    )
+    refinement: Literal["paired", "separate"] = Field(
+        "paired",
+        description="Random refinement candidates: 'paired' (perturbed depth / normal / both, one "
+        "random plane) or 'separate' (ACMH-style: also a random depth with the current normal "
+        "and the current depth with a random normal).",
+    )
+    view_selection: Literal["current", "joint"] = Field(
+        "current",
+        description="Pixelwise view selection (ncc scorer): 'current' (the k sources that match the "
+        "current plane best) or 'joint' (ACMH multi-hypothesis: a source's weight comes from its "
+        "costs over the current and all propagated planes, counting good and bad matches, with the "
+        "previous iteration's selected sources as a prior).",
+    )
+    upsampling: Literal["nearest", "bilateral"] = Field(
+        "nearest",
+        description="How a stage starts from the previous stage's planes: 'nearest' (paper: "
+        "nearest-neighbour copy of depth and normal) or 'bilateral' (joint bilateral selection: "
+        "of the 3x3 coarse planes around a pixel, the one whose coarse pixel is closest in "
+        "position and intensity, re-intersected with the pixel's own ray).",
+    )
+    planar_prior: bool = Field(
+        False,
+        description="ACMP-style planar prior at stages > 0: the confident pixels of the previous "
+        "stage (lowest score per 4x4 cell, below 0.15 S_max) are triangulated (Delaunay), each "
+        "triangle's plane is a prior for the pixels it covers; its plane joins the candidates and "
+        "a bounded penalty for leaving it joins the candidate score (helps low texture).",
+    )
+    planar_prior_weight: float = Field(
+        0.3,
+        ge=0,
+        le=10,
+        description="Largest penalty of the planar prior, in units of the ncc cost 1 - NCC in [0, 2] "
+        "(scaled like the photometric score; learned: log-disbelief units).",
+    )
     fused_kernel: Literal["auto", "on", "off"] = Field(
         "auto",
         description="Use the fused supporting-pixel correlation kernel (C++/OpenMP on CPU, Triton on "
@@ -124,6 +165,9 @@ class PatchMatchOptions(_Frozen):
                 raise ValueError(f"scales entries must be in (0, 1], got {s}")
         if list(self.scales) != sorted(self.scales):
             raise ValueError("scales must increase from coarse to fine")
+        if self.view_selection == "joint" and self.scorer != "ncc":
+            raise ValueError("view_selection 'joint' needs scorer 'ncc' (the learned scorer has its "
+                             "own view-selection network)")
         for n in self.iterations_per_scale:
             if not (1 <= n <= 64):
                 raise ValueError(f"iterations_per_scale entries must be in [1, 64], got {n}")

@@ -62,6 +62,33 @@ CANDIDATE_TEMPERATURE = 1.0
 NUM_CANDIDATES = 1 + len(PROPAGATION_OFFSETS) + NUM_PERTURBED
 
 
+def _rotate_offsets(offsets, quarter_turns: int) -> tuple[tuple[int, int], ...]:
+    out = list(offsets)
+    for _ in range(quarter_turns):
+        out = [(-dy, dx) for dx, dy in out]
+    return tuple(out)
+
+
+#: adaptive checkerboard propagation (ACMH): 8 sampling regions of offsets (dx, dy), each of odd
+#: |dx| + |dy| (the other checkerboard colour): 4 near V-shaped regions of 7 pixels opening up,
+#: left, down, right, and 4 far strips of 11 pixels (distance 3, 5, ..., 23) in the same directions
+CHECKERBOARD_REGIONS: tuple[tuple[tuple[int, int], ...], ...] = tuple(
+    [_rotate_offsets([(0, -1)] + [(s * k, -(k + 1)) for k in (1, 2, 3) for s in (-1, 1)], r) for r in range(4)]
+    + [_rotate_offsets([(0, -(2 * k + 1)) for k in range(1, 12)], r) for r in range(4)]
+)
+#: random refinement candidates of refinement='separate': the 'paired' four plus (random d, n)
+#: and (d, random n)
+NUM_PERTURBED_SEPARATE = 6
+
+
+def num_candidates(options: PatchMatchOptions) -> int:
+    """Candidates per pixel and iteration under `options` (current plane first), not counting
+    the planar prior's plane (appended last at stages that have one)."""
+    props = len(PROPAGATION_OFFSETS) if options.propagation == "fixed" else len(CHECKERBOARD_REGIONS)
+    pert = NUM_PERTURBED if options.refinement == "paired" else NUM_PERTURBED_SEPARATE
+    return 1 + props + pert
+
+
 # ------------------------------------------------------------------------------------------------
 # Views
 # ------------------------------------------------------------------------------------------------
@@ -151,6 +178,7 @@ class StageContext:
     src_depth: list[Tensor | None] = field(default_factory=list)
     K_src_map: list[Tensor | None] = field(default_factory=list)
     model: object = None
+    prior: tuple[Tensor, Tensor, Tensor] | None = None
     _propagation: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
     _stacked_maps: tuple | None = field(default=None, repr=False)
 
@@ -288,12 +316,72 @@ def init_planes(ctx: StageContext, generator=None) -> tuple[Tensor, Tensor]:
     return d, n
 
 
+#: upsampling 'bilateral': spatial sigma (coarse pixels) and intensity sigma (in [0, 1]) of the
+#: joint bilateral weight that picks one of the 3x3 coarse planes
+UPSAMPLE_SIGMA_SPATIAL = 1.0
+UPSAMPLE_SIGMA_COLOR = 0.08
+
+
+def bilateral_upsample_planes(depth: Tensor, normal: Tensor, ctx: StageContext) -> tuple[Tensor, Tensor]:
+    """Joint bilateral plane upsampling of coarse planes depth (h, w), normal (3, h, w) to the
+    context's (H, W): every pixel p takes, of the 3x3 coarse pixels q around its position in the
+    coarse grid, the plane maximising exp(-|p - q|^2 / (2 s_s^2) - (I(p) - I_c(q))^2 / (2 s_c^2))
+    (positions in coarse pixels, I the reference intensity, I_c its area average at (h, w)),
+    and intersects that plane with p's ray (UPSAMPLE_SIGMA_*)."""
+    h, w = depth.shape
+    H, W = ctx.H, ctx.W
+    dev = depth.device
+    # the ncc scorer's reference is the intensity; the learned one's features have no such
+    # guide, so it selects by position alone
+    gray = ctx.ref[0] if ctx.options.scorer == "ncc" else None
+    uc = (torch.arange(W, device=dev, dtype=torch.float32) + 0.5) * (w / W) - 0.5
+    vc = (torch.arange(H, device=dev, dtype=torch.float32) + 0.5) * (h / H) - 0.5
+    i0 = uc.round().long().clamp(0, w - 1)
+    j0 = vc.round().long().clamp(0, h - 1)
+    if gray is not None:
+        coarse = F.interpolate(gray[None, None], size=(h, w), mode="area")[0, 0]
+    best_w = None
+    best_idx = None
+    for dj in (-1, 0, 1):
+        jj = (j0 + dj).clamp(0, h - 1)
+        for di in (-1, 0, 1):
+            ii = (i0 + di).clamp(0, w - 1)
+            ds2 = (vc - jj.float())[:, None] ** 2 + (uc - ii.float())[None, :] ** 2
+            logw = -ds2 / (2 * UPSAMPLE_SIGMA_SPATIAL**2)
+            if gray is not None:
+                dc = gray - coarse[jj][:, ii]
+                logw = logw - dc * dc / (2 * UPSAMPLE_SIGMA_COLOR**2)
+            idx = jj[:, None] * w + ii[None, :]
+            if best_w is None:
+                best_w, best_idx = logw, idx
+            else:
+                better = logw > best_w
+                best_w = torch.where(better, logw, best_w)
+                best_idx = torch.where(better, idx, best_idx)
+    flat = best_idx.reshape(-1)
+    d_q = depth.reshape(-1)[flat].reshape(H, W)
+    n_q = normal.reshape(3, -1)[:, flat].reshape(3, H, W)
+    # the chosen coarse pixel's centre in this stage's pixel grid, and its ray
+    qi = (flat % w).float().reshape(H, W)
+    qj = (flat // w).float().reshape(H, W)
+    uq = (qi + 0.5) * (W / w) - 0.5
+    vq = (qj + 0.5) * (H / h) - 0.5
+    Kinv = torch.linalg.inv(ctx.K_ref)
+    rays_q = torch.einsum("ij,jhw->ihw", Kinv, torch.stack([uq, vq, torch.ones_like(uq)]))
+    d = propagate_plane_depth(d_q, n_q, rays_q, ctx.rays)
+    return torch.where(d_q > 0, d, d_q), n_q
+
+
 def upsample_planes(prev: StageMaps, ctx: StageContext, generator=None) -> tuple[Tensor, Tensor]:
-    """Nearest upsampling of a previous stage's maps to (H, W); invalid depths are re-drawn."""
-    d = prev.depth.to(ctx.rays.device).float()[None, None]
-    n = prev.normal.to(ctx.rays.device).float()[None]
-    d = F.interpolate(d, size=(ctx.H, ctx.W), mode="nearest")[0, 0]
-    n = F.interpolate(n, size=(ctx.H, ctx.W), mode="nearest")[0]
+    """Upsampling of a previous stage's maps to (H, W) (options.upsampling: nearest, or
+    `bilateral_upsample_planes`); invalid depths are re-drawn."""
+    d = prev.depth.to(ctx.rays.device).float()
+    n = prev.normal.to(ctx.rays.device).float()
+    if ctx.options.upsampling == "bilateral" and tuple(d.shape) != (ctx.H, ctx.W):
+        d, n = bilateral_upsample_planes(d, n, ctx)
+    else:
+        d = F.interpolate(d[None, None], size=(ctx.H, ctx.W), mode="nearest")[0, 0]
+        n = F.interpolate(n[None], size=(ctx.H, ctx.W), mode="nearest")[0]
     dr, nr = init_planes(ctx, generator)
     bad = ~(d > 0) | ~torch.isfinite(d)
     d = torch.where(bad, dr, d).clamp(*ctx.depth_range)
@@ -302,20 +390,54 @@ def upsample_planes(prev: StageMaps, ctx: StageContext, generator=None) -> tuple
     return d, face_camera(n, ctx.rays)
 
 
-def propose_candidates(
-    ctx: StageContext, depth: Tensor, normal: Tensor, iteration: int, generator=None
-) -> tuple[Tensor, Tensor]:
-    """Candidate planes (N, H, W), (N, 3, H, W) for every pixel.
+def checkerboard_index(ctx: StageContext, cost: Tensor) -> Tensor:
+    """Adaptive checkerboard sampling: (R, H*W) int64 flat pixel index of the neighbour with the
+    lowest `cost` (H, W) (the current planes' aggregated cost at their own pixels) in each of the
+    R = 8 CHECKERBOARD_REGIONS around every pixel (offsets outside the image never win; a region
+    wholly outside falls back to the border-clamped first offset)."""
+    H, W = ctx.H, ctx.W
+    pad = max(max(abs(dx), abs(dy)) for reg in CHECKERBOARD_REGIONS for dx, dy in reg)
+    c = torch.nan_to_num(cost.detach().float(), nan=float("inf"))
+    cp = F.pad(c[None, None], (pad, pad, pad, pad), value=float("inf"))[0, 0]
+    dev = cost.device
+    v = torch.arange(H, device=dev)[:, None]
+    u = torch.arange(W, device=dev)[None, :]
+    out = []
+    for reg in CHECKERBOARD_REGIONS:
+        stack = torch.stack([cp[pad + dy : pad + dy + H, pad + dx : pad + dx + W] for dx, dy in reg])
+        j = _argmin0(stack)
+        off = torch.tensor(reg, device=dev, dtype=torch.int64)
+        vv = (v + off[:, 1][j]).clamp(0, H - 1)
+        uu = (u + off[:, 0][j]).clamp(0, W - 1)
+        out.append((vv * W + uu).reshape(-1))
+    return torch.stack(out)
 
-    Order: current plane; the planes of the 12 neighbours at PROPAGATION_OFFSETS re-intersected
-    with this pixel's ray; then (perturbed depth, current normal), (current depth, perturbed
-    normal), (both perturbed), (random depth, random normal). Perturbations: inverse depth by
+
+def propose_candidates(
+    ctx: StageContext, depth: Tensor, normal: Tensor, iteration: int, generator=None,
+    cost: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Candidate planes (N, H, W), (N, 3, H, W) for every pixel (N = num_candidates(options)).
+
+    Order: current plane; the propagated neighbour planes re-intersected with this pixel's ray
+    (propagation 'fixed': the 12 neighbours at PROPAGATION_OFFSETS; 'checkerboard': the
+    lowest-`cost` neighbour of each of the 8 CHECKERBOARD_REGIONS, cost (H, W) required); then
+    (perturbed depth, current normal), (current depth, perturbed normal), (both perturbed),
+    (random depth, random normal), and with refinement 'separate' also (random depth, current
+    normal), (current depth, random normal); last, where the context has a planar prior, the
+    prior plane (the current plane at pixels without one). Perturbations: inverse depth by
     U(-a, a) * (1/d_min - 1/d_max), a = depth_perturbation * decay^iteration; normals rotated by
     up to normal_perturbation_deg * decay^iteration. Depths clamped to the depth range.
     """
     o = ctx.options
     rays = ctx.rays
-    index, rays_nb = ctx.propagation_tables()
+    if o.propagation == "checkerboard":
+        if cost is None:
+            raise ValueError("propagation 'checkerboard' needs the current planes' cost")
+        index = checkerboard_index(ctx, cost)
+        rays_nb = rays.reshape(3, -1)[:, index].reshape(3, index.shape[0], ctx.H, ctx.W).transpose(0, 1)
+    else:
+        index, rays_nb = ctx.propagation_tables()
     P = index.shape[0]
     d_nb = depth.reshape(-1)[index].reshape(P, ctx.H, ctx.W)
     n_nb = normal.reshape(3, -1)[:, index].reshape(3, P, ctx.H, ctx.W).transpose(0, 1)
@@ -334,9 +456,112 @@ def propose_candidates(
     n_rand = random_normals(1, rays, generator=generator, max_angle_deg=60.0)[0]
     ds.append(torch.stack([d_pert[0], depth, d_pert[1], d_rand]))
     ns.append(torch.stack([normal, n_pert[0], n_pert[1], n_rand]))
+    if o.refinement == "separate":
+        d_rand2 = random_depths((1, ctx.H, ctx.W), ctx.depth_range, generator, dev)[0]
+        n_rand2 = random_normals(1, rays, generator=generator, max_angle_deg=60.0)[0]
+        ds.append(torch.stack([d_rand2, depth]))
+        ns.append(torch.stack([normal, n_rand2]))
+    if ctx.prior is not None:
+        d_p, n_p, mask = ctx.prior
+        ds.append(torch.where(mask, d_p, depth)[None])
+        ns.append(torch.where(mask[None], n_p, normal)[None])
     cd = torch.cat(ds).clamp(dmin, dmax)
     cn = torch.cat(ns)
     return cd, cn
+
+
+# ------------------------------------------------------------------------------------------------
+# Planar prior (ACMP)
+# ------------------------------------------------------------------------------------------------
+
+#: planar prior: previous-stage pixels are vertices when their score is below this fraction of
+#: S_max (ncc: 1 - NCC < 0.3), at most one (the lowest score) per PRIOR_CELL_PX square cell
+PRIOR_CONFIDENT_FRACTION = 0.15
+PRIOR_CELL_PX = 4
+#: triangles seen more obliquely than this (normal against the viewing ray) give no prior
+PRIOR_MAX_OBLIQUITY_DEG = 80.0
+#: width of the prior penalty 1 - exp(-(dd^2 + da^2) / 2): relative depth and normal angle
+PRIOR_SIGMA_REL_DEPTH = 0.02
+PRIOR_SIGMA_NORMAL_DEG = 10.0
+
+
+def planar_prior(ctx: StageContext, prev: StageMaps) -> tuple[Tensor, Tensor, Tensor] | None:
+    """Planar prior of one stage from the previous stage's maps `prev` (ACMP).
+
+    Vertices: per PRIOR_CELL_PX cell of prev's grid, the valid pixel of lowest score if below
+    PRIOR_CONFIDENT_FRACTION * S_max, back-projected with its depth. Their positions in this
+    stage's grid are Delaunay-triangulated; each triangle's plane (through its 3 points, facing
+    the camera, dropped when more oblique than PRIOR_MAX_OBLIQUITY_DEG) is intersected with the
+    rays of the pixels it covers. Returns (depth (H, W), normal (3, H, W), mask (H, W) bool of
+    pixels with a prior inside the depth range) or None (fewer than 3 vertices).
+    """
+    from scipy.spatial import Delaunay, QhullError  # noqa: PLC0415
+
+    dev = ctx.rays.device
+    d = prev.depth.to(dev).float()
+    sc = prev.score.to(dev).float()
+    h, w = d.shape
+    H, W = ctx.H, ctx.W
+    c = PRIOR_CELL_PX
+    ok = (d > 0) & torch.isfinite(d) & torch.isfinite(sc)
+    cost = torch.where(ok, sc, torch.full_like(sc, float("inf")))
+    hc, wc = -(-h // c), -(-w // c)
+    cost = F.pad(cost, (0, wc * c - w, 0, hc * c - h), value=float("inf"))
+    blocks = cost.reshape(hc, c, wc, c).permute(0, 2, 1, 3).reshape(hc, wc, c * c)
+    best, arg = blocks.min(dim=-1)
+    keep = best < PRIOR_CONFIDENT_FRACTION * ctx.options.score_max
+    if int(keep.sum()) < 3:
+        return None
+    ys = (torch.arange(hc, device=dev)[:, None] * c + arg // c)[keep]
+    xs = (torch.arange(wc, device=dev)[None, :] * c + arg % c)[keep]
+    dv = d[ys, xs]
+    # vertex positions in this stage's pixel grid, their rays and 3D points
+    uf = (xs.float() + 0.5) * (W / w) - 0.5
+    vf = (ys.float() + 0.5) * (H / h) - 0.5
+    Kinv = torch.linalg.inv(ctx.K_ref)
+    X = dv[:, None] * (torch.stack([uf, vf, torch.ones_like(uf)], dim=1) @ Kinv.T)  # M x 3
+    pts = torch.stack([uf, vf], dim=1).cpu().double().numpy()
+    try:
+        tri = Delaunay(pts)
+    except (QhullError, ValueError):
+        return None
+    simp = torch.as_tensor(tri.simplices, dtype=torch.int64, device=dev)  # T x 3
+    X0, X1, X2 = X[simp[:, 0]], X[simp[:, 1]], X[simp[:, 2]]
+    n = torch.linalg.cross(X1 - X0, X2 - X0, dim=1)
+    n = n / vec_norm(n, 1).clamp_min(1e-12)
+    cen = (X0 + X1 + X2) / 3
+    view = cen / vec_norm(cen, 1).clamp_min(1e-12)
+    cos = (n * view).sum(1)
+    n = torch.where(cos[:, None] > 0, -n, n)
+    tri_ok = cos.abs() > math.cos(math.radians(PRIOR_MAX_OBLIQUITY_DEG))
+    gv, gu = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    tid = torch.as_tensor(tri.find_simplex(torch.stack([gu.reshape(-1), gv.reshape(-1)], 1).numpy()),
+                          dtype=torch.int64, device=dev).reshape(H, W)
+    inside = tid >= 0
+    t = tid.clamp_min(0)
+    n_p = n[t].permute(2, 0, 1)  # 3 x H x W
+    off = (n * X0).sum(1)[t]  # n . X for the plane's points
+    den = (n_p * ctx.rays).sum(0)
+    d_p = off / torch.where(den < -1e-6, den, -torch.ones_like(den))
+    dmin, dmax = ctx.depth_range
+    mask = inside & tri_ok[t] & (den < -1e-6) & (d_p >= dmin) & (d_p <= dmax)
+    d_p = torch.where(mask, d_p, torch.zeros_like(d_p))
+    return d_p.contiguous(), n_p.contiguous(), mask
+
+
+def prior_penalty(ctx: StageContext, depth: Tensor, normal: Tensor) -> Tensor:
+    """Bounded planar-prior penalty (N, H, W) of candidates depth (N, H, W), normal (N, 3, H, W):
+    weight * (1 - exp(-(dd^2 + da^2) / 2)) with dd the depth difference relative to the prior
+    depth over PRIOR_SIGMA_REL_DEPTH and da the normal angle over PRIOR_SIGMA_NORMAL_DEG; 0 where
+    the pixel has no prior. weight: planar_prior_weight, scaled by S_max / 2 for ncc."""
+    d_p, n_p, mask = ctx.prior
+    o = ctx.options
+    wgt = o.planar_prior_weight * (o.score_max / 2.0 if o.scorer == "ncc" else 1.0)
+    dd = (depth - d_p[None]) / (PRIOR_SIGMA_REL_DEPTH * d_p.clamp_min(1e-6))[None]
+    ang = torch.acos((normal * n_p[None]).sum(1).clamp(-1.0, 1.0))
+    da = ang / math.radians(PRIOR_SIGMA_NORMAL_DEG)
+    pen = wgt * (1.0 - torch.exp(-0.5 * (dd * dd + da * da)))
+    return pen * mask[None]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -506,6 +731,53 @@ def select_views(
     return ViewSelection(visibility=vis, selected=selected, log_prob=log_prob)
 
 
+#: joint view selection (ACMH): a source matches a hypothesis well when its 1 - NCC is below
+#: JOINT_GOOD_COST * exp(-t^2 / JOINT_GOOD_DECAY) at iteration t, badly when above JOINT_BAD_COST;
+#: a source is kept when more than JOINT_MIN_GOOD hypotheses match well and fewer than
+#: JOINT_MAX_BAD badly; its weight is the mean of exp(-c^2 / (2 JOINT_SIGMA^2)) over the good ones
+JOINT_GOOD_COST = 0.8
+JOINT_GOOD_DECAY = 90.0
+JOINT_BAD_COST = 1.2
+JOINT_MIN_GOOD = 2
+JOINT_MAX_BAD = 3
+JOINT_SIGMA = 0.3
+#: weight factor (1 + JOINT_PRIOR) of a source the previous iteration selected
+JOINT_PRIOR = 0.5
+
+
+def joint_view_selection(
+    ctx: StageContext, pho_hyp: Tensor, iteration: int, fallback: ViewSelection,
+    prev_visibility: Tensor | None = None,
+) -> ViewSelection:
+    """Multi-hypothesis joint view selection (ACMH) of the ncc scorer.
+
+    pho_hyp (S, M, H, W): photometric log-disbelief of M hypotheses (the current plane and the
+    propagated ones) on every source. Sources are kept and weighted per the JOINT_* constants; a
+    source with visibility > 0 in prev_visibility (S, H, W) gets its weight times 1 + JOINT_PRIOR.
+    The k = num_selected_views heaviest kept sources are selected, their weights normalised;
+    pixels where no source is kept use `fallback` (the current-plane selection).
+    """
+    o = ctx.options
+    S = ctx.num_sources
+    k = min(o.num_selected_views, S)
+    c = pho_hyp * (2.0 / o.score_max)
+    good = c < JOINT_GOOD_COST * math.exp(-(iteration**2) / JOINT_GOOD_DECAY)
+    n_good = good.sum(dim=1)
+    n_bad = (c > JOINT_BAD_COST).sum(dim=1)
+    w = (torch.exp(-(c**2) / (2 * JOINT_SIGMA**2)) * good).sum(dim=1) / n_good.clamp_min(1)
+    w = torch.where((n_good > JOINT_MIN_GOOD) & (n_bad < JOINT_MAX_BAD), w, torch.zeros_like(w))
+    if prev_visibility is not None:
+        w = w * (1.0 + JOINT_PRIOR * (prev_visibility > 0).to(w.dtype))
+    top = torch.topk(w, k, dim=0)
+    sel_mask = torch.zeros_like(w, dtype=torch.bool).scatter(0, top.indices, True) & (w > 0)
+    wk = w * sel_mask
+    total = wk.sum(0, keepdim=True)
+    any_kept = total[0] > 0
+    vis = torch.where(any_kept[None], wk / total.clamp_min(1e-12), fallback.visibility)
+    selected = torch.where(any_kept[None], top.indices, fallback.selected)
+    return ViewSelection(visibility=vis, selected=selected)
+
+
 def _argmin0(x: Tensor) -> Tensor:
     """argmin over dim 0 (first minimum on ties) via torch.min, which on CPU is ~10x faster
     than torch.argmin over a leading dimension (measured on (17, 180, 270) float32)."""
@@ -560,6 +832,7 @@ def patchmatch_iteration(
     generator: torch.Generator | None = None,
     sample: bool = False,
     epsilon: float = 0.0,
+    prev_visibility: Tensor | None = None,
 ) -> IterationResult:
     """One PatchMatch iteration: view selection, propagation, scoring, selection.
 
@@ -567,12 +840,16 @@ def patchmatch_iteration(
     the perturbation size). sample=False: argmin selection (inference). sample=True (training):
     views by Gumbel top-k from the view logits, candidate by epsilon-greedy over
     softmax(-score / CANDIDATE_TEMPERATURE) (sampled with probability `epsilon`, else argmin);
-    log-probabilities returned.
+    log-probabilities returned. prev_visibility (S, H, W): the previous iteration's view weights,
+    the prior of view_selection 'joint' (inference only; training keeps the per-plane selection).
     Scores: S = sum_i v_i (S_pho_i + w min(E_i, G_max)) (paper Eq. 5, w = resolved geometric
     weight; the geometric part only when the context has previous-stage source depths).
     """
     o = ctx.options
-    cd, cn = propose_candidates(ctx, depth, normal, iteration, generator)
+    checker = o.propagation == "checkerboard"
+    joint = o.view_selection == "joint" and o.scorer == "ncc" and not sample
+    if not checker:
+        cd, cn = propose_candidates(ctx, depth, normal, iteration, generator)
     weights = ctx.support
     Q = ctx.offsets.shape[0]
     slots = None
@@ -585,16 +862,41 @@ def patchmatch_iteration(
     # View selection needs the current plane on every source; the other candidates are scored
     # on the k selected views only (the others get zero visibility, so scoring them would be
     # wasted work: (S - k) / S of the warps, and for the learned scorer of its MLP too).
-    pho0, corr0 = photometric_scores(ctx, cd[:1], cn[:1], weights, need_corr=o.scorer == "learned", slots=slots)
+    cur_d = depth.clamp(*ctx.depth_range)[None]
+    pho0, corr0 = photometric_scores(ctx, cur_d, normal[None], weights, need_corr=o.scorer == "learned", slots=slots)
     sel = select_views(ctx, pho0[:, 0], corr0, depth, normal, sample=sample, generator=generator)
-    pho_rest, _ = photometric_scores(ctx, cd[1:], cn[1:], weights, selected=sel.selected, slots=slots)
-    pho_sel = torch.cat([pho0[:, 0].gather(0, sel.selected)[:, None], pho_rest], dim=1)  # k x N x H x W
+    vis_sel = sel.visibility.gather(0, sel.selected)  # k x H x W
+    pho0_sel = pho0[:, 0].gather(0, sel.selected)[:, None]  # k x 1 x H x W
+    if checker:
+        # the sampling regions rank the neighbours by the current planes' own aggregated cost
+        geo0 = geometric_errors(ctx, cur_d, sel.selected)
+        total0 = pho0_sel if geo0 is None else pho0_sel + geometric_weight(o) * geo0
+        cost0 = (vis_sel[:, None] * total0).sum(dim=0)[0]
+        cd, cn = propose_candidates(ctx, depth, normal, iteration, generator, cost=cost0)
+    if joint:
+        # propagated planes on every source, then the views from all hypotheses
+        P = num_candidates(o) - 1 - (NUM_PERTURBED if o.refinement == "paired" else NUM_PERTURBED_SEPARATE)
+        pho_prop, _ = photometric_scores(ctx, cd[1 : P + 1], cn[1 : P + 1], weights, slots=slots)
+        sel = joint_view_selection(ctx, torch.cat([pho0, pho_prop], dim=1), iteration, sel, prev_visibility)
+        vis_sel = sel.visibility.gather(0, sel.selected)
+        pho_pert, _ = photometric_scores(ctx, cd[P + 1 :], cn[P + 1 :], weights, selected=sel.selected, slots=slots)
+        pho_sel = torch.cat([_gather_views(torch.cat([pho0, pho_prop], dim=1), sel.selected), pho_pert], dim=1)
+        if checker and geo0 is not None:
+            geo0 = geometric_errors(ctx, cur_d, sel.selected)
+    else:
+        pho_rest, _ = photometric_scores(ctx, cd[1:], cn[1:], weights, selected=sel.selected, slots=slots)
+        pho_sel = torch.cat([pho0_sel, pho_rest], dim=1)  # k x N x H x W
     total = pho_sel
-    geo = geometric_errors(ctx, cd, sel.selected)  # k x N x H x W
+    if checker:
+        geo_rest = geometric_errors(ctx, cd[1:], sel.selected)
+        geo = None if geo0 is None else torch.cat([geo0, geo_rest], dim=1)
+    else:
+        geo = geometric_errors(ctx, cd, sel.selected)  # k x N x H x W
     if geo is not None:
         total = total + geometric_weight(o) * geo
-    vis_sel = sel.visibility.gather(0, sel.selected)  # k x H x W
     score = (vis_sel[:, None] * total).sum(dim=0)  # N x H x W
+    if ctx.prior is not None:
+        score = score + prior_penalty(ctx, cd, cn)
     cand_lp = None
     if sample:
         logp = torch.log_softmax(-score / CANDIDATE_TEMPERATURE, dim=0)
@@ -650,6 +952,8 @@ def run_stage(
         generator = stage_generator(options, problem.stage, dev, problem.extra.get("view", 0))
     with torch.no_grad():
         ctx = build_context(options, problem, model)
+        if options.planar_prior and problem.stage > 0 and problem.prev_ref is not None:
+            ctx.prior = planar_prior(ctx, problem.prev_ref)
         if problem.stage == 0 or problem.prev_ref is None:
             depth, normal = init_planes(ctx, generator)
         else:
@@ -657,7 +961,8 @@ def run_stage(
         n_iter = options.iterations_per_scale[problem.stage]
         res = None
         for it in range(n_iter):
-            res = patchmatch_iteration(ctx, depth, normal, it, generator)
+            res = patchmatch_iteration(ctx, depth, normal, it, generator,
+                                       prev_visibility=None if res is None else res.visibility)
             depth, normal = res.depth, res.normal
         return StageMaps(
             depth=depth.float().contiguous(),
