@@ -383,6 +383,24 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
         "fusion": {"upsample_median": True},
     },
+    # ncc with a final stage at the working resolution (issue 11): stages 1/8, 1/4, 1/2, 1 with
+    # 8/3/1/1 iterations, ACMH-style adaptive checkerboard propagation, separate random
+    # refinement and joint bilateral plane upsampling between stages. hololens_000_dev frames 19,
+    # 84, 159 (docs/results.md): 46.0 % within 5 cm and 66.7 % within 10 cm against 43.2 / 63.9
+    # for the default, AbsRel 0.084 against 0.087. Its finest maps have the working size (four
+    # times the pixels of the default's 1/2), so fusion and the store hold 4x as much per view.
+    "full": {
+        "patchmatch": {
+            "scales": (0.125, 0.25, 0.5, 1.0),
+            "iterations_per_scale": (8, 3, 1, 1),
+            "scorer": "ncc",
+            "num_selected_views": 3,
+            "geometric_consistency": True,
+            "propagation": "checkerboard",
+            "refinement": "separate",
+            "upsampling": "bilateral",
+        },
+    },
     # Paper high-resolution setting: 3200 px longest side (ETH3D 3200x2112).
     "hr": {
         "num_source_views": 10,

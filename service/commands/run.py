@@ -18,7 +18,7 @@ import threading
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", help="job spec file (.yaml, .yml or .json)")
     parser.add_argument("--preset", metavar="NAME",
-                        help="named preset (fast, quality, paper, hr) filling the fields the spec leaves out; the spec's own fields win")
+                        help="named preset (fast, quality, full, paper, hr) filling the fields the spec leaves out; the spec's own fields win")
     parser.add_argument("--overwrite", action="store_true",
                         help="recompute outputs that are already complete in the store")
     parser.add_argument("--address", metavar="ADDR",

@@ -51,7 +51,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.epilog = STATUS_EXIT_HELP.replace("exit codes:", "exit codes with --wait:", 1)
     parser.add_argument("spec", help="job spec file (.yaml, .yml or .json)")
     add_address(parser)
-    parser.add_argument("--preset", metavar="NAME", help="named preset (fast, quality, paper, hr) filling the fields the spec leaves out; the spec's own fields win")
+    parser.add_argument("--preset", metavar="NAME", help="named preset (fast, quality, full, paper, hr) filling the fields the spec leaves out; the spec's own fields win")
     parser.add_argument("--overwrite", action="store_true",
                         help="recompute outputs that are already complete in the store")
     parser.add_argument("--job-id", metavar="ID", help="submission id to use (default: Ray picks)")
