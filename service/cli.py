@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "inspect": "summarise the contents of a job store",
     "spec": "print the job spec JSON schema, presets or a template",
     "export": "export maps and point clouds from a job store",
+    "mesh": "mesh a job's fused cloud (screened Poisson) into a PLY/OBJ",
     "eval": "evaluate depth maps or point clouds against ground truth",
     "train": "train the learned scorer",
     "serve": "start the REST trigger (FastAPI)",

@@ -129,7 +129,7 @@ def run_job(
         any task, with {'counts': tasks per group, 'skipped': complete ones per group} (the
         REST API shows them while the job is 'starting').
 
-    Summary keys: state, store, ply, run_id, timings (seconds per group and total), computed
+    Summary keys: state, store, ply, mesh (path, or None when spec.mesh.enabled is false), run_id, timings (seconds per group and total), computed
     and skipped (task counts per group), counts (totals per group), warnings (list of str: a
     fused cloud with no points or under 1 % of the reconstructed pixels, with the likely reason).
     Raises PatchflowInputError for bad input; task failures re-raise the task's exception
@@ -245,6 +245,13 @@ def run_job(
                 bars.close()
                 if drained:
                     dag.clear_cancel(store_path, run_id)
+        if spec.mesh.enabled:  # the job ends with a mesh (service/mesh_step.py), in the driver
+            from service.mesh_step import mesh_step
+
+            t_mesh = time.perf_counter()
+            results["mesh"] = mesh_step(store, spec.mesh, overwrite=overwrite)
+            group_end["mesh"] = time.perf_counter()
+            log.info("mesh written in %.1f s: %s", group_end["mesh"] - t_mesh, results["mesh"].get("mesh"))
         state = "done"
         ply = (results.get("ply") or {}).get("ply")
         timings = {g: round(group_end[g] - t_graph, 3) for g in group_end}
@@ -261,6 +268,7 @@ def run_job(
             "run_id": run_id,
             "store": store_path,
             "ply": ply,
+            "mesh": (results.get("mesh") or {}).get("mesh"),
             "num_views": imported["num_views"],
             "ref_views": list(plan.stage_views[-1]),
             "timings": timings,

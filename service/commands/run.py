@@ -48,6 +48,8 @@ def print_summary(summary: dict, as_json: bool = False) -> None:
     print(f"  store: {summary.get('store')}")
     if summary.get("ply"):
         print(f"  point cloud: {summary['ply']}")
+    if summary.get("mesh"):
+        print(f"  mesh: {summary['mesh']}")
     for w in summary.get("warnings") or []:
         print(f"  warning: {w}")
 
