@@ -2,6 +2,9 @@
 
 Cloud (ETH3D-style accuracy / completeness / F1 at each threshold, scene units):
   patchflow eval --cloud fused.ply --gt-cloud gt.ply --thresholds 0.02,0.05 --json out.json
+Either side may be a mesh (a PLY/OBJ/OFF/STL with faces): it is sampled uniformly over its area
+(--mesh-samples points, default as many as the other side has, at least 100000):
+  patchflow eval --cloud job.mesh.ply --gt-cloud gt.ply
 Depth maps, matched by file stem (.npy, .pfm, COLMAP .bin, 16-bit .png); a ground-truth pixel
 without a prediction counts as a miss; predictions are resized (nearest) to the gt grid:
   patchflow eval --depth-dir export/depth --gt-depth-dir scene/depth_gt --gt-scale 0.001
@@ -27,8 +30,13 @@ DEPTH_EXTS = (".npy", ".pfm", ".bin", ".png", ".tif", ".tiff", ".exr")
 
 def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("point cloud")
-    g.add_argument("--cloud", help="reconstructed cloud (.ply, or .npy (M, 3))")
-    g.add_argument("--gt-cloud", help="ground-truth cloud (.ply, .pcd, .xyz via Open3D, or .npy)")
+    g.add_argument("--cloud", help="reconstructed cloud (.ply, or .npy (M, 3)); a mesh file (PLY/OBJ with "
+                   "faces) is sampled uniformly over its area")
+    g.add_argument("--gt-cloud", help="ground-truth cloud (.ply, .pcd, .xyz via Open3D, or .npy), or a mesh "
+                   "(PLY/OBJ/OFF/STL with faces, sampled uniformly)")
+    g.add_argument("--mesh-samples", type=int, default=0,
+                   help="points sampled on a mesh given as --cloud/--gt-cloud (0: as many as the other "
+                   "side has points, at least 100000)")
     g.add_argument("--thresholds", default="0.02,0.05", help="distance thresholds, scene units (default 0.02,0.05)")
     g.add_argument("--max-points", type=int, default=0,
                    help="randomly keep at most this many points of each cloud (0: all)")
@@ -59,6 +67,53 @@ def _floats(text: str, field: str) -> list[float]:
     if any(v <= 0 for v in vals):
         raise PatchflowInputError(f"thresholds must be positive, got {text!r}", field=field)
     return vals
+
+
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb", ".gltf")
+
+
+def mesh_faces(path: Path) -> int:
+    """Number of faces a mesh file declares (PLY: header only; others: read through Open3D);
+    0 for point clouds."""
+    suf = path.suffix.lower()
+    if suf not in MESH_SUFFIXES:
+        return 0
+    if suf == ".ply":
+        with open(path, "rb") as fh:
+            for _ in range(512):
+                line = fh.readline().decode("ascii", "replace").strip()
+                if not line or line == "end_header":
+                    break
+                if line.startswith("element face"):
+                    try:
+                        return int(line.split()[2])
+                    except (IndexError, ValueError):
+                        return 0
+        return 0
+    from storage.mesh_io import read_mesh
+
+    try:
+        return len(read_mesh(path)[1])
+    except ValueError:
+        return 0
+
+
+def read_points(path: str | Path, field: str, mesh_samples: int) -> tuple[np.ndarray, bool]:
+    """(points (M, 3) float64, is_mesh): a cloud's points, or `mesh_samples` points sampled
+    uniformly over a mesh's area (seed 0)."""
+    path = Path(path)
+    if not path.is_file():
+        raise PatchflowInputError("file not found", path=str(path), field=field)
+    if mesh_faces(path) > 0:
+        from pipeline.meshing import sample_mesh
+        from storage.mesh_io import read_mesh
+
+        try:
+            v, f = read_mesh(path)
+            return sample_mesh(v, f, mesh_samples, seed=0), True
+        except ValueError as err:
+            raise PatchflowInputError(f"cannot sample this mesh: {err}", path=str(path), field=field) from None
+    return read_cloud(path, field), False
 
 
 def read_cloud(path: str | Path, field: str) -> np.ndarray:
@@ -163,8 +218,17 @@ def eval_depth(args, depth_dir: str | Path | None = None) -> dict:
 def eval_cloud(args) -> dict:
     from pipeline.evaluation import cloud_metrics
 
-    pred = read_cloud(args.cloud, "--cloud")
-    gt = read_cloud(args.gt_cloud, "--gt-cloud")
+    n_samples = int(getattr(args, "mesh_samples", 0) or 0)
+    pred_is_mesh = mesh_faces(Path(args.cloud)) > 0 if Path(args.cloud).is_file() else False
+    gt_is_mesh = mesh_faces(Path(args.gt_cloud)) > 0 if Path(args.gt_cloud).is_file() else False
+    if n_samples <= 0:  # a mesh gets as many samples as the other side has points (>= 100k)
+        n_samples = 100_000
+        if pred_is_mesh and not gt_is_mesh:
+            n_samples = max(n_samples, len(read_cloud(args.gt_cloud, "--gt-cloud")))
+        elif gt_is_mesh and not pred_is_mesh:
+            n_samples = max(n_samples, len(read_cloud(args.cloud, "--cloud")))
+    pred, _ = read_points(args.cloud, "--cloud", n_samples)
+    gt, _ = read_points(args.gt_cloud, "--gt-cloud", n_samples)
     rng = np.random.default_rng(0)
     if args.max_points and len(pred) > args.max_points:
         pred = pred[rng.choice(len(pred), args.max_points, replace=False)]
