@@ -29,6 +29,7 @@ from .geometry import (
     random_normals,
     vec_norm,
 )
+from .masking import mask_source_scores, masked_support
 from .options import PatchMatchOptions
 from .scoring import (
     adaptive_support_slots,
@@ -179,6 +180,7 @@ class StageContext:
     K_src_map: list[Tensor | None] = field(default_factory=list)
     model: object = None
     prior: tuple[Tensor, Tensor, Tensor] | None = None
+    src_mask: Tensor | None = None  # S x Hs x Ws bool, True = may support a match (pipeline/masking.py)
     _propagation: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
     _stacked_maps: tuple | None = field(default=None, repr=False)
 
@@ -255,6 +257,11 @@ def build_context(options: PatchMatchOptions, problem: StageProblem, model=None)
         step = options.ncc_window_step_px if radius > 1 else options.support_dilation_px
         offsets = support_offsets(step, radius, device=dev)
         support = bilateral_weights(feat_ref, offsets, options.ncc_sigma_color, options.ncc_sigma_spatial_px)
+    support = masked_support(support, ref.mask, offsets)  # masked reference pixels never support
+    src_mask = None
+    if any(s.mask is not None for s in problem.sources):
+        src_mask = torch.stack([torch.ones(s.hw, dtype=torch.bool, device=dev) if s.mask is None
+                                else s.mask.to(dev).bool() for s in problem.sources])
     R = src_T_ref[:, :3, :3]
     t = src_T_ref[:, :3, 3]
     centres = -(R.transpose(1, 2) @ t.unsqueeze(-1)).squeeze(-1)  # S x 3, source centres (ref frame)
@@ -293,6 +300,7 @@ def build_context(options: PatchMatchOptions, problem: StageProblem, model=None)
         src_depth=src_depth,
         K_src_map=K_map,
         model=model,
+        src_mask=src_mask,
     )
 
 
@@ -599,7 +607,7 @@ def photometric_scores(
         else:
             fn = ncc_fn(dev, o.fused_kernel) if selected is None else ncc_selected_fn(dev, o.fused_kernel)
             ncc = fn(ctx.ref, ctx.src, depth, normal, *geo, weights, *sel)
-        return ncc_to_score(ncc, o.score_max), None
+        return mask_source_scores(ctx, ncc_to_score(ncc, o.score_max), depth, selected), None
     model = ctx.model
     grad = torch.is_grad_enabled() and (
         weights.requires_grad or ctx.ref.requires_grad or ctx.src.requires_grad
@@ -610,7 +618,7 @@ def photometric_scores(
     else:
         fn = correlation_selected_fn(dev, o.fused_kernel, needs_grad=grad)
     corr = fn(ctx.ref, ctx.src, depth, normal, *geo, weights, model.num_groups, *sel)
-    score = learned_score(model, corr)
+    score = mask_source_scores(ctx, learned_score(model, corr), depth, selected)
     return score, (corr[:, 0] if need_corr else None)
 
 

@@ -28,6 +28,8 @@ class ViewTensors:
     cam_T_world: (4, 4) float32 world-to-camera.
     features: (C, H, W) float32 learned features at this resolution, or None (ncc scorer).
     coplanarity: (9, H, W) float32 supporting-pixel weights (row-major 3x3, centre at 4), or None.
+    mask: (H, W) bool pixels to reconstruct / that may support a match (True), or None = all
+        (see pipeline/masking.py).
     """
 
     image: torch.Tensor
@@ -35,6 +37,7 @@ class ViewTensors:
     cam_T_world: torch.Tensor
     features: torch.Tensor | None = None
     coplanarity: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
 
     @property
     def hw(self) -> tuple[int, int]:

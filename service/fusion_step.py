@@ -122,6 +122,9 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
     score_max = float(spec.patchmatch.score_max)
     max_src = max((len(plan_sources.get(v, [])) for v in views), default=0)
     get_image = _ImageCache(store, capacity=max_src + 2)
+    from service.masks import filter_fused, roi_of_store
+
+    box = roi_of_store(store)  # region of interest resolved at import (None without one)
     pts, nrm, col = [], [], []
     pixels = 0
     used: dict[str, list[int]] = {}
@@ -145,9 +148,11 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
                    "min_cost_confidence": opts.min_cost_confidence, "run_id": run_id or ""},
             overwrite=True,
         )
-        pts.append(fv.points)
-        nrm.append(fv.normals)
-        col.append(fv.colors)
+        # masks / ROI (service/masks.py): no point from a masked pixel or outside the box
+        p, n, c = filter_fused(fv.points, fv.normals, fv.colors, meta, v, store.read_mask(v), box)
+        pts.append(p)
+        nrm.append(n)
+        col.append(c)
     if pts:
         points, normals, colors = np.concatenate(pts), np.concatenate(nrm), np.concatenate(col)
     else:

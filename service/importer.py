@@ -16,6 +16,7 @@ import numpy as np
 
 from pipeline.types import SceneMeta
 from service.errors import PatchflowInputError
+from service.masks import apply_roi_to_meta, prepare_view_masks, resolve_scene_roi, scene_extent_attrs
 from service.scene import LoadedScene, load_working_image, read_scene, verify_image_decodes
 from service.spec import JobSpec
 
@@ -50,7 +51,13 @@ def import_scene(spec: JobSpec, store, overwrite: bool = False, progress: bool =
     """
     t0 = time.perf_counter()
     scene: LoadedScene = read_scene(spec)
-    meta = scene.meta
+    # Region of interest and masks (service/masks.py): the box is resolved and the depth
+    # ranges clipped before anything is written; every mask file is read and checked here too.
+    box = resolve_scene_roi(spec, scene.meta)
+    meta = apply_roi_to_meta(scene.meta, box)
+    scene.meta = meta
+    view_masks = prepare_view_masks(spec, scene, meta, box)
+    scene_attrs = {"step": "import", **scene_extent_attrs(spec, box, view_masks)}
     N = meta.num_views
 
     rewrite_all = overwrite
@@ -84,7 +91,9 @@ def import_scene(spec: JobSpec, store, overwrite: bool = False, progress: bool =
     t_check = time.perf_counter() - t0
 
     # Write pass.
-    store.write_scene(meta, attrs={"step": "import"}, overwrite=overwrite)
+    store.write_scene(meta, attrs=scene_attrs, overwrite=overwrite)
+    for v, m in (view_masks or {}).items():
+        store.write_mask(v, m, attrs={"step": "import"}, overwrite=overwrite)
     bar = None
     if progress:
         from tqdm import tqdm

@@ -16,8 +16,11 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator
 
+from pipeline.meshing import MeshOptions
 from pipeline.options import FusionOptions, PatchMatchOptions
+from pipeline.roi import RoiOptions
 from service.errors import PatchflowInputError
+from service.masks import MaskOptions
 
 __all__ = [
     "ColmapSource",
@@ -294,6 +297,18 @@ class JobSpec(_Frozen):
         default_factory=PartitionSpec,
         description="Scene partitioning (unset: one partition).",
     )
+    masks: MaskOptions | None = Field(
+        None, description="Per-image masks (COLMAP convention `<image name>.png`, 0 = ignore): "
+        "masked pixels get no depth, never support a match and give no points; unset uses every pixel.",
+    )
+    roi: RoiOptions | None = Field(
+        None, description="Region of interest in world units: `auto` (percentile box of the sparse "
+        "points), {min_xyz, max_xyz} or {center_xyz, half_extent_xyz, box_R_world}. Depth ranges are "
+        "clipped to it, pixels whose ray misses it are skipped, fusion drops points outside.",
+    )
+    mesh: MeshOptions = Field(
+        default_factory=MeshOptions, description="Screened Poisson mesh of the fused cloud (enabled: false = none)."
+    )
     output: OutputSpec = Field(..., description="Output store.")
     compute: Compute = Field(
         default_factory=LocalCompute,
@@ -567,6 +582,12 @@ def _resolve_paths(d: dict, base_dir: Path) -> dict:
         if not p.is_absolute():
             p = base_dir / p
         d["scene"] = {**scene, "path": str(p.resolve())}
+    masks = d.get("masks")
+    if isinstance(masks, dict) and isinstance(masks.get("path"), str) and masks["path"].strip():
+        p = Path(masks["path"]).expanduser()
+        if not p.is_absolute():
+            p = base_dir / p
+        d["masks"] = {**masks, "path": str(p.resolve())}
     out = d.get("output")
     if isinstance(out, dict) and isinstance(out.get("store"), str) and path_problem(out["store"]) is None:
         s = out["store"]
@@ -685,18 +706,24 @@ _RESULT_FIELDS = (
     "depth_range",
     "patchmatch",
     "fusion",
+    "masks",
+    "roi",
 )
 
 
 def spec_hash(spec: JobSpec) -> str:
     """Stable hex SHA-256 of the canonical JSON of the parts that determine results.
 
-    Name, output and compute are left out: a job renamed or moved to another cluster is the
-    same job; a different scene, view choice, size or option is not.
+    Name, output, compute and mesh are left out: a job renamed or moved to another cluster,
+    or meshed differently, is the same job; a different scene, view choice, size, option,
+    mask or region of interest is not.
     """
     data = spec.model_dump(mode="json", include=set(_RESULT_FIELDS))
     if spec.partition.max_views > 0:  # the fused parts follow the partitions (not `only`)
         data["partition"] = {"max_views": spec.partition.max_views,
                              "overlap_rings": spec.partition.overlap_rings}
+    for optional in ("masks", "roi"):  # unset: the hash of a spec from before these fields
+        if data.get(optional) is None:
+            data.pop(optional, None)
     canon = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canon.encode("utf-8")).hexdigest()

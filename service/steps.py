@@ -296,7 +296,8 @@ def stage_step(
         return out
     import torch
 
-    from pipeline.patchmatch import make_view_tensors, run_stage
+    from pipeline.masking import computed_pixels, run_stage_masked, stage_mask
+    from pipeline.patchmatch import make_view_tensors
     from pipeline.types import StageProblem
 
     t0 = time.perf_counter()
@@ -319,7 +320,7 @@ def stage_step(
         if learned:
             feats = _as_tensor(store.read_features(s_idx, j), device, torch.float32)
             cop = _as_tensor(store.read_coplanarity(s_idx, j), device, torch.float32)
-        return make_view_tensors(
+        vt = make_view_tensors(
             store.read_image(j),
             np.asarray(meta.K[j]),
             np.asarray(meta.cam_T_world[j]),
@@ -328,6 +329,10 @@ def stage_step(
             coplanarity=cop,
             device=device,
         )
+        mask = store.read_mask(j)  # masks / ROI (service/masks.py); None when the job has none
+        if mask is not None:
+            vt.mask = stage_mask(mask, vt.hw, device)
+        return vt
 
     prev_ref = prev_sources = None
     if stage > 0:
@@ -350,9 +355,12 @@ def stage_step(
     generator.manual_seed(seed)
     model = get_model(device) if learned else None
     with torch.no_grad():
-        maps = run_stage(opts, problem, model=model, generator=generator)
+        maps = run_stage_masked(opts, problem, model=model, generator=generator)
     seconds = time.perf_counter() - t0
     extra = {**_kernel_record(opts, device), **(extra or {})}
+    if problem.ref.mask is not None:  # masks / ROI: how much of the view was reconstructed
+        extra["pixels_computed"] = computed_pixels(problem.ref.mask, problem.ref.hw)
+        extra["pixels_unmasked"] = int(problem.ref.mask.sum())
     if learned:
         extra["model_loads"] = model_loads(device)
     record = task_record(run_id, seconds=seconds, seed=seed, device=device, **(extra or {}))

@@ -9,6 +9,7 @@ Layout (view index `v` as `v%05d`, scale index `s<i>`, stage `stage<k>`, part `p
     job.zarr/                          attrs: format, format_version, patchflow_version,
                                               job_json, spec_hash, state, state_at
       scene/images/v00000              uint8   (H, W, 3) RGB          chunks <= (512, 512, 3)
+      scene/masks/v00000               uint8   (H, W) 1 = reconstruct (only with masks / a ROI)
       scene/cameras/                   group;  attrs: names, has_points3d, done marker
         K                              float64 (N, 3, 3)  working resolution, (0,0) centre
         cam_T_world                    float64 (N, 4, 4)  world-to-camera
@@ -801,6 +802,40 @@ class JobStore:
     def image_done(self, view: int) -> bool:
         return self._is_done(f"scene/images/{_vkey(view)}")
 
+    # ------------------------------------------------------------------ masks
+    def write_mask(
+        self, view: int, mask: np.ndarray, *, attrs: dict | None = None, overwrite: bool = False
+    ) -> bool:
+        """Store a working-size pixel mask (True / 1 = reconstruct, 0 = skip), (H, W) bool or uint8."""
+        attrs = _check_attrs(attrs)
+        self._check_view(view)
+        m = _to_numpy(mask, "mask")
+        if m.ndim != 2:
+            raise ValueError(f"mask of view {view}: expected (H, W), got {m.shape}")
+        light = self._scene_light()
+        if light is not None:
+            want = tuple(int(s) for s in light["sizes"][view])
+            if m.shape != want:
+                raise ValueError(f"mask of view {view}: shape {m.shape} != working size {want}")
+        key = f"scene/masks/{_vkey(view)}"
+        if not self._begin(key, overwrite):
+            return False
+        h, w = m.shape
+        chunks = (_chunk_len(h, IMAGE_CHUNK_PX), _chunk_len(w, IMAGE_CHUNK_PX))
+        arr = self._new_array(key, np.ascontiguousarray(m != 0, dtype=np.uint8), chunks)
+        self._mark_done(arr, attrs)
+        return True
+
+    def mask_done(self, view: int) -> bool:
+        return self._is_done(f"scene/masks/{_vkey(view)}")
+
+    def read_mask(self, view: int) -> np.ndarray | None:
+        """(H, W) bool working-size mask of `view` (True = reconstruct), None when the job has none."""
+        key = f"scene/masks/{_vkey(view)}"
+        if not self._is_done(key):
+            return None
+        return self._array(key)[...] != 0
+
     # ------------------------------------------------------------------ features
     def _write_chw(
         self, kind: str, scale_idx: int, view: int, arr: Any, channels: int | None, attrs: dict | None, overwrite: bool
@@ -1102,6 +1137,18 @@ def inspect_store(path: str | os.PathLike, max_views: int = 50) -> str:
         f"sources max, sparse points {pts}"
     )
     lines.append(f"images    {len(done['images'])}/{n} complete")
+    scene_marker = store.marker("scene") or {}
+    if scene_marker.get("roi"):
+        roi = scene_marker["roi"]
+        lo = roi.get("bounds_min", [])
+        hi = roi.get("bounds_max", [])
+        lines.append(f"roi       {roi.get('type', '?')}: {roi.get('describe', '')}")
+        if lo and hi:
+            lines.append(f"          world bounds ({', '.join(f'{x:.4g}' for x in lo)}) .. ({', '.join(f'{x:.4g}' for x in hi)})")
+    if scene_marker.get("masks"):
+        mk = scene_marker["masks"]
+        lines.append(f"masks     {mk.get('views', 0)} views, {100 * float(mk.get('kept_fraction', 1.0)):.1f} % of "
+                     f"pixels kept ({mk.get('source', '')})")
     for kind in ("features", "coplanarity"):
         for s, views in sorted(done[kind].items()):
             lines.append(f"{kind:<11s} s{s}: {len(views)}/{n} views  [{_fmt_list(views)}]")
