@@ -19,7 +19,7 @@ package under /docs-assets, so they render without network):
                                      cancelled), per-stage progress, timings, error, warnings,
                                      summary
   DELETE /jobs/{id}                  cancel (queued: at once; running: the worker stops it)
-  GET    /jobs/{id}/artifacts        PLY and depth previews (PNG)
+  GET    /jobs/{id}/artifacts        PLY, mesh (mesh.ply, when the spec's mesh.enabled) and depth previews (PNG)
   GET    /jobs/{id}/artifacts/{name} download one
   GET    /schema                     the JobSpec JSON schema
 """
@@ -654,6 +654,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
         scene = body.get("scene")
         if isinstance(scene, dict) and "path" in scene:
             body["scene"] = {**scene, "path": _confine(scene["path"], scene_root, "scene.path")}
+        masks = body.get("masks")
+        if isinstance(masks, dict) and "path" in masks:  # mask folders live with the scenes
+            body["masks"] = {**masks, "path": _confine(masks["path"], scene_root, "masks.path")}
         output = body.get("output")
         if output is None:
             name = body.get("name") if isinstance(body.get("name"), str) else "job"
@@ -749,6 +752,12 @@ def create_app(settings: ServerSettings) -> FastAPI:
             p = Path(ply).resolve()
             if p.is_file() and p.is_relative_to(store_root):
                 out[p.name if p.suffix == ".ply" else "cloud.ply"] = {
+                    "path": p, "media_type": "application/octet-stream", "size_bytes": p.stat().st_size}
+        mesh = summary.get("mesh")
+        if mesh:
+            p = Path(mesh).resolve()
+            if p.is_file() and p.is_relative_to(store_root):
+                out["mesh" + p.suffix] = {
                     "path": p, "media_type": "application/octet-stream", "size_bytes": p.stat().st_size}
         store_path = Path(job["store"])
         if (store_path / "zarr.json").is_file():
