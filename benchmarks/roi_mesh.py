@@ -10,7 +10,7 @@ Pictures: <images>/<key>_fused.png (orbit views + input camera 0, benchmarks/ren
 and <images>/<key>_mesh.png (the mesh's vertices shaded by their normals, same views).
 
     .venv/bin/python benchmarks/roi_mesh.py [--scenes temple,dtu24] [--work /tmp/patchflow_roi]
-        [--images docs/images] [--dtu-refs 8] [--dtu-max-size 800] [--mesh-depth 9]
+        [--images docs/images] [--dtu-refs 8] [--dtu-max-size 800] [--mesh-depth 9] [--preset none]
 """
 from __future__ import annotations
 
@@ -35,10 +35,14 @@ TEMPLE_BOX = (np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0.
 TEMPLE_MARGIN = 0.005
 
 
-def _spec(d: dict):
-    from service.spec import spec_from_dict
+PRESET = "none"
 
-    return spec_from_dict(d, source="<roi_mesh>")
+
+def _spec(d: dict):
+    from service.spec import apply_preset, spec_from_dict
+
+    spec = spec_from_dict(d, source="<roi_mesh>")
+    return spec if PRESET == "none" else apply_preset(spec, PRESET)
 
 
 def pixels(store, spec) -> tuple[int, int]:
@@ -179,8 +183,11 @@ def main(argv=None) -> int:
     ap.add_argument("--dtu-refs", type=int, default=8)
     ap.add_argument("--dtu-max-size", type=int, default=800)
     ap.add_argument("--mesh-depth", type=int, default=9)
+    ap.add_argument("--preset", default="none", help="none (spec defaults) or a preset name (fast, quality, ...)")
     ap.add_argument("--json", type=Path, help="also write the results here")
     args = ap.parse_args(argv)
+    global PRESET
+    PRESET = args.preset
     args.work = args.work.resolve()
     args.work.mkdir(parents=True, exist_ok=True)
     args.images.mkdir(parents=True, exist_ok=True)
