@@ -74,19 +74,23 @@ def final_stage(spec) -> int:
     return len(spec.patchmatch.scales) - 1
 
 
-def fusion_plan(spec, meta) -> tuple[dict[int, int], dict[int, list[int]]]:
+def fusion_plan(spec, meta, refs: Sequence[int] | None = None) -> tuple[dict[int, int], dict[int, list[int]]]:
     """(finest, sources) of a job: finest[v] = the finest stage at which view v gets maps (every
     view of `steps.needed_views`), sources[ref] = the views reference `ref` is fused against
-    (`pipeline.fusion.fusion_views` over the views with maps). Cameras only, so the DAG and the
-    fusion step agree."""
+    (`pipeline.fusion.fusion_views` over the views with maps), for every reference view of the
+    job or only `refs` (a fusion task plans its own views, so a job's fusion costs O(views), not
+    O(views^2)). Cameras only, so the DAG and the fusion step agree."""
     from service.steps import needed_views
 
+    stages = needed_views(meta, spec)
     finest: dict[int, int] = {}
-    for k, views in enumerate(needed_views(meta, spec)):
+    for k, views in enumerate(stages):
         for v in views:
             finest[int(v)] = k
     opts = fusion_options(spec)
-    refs = [int(v) for v in needed_views(meta, spec)[-1]]
+    if refs is None:
+        refs = stages[-1]
+    refs = [int(v) for v in refs]
     sources = {r: fusion_views(meta, r, finest, opts.max_fusion_views, opts.min_view_overlap) for r in refs}
     return finest, sources
 
@@ -117,7 +121,7 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
     stage = final_stage(spec)
     log.info("fusion part %d, views %s, stage %d, options:\n%s", part, views, stage, pprint.pformat(opts.model_dump()))
     meta = store.read_scene()
-    finest, plan_sources = fusion_plan(spec, meta)
+    finest, plan_sources = fusion_plan(spec, meta, refs=views)
     get_maps = finest_map_getter(store, finest)
     score_max = float(spec.patchmatch.score_max)
     max_src = max((len(plan_sources.get(v, [])) for v in views), default=0)

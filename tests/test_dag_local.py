@@ -346,6 +346,8 @@ def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, share
     assert len(ref_ids) == 10 and all(finest[v] == 2 for v in ref_ids)
     assert all(len(set(meta.sources(v)) & set(ref_ids)) < 2 for v in ref_ids)
     assert all(set(meta.sources(v)) <= set(sources[v]) for v in ref_ids)
+    # A fusion task plans only its own references, and gets what the whole job's plan says.
+    assert fusion_plan(spec, meta, refs=ref_ids[3:5]) == (finest, {v: sources[v] for v in ref_ids[3:5]})
     plan = dag.plan_job(spec, meta, store)
     fusion_deps = {t for p in range(len(plan.fusion_groups)) for t in dag.task_deps(plan)[dag.TaskId("fusion", -1, p)]}
     assert any(t.stage == 1 for t in fusion_deps)  # waits for sources' coarser (finest) stage
