@@ -12,7 +12,7 @@ Configs: ncc, ncc+gc (paper stages 1/8, 1/4, 1/2 with 8/3/3 iterations), ncc+gc+
 issue-11 ablations on top of ncc+gc (ncc+gc+checker: adaptive checkerboard propagation and
 separate refinement; ncc+gc+joint: joint view selection; ncc+gc+prior: planar prior;
 ncc+gc+bilateral: bilateral plane upsampling; ncc+gc+full: a final 1-iteration stage at the
-working resolution), default (PatchMatchOptions() as is), learned, learned+gc.
+working resolution), full (preset `full`), default (PatchMatchOptions() as is), learned, learned+gc.
 Timing: wall s/view and process CPU s/view (all threads), the latter steadier on a shared machine.
 
 Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc]
@@ -152,6 +152,10 @@ CONFIGS = {
     # a final stage at the working resolution
     "ncc+gc+full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
                         iterations_per_scale=(8, 3, 3, 1)),
+    # the engine settings of preset `full` (service/spec.py)
+    "full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
+                 iterations_per_scale=(8, 3, 1, 1), propagation="checkerboard", refinement="separate",
+                 upsampling="bilateral"),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)
     "default": dict(),
     "learned": dict(scorer="learned", geometric_consistency=False),
