@@ -17,6 +17,7 @@ Timing: wall s/view and process CPU s/view (all threads), the latter steadier on
 
 Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc]
        [--frames 19,34,...] [--set key=value ...] (PatchMatchOptions overrides, JSON values)
+       [--weights FILE] (learned configs: these weights instead of the shipped ones)
 Reads cameras with pycolmap (COLMAP (0.5, 0.5) pixel centres converted to (0, 0)); depth range
 per view = 1st/99th percentile of its sparse point depths x 0.75 / x 1.25.
 """
@@ -169,6 +170,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", default=",".join(str(f) for f in FRAMES))
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave)")
+    ap.add_argument("--weights", default="",
+                    help="learned configs use this weights file instead of the shipped one (e.g. a "
+                    "`patchflow train` or `patchflow adapt` result)")
     ap.add_argument("--json", default="", help="write results to this JSON file")
     ap.add_argument("--median-px", type=int, default=5,
                     help="also score nearest + this median filter, as fusion upsamples (<= 1: off)")
@@ -192,9 +196,9 @@ def main(argv=None) -> int:
         model = None
         if opts.scorer == "learned":
             try:
-                from pipeline.networks import load_pretrained
+                from pipeline.networks import load_pretrained, model_from_file
 
-                model = load_pretrained("cpu")
+                model = model_from_file(args.weights) if args.weights else load_pretrained("cpu")
             except Exception as e:  # noqa: BLE001
                 print(f"[{cfg}] skipped: no learned model ({e})")
                 continue

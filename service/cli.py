@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "mesh": "mesh a job's fused cloud (screened Poisson) into a PLY/OBJ",
     "eval": "evaluate depth maps or point clouds against ground truth",
     "train": "train the learned scorer",
+    "adapt": "fine-tune the learned scorer on one job's own images (self-supervised)",
     "serve": "start the REST trigger (FastAPI)",
 }
 

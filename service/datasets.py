@@ -437,8 +437,8 @@ class PseudoLabelSet:
         for v, frac in self.labelled.items():
             if frac < min_labelled_fraction:
                 continue
-            srcs = [j for j in meta.sources(v) if j in self.labelled or True][: self.num_sources]
-            srcs = [j for j in srcs if not _is_excluded(meta.names[j], names_x, nums_x)]
+            srcs = [j for j in meta.sources(v) if not _is_excluded(meta.names[j], names_x, nums_x)]
+            srcs = srcs[: self.num_sources]
             if srcs:
                 self.plan.append((v, srcs))
 
@@ -485,3 +485,166 @@ class PseudoLabelSet:
         dr = tuple(float(x) for x in self.meta.depth_ranges[ref])
         return PretrainSample(imgs[0], torch.stack(imgs[1:]), K[0], K[1:], T[0], T[1:], torch.from_numpy(d),
                               torch.from_numpy(n), sd, dr, tuple(self.meta.names[v] for v in views))
+
+
+class SyntheticPretrainSource:
+    """Synthetic scenes (`pipeline.train.SyntheticTrainingData`) as pre-training samples, with
+    the sources' exact depths for visibility labels. Rendered lazily at (height, width)."""
+
+    def __init__(self, seeds: list[int], height: int = 288, width: int = 384, num_sources: int = 6):
+        from pipeline.train import SyntheticTrainingData, TrainOptions
+
+        self.options = TrainOptions(height=height, width=width, num_sources=num_sources)
+        self.data = SyntheticTrainingData(self.options, seeds)
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def sample(self, step: int, seed: int = 0):
+        import torch
+
+        from pipeline.pretrain import from_train_sample
+        from pipeline.train import choose_sources, sample_from_arrays
+
+        o = self.options
+        rng = np.random.default_rng([int(seed), int(step), 47])
+        sc, pairs = self.data.scene(int(rng.integers(len(self.data))))
+        r = int(rng.integers(sc.num_views))
+        ranked = [int(j) for j in pairs[r] if j >= 0]
+        src = choose_sources(ranked, sc.num_views, r, rng, o.num_sources, o.best_pool, o.num_best)
+        ts = sample_from_arrays(sc.images, sc.K, sc.cam_T_world, sc.depth[r], sc.normal[r], [r] + src,
+                                tuple(sc.depth_ranges[r]))
+        sd = torch.from_numpy(np.ascontiguousarray(sc.depth[src], dtype=np.float32))
+        return from_train_sample(ts, sd, tuple(f"synthetic/{j}" for j in [r] + src))
+
+
+def parse_data_sources(items: list[str]) -> list[tuple[str, str, float]]:
+    """'synthetic[@W]', 'rgbd:PATH[@W]', 'pseudo:STORE[@W]' -> (kind, path, weight)."""
+    out = []
+    for k, item in enumerate(items):
+        text, weight = item, 1.0
+        if "@" in item:
+            text, w = item.rsplit("@", 1)
+            try:
+                weight = float(w)
+            except ValueError:
+                raise PatchflowInputError(f"'{item}': weight after @ must be a number", field=f"--pretrain-data[{k}]") from None
+            if not weight > 0:
+                raise PatchflowInputError(f"'{item}': weight must be > 0", field=f"--pretrain-data[{k}]")
+        kind, _, path = text.partition(":")
+        if kind not in ("synthetic", "rgbd", "pseudo"):
+            raise PatchflowInputError(f"'{item}': kind must be synthetic, rgbd:PATH or pseudo:STORE",
+                                      field=f"--pretrain-data[{k}]")
+        if kind != "synthetic" and not path:
+            raise PatchflowInputError(f"'{item}': {kind} needs a path ({kind}:PATH)", field=f"--pretrain-data[{k}]")
+        out.append((kind, path, weight))
+    return out
+
+
+def augment_photometric(sample, rng: np.random.Generator, strength: float = 1.0):
+    """Per-view gain, bias, per-channel colour and gamma changes, sensor noise and sometimes a
+    slight blur (real photos differ in exposure and sharpness between views)."""
+    import torch
+    import torch.nn.functional as F
+
+    if strength <= 0:
+        return sample
+
+    def one(img: "torch.Tensor") -> "torch.Tensor":
+        gain = float(rng.uniform(1 - 0.25 * strength, 1 + 0.25 * strength))
+        bias = float(rng.uniform(-0.06, 0.06) * strength)
+        col = torch.tensor(rng.uniform(1 - 0.06 * strength, 1 + 0.06 * strength, 3), dtype=img.dtype)[:, None, None]
+        gamma = float(rng.uniform(1 - 0.2 * strength, 1 + 0.2 * strength))
+        x = (img.clamp(0, 1) ** gamma) * gain * col + bias
+        if rng.random() < 0.3 * strength:
+            k = torch.tensor([0.25, 0.5, 0.25], dtype=img.dtype)
+            x = F.conv2d(F.pad(x[:, None], (1, 1, 1, 1), mode="replicate"), (k[:, None] * k[None, :])[None, None])[:, 0]
+        sigma = float(rng.uniform(0, 0.02 * strength))
+        g = torch.Generator()
+        g.manual_seed(int(rng.integers(1 << 31)))
+        x = x + torch.randn(x.shape, generator=g, dtype=x.dtype) * sigma
+        return x.clamp(0, 1)
+
+    from pipeline.pretrain import PretrainSample
+
+    return PretrainSample(one(sample.ref_image), torch.stack([one(s) for s in sample.src_images]), sample.K_ref,
+                          sample.K_src, sample.ref_T_world, sample.src_T_world, sample.depth, sample.normal,
+                          sample.src_depth, sample.depth_range, sample.names)
+
+
+class PretrainMixture:
+    """Weighted mixture of pre-training sources; `sample(step)` is a pure function of (seed,
+    step): it picks a source by weight, draws its sample, crops the reference to the crop size
+    and applies `augment_photometric`."""
+
+    def __init__(self, sources: list[tuple[str, object, float]], crop: tuple[int, int], seed: int = 0,
+                 augment: float = 1.0):
+        if not sources:
+            raise PatchflowInputError("no pre-training data", field="--pretrain-data")
+        self.sources = sources
+        w = np.array([s[2] for s in sources], dtype=np.float64)
+        self.p = w / w.sum()
+        self.crop = crop
+        self.seed = int(seed)
+        self.augment = float(augment)
+
+    def sample(self, step: int):
+        from pipeline.pretrain import random_crop
+
+        rng = np.random.default_rng([self.seed, int(step), 53])
+        i = int(rng.choice(len(self.sources), p=self.p))
+        smp = self.sources[i][1].sample(step, self.seed)
+        smp = random_crop(smp, self.crop[0], self.crop[1], rng)
+        return augment_photometric(smp, rng, self.augment), self.sources[i][0]
+
+
+def build_pretrain_sources(items: list[str], exclude=(), synthetic_seeds=(0, 1, 2, 3, 4, 5, 6, 7),
+                           synthetic_size=(288, 384), num_sources: int = 6) -> list[tuple[str, object, float]]:
+    """Open the sources of `parse_data_sources(items)`: (label, data set, weight)."""
+    out = []
+    for kind, path, w in parse_data_sources(items):
+        if kind == "synthetic":
+            out.append(("synthetic", SyntheticPretrainSource(list(synthetic_seeds), *synthetic_size, num_sources), w))
+        elif kind == "rgbd":
+            out.append((f"rgbd:{Path(path).name}", RgbdSequenceSet(path, exclude=exclude, num_sources=num_sources), w))
+        else:
+            out.append((f"pseudo:{Path(path).name}", PseudoLabelSet(path, num_sources=num_sources), w))
+    return out
+
+
+class RgbdTrainingData:
+    """`pipeline.train.TrainSample`s (all views one size) of an `RgbdSequenceSet` for the
+    REINFORCE stage: images area-resized to options.height x options.width, depth by nearest
+    neighbour (in the poses' units), normals from the resized depth (`smooth_normals`)."""
+
+    def __init__(self, data: RgbdSequenceSet, options):
+        self.data = data
+        self.options = options
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def sample(self, step: int):
+        import torch
+
+        from pipeline.train import TrainSample
+
+        o = self.options
+        ref, srcs = self.data.sample_views(step, o.seed)
+        views = [ref] + srcs[: o.num_sources]
+        h, w = o.height, o.width
+        imgs, Ks = [], []
+        for v in views:
+            img = _read_image(self.data.image_paths[v])
+            H, W = img.shape[:2]
+            imgs.append(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if h < H else cv2.INTER_LINEAR))
+            Ks.append(scale_intrinsics(self.data.meta.K[v], w / W, h / H))
+        d = cv2.resize(self.data.depth(ref), (w, h), interpolation=cv2.INTER_NEAREST)
+        K = torch.from_numpy(np.stack(Ks)).float()
+        dt = torch.from_numpy(d)
+        n = smooth_normals(dt, K[0], radius=1)
+        dt = torch.where(n.abs().sum(0) > 0, dt, torch.zeros_like(dt))
+        img_t = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float() / 255.0
+        T = torch.from_numpy(self.data.meta.cam_T_world[views]).float()
+        dr = tuple(float(x) for x in self.data.meta.depth_ranges[ref])
+        return TrainSample(img_t, K, T, dt, n, dr)

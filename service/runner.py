@@ -325,6 +325,9 @@ def _check_weights(spec: JobSpec) -> None:
     """The learned scorer needs the shipped weights; say so before any task starts."""
     if spec.patchmatch.scorer != "learned":
         return
+    if getattr(spec, "learned_weights", None) is not None:
+        steps.resolve_weights(spec)  # raises naming the missing file
+        return
     from pipeline import networks
 
     path = networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS

@@ -290,6 +290,13 @@ class JobSpec(_Frozen):
     patchmatch: PatchMatchOptions = Field(
         default_factory=PatchMatchOptions, description="PatchMatch inference options."
     )
+    learned_weights: str | None = Field(
+        None,
+        min_length=1,
+        description="Weights of scorer 'learned': unset = the shipped weights; 'adapted' = the "
+        "weights `patchflow adapt` wrote into this job's store (<output.store>/adapt/weights.pt); "
+        "or a path to a weights file (relative paths resolve against the spec file's folder).",
+    )
     fusion: FusionOptions = Field(
         default_factory=FusionOptions, description="Point cloud fusion options."
     )
@@ -596,6 +603,11 @@ def _resolve_paths(d: dict, base_dir: Path) -> dict:
             if not p.is_absolute():
                 p = base_dir / p
             d["output"] = {**out, "store": str(p.resolve())}
+    lw = d.get("learned_weights")
+    if isinstance(lw, str) and lw.strip() and lw != "adapted":
+        p = Path(lw).expanduser()
+        if not p.is_absolute():
+            d["learned_weights"] = str((base_dir / p).resolve())
     return d
 
 
@@ -708,6 +720,7 @@ _RESULT_FIELDS = (
     "fusion",
     "masks",
     "roi",
+    "learned_weights",
 )
 
 

@@ -102,15 +102,58 @@ def select_device(spec: JobSpec) -> str:
 _MODEL_LOADS: dict[str, int] = {}
 
 
-def get_model(device: str):
-    """The pretrained learned scorer, loaded once per process and device."""
-    with _LOCK:
-        model = _MODELS.get(device)
-        if model is None:
-            from pipeline.networks import load_pretrained
+ADAPTED_WEIGHTS = "adapted"
+"""`learned_weights` value naming the weights `patchflow adapt` wrote into the job store."""
 
-            model = load_pretrained(device=device)
-            _MODELS[device] = model
+
+def adapt_dir(store_path) -> "Path":
+    """Folder of `patchflow adapt` inside a job store: weights.pt, checkpoint.pt, log, labels."""
+    from pathlib import Path
+
+    return Path(store_path) / "adapt"
+
+
+def resolve_weights(spec: JobSpec):
+    """Path of the learned weights the spec selects, or None for the shipped ones. Raises
+    PatchflowInputError (field learned_weights) when the selected file does not exist."""
+    from pathlib import Path
+
+    from service.errors import PatchflowInputError
+
+    lw = getattr(spec, "learned_weights", None)
+    if lw is None:
+        return None
+    if lw == ADAPTED_WEIGHTS:
+        p = adapt_dir(spec.output.store) / "weights.pt"
+        if not p.is_file():
+            raise PatchflowInputError(
+                "no adapted weights in the job store: run `patchflow adapt` on this spec first",
+                path=str(p), field="learned_weights")
+        return p
+    p = Path(lw)
+    if not p.is_file():
+        raise PatchflowInputError("weights file does not exist", path=str(p), field="learned_weights")
+    return p
+
+
+def get_model(device: str, weights=None):
+    """The learned scorer, loaded once per process, device and weights file (None = shipped).
+    A weights file rewritten since it was loaded (a new `patchflow adapt`) is loaded again."""
+    import os
+
+    key = device if weights is None else f"{device}|{weights}|{os.stat(weights).st_mtime_ns}"
+    with _LOCK:
+        model = _MODELS.get(key)
+        if model is None:
+            if weights is None:
+                from pipeline.networks import load_pretrained
+
+                model = load_pretrained(device=device)
+            else:
+                from pipeline.networks import model_from_file
+
+                model = model_from_file(weights, device)
+            _MODELS[key] = model
             _MODEL_LOADS[device] = _MODEL_LOADS.get(device, 0) + 1
         return model
 
@@ -209,7 +252,7 @@ def features_step(
 
     t0 = time.perf_counter()
     device = select_device(spec)
-    model = get_model(device)
+    model = get_model(device, resolve_weights(spec))
     rgb = store.read_image(view)  # (H, W, 3) uint8
     x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device)
     x = x.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # 1 x 3 x H x W
@@ -353,7 +396,7 @@ def stage_step(
     seed = stage_seed(opts.seed, stage, view)
     generator = torch.Generator(device=device)
     generator.manual_seed(seed)
-    model = get_model(device) if learned else None
+    model = get_model(device, resolve_weights(spec)) if learned else None
     with torch.no_grad():
         maps = run_stage_masked(opts, problem, model=model, generator=generator)
     seconds = time.perf_counter() - t0

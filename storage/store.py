@@ -276,7 +276,8 @@ class _LocalFiles:
             target.unlink(missing_ok=True)
 
     def is_empty_or_missing(self) -> bool:
-        return not self.root.exists() or (self.root.is_dir() and not any(self.root.iterdir()))
+        """No store content: missing, empty, or only an `adapt/` folder (`patchflow adapt`)."""
+        return not self.root.exists() or (self.root.is_dir() and not any(x.name != "adapt" for x in self.root.iterdir()))
 
 
 class _FsspecFiles:
@@ -397,6 +398,7 @@ class JobStore:
         if not is_url(p) and p.exists() and not p.is_dir():
             raise StoreError("exists and is not a folder", path=p)
         probe = cls(p)
+        # `adapt/` (written by `patchflow adapt` before the job's first run) is no store content
         if not probe._files.is_empty_or_missing():
             store = cls.open(p)
             root = store._root_attrs()
@@ -425,9 +427,10 @@ class JobStore:
         if not is_url(p):
             p.mkdir(parents=True, exist_ok=True)
         store = cls(p)
+        keep = not is_url(p) and any(p.iterdir())  # an adapt/ folder: mode "w" would delete it
         zarr.open_group(
             store.zstore,
-            mode="w",
+            mode="a" if keep else "w",
             attributes={
                 "format": FORMAT,
                 "format_version": FORMAT_VERSION,

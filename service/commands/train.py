@@ -8,8 +8,18 @@ and exploration noise the uninterrupted run would have drawn (both are functions
 and the step). Writes OUT/weights.pt (loadable by `pipeline.networks.model_from_file`),
 OUT/log.jsonl (one line per step) and OUT/validation.json.
 
+Supervised pre-training (`--pretrain-steps N`, `pipeline/pretrain.py`) runs first when asked:
+candidate classification, view-selection and coplanarity supervision on random reference crops
+of real RGB-D sequences (`rgbd:PATH`, hololens layout), pseudo-labelled job stores
+(`pseudo:STORE`) and synthetic scenes, checkpointed in OUT/pretrain_checkpoint.pt with
+OUT/pretrain_log.jsonl, OUT/pretrain_validation.json and OUT/pretrain_weights.pt. The REINFORCE
+stage (`--steps`) then starts from those weights (or from `--init`).
+
 examples:
   patchflow train --out outputs/train --steps 400 --max-minutes 35
+  patchflow train --out outputs/real --pretrain-steps 3000 --pretrain-minutes 40 \
+      --pretrain-data rgbd:../shared/data/hololens_000_dev@0.5 --pretrain-data synthetic@0.2 \
+      --pretrain-data pseudo:out/temple.zarr@0.3 --steps 100 --max-minutes 10
   patchflow train --out outputs/bmvs --data /data/BlendedMVS --height 288 --width 384
   patchflow train --out outputs/train --steps 800      # continue the run above to 800 steps
 """
@@ -21,6 +31,8 @@ import os
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from service.errors import PatchflowInputError
 
@@ -48,7 +60,9 @@ def _int_list(text: str, field: str) -> list[int]:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder: checkpoint.pt, weights.pt, log.jsonl")
     parser.add_argument("--data", default="synthetic",
-                        help="'synthetic' (default) or an MVSNet-layout folder with depth maps (BlendedMVS)")
+                        help="REINFORCE data: 'synthetic' (default), rgbd:PATH (posed RGB-D sequence, hololens "
+                        "layout, --exclude applies; validation on synthetic --val-seeds) or an MVSNet-layout "
+                        "folder with depth maps (BlendedMVS)")
     parser.add_argument("--train-seeds", default="0-63", help="synthetic scene seeds to train on (default 0-63)")
     parser.add_argument("--val-seeds", default="1000-1003",
                         help="held-out synthetic scene seeds for validation (default 1000-1003)")
@@ -74,6 +88,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     parser.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     parser.add_argument("--export", default=None, help="also write the final weights to this path")
+    parser.add_argument("--init", default=None, metavar="WEIGHTS",
+                        help="start from these weights (a weights.pt) instead of a fresh model")
+    parser.add_argument("--pretrain-steps", type=int, default=0,
+                        help="supervised pre-training steps before REINFORCE (default 0: none)")
+    parser.add_argument("--pretrain-minutes", type=float, default=None,
+                        help="stop pre-training (resumably) after this much wall time in this invocation")
+    parser.add_argument("--pretrain-data", action="append", default=None, metavar="KIND[:PATH][@WEIGHT]",
+                        help="pre-training source, repeatable: synthetic, rgbd:PATH (images/, depth_gt/ in mm, "
+                        "COLMAP poses), pseudo:STORE (a job store reconstructed with the quality preset); "
+                        "@WEIGHT sets its share (default: synthetic only)")
+    parser.add_argument("--exclude", default="eval",
+                        help="frames never used by rgbd sources: 'eval' (benchmarks/depth_quality.py frames "
+                        "19,34,...,174 and 4 neighbours each side, default), 'none', or a list like 10-20,57")
+    parser.add_argument("--crop", default="288x384", help="pre-training reference crop HxW (default 288x384)")
+    parser.add_argument("--pretrain-lr", type=float, default=1e-3, help="pre-training Adam learning rate")
+    parser.add_argument("--pretrain-sources", type=int, default=4, help="source views per pre-training sample (default 4)")
+    parser.add_argument("--pretrain-pixels", type=int, default=512, help="ground-truth pixels drawn per scale")
+    parser.add_argument("--pretrain-val-every", type=int, default=100, help="pre-training steps between validations")
+    parser.add_argument("--pretrain-val", action="append", default=None, metavar="KIND[:PATH]",
+                        help="held-out pre-training validation source (same syntax; default: synthetic "
+                        "--val-seeds)")
     parser.add_argument("--compare-ncc", default=None, metavar="WEIGHTS",
                         help="no training: run the inference engine with these weights ('learned') and with "
                         "'ncc' on the held-out synthetic validation samples (--val-seeds, --val-samples, "
@@ -153,9 +188,14 @@ def main(args: argparse.Namespace) -> int:
         raise PatchflowInputError(f"'{args.iterations}' is not like 8,2,1", field="--iterations") from None
     if len(iters) != 3:
         raise PatchflowInputError("needs three values (1/8, 1/4, 1/2)", field="--iterations")
-    if args.steps < 1:
-        raise PatchflowInputError("must be >= 1", field="--steps")
+    if args.steps < 0 or (args.steps < 1 and args.pretrain_steps < 1):
+        raise PatchflowInputError("must be >= 1 (or 0 with --pretrain-steps)", field="--steps")
+    if args.init and not Path(args.init).is_file():
+        raise PatchflowInputError("weights file does not exist", path=str(args.init), field="--init")
     device = torch.device(args.device)
+    init_weights = run_pretraining(args, out, device) or (Path(args.init) if args.init else None)
+    if args.steps == 0:
+        return 0
     extra = {"wall_s": 0.0, "history": []}
     if ckpt_path.is_file() and not args.restart:
         state = torch.load(str(ckpt_path), map_location="cpu", weights_only=True)
@@ -171,7 +211,13 @@ def main(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise PatchflowInputError(f"invalid training option: {e}", field="train options") from None
         torch.manual_seed(options.seed)
-        model = PatchflowModel(backbone=args.backbone, support=args.support).to(device)
+        if init_weights is not None:
+            from pipeline.networks import model_from_file
+
+            model = model_from_file(init_weights, device)
+            print(f"REINFORCE stage starts from {init_weights}", file=sys.stderr)
+        else:
+            model = PatchflowModel(backbone=args.backbone, support=args.support).to(device)
         opt = make_optimizer(model, options)
         step = 0
     extra.setdefault("data", args.data)
@@ -185,6 +231,16 @@ def main(args: argparse.Namespace) -> int:
         val_samples = [val_data.sample(i, ref=i % 3, scene_index=i % len(val_seeds)).to(device)
                        for i in range(args.val_samples)]
         extra["train_seeds"] = args.train_seeds
+        extra["val_seeds"] = args.val_seeds
+    elif args.data.startswith("rgbd:"):
+        from service.datasets import RgbdSequenceSet, RgbdTrainingData
+
+        seq = RgbdSequenceSet(args.data[len("rgbd:"):], exclude=_exclusion(args.exclude), num_sources=options.num_sources)
+        data = RgbdTrainingData(seq, options)
+        val_seeds = _int_list(args.val_seeds, "--val-seeds")
+        val_data = SyntheticTrainingData(options.model_copy(update={"seed": options.seed + 7777}), val_seeds)
+        val_samples = [val_data.sample(i, ref=i % 3, scene_index=i % len(val_seeds)).to(device)
+                       for i in range(args.val_samples)]
         extra["val_seeds"] = args.val_seeds
     else:
         from service.datasets import MvsnetTrainingSet
@@ -256,3 +312,128 @@ def main(args: argparse.Namespace) -> int:
     print(f"{state}: step {step}/{args.steps}, wall {extra['wall_s'] / 60:.1f} min; weights {out / 'weights.pt'}",
           file=sys.stderr)
     return 0
+
+
+def _exclusion(text: str) -> set[int]:
+    from service.datasets import frame_exclusion
+
+    if text == "eval":
+        return frame_exclusion()
+    if text == "none":
+        return set()
+    return set(_int_list(text, "--exclude"))
+
+
+def run_pretraining(args: argparse.Namespace, out: Path, device) -> Path | None:
+    """The supervised stage (resumable); returns the path of its final weights (None if skipped)."""
+    import torch
+    from tqdm import tqdm
+
+    from pipeline.networks import PatchflowModel, model_from_file, save_weights
+    from pipeline.pretrain import PretrainOptions, pretrain_step, pretrain_validate, random_crop
+    from service.datasets import PretrainMixture, SyntheticPretrainSource, build_pretrain_sources
+
+    total = int(args.pretrain_steps)
+    if total <= 0:
+        return None
+    try:
+        ch, cw = (int(x) for x in args.crop.lower().split("x"))
+    except ValueError:
+        raise PatchflowInputError(f"'{args.crop}' is not like 288x384", field="--crop") from None
+    ckpt = out / "pretrain_checkpoint.pt"
+    final = out / "pretrain_weights.pt"
+    extra = {"wall_s": 0.0, "history": [], "sources": {}}
+    if ckpt.is_file() and not args.restart:
+        state = torch.load(str(ckpt), map_location="cpu", weights_only=True)
+        po = PretrainOptions(**state["options"])
+        model = PatchflowModel(**state["config"]).to(device)
+        model.load_state_dict(state["state_dict"])
+        opt = torch.optim.Adam(model.parameters(), lr=po.learning_rate)
+        opt.load_state_dict(state["optimizer"])
+        step = int(state["step"])
+        extra = dict(state.get("extra") or extra)
+        print(f"resuming pre-training from {ckpt} at step {step}", file=sys.stderr)
+        if step >= total and final.is_file():
+            return final
+    else:
+        try:
+            po = PretrainOptions(crop_height=ch, crop_width=cw, learning_rate=args.pretrain_lr,
+                                 pixels_per_scale=args.pretrain_pixels, seed=args.seed)
+        except ValueError as e:
+            raise PatchflowInputError(f"invalid pre-training option: {e}", field="pretrain options") from None
+        torch.manual_seed(po.seed)
+        if args.init:
+            model = model_from_file(args.init, device)
+        else:
+            model = PatchflowModel(backbone=args.backbone, support=args.support).to(device)
+        opt = torch.optim.Adam(model.parameters(), lr=po.learning_rate)
+        step = 0
+    exclude = _exclusion(args.exclude)
+    ns = int(args.pretrain_sources)
+    sources = build_pretrain_sources(args.pretrain_data or ["synthetic"], exclude=exclude, num_sources=ns)
+    for label, data, w in sources:
+        print(f"pre-training source {label}: {len(data)} references/scenes, weight {w}", file=sys.stderr)
+    mix = PretrainMixture(sources, (po.crop_height, po.crop_width), seed=po.seed)
+    val_seeds = _int_list(args.val_seeds, "--val-seeds")
+    val_sources = build_pretrain_sources(args.pretrain_val, exclude=exclude, synthetic_seeds=val_seeds,
+                                         num_sources=ns) if args.pretrain_val else [
+        ("synthetic-val", SyntheticPretrainSource(val_seeds, po.crop_height, po.crop_width, ns), 1.0)]
+    val_samples = []
+    for label, data, _ in val_sources:
+        for i in range(max(1, args.val_samples // len(val_sources))):
+            smp = data.sample(10_000 + i, 7777)
+            val_samples.append(random_crop(smp, po.crop_height, po.crop_width, np.random.default_rng(i)).to(device))
+
+    def validate(tag: str) -> None:
+        m = pretrain_validate(model, val_samples, po)
+        print(f"pre-training validation @ {step} ({tag}): ce {m['candidate_ce']:.3f} top1 {m['top1']:.3f} "
+              f"view_acc {m['view_acc']:.3f} coplanarity {m['coplanarity']:.4f}", file=sys.stderr)
+        extra["history"] = list(extra.get("history", [])) + [{"step": step, "wall_s": extra.get("wall_s", 0.0), **m}]
+        (out / "pretrain_validation.json").write_text(json.dumps(extra["history"], indent=2))
+
+    def save() -> None:
+        _atomic_save({"config": dict(model.config), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                      "optimizer": opt.state_dict(), "step": step, "options": po.model_dump(mode="json"),
+                      "extra": extra}, ckpt)
+
+    t0 = time.time()
+    wall0 = float(extra.get("wall_s", 0.0))
+    if step == 0:
+        validate("initial")
+    log = open(out / "pretrain_log.jsonl", "a", encoding="utf-8")
+    bar = tqdm(total=total, initial=min(step, total), desc="pretrain", unit="sample", dynamic_ncols=True)
+    try:
+        while step < total:
+            if args.pretrain_minutes is not None and time.time() - t0 > 60.0 * args.pretrain_minutes:
+                break
+            smp, label = mix.sample(step)
+            ts = time.time()
+            parts = pretrain_step(model, opt, smp.to(device), po, step)
+            step += 1
+            extra["wall_s"] = wall0 + (time.time() - t0)
+            src = extra.setdefault("sources", {})
+            src[label] = int(src.get(label, 0)) + 1
+            log.write(json.dumps({"step": step, "wall_s": round(extra["wall_s"], 2), "source": label,
+                                  "step_s": round(time.time() - ts, 3), **parts}) + "\n")
+            log.flush()
+            bar.update(1)
+            bar.set_postfix(ce=f"{parts['candidate_ce']:.2f}", top1=f"{parts['top1']:.2f}")
+            if step % args.pretrain_val_every == 0 or step == total:
+                validate("periodic")
+            if step % args.checkpoint_every == 0:
+                save()
+    finally:
+        bar.close()
+        log.close()
+        extra["wall_s"] = wall0 + (time.time() - t0)
+        save()
+    hist = extra.get("history") or []
+    if not hist or hist[-1]["step"] != step:
+        validate("final")
+        save()
+    meta = {"stage": "pretrain", "steps": step, "wall_s": round(extra["wall_s"], 1),
+            "data": args.pretrain_data, "exclude": args.exclude, "samples_per_source": extra.get("sources"),
+            "options": po.model_dump(mode="json"), "validation": (extra.get("history") or [None])[-1]}
+    save_weights(model, final, meta=json.loads(json.dumps(meta)))
+    print(f"pre-training: step {step}/{total}, wall {extra['wall_s'] / 60:.1f} min; weights {final}", file=sys.stderr)
+    return final
