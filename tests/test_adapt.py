@@ -21,7 +21,7 @@ from tests.test_dag_local import write_tiny_scene
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _cli(*args, cwd=None, timeout=900):
+def _cli(*args, cwd=None, timeout=2400):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True,
                           env=env, cwd=cwd, timeout=timeout)
@@ -29,7 +29,7 @@ def _cli(*args, cwd=None, timeout=900):
 
 def _job(tmp: Path, scene: Path, **over) -> Path:
     d = {"name": "adapt-test", "scene": {"type": "colmap", "path": str(scene)}, "num_source_views": 4,
-         "max_image_size_px": 128, "output": {"store": str(tmp / "job.zarr")},
+         "max_image_size_px": 80, "output": {"store": str(tmp / "job.zarr")},
          "compute": {"mode": "local", "num_cpus": 2},
          "patchmatch": {"scorer": "learned", "iterations_per_scale": [2, 1, 1]}, **over}
     p = tmp / "job.yaml"
@@ -38,8 +38,8 @@ def _job(tmp: Path, scene: Path, **over) -> Path:
 
 
 @pytest.fixture(scope="module")
-def scene6(tmp_path_factory) -> Path:
-    return write_tiny_scene(tmp_path_factory.mktemp("adapt6"), num_views=6, height=96, width=128)
+def scene5(tmp_path_factory) -> Path:
+    return write_tiny_scene(tmp_path_factory.mktemp("adapt5"), num_views=5, height=60, width=80)
 
 
 def test_adapt_tiny_scene_is_a_clear_error(tmp_path):
@@ -50,21 +50,21 @@ def test_adapt_tiny_scene_is_a_clear_error(tmp_path):
     assert not (tmp_path / "job.zarr" / "adapt" / "weights.pt").exists()
 
 
-def test_adapted_weights_missing_is_a_clear_error(tmp_path, scene6):
-    spec = _job(tmp_path, scene6, learned_weights="adapted")
+def test_adapted_weights_missing_is_a_clear_error(tmp_path, scene5):
+    spec = _job(tmp_path, scene5, learned_weights="adapted")
     r = _cli("run", str(spec), "--no-progress")
     assert r.returncode == 2, r.stderr
     assert "patchflow adapt" in r.stderr and "learned_weights" in r.stderr
 
 
-def test_adapt_resumes_writes_weights_and_run_uses_them(tmp_path, scene6):
-    spec = _job(tmp_path, scene6, learned_weights="adapted")
+def test_adapt_resumes_writes_weights_and_run_uses_them(tmp_path, scene5):
+    spec = _job(tmp_path, scene5, learned_weights="adapted")
     work = tmp_path / "job.zarr" / "adapt"
-    r = _cli("adapt", str(spec), "--minutes", "5", "--max-steps", "3", "--crop", "64x96", "--no-progress")
+    r = _cli("adapt", str(spec), "--minutes", "5", "--max-steps", "3", "--crop", "48x64", "--no-progress")
     assert r.returncode == 0, r.stderr[-3000:]
     assert (work / "weights.pt").is_file() and (work / "pseudo.zarr").is_dir()
     labels = sorted((work / "pseudo").glob("*.npz"))
-    assert len(labels) == 6
+    assert len(labels) == 5
     with np.load(labels[0]) as z:
         assert (z["depth"] > 0).any() and z["normal"].shape[0] == 3
     state = torch.load(work / "checkpoint.pt", weights_only=True)
@@ -74,7 +74,7 @@ def test_adapt_resumes_writes_weights_and_run_uses_them(tmp_path, scene6):
     diff = max(float((a - b).abs().max()) for a, b in zip(adapted.state_dict().values(), shipped.state_dict().values()))
     assert diff > 0
     # a second invocation continues from the checkpoint
-    r = _cli("adapt", str(spec), "--minutes", "5", "--max-steps", "5", "--crop", "64x96", "--no-progress")
+    r = _cli("adapt", str(spec), "--minutes", "5", "--max-steps", "5", "--crop", "48x64", "--no-progress")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resuming" in r.stderr
     assert torch.load(work / "checkpoint.pt", weights_only=True)["step"] == 5

@@ -116,3 +116,23 @@ def test_pretrain_steps_lower_the_loss_on_a_fixed_sample():
     g.manual_seed(1)
     after, _ = pretrain_loss(model, crop, po, g)
     assert float(after) < float(before)
+
+
+def test_train_command_pretrains_resumes_then_reinforces(tmp_path):
+    from service.cli import main
+
+    out = tmp_path / "run"
+    common = ["train", "--out", str(out), "--crop", "32x48", "--height", "32", "--width", "48",
+              "--iterations", "1,1,1", "--train-seeds", "0", "--val-seeds", "1000", "--val-samples", "1",
+              "--pretrain-pixels", "64", "--pretrain-sources", "2", "--threads", "1", "--no-grad-checkpointing"]
+    assert main(common + ["--pretrain-steps", "2", "--steps", "0"]) == 0
+    assert (out / "pretrain_weights.pt").is_file()
+    st = torch.load(out / "pretrain_checkpoint.pt", weights_only=True)
+    assert st["step"] == 2
+    # resume the supervised stage to 3 steps, then one REINFORCE step from its weights
+    assert main(common + ["--pretrain-steps", "3", "--steps", "1"]) == 0
+    lines = (out / "pretrain_log.jsonl").read_text().splitlines()
+    assert [__import__("json").loads(x)["step"] for x in lines] == [1, 2, 3]
+    assert (out / "weights.pt").is_file() and (out / "log.jsonl").read_text().count("\n") == 1
+    assert main(["train", "--out", str(tmp_path / "bad"), "--pretrain-steps", "1", "--steps", "0",
+                 "--pretrain-data", "mesh:/x"]) == 2

@@ -370,13 +370,16 @@ def run_pretraining(args: argparse.Namespace, out: Path, device) -> Path | None:
         step = 0
     exclude = _exclusion(args.exclude)
     ns = int(args.pretrain_sources)
-    sources = build_pretrain_sources(args.pretrain_data or ["synthetic"], exclude=exclude, num_sources=ns)
+    sources = build_pretrain_sources(args.pretrain_data or ["synthetic"], exclude=exclude, num_sources=ns,
+                                     synthetic_seeds=_int_list(args.train_seeds, "--train-seeds")[:8],
+                                     synthetic_size=(po.crop_height, po.crop_width))
     for label, data, w in sources:
         print(f"pre-training source {label}: {len(data)} references/scenes, weight {w}", file=sys.stderr)
     mix = PretrainMixture(sources, (po.crop_height, po.crop_width), seed=po.seed)
     val_seeds = _int_list(args.val_seeds, "--val-seeds")
     val_sources = build_pretrain_sources(args.pretrain_val, exclude=exclude, synthetic_seeds=val_seeds,
-                                         num_sources=ns) if args.pretrain_val else [
+                                         num_sources=ns, synthetic_size=(po.crop_height, po.crop_width)
+                                         ) if args.pretrain_val else [
         ("synthetic-val", SyntheticPretrainSource(val_seeds, po.crop_height, po.crop_width, ns), 1.0)]
     val_samples = []
     for label, data, _ in val_sources:
