@@ -67,21 +67,14 @@ def pseudo_spec(spec):
     return apply_preset(JobSpec(**d), "quality")
 
 
-def _atomic_save(obj, path: Path) -> None:
-    import torch
-
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, str(tmp))
-    os.replace(tmp, path)
-
-
 def main(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
     from tqdm import tqdm
 
-    from pipeline.networks import PatchflowModel, load_pretrained, model_from_file, save_weights
+    from pipeline.networks import load_pretrained, model_from_file, save_weights
     from pipeline.pretrain import PretrainOptions, pretrain_step, pretrain_validate, random_crop
+    from service.checkpoints import load_pretrain_checkpoint, save_pretrain_checkpoint
     from service.datasets import PseudoLabelSet, augment_photometric
     from service.runner import run_job
     from service.scene import read_scene
@@ -139,14 +132,7 @@ def main(args: argparse.Namespace) -> int:
     ckpt = work / "checkpoint.pt"
     extra = {"wall_s": 0.0, "history": []}
     if ckpt.is_file() and not args.restart:
-        state = torch.load(str(ckpt), map_location="cpu", weights_only=True)
-        po = PretrainOptions(**state["options"])
-        model = PatchflowModel(**state["config"])
-        model.load_state_dict(state["state_dict"])
-        opt = torch.optim.Adam(model.parameters(), lr=po.learning_rate)
-        opt.load_state_dict(state["optimizer"])
-        step = int(state["step"])
-        extra = dict(state.get("extra") or extra)
+        po, model, opt, step, extra = load_pretrain_checkpoint(ckpt, extra_default=extra)
         print(f"adapt: resuming from {ckpt} at step {step}", file=sys.stderr)
     else:
         po = PretrainOptions(crop_height=ch, crop_width=cw, learning_rate=args.lr, seed=args.seed)
@@ -169,9 +155,7 @@ def main(args: argparse.Namespace) -> int:
         return m
 
     def save() -> None:
-        _atomic_save({"config": dict(model.config), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                      "optimizer": opt.state_dict(), "step": step, "options": po.model_dump(mode="json"),
-                      "extra": extra}, ckpt)
+        save_pretrain_checkpoint(ckpt, model, opt, step, po, extra)
 
     if step == 0:
         m0 = validate()

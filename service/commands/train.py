@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -115,14 +114,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "--height, --width) and print both; writes OUT/compare_ncc.json")
 
 
-def _atomic_save(obj, path: Path) -> None:
-    import torch
-
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, str(tmp))
-    os.replace(tmp, path)
-
-
 def _fmt_val(m: dict) -> str:
     wr = m.get("within_rel", {})
     return (f"abs_rel {m['abs_rel']:.4f}  <1% {wr.get('0.01', 0):.3f}  <2% {wr.get('0.02', 0):.3f}  "
@@ -174,6 +165,7 @@ def main(args: argparse.Namespace) -> int:
     from pipeline.train import (
         SyntheticTrainingData, TrainOptions, checkpoint_state, make_optimizer, restore_state, train_step, validate,
     )
+    from service.checkpoints import atomic_torch_save
 
     if args.threads:
         torch.set_num_threads(int(args.threads))
@@ -263,7 +255,7 @@ def main(args: argparse.Namespace) -> int:
         return m
 
     def save() -> None:
-        _atomic_save(checkpoint_state(model, opt, step, options, extra), ckpt_path)
+        atomic_torch_save(checkpoint_state(model, opt, step, options, extra), ckpt_path)
 
     t_start = time.time()
     wall0 = float(extra.get("wall_s", 0.0))
@@ -331,6 +323,7 @@ def run_pretraining(args: argparse.Namespace, out: Path, device) -> Path | None:
 
     from pipeline.networks import PatchflowModel, model_from_file, save_weights
     from pipeline.pretrain import PretrainOptions, pretrain_step, pretrain_validate, random_crop
+    from service.checkpoints import load_pretrain_checkpoint, save_pretrain_checkpoint
     from service.datasets import PretrainMixture, SyntheticPretrainSource, build_pretrain_sources
 
     total = int(args.pretrain_steps)
@@ -344,14 +337,7 @@ def run_pretraining(args: argparse.Namespace, out: Path, device) -> Path | None:
     final = out / "pretrain_weights.pt"
     extra = {"wall_s": 0.0, "history": [], "sources": {}}
     if ckpt.is_file() and not args.restart:
-        state = torch.load(str(ckpt), map_location="cpu", weights_only=True)
-        po = PretrainOptions(**state["options"])
-        model = PatchflowModel(**state["config"]).to(device)
-        model.load_state_dict(state["state_dict"])
-        opt = torch.optim.Adam(model.parameters(), lr=po.learning_rate)
-        opt.load_state_dict(state["optimizer"])
-        step = int(state["step"])
-        extra = dict(state.get("extra") or extra)
+        po, model, opt, step, extra = load_pretrain_checkpoint(ckpt, device, extra_default=extra)
         print(f"resuming pre-training from {ckpt} at step {step}", file=sys.stderr)
         if step >= total and final.is_file():
             return final
@@ -395,9 +381,7 @@ def run_pretraining(args: argparse.Namespace, out: Path, device) -> Path | None:
         (out / "pretrain_validation.json").write_text(json.dumps(extra["history"], indent=2))
 
     def save() -> None:
-        _atomic_save({"config": dict(model.config), "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                      "optimizer": opt.state_dict(), "step": step, "options": po.model_dump(mode="json"),
-                      "extra": extra}, ckpt)
+        save_pretrain_checkpoint(ckpt, model, opt, step, po, extra)
 
     t0 = time.time()
     wall0 = float(extra.get("wall_s", 0.0))
