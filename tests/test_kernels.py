@@ -530,3 +530,17 @@ def test_stale_build_lock_is_removed_but_a_fresh_one_kept(tmp_path):
     cpu._remove_stale_build_lock(tmp_path)
     assert not lock.exists()
     cpu._remove_stale_build_lock(tmp_path)  # no lock: nothing to do
+
+
+def test_build_folder_is_per_checkout(tmp_path, monkeypatch):
+    """Two checkouts (same source text, other paths) get their own build folders, so neither
+    rebuilds the other's extension; the same checkout always maps to the same folder."""
+    from pipeline.kernels import cpu
+
+    here = cpu.source_hash()
+    assert cpu.source_hash() == here
+    copy = tmp_path / "csrc" / cpu.SOURCES[0].name
+    copy.parent.mkdir()
+    copy.write_bytes(cpu.SOURCES[0].read_bytes())
+    monkeypatch.setattr(cpu, "SOURCES", [copy])
+    assert cpu.source_hash() != here

@@ -44,10 +44,12 @@ _LDFLAGS = ["-fopenmp"]
 
 
 def source_hash() -> str:
-    """Short hex SHA-256 of the kernel sources and build flags (keys the build folder)."""
+    """Short hex SHA-256 of the kernel sources, their location and the build flags (keys the
+    build folder). The location counts because torch's JIT build files name the sources by
+    absolute path: two checkouts sharing one folder would rebuild it each time the other ran."""
     h = hashlib.sha256()
     for src in SOURCES:
-        h.update(src.name.encode())
+        h.update(str(src.resolve()).encode())
         h.update(src.read_bytes())
     h.update(" ".join(_CFLAGS + _LDFLAGS).encode())
     return h.hexdigest()[:12]
