@@ -156,6 +156,19 @@ def masked_support(support: Tensor, mask: Tensor | None, offsets: Tensor) -> Ten
     return out
 
 
+def _mask_projection(ctx) -> tuple[Tensor, Tensor]:
+    """(A (S, 3, H, W), t (S, 3)): a reference pixel at depth d projects to d * A + t in source
+    s (homogeneous pixel coordinates), A = K_s R_s rays, t = K_s t_s. Built once per stage."""
+    cached = getattr(ctx, "_mask_proj", None)
+    if cached is None:
+        KR = ctx.K_src @ ctx.src_T_ref[:, :3, :3]  # S x 3 x 3
+        A = torch.einsum("sij,jhw->sihw", KR, ctx.rays).contiguous()
+        t = (ctx.K_src @ ctx.src_T_ref[:, :3, 3:])[..., 0]  # S x 3
+        cached = (A, t)
+        ctx._mask_proj = cached
+    return cached
+
+
 def mask_source_scores(ctx, score: Tensor, depth: Tensor, selected: Tensor | None = None) -> Tensor:
     """score (S or k, N, H, W) with S_max wherever candidate depth (N, H, W)'s pixel centre
     projects onto a masked pixel of that source (ctx.src_mask (S, Hs, Ws) bool, True = valid);
@@ -165,28 +178,24 @@ def mask_source_scores(ctx, score: Tensor, depth: Tensor, selected: Tensor | Non
     if src_mask is None:
         return score
     smax = float(ctx.options.score_max)
-    X = ctx.rays[None] * depth[:, None]  # N x 3 x H x W, reference camera
-    P = ctx.K_src @ ctx.src_T_ref[:, :3, :]  # S x 3 x 4
+    A, t = _mask_projection(ctx)
     S, Hs, Ws = src_mask.shape
     flat = src_mask.reshape(S, -1)
     out = score.clone()
     for i in range(score.shape[0]):
         if selected is None:
-            Pi = P[i][:, :, None, None]  # 3 x 4 x 1 x 1
-            s_idx = None
+            Ai, ti = A[i], t[i][:, None, None]  # 3 x H x W, 3 x 1 x 1
         else:
             s_idx = selected[i]  # H x W
-            Pi = P[s_idx].permute(2, 3, 0, 1)  # 3 x 4 x H x W (per-pixel source)
-        x = Pi[None, :, 0] * X[:, 0:1] + Pi[None, :, 1] * X[:, 1:2] + Pi[None, :, 2] * X[:, 2:3] + Pi[None, :, 3]
+            Ai = A.gather(0, s_idx[None, None].expand(1, 3, -1, -1))[0]  # 3 x H x W (per-pixel source)
+            ti = t[s_idx].permute(2, 0, 1)  # 3 x H x W
+        x = depth[:, None] * Ai[None] + ti[None]  # N x 3 x H x W
         z = x[:, 2]
         zs = torch.where(z > 1e-9, z, torch.ones_like(z))
         u = torch.round(x[:, 0] / zs).long()
         v = torch.round(x[:, 1] / zs).long()
         inside = (z > 1e-9) & (u >= 0) & (u < Ws) & (v >= 0) & (v < Hs)
-        lin = (v.clamp(0, Hs - 1) * Ws + u.clamp(0, Ws - 1))
-        if s_idx is None:
-            valid = flat[i][lin]
-        else:
-            valid = flat[s_idx[None].expand_as(lin), lin]
-        out[i] = torch.where(inside & ~valid, torch.full_like(out[i], smax), out[i])
+        lin = v.clamp_(0, Hs - 1).mul_(Ws).add_(u.clamp_(0, Ws - 1))
+        valid = flat[i][lin] if selected is None else flat[s_idx[None].expand_as(lin), lin]
+        out[i].masked_fill_(inside & ~valid, smax)
     return out

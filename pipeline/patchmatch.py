@@ -183,6 +183,7 @@ class StageContext:
     src_mask: Tensor | None = None  # S x Hs x Ws bool, True = may support a match (pipeline/masking.py)
     _propagation: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
     _stacked_maps: tuple | None = field(default=None, repr=False)
+    _mask_proj: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
 
     def propagation_tables(self) -> tuple[Tensor, Tensor]:
         """(index (P, H*W) int64 flat source pixel of each PROPAGATION_OFFSETS neighbour, border
