@@ -216,16 +216,22 @@ def test_refinement_stage_at_the_same_scale(scene_dir, tmp_path, shared_ray):
     assert Path(summary["ply"]).is_file()
 
 
-def test_task_graph_has_no_stage_barrier():
-    """Stage k of view i waits for stage k-1 of i and of its sources only."""
+def six_view_plan() -> dag.JobPlan:
+    """Three stages over views 0-3 (a chain of sources) and 4-5 (each other's source), fused in
+    two groups, with geometric consistency."""
     pairs = np.array([[1, -1], [0, 2], [1, 3], [2, -1], [5, -1], [4, -1]])
-    plan = dag.JobPlan(
+    return dag.JobPlan(
         feature_views=[],
         stage_views=[[0, 1, 2, 3, 4, 5]] * 3,
         fusion_groups=[[0, 1, 2, 3], [4, 5]],
         sources={v: [int(j) for j in pairs[v] if j >= 0] for v in range(6)},
         geometric_consistency=True,
     )
+
+
+def test_task_graph_has_no_stage_barrier():
+    """Stage k of view i waits for stage k-1 of i and of its sources only."""
+    plan = six_view_plan()
     deps = dag.task_deps(plan)
     T = dag.TaskId
     assert deps[T("stage", 0, 2)] == []
@@ -252,14 +258,7 @@ def test_check_resources_refuses_impossible_tasks():
 def test_units_batch_cheap_stage_tasks_in_topological_order():
     """Batches hold tasks of one stage only, in view order; complete tasks get no unit; every
     dependency of a unit's task lies in an earlier unit (or in the same batch: never)."""
-    pairs = np.array([[1, -1], [0, 2], [1, 3], [2, -1], [5, -1], [4, -1]])
-    plan = dag.JobPlan(
-        feature_views=[],
-        stage_views=[[0, 1, 2, 3, 4, 5]] * 3,
-        fusion_groups=[[0, 1, 2, 3], [4, 5]],
-        sources={v: [int(j) for j in pairs[v] if j >= 0] for v in range(6)},
-        geometric_consistency=True,
-    )
+    plan = six_view_plan()
     T = dag.TaskId
     plan.complete.add(T("stage", 0, 1))
     units = dag.plan_units(plan, [4, 2, 1])
