@@ -500,19 +500,6 @@ class _BodyLimit:
         await self.app(scope, limited, send)
 
 
-def _preview_png(depth, depth_range: tuple[float, float] | None = None) -> bytes:
-    """PNG bytes of a depth map (H, W) float32 (0 = invalid) via storage.export.depth_preview."""
-    import cv2
-
-    from storage.export import depth_preview
-
-    rgb = depth_preview(depth, depth_range=depth_range)
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
 # ----------------------------------------------------------------------------- the app
 def create_app(settings: ServerSettings) -> FastAPI:
     """The FastAPI application; the job executor starts and stops with it (lifespan)."""
@@ -796,6 +783,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             raise HTTPException(404, detail=f"job {job_id} has no artifact {name!r}")
         if "path" in art:
             return FileResponse(art["path"], media_type=art["media_type"], filename=name)
+        from storage.export import depth_preview_png
         from storage.store import JobStore
 
         stage, view = art["preview"]
@@ -808,7 +796,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         store = JobStore.open(job["store"], read_only=True)
         depth = store.map_array(stage, view, "depth")[...]
         lo, hi = (float(x) for x in store.read_scene(with_points=False).depth_ranges[view])
-        png = _preview_png(depth, (lo, hi))
+        png = depth_preview_png(depth, (lo, hi))
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(".tmp")
         tmp.write_bytes(png)

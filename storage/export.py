@@ -3,7 +3,7 @@
 Owns the byte layouts: binary little-endian PLY (x, y, z, nx, ny, nz float; red, green, blue
 uchar), PFM, COLMAP's dense `.bin` maps and text sparse model, NumPy `.npy`, and PNG previews
 of depth (colour-mapped, with a colour bar) and normals. It does not read the job store or
-compute anything: `service/commands/export.py` decides what to write.
+compute anything: `service/export.py` decides what to write.
 """
 from __future__ import annotations
 
@@ -324,13 +324,29 @@ def normal_preview(normal: np.ndarray) -> np.ndarray:
     return rgb
 
 
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """PNG encoding of an RGB uint8 (H, W, 3) or grey (H, W) image."""
+    img = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError(f"PNG encoding failed for an image of shape {rgb.shape}, dtype {rgb.dtype}")
+    return buf.tobytes()
+
+
+def depth_preview_png(depth: np.ndarray, depth_range: tuple[float, float] | None = None) -> bytes:
+    """PNG bytes of `depth_preview(depth, depth_range)` (what `patchflow export` writes to
+    preview/ and the REST API serves as depth_<view>.png)."""
+    return png_bytes(depth_preview(depth, depth_range))
+
+
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> Path:
     """Write an RGB uint8 (H, W, 3) or grey image as PNG."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    img = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"{path}: could not write PNG")
+    try:
+        path.write_bytes(png_bytes(rgb))
+    except (OSError, ValueError) as err:
+        raise OSError(f"{path}: could not write PNG ({err})") from None
     return path
 
 

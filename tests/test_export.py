@@ -8,6 +8,7 @@ import pytest
 from storage.export import (
     PlyWriter,
     depth_preview,
+    depth_preview_png,
     normal_preview,
     ply_vertex_count,
     read_colmap_bin,
@@ -17,6 +18,7 @@ from storage.export import (
     write_colmap_bin,
     write_pfm,
     write_ply,
+    write_png,
 )
 
 
@@ -104,6 +106,22 @@ def test_previews_and_resize():
     assert rgb[1, 1].tolist() == [127, 127, 0] and rgb[0, 0].tolist() == [0, 0, 0]
     a = np.arange(6).reshape(2, 3)
     np.testing.assert_array_equal(resize_nearest(a, (4, 6)), np.kron(a, np.ones((2, 2), int)))
+
+
+def test_depth_preview_png_is_the_preview_encoded(tmp_path):
+    """One encoder for the export's preview files and the REST API's PNG bytes."""
+    import cv2
+
+    d = np.tile(np.linspace(1, 2, 40, dtype=np.float32), (30, 1))
+    d[3:9, 4:7] = 0
+    png = depth_preview_png(d, (1.2, 1.8))
+    assert png.startswith(b"\x89PNG\r\n\x1a\n")
+    back = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(back, depth_preview(d, (1.2, 1.8)))
+    assert write_png(tmp_path / "p" / "d.png", depth_preview(d, (1.2, 1.8))).read_bytes() == png
+    assert depth_preview_png(d) != png  # None: the map's own percentile range
+    with pytest.raises(OSError, match="could not write PNG"):
+        write_png(tmp_path / "p", depth_preview(d))  # a folder
 
 
 # ------------------------------------------------------------------------- store + CLI
