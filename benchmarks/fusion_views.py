@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         res = {"store": str(args.store), "ref_views": len(refs), "parts": len(groups), "points": points,
                "reconstructed_pixels": pixels or None, "seconds": round(seconds, 2)}
         if args.export:
-            from service.commands.export import export_store
+            from service.export import export_store
 
             export_store(store, args.export, ["npy"], progress=False)
         print(json.dumps(res))

@@ -158,7 +158,7 @@ def sparse_depth_range(meta, v: int, hw: tuple[int, int]) -> tuple[float, float]
 
 def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str]:
     """[photo | raw depth | depth kept by fusion] and [raw normal | fused normal] per view."""
-    from service.commands.export import filtered_maps
+    from service.export import filtered_maps
     from service.fusion_step import final_stage, fusion_options
     from storage import export as ex
 

@@ -363,7 +363,7 @@ def test_export_makes_only_requested_folders_and_robust_previews(job_store, tmp_
     2nd-98th percentile unless a range is given."""
     import cv2
 
-    from service.commands.export import export_store
+    from service.export import export_store
     from service.fusion_step import fusion_step
     from storage import export as ex
 
