@@ -940,10 +940,22 @@ def patchmatch_iteration(
 # ------------------------------------------------------------------------------------------------
 
 
-def stage_generator(options: PatchMatchOptions, stage: int, device, salt: int = 0) -> torch.Generator:
-    """Deterministic generator of one stage (seed, stage, salt e.g. the view index)."""
+def stage_seed(seed: int, stage: int, view: int) -> int:
+    """Seed of the random initialisation and perturbations of one (stage, view) problem.
+
+    The one derivation of patchflow: `run_stage` as a library and the service's stage task both
+    use it, so they give the same maps for the same options. It depends on
+    `PatchMatchOptions.seed`, the stage and the reference view index only, so results do not
+    depend on which worker runs a task or in which order tasks run. Distinct for every stage
+    < 7919 and view < 104 729 of one seed (7919 and 104 729 are primes).
+    """
+    return int(seed) * 1_000_003 + int(stage) * 7919 + int(view) * 104_729
+
+
+def stage_generator(options: PatchMatchOptions, stage: int, device, view: int = 0) -> torch.Generator:
+    """torch.Generator on `device` seeded with `stage_seed(options.seed, stage, view)`."""
     g = torch.Generator(device=device)
-    g.manual_seed(int(options.seed) * 1_000_003 + stage * 7919 + int(salt) * 104_729)
+    g.manual_seed(stage_seed(options.seed, stage, view))
     return g
 
 
@@ -954,6 +966,8 @@ def run_stage(
 
     Stage 0 starts from random planes; later stages from the nearest-upsampled `prev_ref`.
     Geometric consistency uses `prev_sources` when options.geometric_consistency and stage > 0.
+    generator: default `stage_generator(options, problem.stage, device, problem.extra["view"])`
+    (view 0 when `extra` names none).
     Returns StageMaps at the reference view's resolution.
     """
     dev = problem.ref.image.device

@@ -12,12 +12,21 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from pipeline.masking import computed_pixels, run_stage_masked, stage_mask
+from pipeline.networks import NETWORK_SCALES, load_pretrained, model_from_file
+from pipeline.patchmatch import make_view_tensors, stage_generator, stage_seed
+from pipeline.types import StageMaps, StageProblem
+from service.errors import PatchflowInputError
+from service.importer import import_scene
 from service.spec import JobSpec
 
 log = logging.getLogger(__name__)
@@ -41,16 +50,6 @@ _MODELS: dict[str, Any] = {}
 _SCENES: dict[tuple[str, str], Any] = {}
 
 
-def stage_seed(base_seed: int, stage: int, view: int) -> int:
-    """Seed of the random initialisation/perturbation of one (stage, view) task.
-
-    Derived from `PatchMatchOptions.seed` only, so results do not depend on which worker runs
-    a task or in which order tasks run.
-    """
-    state = np.random.SeedSequence([int(base_seed), int(stage), int(view)]).generate_state(2)
-    return ((int(state[0]) << 32) | int(state[1])) & 0x7FFF_FFFF_FFFF_FFFF
-
-
 def task_record(run_id: str | None, **extra: Any) -> dict:
     """Who computed an output: run id, pid, host, time (stored with the output's done-marker)."""
     rec = {
@@ -65,7 +64,7 @@ def task_record(run_id: str | None, **extra: Any) -> dict:
 
 def _in_ray_worker() -> bool:
     try:
-        import ray
+        import ray  # noqa: PLC0415 - only inside Ray; steps also run without it (tests, benchmarks)
 
         return bool(ray.is_initialized()) and ray.get_runtime_context().worker.mode == ray.WORKER_MODE
     except Exception:  # noqa: BLE001 - Ray missing or not started
@@ -88,12 +87,10 @@ def select_device(spec: JobSpec) -> str:
     Ray normally hides GPUs from tasks that did not ask for one, but not always (e.g.
     RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES), so the task's own GPU ids decide.
     """
-    import torch
-
     if not spec_wants_gpu(spec) or not torch.cuda.is_available():
         return "cpu"
     if _in_ray_worker():
-        import ray
+        import ray  # noqa: PLC0415 - see _in_ray_worker
 
         return "cuda" if ray.get_gpu_ids() else "cpu"
     return "cuda"
@@ -106,20 +103,14 @@ ADAPTED_WEIGHTS = "adapted"
 """`learned_weights` value naming the weights `patchflow adapt` wrote into the job store."""
 
 
-def adapt_dir(store_path) -> "Path":
+def adapt_dir(store_path) -> Path:
     """Folder of `patchflow adapt` inside a job store: weights.pt, checkpoint.pt, log, labels."""
-    from pathlib import Path
-
     return Path(store_path) / "adapt"
 
 
 def resolve_weights(spec: JobSpec):
     """Path of the learned weights the spec selects, or None for the shipped ones. Raises
     PatchflowInputError (field learned_weights) when the selected file does not exist."""
-    from pathlib import Path
-
-    from service.errors import PatchflowInputError
-
     lw = getattr(spec, "learned_weights", None)
     if lw is None:
         return None
@@ -139,19 +130,13 @@ def resolve_weights(spec: JobSpec):
 def get_model(device: str, weights=None):
     """The learned scorer, loaded once per process, device and weights file (None = shipped).
     A weights file rewritten since it was loaded (a new `patchflow adapt`) is loaded again."""
-    import os
-
     key = device if weights is None else f"{device}|{weights}|{os.stat(weights).st_mtime_ns}"
     with _LOCK:
         model = _MODELS.get(key)
         if model is None:
             if weights is None:
-                from pipeline.networks import load_pretrained
-
                 model = load_pretrained(device=device)
             else:
-                from pipeline.networks import model_from_file
-
                 model = model_from_file(weights, device)
             _MODELS[key] = model
             _MODEL_LOADS[device] = _MODEL_LOADS.get(device, 0) + 1
@@ -206,8 +191,6 @@ def _kernel_record(opts, device: str) -> dict:
         return {"kernel": "plain"}
     if device != "cpu":
         return {}
-    import sys
-
     mod = sys.modules.get("pipeline.kernels.cpu")
     if mod is None:
         return {"kernel": "plain"}
@@ -220,8 +203,6 @@ def _kernel_record(opts, device: str) -> dict:
 # ----------------------------------------------------------------------------- steps
 def import_step(spec: JobSpec, store, overwrite: bool = False) -> dict:
     """Write cameras and working-size images to the store (resumable; see service/importer)."""
-    from service.importer import import_scene
-
     t0 = time.perf_counter()
     meta = import_scene(spec, store, overwrite=overwrite)
     return {
@@ -248,8 +229,6 @@ def features_step(
     if not overwrite and store.features_done(view):
         out["skipped"] = True
         return out
-    import torch
-
     t0 = time.perf_counter()
     device = select_device(spec)
     model = get_model(device, resolve_weights(spec))
@@ -271,14 +250,10 @@ def features_step(
 
 
 def _nearest_network_scale(scale: float) -> int:
-    from pipeline.networks import NETWORK_SCALES
-
     return int(np.argmin([abs(np.log(scale / s)) for s in NETWORK_SCALES]))
 
 
 def _as_tensor(a, device: str, dtype=None):
-    import torch
-
     if a is None:
         return None
     t = a if isinstance(a, torch.Tensor) else torch.from_numpy(np.asarray(a))
@@ -289,10 +264,6 @@ def _as_tensor(a, device: str, dtype=None):
 
 def _maps_to(maps, device: str):
     """StageMaps with float32 tensors on `device` (the store may hand back numpy arrays)."""
-    import torch
-
-    from pipeline.types import StageMaps
-
     if maps is None:
         return None
     return StageMaps(
@@ -304,10 +275,6 @@ def _maps_to(maps, device: str):
 
 
 def _maps_to_cpu(maps):
-    import torch
-
-    from pipeline.types import StageMaps
-
     def cpu(t):
         return t.detach().to("cpu", torch.float32).contiguous() if isinstance(t, torch.Tensor) else t
 
@@ -337,12 +304,6 @@ def stage_step(
     if not overwrite and store.maps_done(stage, view):
         out["skipped"] = True
         return out
-    import torch
-
-    from pipeline.masking import computed_pixels, run_stage_masked, stage_mask
-    from pipeline.patchmatch import make_view_tensors
-    from pipeline.types import StageProblem
-
     t0 = time.perf_counter()
     opts = spec.patchmatch
     meta = _scene(store)
@@ -352,8 +313,6 @@ def stage_step(
     s_idx = _nearest_network_scale(scale) if learned else None
     sources = meta.sources(view)
     if not sources:
-        from service.errors import PatchflowInputError
-
         raise PatchflowInputError(
             f"view '{meta.names[view]}' has no source view and cannot be reconstructed (it can "
             "only serve as a source of other views)", field="ref_views")
@@ -392,10 +351,10 @@ def stage_step(
         depth_range=(float(meta.depth_ranges[view][0]), float(meta.depth_ranges[view][1])),
         prev_ref=prev_ref,
         prev_sources=prev_sources,
+        extra={"view": int(view)},
     )
-    seed = stage_seed(opts.seed, stage, view)
-    generator = torch.Generator(device=device)
-    generator.manual_seed(seed)
+    seed = stage_seed(opts.seed, stage, view)  # the library's derivation (run_stage's default)
+    generator = stage_generator(opts, stage, device, view)
     model = get_model(device, resolve_weights(spec)) if learned else None
     with torch.no_grad():
         maps = run_stage_masked(opts, problem, model=model, generator=generator)
@@ -414,6 +373,6 @@ def stage_step(
 
 def fusion_step(*args, **kwargs):
     """Fusion of a group of reference views into one fused part (service/fusion_step.py)."""
-    from service import fusion_step as _fusion
+    from service import fusion_step as _fusion  # noqa: PLC0415 - cycle: fusion_step imports steps
 
     return _fusion.fusion_step(*args, **kwargs)
