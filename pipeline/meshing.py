@@ -15,17 +15,17 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from pipeline.options import FrozenModel
 
 log = logging.getLogger(__name__)
 
 __all__ = ["MeshOptions", "Mesh", "poisson_mesh", "sample_mesh", "auto_voxel_size", "voxel_downsample"]
 
 
-class MeshOptions(BaseModel):
+class MeshOptions(FrozenModel):
     """Screened Poisson meshing of the fused cloud (the job spec's `mesh` section)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     enabled: bool = Field(
         False, description="Mesh the fused cloud at the end of the job (`<store name>.mesh.ply`)."

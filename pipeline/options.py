@@ -10,11 +10,14 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
-class _Frozen(BaseModel):
+class FrozenModel(BaseModel):
+    """Base of every options model and of the job spec (pipeline/ and service/): unknown
+    fields are an error and instances are immutable (resolve into a copy with model_copy)."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class PatchMatchOptions(_Frozen):
+class PatchMatchOptions(FrozenModel):
     """Coarse-to-fine PatchMatch inference (paper Sec. 3)."""
 
     scales: tuple[float, ...] = Field(
@@ -179,7 +182,7 @@ class PatchMatchOptions(_Frozen):
         return 1.0 if self.scorer == "learned" else 0.2
 
 
-class FusionOptions(_Frozen):
+class FusionOptions(FrozenModel):
     """Consistency fusion of per-view depth/normal maps into one point cloud."""
 
     max_reprojection_px: float = Field(

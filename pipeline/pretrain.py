@@ -30,19 +30,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from torch import Tensor
 
 from pipeline.camera import relative_pose, scale_intrinsics, scaled_size
 from pipeline.geometry import MIN_Z, face_camera, perturb_normals, propagate_plane_depth, random_normals, support_depths
 from pipeline.losses import coplanarity_loss, coplanarity_targets, plane_likelihood
 from pipeline.networks import NETWORK_SCALES, PatchflowModel, _centre, _resize_to, normalize_groups
+from pipeline.options import FrozenModel
 
 
-class PretrainOptions(BaseModel):
+class PretrainOptions(FrozenModel):
     """Options of the supervised pre-training stage."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     crop_height: int = Field(288, ge=32, le=2048, description="Reference crop height, pixels.")
     crop_width: int = Field(384, ge=32, le=2048, description="Reference crop width, pixels.")

@@ -13,19 +13,19 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from pipeline.options import FrozenModel
 
 __all__ = ["RoiOptions", "RoiBox", "resolve_roi", "box_from_points", "clip_depth_ranges", "ray_box_mask"]
 
 Vec3 = tuple[float, float, float]
 
 
-class RoiOptions(BaseModel):
+class RoiOptions(FrozenModel):
     """Region of interest in world units: `type` box (min_xyz, max_xyz), oriented (center_xyz,
     half_extent_xyz, box_R_world) or auto (percentile box of the sparse points). In YAML,
     `roi: auto` is short for `roi: {type: auto}`."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     type: Literal["box", "oriented", "auto"] = Field(
         ..., description="'box': axis-aligned min_xyz..max_xyz; 'oriented': center_xyz, "

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
@@ -32,14 +32,13 @@ from pipeline.losses import (
     reinforce_loss,
 )
 from pipeline.networks import NETWORK_SCALES, PatchflowModel
+from pipeline.options import FrozenModel
 from pipeline.scoring import learned_score
 from pipeline.types import StageProblem, ViewTensors
 
 
-class TrainOptions(BaseModel):
+class TrainOptions(FrozenModel):
     """Options of one training run (paper Sec. 4.1 where it gives a value)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     height: int = Field(96, ge=16, le=2048, description="Input image height, pixels.")
     width: int = Field(128, ge=16, le=2048, description="Input image width, pixels.")

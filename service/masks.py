@@ -16,8 +16,9 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
+from pipeline.options import FrozenModel
 from pipeline.roi import RoiBox, clip_depth_ranges, ray_box_mask, resolve_roi
 from service.errors import PatchflowInputError
 
@@ -27,10 +28,8 @@ __all__ = ["MaskOptions", "mask_file", "read_working_mask", "prepare_view_masks"
            "apply_roi_to_meta"]
 
 
-class MaskOptions(BaseModel):
+class MaskOptions(FrozenModel):
     """Per-image masks: pixels at or below `threshold` are never reconstructed."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     path: str = Field(
         ..., min_length=1,

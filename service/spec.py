@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, BeforeValidator, Field, ValidationError, field_validator
 
 from pipeline.meshing import MeshOptions
-from pipeline.options import FusionOptions, PatchMatchOptions
+from pipeline.options import FrozenModel, FusionOptions, PatchMatchOptions
 from pipeline.roi import RoiOptions
 from service.errors import PatchflowInputError
 from service.masks import MaskOptions
@@ -41,10 +41,6 @@ __all__ = [
     "preset_warning",
     "spec_template",
 ]
-
-
-class _Frozen(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 MAX_PATH_CHARS = 4096  # Linux PATH_MAX
@@ -110,7 +106,7 @@ def _image_name(value: Any) -> Any:
 ImageName = Annotated[str, BeforeValidator(_image_name)]
 
 
-class ColmapSource(_Frozen):
+class ColmapSource(FrozenModel):
     """A COLMAP workspace: undistorted (or pinhole) images plus a sparse model (bin or txt)."""
 
     type: Literal["colmap"] = Field("colmap", description="Scene format tag: 'colmap'.")
@@ -136,7 +132,7 @@ class ColmapSource(_Frozen):
         return _nonblank(v, "path")
 
 
-class MvsnetSource(_Frozen):
+class MvsnetSource(FrozenModel):
     """An MVSNet-layout scene: images, cams/%08d_cam.txt and pair.txt."""
 
     type: Literal["mvsnet"] = Field("mvsnet", description="Scene format tag: 'mvsnet'.")
@@ -167,7 +163,7 @@ class MvsnetSource(_Frozen):
 SceneSource = Annotated[Union[ColmapSource, MvsnetSource], Field(discriminator="type")]
 
 
-class OutputSpec(_Frozen):
+class OutputSpec(FrozenModel):
     """Where the job's Zarr store lives."""
 
     store: str = Field(
@@ -185,7 +181,7 @@ class OutputSpec(_Frozen):
         return _nonblank(v, "store")
 
 
-class PartitionSpec(_Frozen):
+class PartitionSpec(FrozenModel):
     """Scene partitioning for large scenes (the unit of fusion and scheduling)."""
 
     max_views: int = Field(
@@ -217,7 +213,7 @@ class PartitionSpec(_Frozen):
         return v
 
 
-class LocalCompute(_Frozen):
+class LocalCompute(FrozenModel):
     """Single-machine run on an embedded Ray instance."""
 
     mode: Literal["local"] = Field("local", description="Compute tag: 'local'.")
@@ -226,7 +222,7 @@ class LocalCompute(_Frozen):
     )
 
 
-class RayCompute(_Frozen):
+class RayCompute(FrozenModel):
     """Run on an existing Ray cluster."""
 
     mode: Literal["ray"] = Field("ray", description="Compute tag: 'ray'.")
@@ -249,7 +245,7 @@ class RayCompute(_Frozen):
 Compute = Annotated[Union[LocalCompute, RayCompute], Field(discriminator="mode")]
 
 
-class JobSpec(_Frozen):
+class JobSpec(FrozenModel):
     """One reconstruction job (see docs/architecture.md)."""
 
     name: str = Field(
