@@ -24,6 +24,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipeline.camera import look_at  # noqa: E402 - after the path insert
+
 SPACING = 0.5  # camera spacing along x
 WALL_Y = 6.0
 SPHERE_R = 0.6
@@ -43,14 +47,7 @@ def camera(i: int) -> np.ndarray:
     yaw = np.radians(8.0 * np.sin(i * 0.7))
     pitch = np.radians(-15.0)
     fwd = np.array([np.sin(yaw) * np.cos(pitch), np.cos(yaw) * np.cos(pitch), np.sin(pitch)])
-    x = np.cross(fwd, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(fwd, x)
-    R = np.stack([x, y, fwd])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ C
-    return T
+    return look_at(C, C + fwd)
 
 
 def intrinsics(h: int, w: int) -> np.ndarray:
@@ -101,7 +98,6 @@ def texture(X: np.ndarray) -> np.ndarray:
 
 
 def worker(n: int, H: int, W: int, root: Path) -> dict:
-    sys.path.insert(0, str(REPO))
     from pipeline.types import SceneMeta, StageMaps
     from service.fusion_step import fusion_step, write_ply
     from service.spec import spec_from_dict

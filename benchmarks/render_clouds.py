@@ -20,6 +20,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from pipeline.camera import look_at  # noqa: E402 - after the path insert
+
 
 def load_cloud(path: Path) -> dict:
     from storage.export import read_ply
@@ -36,21 +38,6 @@ def load_cloud(path: Path) -> dict:
         if pc.has_colors():
             out["colors"] = (np.asarray(pc.colors) * 255).round().astype(np.uint8)
         return out
-
-
-def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """cam_T_world (4, 4): camera at `center` looking at `target`, image y pointing along -up."""
-    z = target - center
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:  # looking along up: pick any perpendicular
-        x = np.cross(z, np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0]))
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ center
-    return T
 
 
 def render(points: np.ndarray, rgb: np.ndarray, K: np.ndarray, cam_T_world: np.ndarray, hw: tuple[int, int],

@@ -25,10 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pipeline.camera import scaled_size
-
-NETWORK_SCALES: tuple[float, ...] = (0.125, 0.25, 0.5)
-"""Resolutions of the three network outputs as fractions of the input image, coarse to fine."""
+from pipeline.camera import NETWORK_SCALES, scaled_size  # noqa: F401 - NETWORK_SCALES re-exported
 
 FEATURE_CHANNELS: tuple[int, ...] = (64, 32, 16)
 """Feature channels at 1/8, 1/4, 1/2 (PatchMatch-RL's pyramid)."""

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .camera import relative_pose, scale_intrinsics, scaled_size
+from .camera import nearest_network_scale, relative_pose, scale_intrinsics, scaled_size
 from .geometry import (
     face_camera,
     perturb_normals,
@@ -995,12 +995,6 @@ def run_stage(
         )
 
 
-def _network_scale_index(scale: float) -> int:
-    from .networks import NETWORK_SCALES  # noqa: PLC0415
-
-    return int(np.argmin([abs(math.log(scale / s)) for s in NETWORK_SCALES]))
-
-
 def reconstruct_views(
     options: PatchMatchOptions,
     meta: SceneMeta,
@@ -1033,7 +1027,7 @@ def reconstruct_views(
     prev: dict[int, StageMaps] = {}
     for stage, scale in enumerate(options.scales):
         cur: dict[int, StageMaps] = {}
-        si = _network_scale_index(scale) if options.scorer == "learned" else None
+        si = nearest_network_scale(scale) if options.scorer == "learned" else None
 
         def vt(j):
             f = c = None

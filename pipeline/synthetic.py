@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.camera import look_at
+
 __all__ = [
     "SyntheticScene",
     "Primitive",
@@ -24,7 +26,6 @@ __all__ = [
     "cast_rays",
     "cast_depth",
     "view_pairs",
-    "look_at",
     "KINDS",
 ]
 
@@ -176,24 +177,6 @@ def _pose(R: np.ndarray, t) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = t
-    return T
-
-
-def look_at(center, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """cam_T_world (4, 4) float64 of a camera at `center` (3,) looking at `target` (3,).
-
-    OpenCV axes: x right, y down, z forward; `up` is the world up direction.
-    """
-    center = np.asarray(center, np.float64)
-    z = np.asarray(target, np.float64) - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, np.float64))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=0)  # rows: camera axes in world
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ center
     return T
 
 

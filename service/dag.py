@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.camera import NETWORK_SCALES
 from service import steps
 from service.errors import PatchflowInputError
 from service.spec import JobSpec
@@ -141,11 +142,9 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
         return plan
     # One listing of the store's done index per kind and stage (not one read per view).
     if feature_views:
-        from storage.store import NETWORK_SCALES
-
         have = set(feature_views)
         for kind in ("features", "coplanarity"):
-            for s_idx in range(NETWORK_SCALES):
+            for s_idx in range(len(NETWORK_SCALES)):
                 have &= set(store.done_indices(kind, s_idx))
         plan.complete.update(TaskId("features", -1, v) for v in feature_views if v in have)
     for k, views in enumerate(stage_views):

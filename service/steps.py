@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from pipeline.masking import computed_pixels, run_stage_masked, stage_mask
-from pipeline.networks import NETWORK_SCALES, load_pretrained, model_from_file
+from pipeline.camera import nearest_network_scale
+from pipeline.networks import load_pretrained, model_from_file
 from pipeline.patchmatch import make_view_tensors, stage_generator, stage_seed
 from pipeline.types import StageMaps, StageProblem
 from service.errors import PatchflowInputError
@@ -249,10 +250,6 @@ def features_step(
     return out
 
 
-def _nearest_network_scale(scale: float) -> int:
-    return int(np.argmin([abs(np.log(scale / s)) for s in NETWORK_SCALES]))
-
-
 def _as_tensor(a, device: str, dtype=None):
     if a is None:
         return None
@@ -310,7 +307,7 @@ def stage_step(
     device = select_device(spec)
     scale = float(opts.scales[stage])
     learned = opts.scorer == "learned"
-    s_idx = _nearest_network_scale(scale) if learned else None
+    s_idx = nearest_network_scale(scale) if learned else None
     sources = meta.sources(view)
     if not sources:
         raise PatchflowInputError(

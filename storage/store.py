@@ -79,6 +79,7 @@ import zarr
 from zarr.codecs import BloscCodec
 from zarr.storage import LocalStore
 
+from pipeline.camera import NETWORK_SCALES
 from pipeline.types import SceneMeta, StageMaps
 
 FORMAT = "patchflow-job-store"
@@ -86,7 +87,7 @@ FORMAT_VERSION = 1
 IMAGE_CHUNK_PX = 512
 MAP_CHUNK_PX = 256
 POINT_CHUNK_ROWS = 65536
-NETWORK_SCALES = 3
+NUM_NETWORK_SCALES = len(NETWORK_SCALES)  # features/coplanarity arrays per view
 MAP_NAMES = ("depth", "normal", "visibility", "score")
 FUSED_NAMES = ("points", "normals", "colors")
 CONFIDENCE_NAMES = {"confidence": np.float32, "cost_confidence": np.float32, "consistent_views": np.uint8,
@@ -889,7 +890,7 @@ class JobStore:
         """(9, H, W) float32 torch tensor (stored float16)."""
         return self._read_chw("coplanarity", scale_idx, view)
 
-    def features_done(self, view: int, num_scales: int = NETWORK_SCALES, coplanarity: bool = True) -> bool:
+    def features_done(self, view: int, num_scales: int = NUM_NETWORK_SCALES, coplanarity: bool = True) -> bool:
         """True when features (and coplanarity, unless disabled) exist at scales 0..num_scales-1."""
         kinds = ("features", "coplanarity") if coplanarity else ("features",)
         return all(

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.camera import camera_center, scale_intrinsics
+from pipeline.camera import camera_center, look_at, scale_intrinsics
 from pipeline.evaluation import cloud_metrics
 from pipeline.fusion import ViewMaps, consistency_mask, fuse_view, median_filter, nearest_index
 from pipeline.options import FusionOptions
@@ -14,20 +14,6 @@ from pipeline.types import SceneMeta
 
 SPHERE_C = np.array([0.0, 0.0, 0.5])
 SPHERE_R = 0.5
-
-
-def look_at(C: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """cam_T_world (4, 4) of a camera at C looking at target, world up +z, camera y down."""
-    z = target - C
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ C
-    return T
 
 
 def render(K: np.ndarray, cam_T_world: np.ndarray, h: int, w: int):

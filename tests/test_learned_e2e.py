@@ -13,7 +13,7 @@ import pytest
 import torch
 import zarr
 
-from pipeline.camera import scaled_size
+from pipeline.camera import nearest_network_scale, scaled_size
 from pipeline.networks import NETWORK_SCALES, PatchflowModel, load_pretrained
 from pipeline.synthetic import make_scene
 from service import steps
@@ -195,7 +195,7 @@ def test_stage_scales_off_the_network_scales_are_resampled(scene_dir, tmp_path):
     steps.import_step(spec, store)
     for v in range(N):
         steps.features_step(spec, store, v)
-    assert [steps._nearest_network_scale(s) for s in spec.patchmatch.scales] == [1, 2]
+    assert [nearest_network_scale(s) for s in spec.patchmatch.scales] == [1, 2]
     for k, scale in enumerate(spec.patchmatch.scales):
         for v in range(N):
             steps.stage_step(spec, store, k, v)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.camera import scaled_size
+from pipeline.camera import nearest_network_scale, scaled_size
 from pipeline.networks import (
     FEATURE_CHANNELS,
     NETWORK_SCALES,
@@ -16,6 +16,13 @@ from pipeline.networks import (
     normalize_groups,
     save_weights,
 )
+
+
+def test_nearest_network_scale():
+    assert NETWORK_SCALES == (0.125, 0.25, 0.5)
+    assert [nearest_network_scale(s) for s in NETWORK_SCALES] == [0, 1, 2]
+    # nearest in log scale: 0.3 is 1.2x of 1/4 and 1.67x short of 1/2; 0.36 is nearer 1/2
+    assert [nearest_network_scale(s) for s in (0.05, 0.17, 0.3, 0.36, 1.0)] == [0, 0, 1, 2, 2]
 
 
 @pytest.mark.parametrize("backbone", ["unet", "vgg"])

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.camera import look_at
 from pipeline.partition import camera_centres, partition_views
 from service import dag
 from service.errors import PatchflowInputError
@@ -17,8 +18,6 @@ from tests.test_dag_local import tiny_spec
 
 
 def _ring_cameras(n: int) -> tuple[np.ndarray, np.ndarray]:
-    from pipeline.synthetic import look_at
-
     T = []
     for i in range(n):
         a = 2 * np.pi * i / n

@@ -5,12 +5,12 @@ import numpy as np
 import pycolmap
 import pytest
 
+from pipeline.camera import look_at
 from pipeline.synthetic import (
     KINDS,
     Primitive,
     cast_depth,
     cast_rays,
-    look_at,
     make_scene,
     sample_surface,
     view_pairs,
@@ -80,6 +80,19 @@ def test_rotations_are_proper_and_cameras_look_at_scene(demo):
         assert np.linalg.det(R) == pytest.approx(1.0)
     # centre pixel depth is positive in every view
     assert (demo.depth[:, H // 2, W // 2] > 0).all()
+
+
+def test_look_at_axes_and_looking_along_up():
+    T = look_at([0, -4.0, 1.0], [0, 0, 1.0])  # on -y, level, world up +z
+    np.testing.assert_allclose(T[:3, :3], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3] @ [0, -4.0, 1.0] + T[:3, 3], 0, atol=1e-12)  # centre -> origin
+    down = look_at([1.0, 2.0, 5.0], [1.0, 2.0, 0.0])  # straight down along -up: any x axis
+    R = down[:3, :3]
+    assert np.isfinite(down).all()
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(R[2], [0, 0, -1.0], atol=1e-12)
+    np.testing.assert_allclose(down[:3, :3] @ [1.0, 2.0, 0.0] + down[:3, 3], [0, 0, 5.0], atol=1e-12)
 
 
 def test_depth_reprojects_consistently_between_views(demo):
