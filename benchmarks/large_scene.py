@@ -10,10 +10,14 @@ Sections (each prints a table; none is a test; timings depend on the machine's l
             each): speed-up ratio
     model   predicted time and efficiency on 10-100 nodes from the measured per-task costs,
             the DAG's critical path and the driver's per-unit cost (assumptions printed)
+    select  `read_scene` (cameras, sparse points, view selection, depth ranges, image
+            headers) of a synthetic scene of N views whose sites are `--views-per-tile` views
+            long (tracks that long), in a fresh process: wall time and peak RSS
 
     .venv/bin/python benchmarks/large_scene.py store --views 10000
     .venv/bin/python benchmarks/large_scene.py job --views 2000 --size 40x30
     .venv/bin/python benchmarks/large_scene.py nodes --views 64 --size 64x48
+    .venv/bin/python benchmarks/large_scene.py select --views 2000 --views-per-tile 500
     .venv/bin/python benchmarks/large_scene.py all --json out.json
 """
 from __future__ import annotations
@@ -380,6 +384,60 @@ def print_plan(r: dict) -> None:
           f"window on 64 CPUs: {r['window_at_cpus']} units in flight")
 
 
+# ----------------------------------------------------------------------------- select
+_SELECT_CHILD = """
+import json, resource, sys, time
+sys.path.insert(0, sys.argv[2])
+from service.spec import load_spec
+t0 = time.perf_counter()
+from service.scene import read_scene
+spec = load_spec(sys.argv[1])
+rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+t1 = time.perf_counter()
+scene = read_scene(spec)
+t2 = time.perf_counter()
+m = scene.meta
+print(json.dumps({"read_scene_s": t2 - t1, "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+                  "rss_after_imports": rss0, "views": len(m.names),
+                  "pairs_sum": int(m.pairs.sum()), "ranges_sum": float(m.depth_ranges.sum())}))
+"""
+
+
+def bench_select(views: int, views_per_tile: int, width: int, height: int, work: Path,
+                 sparse_per_tile: int = 300) -> dict:
+    """`read_scene` of a tiled synthetic scene whose sites have `views_per_tile` views (every
+    sparse point of a site is seen by most of its views: tracks of up to that many views) in
+    a fresh Python process; wall time, peak RSS (ru_maxrss) and the track statistics."""
+    from service.spec import load_spec
+
+    job = write_job(work, views, width, height, views_per_tile=views_per_tile,
+                    sparse_per_tile=sparse_per_tile)
+    scene_dir = Path(load_spec(job).scene.path)
+    lengths: dict[int, int] = {}
+    for ln in (scene_dir / "sparse" / "points3D.txt").read_text().splitlines():
+        if ln and not ln.startswith("#"):
+            L = (len(ln.split()) - 8) // 2
+            lengths[L] = lengths.get(L, 0) + 1
+    Ls = np.repeat(np.fromiter(lengths, np.int64), np.fromiter(lengths.values(), np.int64))
+    proc = subprocess.run([sys.executable, "-c", _SELECT_CHILD, str(job), str(REPO)],
+                          capture_output=True, text=True, cwd=REPO)
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-4000:])
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    r.update(views_per_tile=views_per_tile, points=int(Ls.size), track_mean=float(Ls.mean()),
+             track_max=int(Ls.max()), observation_pairs=int((Ls * (Ls - 1) // 2).sum()))
+    return r
+
+
+def print_select(r: dict) -> None:
+    mib = 2 ** 20
+    print(f"\nselect: read_scene of {r['views']} views in sites of {r['views_per_tile']} "
+          f"({r['points']} sparse points, tracks {r['track_mean']:.0f} views on average, "
+          f"{r['track_max']} at most: {r['observation_pairs'] / 1e6:.1f} M observation pairs)")
+    print(f"  read_scene {r['read_scene_s']:.1f} s   peak RSS {r['peak_rss'] / mib:.0f} MiB "
+          f"({r['rss_after_imports'] / mib:.0f} MiB after the imports)")
+
+
 # ----------------------------------------------------------------------------- nodes
 def bench_nodes(views: int, width: int, height: int, work: Path, nodes=(1, 2)) -> dict:
     """The same job on `ray start` clusters of 1 and 2 nodes (1 CPU each) on 127.0.0.1."""
@@ -470,7 +528,7 @@ def print_model(m: dict) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("section", choices=["store", "job", "plan", "nodes", "model", "all"])
+    ap.add_argument("section", choices=["store", "job", "plan", "nodes", "model", "select", "all"])
     ap.add_argument("--plan-views", type=int, default=2000, help="views of the driver/model job")
     ap.add_argument("--node-views", type=int, default=24, help="views of the nodes job")
     ap.add_argument("--from-json", type=Path, default=None, help="earlier results (model input)")
@@ -479,6 +537,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--size", default="40x30", help="WxH of the rendered views")
     ap.add_argument("--partition-views", type=int, default=0, help="partition.max_views of the job")
+    ap.add_argument("--views-per-tile", type=int, default=500, help="site length of the select scene")
     args = ap.parse_args(argv)
     w, h = (int(x) for x in args.size.split("x"))
     work = args.workdir or Path(tempfile.mkdtemp(prefix="pf_large_"))
@@ -494,6 +553,9 @@ def main(argv=None) -> int:
     if args.section in ("plan", "all"):
         results["plan"] = bench_plan(args.plan_views, w, h, work / "plan")
         print_plan(results["plan"])
+    if args.section == "select":
+        results["select"] = bench_select(args.views or 2000, args.views_per_tile, w, h, work / "select")
+        print_select(results["select"])
     if args.section in ("nodes", "all"):
         results["nodes"] = bench_nodes(args.node_views, w, h, work / "nodes")
         print_nodes(results["nodes"])

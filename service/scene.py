@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import scipy.sparse as sp
 
 from pipeline.camera import camera_center, scale_intrinsics
 from pipeline.types import SceneMeta
@@ -321,7 +322,7 @@ def validate_colmap_text(model: Path) -> None:
     lines = _data_lines(imgs_p)
     img_ids: dict[int, int] = {}  # image id -> number of points2D
     names: set[str] = set()
-    obs_refs: list[tuple[int, int, int]] = []  # (lineno, image id, point3D id)
+    obs_refs: list[tuple[int, int, list[int]]] = []  # (lineno, image id, point3D ids)
     i = 0
     while i < len(lines):
         lineno, ln = lines[i]
@@ -366,12 +367,20 @@ def validate_colmap_text(model: Path) -> None:
                     imgs_p,
                     "POINTS2D",
                 )
-            for k in range(0, len(ptok), 3):
-                _num(ptok[k], imgs_p, plineno, "POINTS2D")
-                _num(ptok[k + 1], imgs_p, plineno, "POINTS2D")
-                pid = _num(ptok[k + 2], imgs_p, plineno, "POINT3D_ID", int)
-                if pid != -1:
-                    obs_refs.append((plineno, iid, pid))
+            try:  # fast path: the whole line at once; any bad token -> the checks one by one
+                pids = list(map(int, ptok[2::3]))
+                ok = all(map(math.isfinite, map(float, ptok[0::3]))) and all(
+                    map(math.isfinite, map(float, ptok[1::3]))
+                )
+            except ValueError:
+                ok = False
+            if not ok:
+                pids = []
+                for k in range(0, len(ptok), 3):
+                    _num(ptok[k], imgs_p, plineno, "POINTS2D")
+                    _num(ptok[k + 1], imgs_p, plineno, "POINTS2D")
+                    pids.append(_num(ptok[k + 2], imgs_p, plineno, "POINT3D_ID", int))
+            obs_refs.append((plineno, iid, pids))
             npts = len(ptok) // 3
         img_ids[iid] = npts
     if not img_ids:
@@ -401,7 +410,11 @@ def validate_colmap_text(model: Path) -> None:
             raise _err(f"line {lineno}: point {pid} is defined twice", pts_p, "POINT3D_ID")
         for t in tok[1:4]:
             _num(t, pts_p, lineno, "XYZ")
-        for k in range(8, len(tok), 2):
+        try:  # fast path: the whole track at once; anything wrong -> the checks one by one
+            ok = all(0 <= i < img_ids.get(t, 0) for t, i in zip(map(int, tok[8::2]), map(int, tok[9::2])))
+        except ValueError:
+            ok = False
+        for k in range(8, len(tok), 2) if not ok else ():
             tid = _num(tok[k], pts_p, lineno, "TRACK", int)
             idx = _num(tok[k + 1], pts_p, lineno, "TRACK", int)
             if tid not in img_ids:
@@ -413,8 +426,10 @@ def validate_colmap_text(model: Path) -> None:
                     "TRACK",
                 )
         pt_ids.add(pid)
-    for lineno, iid, pid in obs_refs:
-        if pid not in pt_ids:
+    for lineno, iid, pids in obs_refs:
+        for pid in pids:
+            if pid == -1 or pid in pt_ids:
+                continue
             raise _err(
                 f"line {lineno}: image {iid} observes point {pid}, which is not in points3D.txt",
                 imgs_p,
@@ -880,57 +895,126 @@ def _read_mvsnet(src: MvsnetSource, root: Path) -> _RawScene:
 
 
 # ------------------------------------------------------------------------------ view graph
-def _pair_stats(obs_view, obs_point, points, centers):
-    """Per co-visible view pair (a < b): shared sparse points and the 75th percentile of their
-    triangulation angles (degrees). Sparse: memory grows with the pairs, not with N^2.
+def _incidence(obs_view: np.ndarray, obs_point: np.ndarray, N: int, P: int) -> sp.csr_matrix:
+    """(N, P) int64 CSR view x point incidence: 1 where the view observes the point (repeated
+    observations of one point in one view count once), column indices sorted per row."""
+    A = sp.csr_matrix(
+        (np.ones(obs_view.size, np.int64), (obs_view, obs_point)), shape=(N, P)
+    )
+    A.sum_duplicates()
+    A.data[:] = 1
+    return A
 
-    Returns ia (M,) int64, ib (M,) int64, count (M,) float64, p75_deg (M,) float64.
+
+def _p75_angles(keys: np.ndarray, A: sp.csr_matrix, points: np.ndarray, centers: np.ndarray):
+    """75th percentile (degrees, linear interpolation as numpy.percentile) of the triangulation
+    angles of the sparse points shared by each view pair key = a * N + b (a < b).
+
+    Works through the pairs in chunks of about 2M shared observations (bounded memory).
     """
-    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-    if obs_view.size == 0:
-        return empty
-    N = int(obs_view.max()) + 1
-    order = np.lexsort((obs_view, obs_point))
-    ov, op = obs_view[order], obs_point[order]
-    # Drop duplicate observations of one point in one view.
-    keep = np.ones(ov.size, bool)
-    keep[1:] = (op[1:] != op[:-1]) | (ov[1:] != ov[:-1])
-    ov, op = ov[keep], op[keep]
-    starts = np.flatnonzero(np.r_[True, op[1:] != op[:-1]])
-    lengths = np.diff(np.r_[starts, op.size])
-    keys_all, ang_all = [], []
-    for L in np.unique(lengths):
-        if L < 2:
-            continue
-        s = starts[lengths == L]
-        a, b = np.triu_indices(L, 1)
-        # Bounded memory: points with this track length in blocks of ~4M pairs.
-        step = max(1, (1 << 22) // len(a))
-        for c0 in range(0, len(s), step):
-            sc = s[c0 : c0 + step]
-            views = ov[sc[:, None] + np.arange(L)[None, :]]  # P_L x L, sorted per point
-            X = points[op[sc]][:, None, :]
-            va, vb = views[:, a], views[:, b]  # P_L x pairs
-            ra = X - centers[va]
-            rb = X - centers[vb]
-            cosang = (ra * rb).sum(-1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-30)
-            keys_all.append((va * N + vb).ravel())
-            ang_all.append(np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))).ravel())
-    if not keys_all:
-        return empty
-    keys = np.concatenate(keys_all)
-    ang = np.concatenate(ang_all)
-    o = np.lexsort((ang, keys))
-    keys, ang = keys[o], ang[o]
-    gs = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-    gc = np.diff(np.r_[gs, keys.size])
-    pos = gs + 0.75 * (gc - 1)  # linear interpolation, as numpy.percentile
-    lo = np.floor(pos).astype(np.int64)
-    hi = np.minimum(lo + 1, gs + gc - 1)
-    frac = pos - lo
-    q = ang[lo] * (1 - frac) + ang[hi] * frac
-    k = keys[gs]
-    return k // N, k % N, gc.astype(np.float64), q
+    N = A.shape[0]
+    out = np.zeros(keys.size)
+    if keys.size == 0:
+        return out
+    a_all, b_all = keys // N, keys % N
+    nnz = np.diff(A.indptr)
+    cost = np.cumsum(np.minimum(nnz[a_all], nnz[b_all]))
+    budget = 1 << 21
+    c0 = 0
+    while c0 < keys.size:
+        base = cost[c0 - 1] if c0 else 0
+        c1 = max(c0 + 1, int(np.searchsorted(cost, base + budget, side="right")))
+        a, b = a_all[c0:c1], b_all[c0:c1]
+        shared = A[a].multiply(A[b]).tocsr()  # row k: the points views a[k] and b[k] both see
+        shared.sort_indices()
+        counts = np.diff(shared.indptr)
+        pair_of = np.repeat(np.arange(c1 - c0), counts)
+        X = points[shared.indices]
+        ra = X - centers[a[pair_of]]
+        rb = X - centers[b[pair_of]]
+        cosang = (ra * rb).sum(-1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-30)
+        ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+        ang = ang[np.lexsort((ang, pair_of))]
+        gs = shared.indptr[:-1].astype(np.int64)
+        pos = gs + 0.75 * (counts - 1)  # linear interpolation, as numpy.percentile
+        lo = np.floor(pos).astype(np.int64)
+        hi = np.minimum(lo + 1, gs + counts - 1)
+        frac = pos - lo
+        out[c0:c1] = ang[lo] * (1 - frac) + ang[hi] * frac
+        c0 = c1
+    return out
+
+
+def _covisible_sources(obs_view, obs_point, points, centers, S: int):
+    """(pairs (N,S) int64 -1 padded, scores (N,S) float64): per view the S views sharing the
+    most sparse points (ties by lower index) among those whose shared points' 75th-percentile
+    triangulation angle is at least MIN_TRIANGULATION_DEG; score = shared points.
+
+    Scales with the pairs looked at, not with the track lengths squared: shared-point counts
+    come from a sparse (view x point) incidence product, in blocks of views, and the angle
+    percentile is computed only for the best-counted candidates of each view (more when some
+    fail the angle test), never for every co-visible pair.
+    """
+    N = centers.shape[0]
+    pairs = np.full((N, S), -1, dtype=np.int64)
+    scores = np.zeros((N, S))
+    if obs_view.size == 0 or S < 1:
+        return pairs, scores
+    A = _incidence(obs_view, obs_point, N, points.shape[0])
+    AT = A.T.tocsr()
+    cache_k = np.zeros(0, np.int64)  # sorted pair keys a * N + b (a < b) already evaluated
+    cache_v = np.zeros(0)
+    block = max(1, (1 << 22) // N)
+    for r0 in range(0, N, block):
+        r1 = min(N, r0 + block)
+        C = (A[r0:r1] @ AT).tocoo()  # shared points of views r0..r1-1 with every view
+        rows = C.row.astype(np.int64) + r0
+        cols = C.col.astype(np.int64)
+        cnt = C.data.astype(np.float64)
+        ok = rows != cols
+        rows, cols, cnt = rows[ok], cols[ok], cnt[ok]
+        o = np.lexsort((cols, -cnt, rows))  # by row, most shared first, ties by index
+        rows, cols, cnt = rows[o], cols[o], cnt[o]
+        nb = r1 - r0
+        bounds = np.searchsorted(rows, np.arange(r0, r1 + 1))
+        ptr, end = bounds[:-1].copy(), bounds[1:]
+        passed = np.zeros(nb, np.int64)
+        tried = np.zeros(nb, np.int64)
+        active = np.flatnonzero(ptr < end)
+        while active.size:
+            # Next candidates of each unfinished view: as many as it still needs, doubling
+            # with every round in which some failed (few rounds, bounded extra work).
+            take = np.minimum(end[active] - ptr[active], np.maximum(S - passed[active], tried[active]))
+            first = np.repeat(ptr[active], take)
+            within = np.arange(take.sum()) - np.repeat(np.cumsum(take) - take, take)
+            idx = first + within
+            r, c = rows[idx], cols[idx]
+            keys = np.minimum(r, c) * N + np.maximum(r, c)
+            uk = np.unique(keys)
+            new = uk[~np.isin(uk, cache_k, assume_unique=True)]
+            if new.size:
+                vals = _p75_angles(new, A, points, centers)
+                cache_k = np.concatenate([cache_k, new])
+                cache_v = np.concatenate([cache_v, vals])
+                o2 = np.argsort(cache_k, kind="stable")
+                cache_k, cache_v = cache_k[o2], cache_v[o2]
+            p75 = cache_v[np.searchsorted(cache_k, keys)]
+            good = p75 >= MIN_TRIANGULATION_DEG
+            # rank of each good candidate among its view's good ones of this round
+            seg = np.repeat(np.arange(active.size), take)
+            csum = np.cumsum(good)
+            seg_start = np.cumsum(take) - take
+            before = np.where(seg_start > 0, csum[np.maximum(seg_start - 1, 0)], 0)
+            rank = csum - before[seg] - 1
+            slot = passed[active][seg] + rank
+            put = good & (slot < S)
+            pairs[r[put], slot[put]] = c[put]
+            scores[r[put], slot[put]] = cnt[idx[put]]
+            passed[active] += np.bincount(seg[put], minlength=active.size)
+            ptr[active] += take
+            tried[active] += take
+            active = active[(passed[active] < S) & (ptr[active] < end[active])]
+    return pairs, scores
 
 
 def _geometric_scores(
@@ -1008,14 +1092,13 @@ def select_views(raw: _RawScene, num_sources: int, depth_ranges: np.ndarray):
         return pairs, scores
     centers = np.stack([camera_center(T) for T in raw.cam_T_world])
     if raw.points3d is not None and raw.obs_view.size:
-        ia, ib, cnt, p75 = _pair_stats(raw.obs_view, raw.obs_point, raw.points3d, centers)
-        sc = np.where(p75 >= MIN_TRIANGULATION_DEG, cnt, 0.0)
-        pairs, scores = _top_per_row(np.r_[ia, ib], np.r_[ib, ia], np.r_[sc, sc], N, S)
+        pairs, scores = _covisible_sources(raw.obs_view, raw.obs_point, raw.points3d, centers, S)
     else:
         pairs, scores = _top_per_row(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), N, S)
     lonely = np.flatnonzero(pairs[:, 0] < 0)
-    for c0 in range(0, lonely.size, 1024):
-        rows = lonely[c0 : c0 + 1024]
+    step = max(1, min(1024, (1 << 21) // N))  # bounded memory: step x N scores at a time
+    for c0 in range(0, lonely.size, step):
+        rows = lonely[c0 : c0 + step]
         geo = _geometric_scores(raw.cam_T_world, depth_ranges, rows)
         rr = np.repeat(rows, N)
         cc = np.tile(np.arange(N), rows.size)

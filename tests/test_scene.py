@@ -15,7 +15,9 @@ import pytest
 from pipeline.camera import camera_center, scale_intrinsics
 from service.errors import PatchflowInputError
 from service.scene import (
+    _covisible_sources,
     _geometric_scores,
+    _read_colmap,
     load_working_image,
     read_mvsnet_cam,
     read_scene,
@@ -385,6 +387,80 @@ def test_geometric_scores_camera_centres():
     T2 = np.tile(np.eye(4), (2, 1, 1))
     T2[1, 0, 3] = -0.05
     assert _geometric_scores(T2, np.tile([3.0, 7.0], (2, 1)))[0, 1] == 0
+
+
+# ------------------------------------------------------------------------------ co-visible sources
+
+
+def reference_sources(obs_view, obs_point, points, centers, S, min_deg=1.0):
+    """The rule written out pair by pair: score = shared sparse points when the 75th
+    percentile of their triangulation angles is >= min_deg; per view the S best, ties by index."""
+    N = len(centers)
+    seen = [set() for _ in range(N)]
+    for v, p in zip(obs_view.tolist(), obs_point.tolist()):
+        seen[v].add(p)
+    score = np.zeros((N, N))
+    for a in range(N):
+        for b in range(a + 1, N):
+            shared = sorted(seen[a] & seen[b])
+            if not shared:
+                continue
+            X = points[shared]
+            ra, rb = X - centers[a], X - centers[b]
+            cos = (ra * rb).sum(1) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1))
+            if np.percentile(np.degrees(np.arccos(np.clip(cos, -1, 1))), 75) >= min_deg:
+                score[a, b] = score[b, a] = len(shared)
+    pairs, scores = np.full((N, S), -1), np.zeros((N, S))
+    for v in range(N):
+        best = [j for j in sorted(range(N), key=lambda j: (-score[v, j], j)) if score[v, j] > 0][:S]
+        pairs[v, : len(best)] = best
+        scores[v, : len(best)] = score[v, best]
+    return pairs, scores
+
+
+def _random_tracks(rng, N: int, P: int, spread: float):
+    """Cameras within `spread` of the origin, points ~5 ahead; tracks of every length from 0
+    to N views (a fifth with a repeated observation), shuffled."""
+    centers = rng.normal(size=(N, 3)) * spread
+    points = rng.normal(size=(P, 3)) * 2 + np.array([0.0, 0.0, 5.0])
+    ov, op = [], []
+    for p in range(P):
+        L = int(rng.integers(0, N + 1)) if rng.random() < 0.7 else int(rng.integers(0, min(N, 3) + 1))
+        views = rng.choice(N, L, replace=False)
+        if L and rng.random() < 0.2:
+            views = np.r_[views, views[:1]]
+        ov += views.tolist()
+        op += [p] * len(views)
+    perm = rng.permutation(len(ov))
+    return np.asarray(ov, np.int64)[perm], np.asarray(op, np.int64)[perm], points, centers
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_covisible_sources_match_the_pairwise_rule(seed):
+    """Sparse counting and lazily evaluated angle percentiles select exactly what the rule
+    written pair by pair selects, on scenes where many, some or no pairs fail the 1-degree test."""
+    rng = np.random.default_rng(seed)
+    for spread in (0.02, 0.08, 1.0):
+        N, P, S = int(rng.integers(2, 40)), int(rng.integers(1, 300)), int(rng.integers(1, 9))
+        ov, op, pts, centers = _random_tracks(rng, N, P, spread)
+        got = _covisible_sources(ov, op, pts, centers, S)
+        want = reference_sources(ov, op, pts, centers, S)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_covisible_sources_on_a_real_model(shared_data):
+    """hololens_000_dev (187 views, 15 703 tracks of 2 to 36 views): the same sources as the rule."""
+    root = require_scene(shared_data, "hololens_000_dev")
+    spec = _real_spec(root, "colmap")
+    raw = _read_colmap(spec.scene, root)
+    centers = np.stack([camera_center(T) for T in raw.cam_T_world])
+    lengths = np.bincount(raw.obs_point)
+    assert lengths.max() > 30 and lengths[lengths > 0].min() <= 3  # tracks of varied lengths
+    got = _covisible_sources(raw.obs_view, raw.obs_point, raw.points3d, centers, 6)
+    want = reference_sources(raw.obs_view, raw.obs_point, raw.points3d, centers, 6)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
 
 
 # ------------------------------------------------------------------------------ importer
