@@ -201,7 +201,7 @@ def run_scene(key: str, args) -> dict:
           flush=True)
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    summary = run_job(spec, progress=not args.no_progress, overwrite=args.overwrite)
+    summary = run_job(spec, progress=not args.no_progress, overwrite=args.overwrite).to_summary()
     wall = time.perf_counter() - t0
     load1 = os.getloadavg()
     store = JobStore.open(spec.output.store, read_only=True)

@@ -913,7 +913,7 @@ def section_scaling(ctx: Context) -> str:
             spec = _spec(scene, p.scaling_size_px, p.num_sources, store, pm=pm,
                          ref_views=names[:n_views],
                          compute={"mode": "ray", "address": address, "num_cpus_per_task": 1})
-            summary = run_job(spec, address=address, progress=False, overwrite=True)
+            summary = run_job(spec, address=address, progress=False, overwrite=True).to_summary()
             shutil.rmtree(store, ignore_errors=True)
             if summary.get("state") != "done":
                 raise RuntimeError(f"job ended {summary.get('state')}")

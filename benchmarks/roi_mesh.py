@@ -66,7 +66,7 @@ def run(spec, label: str) -> dict:
 
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
-    summary = run_job(spec, progress=False)
+    summary = run_job(spec, progress=False).to_summary()
     wall = time.perf_counter() - t0
     store = JobStore.open(spec.output.store, read_only=True)
     done, total = pixels(store, spec)

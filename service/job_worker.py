@@ -158,9 +158,9 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
             events.send(event="plan", job_id=job_id, counts=plan.get("counts"),
                         skipped=plan.get("skipped"))
 
-        summary = run_job(spec, progress=False, cancel_event=cancel, on_event=on_event,
-                          on_plan=on_plan)
-        events.send(event="result", job_id=job_id, state=summary.get("state", "done"), summary=summary)
+        result = run_job(spec, progress=False, cancel_event=cancel, on_event=on_event,
+                         on_plan=on_plan)
+        events.send(event="result", job_id=job_id, state=result.state, summary=result.to_summary())
     except user_errors as err:
         events.send(event="error", job_id=job_id, kind="input", message=str(err), traceback="")
     except BaseException as err:  # noqa: BLE001 - report every failure to the server

@@ -1,6 +1,8 @@
 """Driver of one job: connect to Ray, import the scene, submit the task graph, follow it.
 
-`run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/api.py) call.
+`run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/api.py) call; it
+returns a `RunResult` whether the job finished or was cancelled (`to_summary()` is the dict
+`patchflow run --json` prints and the REST API stores).
 Local mode starts an in-process Ray instance (no dashboard); cluster mode connects to an
 address. The driver alone sets the store's state attribute (running / done / failed /
 cancelled); tasks only write their own arrays. A job stopped from outside ends 'cancelled'
@@ -16,7 +18,7 @@ import sys
 import threading
 import time
 import uuid
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from service import dag, steps
@@ -25,7 +27,7 @@ from service.spec import JobSpec
 
 log = logging.getLogger(__name__)
 
-__all__ = ["run_job", "JobCancelled", "open_or_create_store"]
+__all__ = ["run_job", "RunResult", "JobCancelled", "open_or_create_store"]
 
 _INIT_LOCK = threading.Lock()
 
@@ -105,6 +107,104 @@ class _Progress:
             bar.close()
 
 
+@dataclass(frozen=True)
+class RunResult:
+    """What `run_job` returns, for a finished and for a cancelled run alike.
+
+    state: 'done' or 'cancelled' (a failed run raises instead). timings: seconds per group
+    (when its last task ended, from the start of the task graph), 'import' and 'total'.
+    computed / skipped / counts: tasks per group. ray: units, window and max_in_flight of the
+    windowed submission (empty when no task ran in Ray). warnings: a fused cloud with no
+    points or under 1 % of the reconstructed pixels, with the likely reason. A cancelled run
+    reports only state, name, run_id, store and its total time (mesh, num_views, ref_views
+    are None, the counts empty).
+    """
+
+    state: str
+    name: str
+    run_id: str
+    store: str
+    ply: str | None = None
+    mesh: str | None = None
+    num_views: int | None = None
+    ref_views: list[int] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+    computed: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+    ray: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def done(self) -> bool:
+        return self.state == "done"
+
+    def to_summary(self) -> dict:
+        """The summary dict `patchflow run --json` prints and the REST API stores (a cancelled
+        run's has no mesh, num_views, ref_views or ray keys)."""
+        head = {"state": self.state, "name": self.name, "run_id": self.run_id, "store": self.store,
+                "ply": self.ply}
+        counts = {"computed": dict(self.computed), "skipped": dict(self.skipped), "counts": dict(self.counts)}
+        if self.state == "cancelled":
+            return {**head, "timings": dict(self.timings), **counts, "warnings": list(self.warnings)}
+        return {**head, "mesh": self.mesh, "num_views": self.num_views, "ref_views": list(self.ref_views or ()),
+                "timings": dict(self.timings), **counts, "ray": dict(self.ray), "warnings": list(self.warnings)}
+
+
+class _RayLifetime:
+    """Ray connection of one run: started on first need, shut down at the end only when this
+    run started it (a connection found open is reused and left open)."""
+
+    def __init__(self, spec: JobSpec, address: str | None):
+        self.spec = spec
+        self.address = address
+        self.started = False
+
+    def connect(self) -> None:
+        self.started = _ray_init(self.spec, self.address) or self.started
+
+    def close(self) -> None:
+        if self.started:
+            import ray
+
+            ray.shutdown()
+
+
+class _Tally:
+    """Progress of the task graph: tasks done, computed and skipped per group, when each
+    group's last task ended, the PLY task's result; forwards each finished task to on_event."""
+
+    def __init__(self, plan: dag.JobPlan, on_event: Callable[[dict], None] | None):
+        self.plan = plan
+        self.totals = plan.totals()
+        self.skipped: dict[str, int] = {}
+        for tid in plan.complete:
+            g = plan.group_name(tid)
+            self.skipped[g] = self.skipped.get(g, 0) + 1
+        self.done = dict(self.skipped)
+        self.computed: dict[str, int] = {}
+        self.group_end: dict[str, float] = {}
+        self.ply: dict | None = None
+        self.on_event = on_event
+        self.t_graph = time.perf_counter()
+        self.units: dict[str, int] = {}
+
+    def finished(self, tid: dag.TaskId, res: Any, bars: _Progress) -> None:
+        g = self.plan.group_name(tid)
+        self.group_end[g] = time.perf_counter()
+        self.done[g] = self.done.get(g, 0) + 1
+        if isinstance(res, dict) and (res.get("skipped") or res.get("computed") is False):
+            self.skipped[g] = self.skipped.get(g, 0) + 1
+        else:
+            self.computed[g] = self.computed.get(g, 0) + 1
+        if tid.kind == "ply":
+            self.ply = res
+        bars.update(g)
+        if self.on_event is not None:
+            self.on_event({"task": tid.label(), "group": g, "done": self.done[g],
+                           "total": self.totals.get(g, 0)})
+
+
 def run_job(
     spec: JobSpec,
     *,
@@ -114,14 +214,14 @@ def run_job(
     overwrite: bool = False,
     on_event: Callable[[dict], None] | None = None,
     on_plan: Callable[[dict], None] | None = None,
-) -> dict:
-    """Run `spec` to completion and return a summary dict.
+) -> RunResult:
+    """Run `spec` to completion (or until cancelled) and return its RunResult.
 
     address: None = the spec's compute mode (local: in-process Ray; ray: its address);
         'local' forces local mode; anything else is a Ray address ('auto', 'ray://h:10001').
     progress: show progress on stderr (tqdm bars on a terminal, lines otherwise).
     cancel_event: when set, tasks not yet started skip their work (a marker beside the store,
-        `dag.request_cancel`), running ones finish their step, and the summary says 'cancelled'.
+        `dag.request_cancel`), running ones finish their step, and the result is 'cancelled'.
     overwrite: recompute outputs that are already complete.
     on_event: called with {'task', 'group', 'done', 'total'} after each finished task (the
         REST API uses it for per-stage progress).
@@ -129,167 +229,161 @@ def run_job(
         any task, with {'counts': tasks per group, 'skipped': complete ones per group} (the
         REST API shows them while the job is 'starting').
 
-    Summary keys: state, store, ply, mesh (path, or None when spec.mesh.enabled is false), run_id, timings (seconds per group and total), computed
-    and skipped (task counts per group), counts (totals per group), warnings (list of str: a
-    fused cloud with no points or under 1 % of the reconstructed pixels, with the likely reason).
     Raises PatchflowInputError for bad input; task failures re-raise the task's exception
     after setting the store state to 'failed'.
     """
-    import ray
-
     t_start = time.perf_counter()
     run_id = uuid.uuid4().hex[:12]
     store = open_or_create_store(spec)
-    store_path = str(spec.output.store)
     store.set_state("running")
-    started = False
+    ray_life = _RayLifetime(spec, address)
     state = "failed"
     try:
         t0 = time.perf_counter()
         imported = steps.import_step(spec, store, overwrite=overwrite)
         t_import = time.perf_counter() - t0
-        meta = store.read_scene()
-        _check_weights(spec)
-        if not meta.ref_views:
-            raise PatchflowInputError("the job has no reference views to reconstruct", field="ref_views")
-        plan = dag.plan_job(spec, meta, store, overwrite=overwrite)
-        totals = plan.totals()
-        skipped: dict[str, int] = {}
-        for tid in plan.complete:
-            g = plan.group_name(tid)
-            skipped[g] = skipped.get(g, 0) + 1
-        done_count = dict(skipped)
+        meta, plan = _plan(spec, store, overwrite)
+        tally = _Tally(plan, on_event)
         if on_plan is not None:
-            on_plan({"counts": dict(totals), "skipped": dict(skipped)})
-        computed: dict[str, int] = {}
-        group_end: dict[str, float] = {}
-        results: dict[str, Any] = {}
-        t_graph = time.perf_counter()
-        units_info: dict[str, int] = {}
-
-        def finished(tid: dag.TaskId, res: Any, bars: _Progress) -> None:
-            g = plan.group_name(tid)
-            group_end[g] = time.perf_counter()
-            done_count[g] = done_count.get(g, 0) + 1
-            if isinstance(res, dict) and (res.get("skipped") or res.get("computed") is False):
-                skipped[g] = skipped.get(g, 0) + 1
-            else:
-                computed[g] = computed.get(g, 0) + 1
-            if tid.kind == "ply":
-                results["ply"] = res
-            bars.update(g)
-            if on_event is not None:
-                on_event({"task": tid.label(), "group": g, "done": done_count[g],
-                          "total": totals.get(g, 0)})
-
-        todo = [t for t in plan.all_tasks() if t not in plan.complete and t.kind != "ply"]
-        if not todo:
-            # Everything is complete: no Ray needed, only (re)write the PLY if it is stale.
-            from service.fusion_step import write_ply
-
-            bars = _Progress(totals, skipped, False)
-            finished(dag.TaskId("ply"), write_ply(spec, store, overwrite=overwrite), bars)
-        else:
-            if cancel_event is not None and cancel_event.is_set():
-                raise JobCancelled()  # before any task exists: nothing to cancel in Ray
-            started = _ray_init(spec, address)
-            resources = ray.cluster_resources()
-            opts = dag.task_options(spec, resources)
-            dag.check_resources(opts, ray.nodes())
-            t_graph = time.perf_counter()
-            slots = dag.task_slots(opts, resources.get("CPU", 1.0))
-            sub = dag.WindowedSubmitter(
-                plan, spec, store_path, run_id=run_id, overwrite=overwrite, options=opts,
-                batch_sizes=dag.stage_batch_sizes(spec, meta, plan, slots=slots))
-            log.info("job %s run %s: %d tasks in %d Ray units (window %d), %d complete",
-                     spec.name, run_id, len(todo) + 1, sub.num_units, sub.window,
-                     len(plan.complete))
-            bars = _Progress(totals, skipped, progress)
-            drained = True
-            try:
-                while not sub.done():
-                    if cancel_event is not None and cancel_event.is_set():
-                        raise JobCancelled()
-                    sub.fill()
-                    pending = sub.pending()
-                    ready, _ = ray.wait(pending, num_returns=1, timeout=0.25)
-                    if ready:  # collect everything else that is ready too, without waiting
-                        more, _ = ray.wait(pending, num_returns=len(pending), timeout=0)
-                        ready = list({r: None for r in list(ready) + list(more)})
-                    for r in ready:
-                        for tid, res in sub.finish(r, _get(r)):  # _get re-raises task errors
-                            finished(tid, res, bars)
-                units_info.update(units=sub.num_units, window=sub.window,
-                                  max_in_flight=sub.max_in_flight)
-            except BaseException as exc:
-                # Cooperative stop: a marker beside the store makes every task that has not
-                # started return at once, and the running ones finish their step; then wait
-                # for all of them (units not yet submitted never are). Ray's own ray.cancel is
-                # not used: cancelling tasks that are completing at that moment trips a check
-                # in Ray's driver ("Tried to complete task that was not pending", seen in CI
-                # with Ray 2.60), which kills the whole driver process. Tasks that finish mark
-                # their arrays done as usual (kept for a rerun); one killed half-way (Ctrl-C in
-                # local mode: shutdown stops the workers) leaves its arrays without a
-                # done-marker, so nothing is mistaken for a result.
-                if isinstance(exc, _STOPS):
-                    # Record it now: Ray's job stop SIGKILLs the driver a few seconds after
-                    # its SIGTERM, possibly before the drain below has ended.
-                    state = "cancelled"
-                    _set_state(store, state)
-                dag.request_cancel(store_path, run_id)
-                interrupted = isinstance(exc, KeyboardInterrupt) and started  # shutdown stops them
-                if not interrupted and not _drain(sub.pending(), DRAIN_TIMEOUT_S):
-                    drained = False
-                raise
-            finally:
-                bars.close()
-                if drained:
-                    dag.clear_cancel(store_path, run_id)
-        if spec.mesh.enabled:  # the job ends with a mesh (service/mesh_step.py), in the driver
-            from service.mesh_step import mesh_step
-
-            t_mesh = time.perf_counter()
-            results["mesh"] = mesh_step(store, spec.mesh, overwrite=overwrite)
-            group_end["mesh"] = time.perf_counter()
-            log.info("mesh written in %.1f s: %s", group_end["mesh"] - t_mesh, results["mesh"].get("mesh"))
+            on_plan({"counts": dict(tally.totals), "skipped": dict(tally.skipped)})
+        _run_graph(spec, store, meta, plan, tally, ray_life, run_id=run_id, progress=progress,
+                   cancel_event=cancel_event, overwrite=overwrite)
+        mesh = _mesh(spec, store, tally, overwrite)
         state = "done"
-        ply = (results.get("ply") or {}).get("ply")
-        timings = {g: round(group_end[g] - t_graph, 3) for g in group_end}
-        timings["import"] = round(t_import, 3)
-        timings["total"] = round(time.perf_counter() - t_start, 3)
-        from service.fusion_step import cloud_warnings
-
-        warnings = cloud_warnings(store)
-        for w in warnings:
-            log.warning("job %s: %s", spec.name, w)
-        return {
-            "state": state,
-            "name": spec.name,
-            "run_id": run_id,
-            "store": store_path,
-            "ply": ply,
-            "mesh": (results.get("mesh") or {}).get("mesh"),
-            "num_views": imported["num_views"],
-            "ref_views": list(plan.stage_views[-1]),
-            "timings": timings,
-            "computed": computed,
-            "skipped": skipped,
-            "counts": totals,
-            "ray": units_info,
-            "warnings": warnings,
-        }
+        return _done_result(spec, store, run_id, imported, plan, tally, mesh, t_import, t_start)
     except JobCancelled:
         state = "cancelled"
-        return {"state": state, "name": spec.name, "run_id": run_id, "store": store_path,
-                "ply": None, "timings": {"total": round(time.perf_counter() - t_start, 3)},
-                "computed": {}, "skipped": {}, "counts": {}, "warnings": []}
+        return RunResult(state=state, name=spec.name, run_id=run_id, store=str(spec.output.store),
+                         timings={"total": round(time.perf_counter() - t_start, 3)})
     except (SystemExit, KeyboardInterrupt):
         state = "cancelled"  # stopped from outside (SIGTERM, Ctrl-C): not a failure of the job
         raise
     finally:
         _set_state(store, state)
-        if started:
-            ray.shutdown()
+        ray_life.close()
+
+
+def _plan(spec: JobSpec, store, overwrite: bool):
+    """(scene meta, task plan) of an imported job; refuses a job without reference views or
+    without the learned scorer's weights before any task starts."""
+    meta = store.read_scene()
+    _check_weights(spec)
+    if not meta.ref_views:
+        raise PatchflowInputError("the job has no reference views to reconstruct", field="ref_views")
+    return meta, dag.plan_job(spec, meta, store, overwrite=overwrite)
+
+
+def _run_graph(spec: JobSpec, store, meta, plan: dag.JobPlan, tally: _Tally, ray_life: _RayLifetime, *,
+               run_id: str, progress: bool, cancel_event: threading.Event | None, overwrite: bool) -> None:
+    """Run every task of `plan` not yet complete in Ray (windowed submission), or, when all
+    are complete, only (re)write a stale PLY in the driver."""
+    import ray
+
+    todo = [t for t in plan.all_tasks() if t not in plan.complete and t.kind != "ply"]
+    if not todo:
+        # Everything is complete: no Ray needed, only (re)write the PLY if it is stale.
+        from service.fusion_step import write_ply
+
+        bars = _Progress(tally.totals, tally.skipped, False)
+        tally.finished(dag.TaskId("ply"), write_ply(spec, store, overwrite=overwrite), bars)
+        return
+    if cancel_event is not None and cancel_event.is_set():
+        raise JobCancelled()  # before any task exists: nothing to cancel in Ray
+    ray_life.connect()
+    resources = ray.cluster_resources()
+    opts = dag.task_options(spec, resources)
+    dag.check_resources(opts, ray.nodes())
+    tally.t_graph = time.perf_counter()
+    slots = dag.task_slots(opts, resources.get("CPU", 1.0))
+    store_path = str(spec.output.store)
+    sub = dag.WindowedSubmitter(
+        plan, spec, store_path, run_id=run_id, overwrite=overwrite, options=opts,
+        batch_sizes=dag.stage_batch_sizes(spec, meta, plan, slots=slots))
+    log.info("job %s run %s: %d tasks in %d Ray units (window %d), %d complete",
+             spec.name, run_id, len(todo) + 1, sub.num_units, sub.window, len(plan.complete))
+    bars = _Progress(tally.totals, tally.skipped, progress)
+    drained = True
+    try:
+        _follow(sub, tally, bars, cancel_event)
+        tally.units.update(units=sub.num_units, window=sub.window, max_in_flight=sub.max_in_flight)
+    except BaseException as exc:
+        drained = _stop_tasks(exc, store, sub, run_id, interrupted=isinstance(exc, KeyboardInterrupt) and ray_life.started)
+        raise
+    finally:
+        bars.close()
+        if drained:
+            dag.clear_cancel(store_path, run_id)
+
+
+def _follow(sub: dag.WindowedSubmitter, tally: _Tally, bars: _Progress,
+            cancel_event: threading.Event | None) -> None:
+    """Keep the submission window full and collect results until every unit has ended;
+    JobCancelled as soon as the cancel event is set."""
+    import ray
+
+    while not sub.done():
+        if cancel_event is not None and cancel_event.is_set():
+            raise JobCancelled()
+        sub.fill()
+        pending = sub.pending()
+        ready, _ = ray.wait(pending, num_returns=1, timeout=0.25)
+        if ready:  # collect everything else that is ready too, without waiting
+            more, _ = ray.wait(pending, num_returns=len(pending), timeout=0)
+            ready = list({r: None for r in list(ready) + list(more)})
+        for r in ready:
+            for tid, res in sub.finish(r, _get(r)):  # _get re-raises task errors
+                tally.finished(tid, res, bars)
+
+
+def _stop_tasks(exc: BaseException, store, sub: dag.WindowedSubmitter, run_id: str, interrupted: bool) -> bool:
+    """After the driver loop ended by `exc`: stop the run's tasks cooperatively; returns False
+    when some were still running after DRAIN_TIMEOUT_S (their cancel marker then stays).
+
+    A marker beside the store makes every task that has not started return at once, and the
+    running ones finish their step; then wait for all of them (units not yet submitted never
+    are). Ray's own ray.cancel is not used: cancelling tasks that are completing at that moment
+    trips a check in Ray's driver ("Tried to complete task that was not pending", seen in CI
+    with Ray 2.60), which kills the whole driver process. Tasks that finish mark their arrays
+    done as usual (kept for a rerun); one killed half-way (Ctrl-C in local mode: shutdown stops
+    the workers, `interrupted`) leaves its arrays without a done-marker, so nothing is mistaken
+    for a result.
+    """
+    if isinstance(exc, _STOPS):
+        # Record it now: Ray's job stop SIGKILLs the driver a few seconds after its SIGTERM,
+        # possibly before the drain below has ended.
+        _set_state(store, "cancelled")
+    dag.request_cancel(sub.store_path, run_id)
+    return interrupted or _drain(sub.pending(), DRAIN_TIMEOUT_S)
+
+
+def _mesh(spec: JobSpec, store, tally: _Tally, overwrite: bool) -> dict | None:
+    """The job's closing mesh (service/mesh_step.py, in the driver) when spec.mesh.enabled."""
+    if not spec.mesh.enabled:
+        return None
+    from service.mesh_step import mesh_step
+
+    t_mesh = time.perf_counter()
+    res = mesh_step(store, spec.mesh, overwrite=overwrite)
+    tally.group_end["mesh"] = time.perf_counter()
+    log.info("mesh written in %.1f s: %s", tally.group_end["mesh"] - t_mesh, res.get("mesh"))
+    return res
+
+
+def _done_result(spec: JobSpec, store, run_id: str, imported: dict, plan: dag.JobPlan, tally: _Tally,
+                 mesh: dict | None, t_import: float, t_start: float) -> RunResult:
+    from service.fusion_step import cloud_warnings
+
+    timings = {g: round(tally.group_end[g] - tally.t_graph, 3) for g in tally.group_end}
+    timings["import"] = round(t_import, 3)
+    timings["total"] = round(time.perf_counter() - t_start, 3)
+    warnings = cloud_warnings(store)
+    for w in warnings:
+        log.warning("job %s: %s", spec.name, w)
+    return RunResult(
+        state="done", name=spec.name, run_id=run_id, store=str(spec.output.store),
+        ply=(tally.ply or {}).get("ply"), mesh=(mesh or {}).get("mesh"), num_views=imported["num_views"],
+        ref_views=list(plan.stage_views[-1]), timings=timings, computed=tally.computed,
+        skipped=tally.skipped, counts=tally.totals, ray=tally.units, warnings=list(warnings))
 
 
 DRAIN_TIMEOUT_S = 300.0
@@ -363,6 +457,3 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return tuple(types)
 
 
-def ply_path(summary: dict) -> Path | None:
-    p = summary.get("ply")
-    return Path(p) if p else None

@@ -80,7 +80,7 @@ def test_submitted_job_uses_both_nodes_and_matches_local_mode(cluster, tmp_path)
 
     # the same job in local mode (embedded Ray in this process) gives identical maps
     local = tiny_spec(scene, tmp_path / "local.zarr", num_source_views=3)
-    assert run_job(local, progress=False)["state"] == "done"
+    assert run_job(local, progress=False).state == "done"
     ls = JobStore.open(local.output.store)
     for k in range(3):
         for v in range(meta.num_views):

@@ -66,7 +66,7 @@ def scene_dir(tmp_path_factory) -> Path:
 def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
     first = run_job(spec, progress=False)
-    assert first["state"] == "done"
+    assert first.state == "done"
     store = JobStore.open(spec.output.store)
     assert store.get_state() == "done"
     meta = store.read_scene()
@@ -76,14 +76,14 @@ def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
     assert len(markers) == 3 * n
     for (k, v), m in markers.items():
         assert m is not None, f"stage {k} view {v} not complete"
-        assert m["run_id"] == first["run_id"]
+        assert m["run_id"] == first.run_id
         maps = store.read_maps(k, v)
         assert tuple(maps.depth.shape) == scaled_size(48, 64, spec.patchmatch.scales[k])
         lo, hi = meta.depth_ranges[v]
         d = maps.depth.numpy()
         assert np.isfinite(d).all() and (d >= lo * 0.999).all() and (d <= hi * 1.001).all()
-    assert first["computed"] == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
-    ply = Path(first["ply"])
+    assert first.computed == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
+    ply = Path(first.ply)
     assert ply.is_file() and ply.stat().st_size > 200
     assert store.fused_count() > 0
     header = ply.read_bytes()[:400].decode("latin-1")
@@ -92,9 +92,9 @@ def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
     before = {key: (m["run_id"], m["done_at"], m["pid"]) for key, m in markers.items()}
     ply_mtime = ply.stat().st_mtime_ns
     second = run_job(spec, progress=False)
-    assert second["state"] == "done" and second["run_id"] != first["run_id"]
-    assert second["computed"] == {}
-    assert second["skipped"] == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
+    assert second.state == "done" and second.run_id != first.run_id
+    assert second.computed == {}
+    assert second.skipped == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
     after = {key: (m["run_id"], m["done_at"], m["pid"])
              for key, m in stage_markers(store, spec, meta).items()}
     assert after == before
@@ -118,7 +118,7 @@ def test_ref_view_subset_computes_geometric_closure(scene_dir, tmp_path, shared_
     names = read_scene(spec0).meta.names
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr", ref_views=[names[0]])
     summary = run_job(spec, progress=False)
-    assert summary["state"] == "done" and summary["ref_views"] == [0]
+    assert summary.state == "done" and summary.ref_views == [0]
     store = JobStore.open(spec.output.store)
     meta = store.read_scene()
     src = meta.sources(0)
@@ -130,8 +130,8 @@ def test_ref_view_subset_computes_geometric_closure(scene_dir, tmp_path, shared_
     for k, views in enumerate(need):
         for v in range(meta.num_views):
             assert store.maps_done(k, v) == (v in views), (k, v)
-    assert summary["computed"]["stage1"] == len(need[1])
-    assert Path(summary["ply"]).is_file()
+    assert summary.computed["stage1"] == len(need[1])
+    assert Path(summary.ply).is_file()
 
 
 def test_results_do_not_depend_on_scheduling(scene_dir, tmp_path, shared_ray):
@@ -173,7 +173,7 @@ def test_cancel_event_stops_the_job(scene_dir, tmp_path, shared_ray):
     ev = threading.Event()
     ev.set()
     summary = run_job(spec, progress=False, cancel_event=ev)
-    assert summary["state"] == "cancelled"
+    assert summary.state == "cancelled"
     assert JobStore.open(spec.output.store).get_state() == "cancelled"
 
 
@@ -189,7 +189,7 @@ def test_cancel_mid_run_keeps_finished_work(scene_dir, tmp_path, shared_ray):
         ev.set()
 
     summary = run_job(spec, progress=False, cancel_event=ev, on_event=on_event)
-    assert summary["state"] == "cancelled" and summary["ply"] is None
+    assert summary.state == "cancelled" and summary.ply is None
     store = JobStore.open(spec.output.store)
     assert store.get_state() == "cancelled"
     meta = store.read_scene()
@@ -198,8 +198,8 @@ def test_cancel_mid_run_keeps_finished_work(scene_dir, tmp_path, shared_ray):
         assert np.isfinite(store.read_maps(k, v).depth.numpy()).any()
     assert len(events) >= 1 and len(done) < 3 * meta.num_views
     again = run_job(spec, progress=False)
-    assert again["state"] == "done" and Path(again["ply"]).is_file()
-    assert sum(again["skipped"].values()) >= len(done)
+    assert again.state == "done" and Path(again.ply).is_file()
+    assert sum(again.skipped.values()) >= len(done)
 
 
 def test_refinement_stage_at_the_same_scale(scene_dir, tmp_path, shared_ray):
@@ -208,12 +208,12 @@ def test_refinement_stage_at_the_same_scale(scene_dir, tmp_path, shared_ray):
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr",
                      patchmatch={"scales": [0.25, 0.5, 1.0, 1.0], "iterations_per_scale": [2, 1, 1, 1]})
     summary = run_job(spec, progress=False)
-    assert summary["state"] == "done" and summary["counts"]["stage3"] == 4
+    assert summary.state == "done" and summary.counts["stage3"] == 4
     store = JobStore.open(spec.output.store)
     a, b = store.read_maps(2, 0), store.read_maps(3, 0)
     assert a.depth.shape == b.depth.shape
     assert not np.array_equal(a.depth.numpy(), b.depth.numpy())  # it refined something
-    assert Path(summary["ply"]).is_file()
+    assert Path(summary.ply).is_file()
 
 
 def six_view_plan() -> dag.JobPlan:
@@ -302,14 +302,14 @@ def test_windowed_run_holds_at_most_window_refs(scene_dir, tmp_path, shared_ray,
     monkeypatch.setenv("PATCHFLOW_TASK_WINDOW", "2")
     a = tiny_spec(scene_dir, tmp_path / "a.zarr")
     sa = run_job(a, progress=False)
-    assert sa["state"] == "done" and sa["ray"]["window"] == 2
-    assert 1 <= sa["ray"]["max_in_flight"] <= 2
-    assert sa["computed"] == {"stage0": 4, "stage1": 4, "stage2": 4, "fusion": 2}
+    assert sa.state == "done" and sa.ray["window"] == 2
+    assert 1 <= sa.ray["max_in_flight"] <= 2
+    assert sa.computed == {"stage0": 4, "stage1": 4, "stage2": 4, "fusion": 2}
     monkeypatch.setenv("PATCHFLOW_TASK_WINDOW", "1000")
     monkeypatch.setattr(dag, "BATCH_TARGET_WORK", 0)
     b = tiny_spec(scene_dir, tmp_path / "b.zarr")
     sb = run_job(b, progress=False)
-    assert sb["ray"]["units"] == 3 * 4 + 1 + 1 and sb["ray"]["units"] > sa["ray"]["units"]
+    assert sb.ray["units"] == 3 * 4 + 1 + 1 and sb.ray["units"] > sa.ray["units"]
     A, B = JobStore.open(a.output.store), JobStore.open(b.output.store)
     for k in range(3):
         for v in range(4):
@@ -352,12 +352,12 @@ def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, share
     assert any(t.stage == 1 for t in fusion_deps)  # waits for sources' coarser (finest) stage
 
     summary = run_job(spec, progress=False)
-    assert summary["state"] == "done"
+    assert summary.state == "done"
     points = store.fused_count()
     pixels = sum(store.marker("fused", p)["reconstructed_pixels"] for p in store.fused_parts())
     print(f"\n[scattered refs, 10 of 30 views] {points} points of {pixels} reconstructed pixels")
     assert points > 0 and pixels == 10 * 96 * 128
-    assert bool(summary["warnings"]) == (points < 0.01 * pixels) and summary["warnings"] == cloud_warnings(store)
+    assert bool(summary.warnings) == (points < 0.01 * pixels) and summary.warnings == cloud_warnings(store)
     old = map_getter(store, 2)  # what fusion read before: final-stage maps of the pair sources
     assert sum(len(fuse_view(v, meta, old, None, fusion_options(spec))[0]) for v in ref_ids) == 0
     for v in ref_ids:

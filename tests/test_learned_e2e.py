@@ -69,8 +69,8 @@ def median_rel_error(store: JobStore, stage: int, gt: np.ndarray) -> float:
 def test_learned_local_run_end_to_end(scene_dir, gt_depth, tmp_path, shared_ray):
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr", patchmatch={"scorer": "learned"})
     first = run_job(spec, progress=False)
-    assert first["state"] == "done"
-    assert first["computed"] == {"features": N, "stage0": N, "stage1": N, "stage2": N,
+    assert first.state == "done"
+    assert first.computed == {"features": N, "stage0": N, "stage1": N, "stage2": N,
                                  "fusion": 2}
     store = JobStore.open(spec.output.store)
     meta = store.read_scene()
@@ -95,7 +95,7 @@ def test_learned_local_run_end_to_end(scene_dir, gt_depth, tmp_path, shared_ray)
                 assert raw.dtype == np.float16
             for kind in ("features", "coplanarity"):
                 m = store.marker(kind, s, v)
-                assert m is not None and m["run_id"] == first["run_id"]
+                assert m is not None and m["run_id"] == first.run_id
                 assert m["model_loads"] == 1
                 feat_markers[(kind, s, v)] = (m["pid"], m["time"], m["done_at"])
         # one features task per image: every array of the view has the same task record
@@ -105,7 +105,7 @@ def test_learned_local_run_end_to_end(scene_dir, gt_depth, tmp_path, shared_ray)
     for k, scale in enumerate(spec.patchmatch.scales):
         for v in range(N):
             m = store.marker("maps", k, v)
-            assert m is not None and m["run_id"] == first["run_id"], (k, v)
+            assert m is not None and m["run_id"] == first.run_id, (k, v)
             assert m["device"] == "cpu" and m["model_loads"] == 1 and m["kernel"] == "plain"
             maps = store.read_maps(k, v)
             assert tuple(maps.depth.shape) == scaled_size(H, W, scale)
@@ -115,14 +115,14 @@ def test_learned_local_run_end_to_end(scene_dir, gt_depth, tmp_path, shared_ray)
     err = median_rel_error(store, 2, gt_depth)
     assert err < MEDIAN_REL_BOUND, f"learned median relative depth error {err:.3f}"
 
-    ply = Path(first["ply"])
+    ply = Path(first.ply)
     assert ply.is_file() and store.fused_count() > 50
     assert f"element vertex {store.fused_count()}" in ply.read_bytes()[:400].decode("latin-1")
 
     # a rerun computes nothing: features were made once per image
     second = run_job(spec, progress=False)
-    assert second["computed"] == {}
-    assert second["skipped"]["features"] == N
+    assert second.computed == {}
+    assert second.skipped["features"] == N
     for (kind, s, v), rec in feat_markers.items():
         m = store.marker(kind, s, v)
         assert (m["pid"], m["time"], m["done_at"]) == rec
@@ -163,11 +163,11 @@ def test_paper_preset_runs_on_a_reduced_copy(scene_dir, tmp_path, shared_ray):
     assert spec.patchmatch.iterations_per_scale == (2, 1, 1)
     assert spec.patchmatch.fused_kernel == "off"
     summary = run_job(spec, progress=False)
-    assert summary["state"] == "done"
-    assert summary["computed"]["features"] == N and summary["computed"]["stage2"] == N
+    assert summary.state == "done"
+    assert summary.computed["features"] == N and summary.computed["stage2"] == N
     store = JobStore.open(spec.output.store)
     assert all(store.maps_done(2, v) for v in range(N))
-    assert Path(summary["ply"]).is_file()
+    assert Path(summary.ply).is_file()
 
 
 def test_select_device_follows_spec_and_cuda(scene_dir, tmp_path, monkeypatch):

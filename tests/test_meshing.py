@@ -154,8 +154,8 @@ def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
         "compute": {"mode": "local", "num_cpus": 2},
     }, source="<test>")
     summary = run_job(spec, progress=False)
-    assert summary["state"] == "done"
-    mesh_path = Path(summary["mesh"])
+    assert summary.state == "done"
+    mesh_path = Path(summary.mesh)
     assert mesh_path == tmp_path / "job.mesh.ply" and mesh_path.is_file()
     meta = read_mesh_meta(mesh_path)
     store = JobStore.open(spec.output.store)
@@ -170,7 +170,7 @@ def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
     # rerun: the mesh is up to date and kept
     mtime = mesh_path.stat().st_mtime_ns
     again = run_job(spec, progress=False)
-    assert again["mesh"] == str(mesh_path) and mesh_path.stat().st_mtime_ns == mtime
+    assert again.mesh == str(mesh_path) and mesh_path.stat().st_mtime_ns == mtime
 
     # CLI: OBJ with other options; eval with the mesh as prediction against exact samples
     obj = tmp_path / "cli.obj"
@@ -188,7 +188,7 @@ def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
     assert m["num_pred"] >= 30000  # sampled: as many points as the ground truth has
     assert m["thresholds"]["0.05"]["accuracy"] > 0.2  # the sampled mesh is as good as the cloud
     # and the other way round: the mesh as ground truth for the fused cloud
-    r = _cli("eval", "--cloud", summary["ply"], "--gt-cloud", str(mesh_path), "--thresholds", "0.05",
+    r = _cli("eval", "--cloud", summary.ply, "--gt-cloud", str(mesh_path), "--thresholds", "0.05",
              "--mesh-samples", "50000", "--json", str(tmp_path / "m2.json"))
     assert r.returncode == 0, r.stderr
     m2 = json.loads((tmp_path / "m2.json").read_text())["cloud"]

@@ -71,7 +71,7 @@ def test_one_partition_then_all_equals_the_unpartitioned_job(scene8, tmp_path):
     ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING")
     try:
         whole = tiny_spec(scene8, tmp_path / "whole.zarr")
-        assert run_job(whole, progress=False)["state"] == "done"
+        assert run_job(whole, progress=False).state == "done"
         A = JobStore.open(whole.output.store)
 
         part = {"max_views": 4, "overlap_rings": 1}
@@ -87,7 +87,7 @@ def test_one_partition_then_all_equals_the_unpartitioned_job(scene8, tmp_path):
         assert plan.part_ids() == [p for p, o in enumerate(owner) if o == 1]
 
         s1 = run_job(one, progress=False)
-        assert s1["state"] == "done"
+        assert s1.state == "done"
         B = JobStore.open(one.output.store)
         mine = {v for p in plan.part_ids() for v in groups[p]}
         assert set(B.fused_parts()) == set(plan.part_ids())
@@ -96,7 +96,7 @@ def test_one_partition_then_all_equals_the_unpartitioned_job(scene8, tmp_path):
 
         everything = tiny_spec(scene8, tmp_path / "parts.zarr", partition=part)
         s2 = run_job(everything, progress=False)  # same store: `only` is not part of the job hash
-        assert s2["state"] == "done"
+        assert s2.state == "done"
         assert {p: B.marker("fused", p) for p in first} == first  # partition 1 kept
         assert sorted(B.fused_parts()) == list(range(len(groups)))
         a, b = _cloud(A), _cloud(B)

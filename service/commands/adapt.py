@@ -104,9 +104,9 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.time()
     print(f"adapt: pseudo-labels from a `quality` ncc run of {n_views} views into {work / 'pseudo.zarr'}",
           file=sys.stderr)
-    summary = run_job(pseudo_spec(spec), progress=not args.no_progress)
-    if summary.get("state") != "done":
-        print(f"error: the pseudo-label run ended in state {summary.get('state')}", file=sys.stderr)
+    result = run_job(pseudo_spec(spec), progress=not args.no_progress)
+    if not result.done:
+        print(f"error: the pseudo-label run ended in state {result.state}", file=sys.stderr)
         return 1
     bar = None if args.no_progress else tqdm(desc="pseudo-labels", unit="view", dynamic_ncols=True)
 

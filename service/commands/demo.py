@@ -53,9 +53,9 @@ def main(args: argparse.Namespace) -> int:
     job = write_demo_job(out, preset=args.preset, num_views=args.views, height=h, width=w)
     print(f"job spec: {job}")
     spec = load_spec(job)
-    summary = run_job(spec, progress=not args.no_progress, overwrite=args.overwrite)
-    print_summary(summary, as_json=args.json)
-    if summary.get("state") == "done":
+    result = run_job(spec, progress=not args.no_progress, overwrite=args.overwrite)
+    print_summary(result.to_summary(), as_json=args.json)
+    if result.done:
         print("open the point cloud in MeshLab / CloudCompare / Open3D; inspect the store with "
-              f"`patchflow inspect {summary.get('store')}`")
-    return 0 if summary.get("state") == "done" else 1
+              f"`patchflow inspect {result.store}`")
+    return 0 if result.done else 1

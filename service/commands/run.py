@@ -30,6 +30,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def print_summary(summary: dict, as_json: bool = False) -> None:
+    """Print a run's summary (`RunResult.to_summary()`): as JSON, or one line per group."""
     if as_json:
         print(json.dumps(summary, indent=2, default=str))
         return
@@ -73,12 +74,12 @@ def main(args: argparse.Namespace) -> int:
         # SystemExit, so that run_job records 'cancelled' instead of dying without a word.
         signal.signal(signal.SIGTERM, _sigterm)
     try:
-        summary = run_job(spec, address=args.address, progress=not args.no_progress,
-                          overwrite=args.overwrite)
+        result = run_job(spec, address=args.address, progress=not args.no_progress,
+                         overwrite=args.overwrite)
     except SystemExit:
         print(f"job {spec.name}: cancelled (stopped by a signal); the store keeps finished work "
               f"and a rerun resumes: {spec.output.store}", file=sys.stderr, flush=True)
         raise
     sys.stderr.flush()
-    print_summary(summary, as_json=args.json)
-    return 0 if summary.get("state") == "done" else 1
+    print_summary(result.to_summary(), as_json=args.json)
+    return 0 if result.done else 1
