@@ -1,0 +1,411 @@
+"""Routes of the REST server (FastAPI router): request checks, path confinement, the bodies of
+the answers and their models. `service/api.py` builds the app around this router; jobs are
+run by `service/executor.py`.
+
+A route reaches the server's job database, executor and settings through `ServerContext`
+(`app.state.ctx`); it never runs a job itself.
+"""
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, Field, ValidationError
+
+from service.executor import Executor
+from service.jobs_db import FINAL_STATES, JobsDB, new_job_id
+from service.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
+
+if TYPE_CHECKING:
+    from service.api import ServerSettings
+    from service.spec import JobSpec
+
+log = logging.getLogger("patchflow.api")
+
+__all__ = ["ServerContext", "router"]
+
+
+class ErrorMessage(BaseModel):
+    """Body of a 400/401/404/409/413 answer."""
+
+    detail: str = Field(..., description="What was wrong, naming the field where there is one.")
+
+
+class FieldError(BaseModel):
+    field: str = Field(..., description="Dotted field path, e.g. 'patchmatch.scales'.")
+    msg: str = Field(..., description="What is wrong with it.")
+    type: str | None = Field(None, description="Pydantic error type.")
+    loc: list[str | int] = Field(default_factory=list, description="Location as a list.")
+
+
+class FieldErrors(BaseModel):
+    """Body of a 422 answer: one entry per bad field."""
+
+    detail: list[FieldError]
+
+
+_AUTH = {401: {"model": ErrorMessage, "description": "Missing or invalid bearer token."}}
+_NOT_FOUND = {404: {"model": ErrorMessage, "description": "No such job."}}
+_SUBMIT_RESPONSES = {
+    **_AUTH,
+    400: {"model": ErrorMessage, "description": "A path outside the server's scene/store roots, "
+          "a scene folder that does not exist, a store that is not a job store, or "
+          "compute.mode 'ray' on a server without --ray-address."},
+    409: {"model": ErrorMessage, "description": "output.store already holds a different job."},
+    413: {"model": ErrorMessage, "description": "Request body over the server's --max-request-kb."},
+    422: {"model": FieldErrors, "description": "Not a valid JobSpec: one entry per bad field."},
+}
+_SPEC_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "A JobSpec (as `patchflow spec --schema`, also GET /schema). Relative "
+        "scene.path resolves under the server's scene root, relative output.store under its "
+        "store root; output may be left out (a store per job is chosen).",
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/JobSpec"}}},
+    }
+}
+
+
+@dataclass(frozen=True)
+class ServerContext:
+    """What the routes of one server share: its settings, job database and executor, and
+    the resolved roots (scenes and stores must lie under them; the state folder holds none)."""
+
+    settings: ServerSettings
+    db: JobsDB
+    executor: Executor
+    scene_root: Path
+    store_root: Path
+    state_dir: Path
+
+
+def context(request: Request) -> ServerContext:
+    return request.app.state.ctx
+
+
+_bearer = HTTPBearer(auto_error=False, description="The server's API token.")
+
+
+def auth(request: Request, cred: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
+    token = context(request).settings.token
+    if cred is None or cred.scheme.lower() != "bearer" or not hmac.compare_digest(
+        cred.credentials.encode(), token.encode()
+    ):
+        raise HTTPException(401, detail="missing or invalid bearer token",
+                            headers={"WWW-Authenticate": "Bearer"})
+
+
+router = APIRouter()
+
+
+@router.get("/healthz", tags=["server"])
+def healthz(ctx: ServerContext = Depends(context)) -> dict:
+    """Liveness (no auth): job counts per state and busy workers."""
+    return {"status": "ok", "jobs": ctx.db.counts(), "workers": ctx.settings.workers,
+            "ready_workers": ctx.executor.ready(), "busy_workers": ctx.executor.busy()}
+
+
+@router.get("/schema", tags=["jobs"], dependencies=[Depends(auth)],
+            responses=_AUTH)
+def schema() -> dict:
+    """JSON schema of the JobSpec body of POST /jobs."""
+    from service.spec import json_schema
+
+    return json_schema()
+
+
+@router.post("/jobs", status_code=202, tags=["jobs"], dependencies=[Depends(auth)],
+             openapi_extra=_SPEC_BODY, responses=_SUBMIT_RESPONSES)
+async def submit(request: Request) -> JSONResponse:
+    """Queue a job. 202 with its id; 422 lists each bad field; 400 for paths outside the
+    roots; 409 for a store that holds another job; 413 for an oversized body."""
+    from service.spec import JobSpec
+
+    ctx = context(request)
+    raw = await request.body()
+    try:
+        body = json.loads(raw or b"null")
+    except ValueError as err:
+        raise HTTPException(422, detail=[{"field": "<body>", "msg": f"not valid JSON: {err}",
+                                          "type": "json_invalid"}]) from None
+    if not isinstance(body, dict):
+        raise HTTPException(422, detail=[{"field": "<body>", "msg": "a job spec must be a JSON "
+                                          "object", "type": "type_error"}])
+    job_id = new_job_id()
+    body = _confine_body(dict(body), ctx, job_id)
+    try:
+        spec = JobSpec.model_validate(body)
+    except ValidationError as err:
+        return JSONResponse({"detail": _field_errors(err)}, status_code=422)
+    await _check_spec(spec, ctx)
+    job = ctx.db.add(job_id, spec.name, spec.output.store, spec.model_dump_json())
+    ctx.executor.notify()
+    return JSONResponse(public(job, full=False), status_code=202,
+                        headers={"Location": f"/jobs/{job_id}"})
+
+
+@router.get("/jobs", tags=["jobs"], dependencies=[Depends(auth)],
+            responses=_AUTH)
+def list_jobs(state: str | None = None, limit: int = 100, offset: int = 0,
+              ctx: ServerContext = Depends(context)) -> dict:
+    """Jobs, newest first."""
+    if state is not None and state not in ("queued", "running") + FINAL_STATES:
+        raise HTTPException(422, detail=[{"field": "state", "msg": f"unknown state {state!r}",
+                                          "type": "value_error"}])
+    if not (1 <= limit <= 1000) or offset < 0:
+        raise HTTPException(422, detail=[{"field": "limit", "msg": "limit must be in [1, 1000] "
+                                          "and offset >= 0", "type": "value_error"}])
+    jobs, total = ctx.db.list(state=state, limit=limit, offset=offset)
+    return {"jobs": [public(j, full=False) for j in jobs], "total": total}
+
+
+@router.get("/jobs/{job_id}", tags=["jobs"], dependencies=[Depends(auth)],
+            responses={**_AUTH, **_NOT_FOUND})
+def job_status(job_id: str, ctx: ServerContext = Depends(context)) -> dict:
+    """State, per-stage progress (tasks done/total per group), timings, error, summary."""
+    return public(_get_job(ctx, job_id))
+
+
+@router.delete("/jobs/{job_id}", status_code=202, tags=["jobs"], dependencies=[Depends(auth)],
+               responses={**_AUTH, **_NOT_FOUND, 409: {"model": ErrorMessage,
+                          "description": "The job already finished."}})
+def cancel(job_id: str, ctx: ServerContext = Depends(context)) -> dict:
+    """Cancel a queued or running job (409 when it already finished)."""
+    job = _get_job(ctx, job_id)
+    if job["state"] in FINAL_STATES:
+        raise HTTPException(409, detail=f"job {job_id} already finished ({job['state']})")
+    state = ctx.db.request_cancel(job_id)
+    if state == "running":
+        ctx.executor.cancel(job_id)
+    return public(_get_job(ctx, job_id), full=False)
+
+
+@router.get("/jobs/{job_id}/artifacts", tags=["artifacts"], dependencies=[Depends(auth)],
+            responses={**_AUTH, **_NOT_FOUND})
+def list_artifacts(job_id: str, ctx: ServerContext = Depends(context)) -> dict:
+    """Downloadable outputs: the fused PLY and a depth preview PNG per reconstructed view."""
+    job = _get_job(ctx, job_id)
+    arts = artifacts_of(job, ctx.store_root)
+    return {"artifacts": [
+        {"name": n, "media_type": a["media_type"], "size_bytes": a["size_bytes"],
+         "url": f"/jobs/{job_id}/artifacts/{n}"} for n, a in sorted(arts.items())]}
+
+
+@router.get("/jobs/{job_id}/artifacts/{name}", tags=["artifacts"], dependencies=[Depends(auth)],
+            responses={**_AUTH, **_NOT_FOUND})
+def get_artifact(job_id: str, name: str, ctx: ServerContext = Depends(context)) -> Response:
+    """Download one artifact by name (see the listing)."""
+    job = _get_job(ctx, job_id)
+    art = artifacts_of(job, ctx.store_root).get(name)
+    if art is None:
+        raise HTTPException(404, detail=f"job {job_id} has no artifact {name!r}")
+    if "path" in art:
+        return FileResponse(art["path"], media_type=art["media_type"], filename=name)
+    stage, view = art["preview"]
+    return _preview(job, stage, view, ctx.state_dir / "previews" / job_id / name)
+
+
+# ----------------------------------------------------------------------------- helpers
+def _get_job(ctx: ServerContext, job_id: str) -> dict:
+    job = ctx.db.get(job_id)
+    if job is None:
+        raise HTTPException(404, detail=f"no job {job_id!r}")
+    return job
+
+
+def public(job: dict, full: bool = True) -> dict:
+    """The JSON of a job row: state (with 'cancelling' and 'starting'), progress with
+    fractions, links; with full, also timings, warnings, the run summary and the spec."""
+    state = job["state"]
+    if state == "running" and job.get("cancel_requested"):
+        state = "cancelling"
+    elif state == "running" and job.get("phase") == "starting":
+        state = "starting"  # claimed; scene import, Ray workers, kernels: no task done yet
+    prog = {
+        g: {**p, "fraction": round(p["done"] / p["total"], 4) if p.get("total") else None}
+        for g, p in (job.get("progress") or {}).items()
+    }
+    out = {
+        "id": job["id"], "name": job["name"], "state": state, "store": job["store"],
+        "created_at": job["created_at"], "started_at": job["started_at"],
+        "finished_at": job["finished_at"], "attempts": job["attempts"],
+        "interruptions": job.get("interruptions", 0), "error": job["error"],
+        "note": job.get("note"), "progress": prog,
+        "links": {"self": f"/jobs/{job['id']}", "artifacts": f"/jobs/{job['id']}/artifacts"},
+    }
+    if full:
+        summary = job.get("summary") or {}
+        out["timings"] = summary.get("timings", {})
+        # e.g. a PLY with no points or under 1 % of the reconstructed pixels, and why
+        out["warnings"] = list(summary.get("warnings") or [])
+        out["summary"] = summary or None
+        out["spec"] = job.get("spec")
+    return out
+
+
+def _confine_body(body: dict, ctx: ServerContext, job_id: str) -> dict:
+    """The submitted body with scene.path, masks.path and output.store made absolute inside
+    the server's roots (a store per job when output is left out); 400/422 when they escape."""
+    scene = body.get("scene")
+    if isinstance(scene, dict) and "path" in scene:
+        body["scene"] = {**scene, "path": _confine(scene["path"], ctx.scene_root, "scene.path")}
+    masks = body.get("masks")
+    if isinstance(masks, dict) and "path" in masks:  # mask folders live with the scenes
+        body["masks"] = {**masks, "path": _confine(masks["path"], ctx.scene_root, "masks.path")}
+    output = body.get("output")
+    if output is None:
+        name = body.get("name") if isinstance(body.get("name"), str) else "job"
+        body["output"] = {"store": str(ctx.store_root / f"{name}-{job_id}.zarr")}
+    elif isinstance(output, dict) and "store" in output:
+        body["output"] = {**output, "store": _confine(output["store"], ctx.store_root, "output.store")}
+    store_path = body.get("output", {}).get("store") if isinstance(body.get("output"), dict) else None
+    if isinstance(store_path, str) and Path(store_path).is_relative_to(ctx.state_dir):
+        raise HTTPException(400, detail="output.store: the server's state folder cannot hold a store")
+    return body
+
+
+async def _check_spec(spec: JobSpec, ctx: ServerContext) -> None:
+    """400 for what a valid spec may still get wrong on this server: compute.mode 'ray'
+    without a cluster, scene sub-folders or image names outside the scene root, a missing
+    scene folder, a store that is not a job store; 409 for a store of another job."""
+    from starlette.concurrency import run_in_threadpool
+
+    from service.errors import PatchflowInputError
+    from service.scene_paths import check_image_paths
+
+    if spec.compute.mode == "ray" and not ctx.settings.ray_address:
+        raise HTTPException(400, detail="compute.mode 'ray': this server runs jobs on its own "
+                            "workers (start it with --ray-address to use a cluster); use "
+                            "compute.mode 'local' or `patchflow submit`")
+    for sub in ("images_dir", "sparse_dir", "cams_dir", "pair_file"):
+        rel = getattr(spec.scene, sub, None)
+        if isinstance(rel, str):
+            inner = (Path(spec.scene.path) / rel).resolve()
+            if not inner.is_relative_to(ctx.scene_root):
+                raise HTTPException(400, detail=f"scene.{sub}: {rel!r} is outside the allowed root "
+                                    f"{ctx.scene_root}")
+    if not Path(spec.scene.path).is_dir():
+        raise HTTPException(400, detail=f"scene.path: {spec.scene.path} is not a folder")
+    try:  # image names inside the scene files (absolute, '..', symlinks) stay in the root
+        await run_in_threadpool(check_image_paths, spec, [ctx.scene_root])
+    except PatchflowInputError as err:
+        raise HTTPException(400, detail=str(err)) from None
+    if Path(spec.output.store).exists():
+        _check_existing_store(spec, ctx.db)
+
+
+def _check_existing_store(spec: JobSpec, db: JobsDB) -> None:
+    from service.spec import spec_hash
+    from storage.store import JobStore, StoreError
+
+    try:
+        existing = JobStore.open(spec.output.store, read_only=True)
+        old = existing.spec_hash
+    except StoreError as err:
+        # A store that an active job is still creating cannot be read yet; this job
+        # queues behind that one and its own run checks the store then.
+        if not db.active_on_store(spec.output.store):
+            raise HTTPException(400, detail=f"output.store: {err}") from None
+        old = None
+    if old is not None and old != spec_hash(spec):
+        raise HTTPException(409, detail=f"output.store: {spec.output.store} holds a different "
+                            "job; choose another store")
+
+
+def artifacts_of(job: dict, store_root: Path) -> dict[str, dict]:
+    """Name -> {path or preview (stage, view), media_type, size_bytes} of a job's outputs:
+    its PLY and mesh (when inside the store root) and a depth preview per reconstructed
+    reference view of the final stage."""
+    out: dict[str, dict] = {}
+    summary = job.get("summary") or {}
+    ply = summary.get("ply")
+    if ply:
+        p = Path(ply).resolve()
+        if p.is_file() and p.is_relative_to(store_root):
+            out[p.name if p.suffix == ".ply" else "cloud.ply"] = {
+                "path": p, "media_type": "application/octet-stream", "size_bytes": p.stat().st_size}
+    mesh = summary.get("mesh")
+    if mesh:
+        p = Path(mesh).resolve()
+        if p.is_file() and p.is_relative_to(store_root):
+            out["mesh" + p.suffix] = {
+                "path": p, "media_type": "application/octet-stream", "size_bytes": p.stat().st_size}
+    store_path = Path(job["store"])
+    if (store_path / "zarr.json").is_file():
+        try:
+            from storage.store import JobStore
+
+            store = JobStore.open(store_path, read_only=True)
+            if store.scene_done():
+                meta = store.read_scene(with_points=False)
+                last = len(((job.get("spec") or {}).get("patchmatch") or {}).get("scales") or [0]) - 1
+                for v in meta.ref_views:
+                    if store.maps_done(last, v):
+                        out[f"depth_{v:05d}.png"] = {"preview": (last, v), "media_type": "image/png",
+                                                     "size_bytes": None}
+        except Exception as err:  # noqa: BLE001 - a damaged store lists no previews
+            log.warning("job %s: cannot list previews: %s", job["id"], err)
+    return out
+
+
+def _preview(job: dict, stage: int, view: int, cache: Path) -> Response:
+    """The depth preview PNG of (stage, view) over the view's depth range, cached in `cache`
+    until the maps are rewritten (their done-marker's time stamp)."""
+    from storage.export import depth_preview_png
+    from storage.store import JobStore
+
+    marker = JobStore.open(job["store"], read_only=True).marker("maps", stage, view) or {}
+    stamp = str(marker.get("done_at"))
+    if cache.is_file() and cache.with_suffix(".stamp").is_file() and \
+            cache.with_suffix(".stamp").read_text() == stamp:
+        return FileResponse(cache, media_type="image/png", filename=cache.name)
+    store = JobStore.open(job["store"], read_only=True)
+    depth = store.map_array(stage, view, "depth")[...]
+    lo, hi = (float(x) for x in store.read_scene(with_points=False).depth_ranges[view])
+    png = depth_preview_png(depth, (lo, hi))
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_bytes(png)
+    tmp.replace(cache)
+    cache.with_suffix(".stamp").write_text(stamp)
+    return Response(png, media_type="image/png")
+
+
+def _field_errors(err: ValidationError) -> list[dict]:
+    items = []
+    for e in err.errors(include_url=False):
+        msg = str(e.get("msg", "invalid value"))
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        if e.get("type") == "extra_forbidden":
+            msg = "unknown field (not part of the job spec; check the spelling)"
+        items.append({"field": _loc_to_field(tuple(e.get("loc", ()))), "msg": msg,
+                      "type": e.get("type"), "loc": list(e.get("loc", ()))})
+    return items
+
+
+def _confine(raw: Any, root: Path, what: str) -> str:
+    """Absolute path of `raw` (relative to `root`) that must stay inside `root`; 400 if not."""
+    from service.spec import path_problem
+
+    if not isinstance(raw, str) or not raw.strip():
+        raise HTTPException(422, detail=[{"field": what, "msg": "must be a non-empty path", "type": "value_error"}])
+    problem = path_problem(raw)  # NUL bytes, over-long names...: a field error, not a 500
+    if problem is not None:
+        raise HTTPException(422, detail=[{"field": what, "msg": f"path {problem}", "type": "value_error"}])
+    if "://" in raw:
+        raise HTTPException(400, detail=f"{what}: URLs are not accepted by this server; give a path under {root}")
+    p = Path(raw).expanduser()
+    if not p.is_absolute():
+        p = root / p
+    resolved = p.resolve()
+    if not resolved.is_relative_to(root):
+        raise HTTPException(400, detail=f"{what}: {raw!r} is outside the allowed root {root}")
+    return str(resolved)
