@@ -1,10 +1,10 @@
 """Evaluation of depth maps and fused clouds against ground truth.
 
-Owns the metrics only (numpy + scipy cKDTree); file reading and table printing live in
-`service/commands/eval.py`. Depth metrics count a ground-truth pixel without a prediction as a
-miss; cloud metrics follow ETH3D: accuracy = fraction of reconstructed points within t of the
-ground truth, completeness = fraction of ground-truth points within t of the reconstruction,
-F1 = their harmonic mean.
+Owns the metrics only (numpy + scipy cKDTree); file reading lives in `service/evaluation.py`,
+table printing in `service/commands/eval.py`. Depth metrics count a ground-truth pixel without
+a prediction as a miss; cloud metrics follow ETH3D: accuracy = fraction of reconstructed points
+within t of the ground truth, completeness = fraction of ground-truth points within t of the
+reconstruction, F1 = their harmonic mean.
 """
 from __future__ import annotations
 
