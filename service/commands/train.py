@@ -15,6 +15,9 @@ of real RGB-D sequences (`rgbd:PATH`, hololens layout), pseudo-labelled job stor
 OUT/pretrain_log.jsonl, OUT/pretrain_validation.json and OUT/pretrain_weights.pt. The REINFORCE
 stage (`--steps`) then starts from those weights (or from `--init`).
 
+The work is `service.training.train(TrainConfig(...))` (callable without the command line);
+the supervised loop is shared with `patchflow adapt`.
+
 examples:
   patchflow train --out outputs/train --steps 400 --max-minutes 35
   patchflow train --out outputs/real --pretrain-steps 3000 --pretrain-minutes 40 \
@@ -26,34 +29,11 @@ examples:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-
 from service.errors import PatchflowInputError
-
-
-def _int_list(text: str, field: str) -> list[int]:
-    """'0-63' or '1,2,5' or '0-3,10' -> list of ints."""
-    out: list[int] = []
-    try:
-        for part in text.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if "-" in part:
-                a, b = part.split("-", 1)
-                out.extend(range(int(a), int(b) + 1))
-            else:
-                out.append(int(part))
-    except ValueError:
-        raise PatchflowInputError(f"'{text}' is not a list like 0-63 or 1,2,5", field=field) from None
-    if not out:
-        raise PatchflowInputError("needs at least one value", field=field)
-    return out
+from service.training import TrainConfig
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -114,313 +94,45 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "--height, --width) and print both; writes OUT/compare_ncc.json")
 
 
-def _fmt_val(m: dict) -> str:
-    wr = m.get("within_rel", {})
-    return (f"abs_rel {m['abs_rel']:.4f}  <1% {wr.get('0.01', 0):.3f}  <2% {wr.get('0.02', 0):.3f}  "
-            f"<5% {wr.get('0.05', 0):.3f}  reward {m['reward']:.3f}  ({m['num_gt_pixels']} px)")
-
-
-def _compare_ncc(args: argparse.Namespace, out: Path) -> int:
-    """Held-out comparison of the learned scorer with ncc through the inference engine."""
-    import torch
-
-    from pipeline.networks import model_from_file
-    from pipeline.options import PatchMatchOptions
-    from pipeline.train import SyntheticTrainingData, TrainOptions, engine_depth_metrics
-
-    path = Path(args.compare_ncc)
-    if not path.is_file():
-        raise PatchflowInputError("weights file does not exist", path=str(path), field="--compare-ncc")
-    try:
-        model = model_from_file(path, args.device)
-    except (ValueError, RuntimeError) as e:
-        raise PatchflowInputError(str(e), path=str(path), field="--compare-ncc") from None
-    val_seeds = _int_list(args.val_seeds, "--val-seeds")
-    opts = TrainOptions(height=args.height, width=args.width, seed=args.seed + 7777)
-    data = SyntheticTrainingData(opts, val_seeds)
-    samples = [data.sample(i, ref=i % 3, scene_index=i % len(val_seeds)) for i in range(args.val_samples)]
-    rows = {}
-    for name, pm, m in (("ncc", PatchMatchOptions(scorer="ncc"), None),
-                        ("learned", PatchMatchOptions(scorer="learned"), model)):
-        t0 = time.time()
-        with torch.no_grad():
-            r = engine_depth_metrics(samples, pm, m, args.device)
-        r["seconds"] = round(time.time() - t0, 1)
-        rows[name] = r
-        wr = r["within_rel"]
-        print(f"{name:8s} abs_rel {r['abs_rel']:.4f}  <1% {wr['0.01']:.3f}  <2% {wr['0.02']:.3f}  "
-              f"<5% {wr['0.05']:.3f}  ({r['num_gt_pixels']} px, {r['seconds']} s)")
-    rows["setup"] = {"weights": str(path), "val_seeds": args.val_seeds, "samples": args.val_samples,
-                     "height": args.height, "width": args.width,
-                     "patchmatch": "PatchMatchOptions defaults (scales 1/8,1/4,1/2; iterations 8,3,3), ref view only"}
-    (out / "compare_ncc.json").write_text(json.dumps(rows, indent=2))
-    return 0
-
-
-def main(args: argparse.Namespace) -> int:
-    import torch
-    from tqdm import tqdm
-
-    from pipeline.networks import PatchflowModel, save_weights
-    from pipeline.train import (
-        SyntheticTrainingData, TrainOptions, checkpoint_state, make_optimizer, restore_state, train_step, validate,
-    )
-    from service.checkpoints import atomic_torch_save
-
-    if args.threads:
-        torch.set_num_threads(int(args.threads))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    if args.compare_ncc:
-        return _compare_ncc(args, out)
-    ckpt_path = out / "checkpoint.pt"
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The TrainConfig of a parsed `patchflow train` command line."""
     try:
         iters = tuple(int(x) for x in args.iterations.split(","))
     except ValueError:
         raise PatchflowInputError(f"'{args.iterations}' is not like 8,2,1", field="--iterations") from None
     if len(iters) != 3:
         raise PatchflowInputError("needs three values (1/8, 1/4, 1/2)", field="--iterations")
-    if args.steps < 0 or (args.steps < 1 and args.pretrain_steps < 1):
-        raise PatchflowInputError("must be >= 1 (or 0 with --pretrain-steps)", field="--steps")
-    if args.init and not Path(args.init).is_file():
-        raise PatchflowInputError("weights file does not exist", path=str(args.init), field="--init")
-    device = torch.device(args.device)
-    init_weights = run_pretraining(args, out, device) or (Path(args.init) if args.init else None)
-    if args.steps == 0:
-        return 0
-    extra = {"wall_s": 0.0, "history": []}
-    if ckpt_path.is_file() and not args.restart:
-        state = torch.load(str(ckpt_path), map_location="cpu", weights_only=True)
-        model, opt, step, options = restore_state(state, device)
-        extra = dict(state.get("extra") or extra)
-        print(f"resuming from {ckpt_path} at step {step} (options from the checkpoint)", file=sys.stderr)
-    else:
-        try:
-            options = TrainOptions(
-                height=args.height, width=args.width, iterations=iters, adaptive_k=args.adaptive_k,
-                learning_rate=args.lr, seed=args.seed, checkpointing=args.grad_checkpointing,
-            )
-        except ValueError as e:
-            raise PatchflowInputError(f"invalid training option: {e}", field="train options") from None
-        torch.manual_seed(options.seed)
-        if init_weights is not None:
-            from pipeline.networks import model_from_file
-
-            model = model_from_file(init_weights, device)
-            print(f"REINFORCE stage starts from {init_weights}", file=sys.stderr)
-        else:
-            model = PatchflowModel(backbone=args.backbone, support=args.support).to(device)
-        opt = make_optimizer(model, options)
-        step = 0
-    extra.setdefault("data", args.data)
-    if args.data == "synthetic":
-        train_seeds = _int_list(args.train_seeds, "--train-seeds")
-        val_seeds = _int_list(args.val_seeds, "--val-seeds")
-        if set(train_seeds) & set(val_seeds):
-            raise PatchflowInputError("validation seeds must not overlap the training seeds", field="--val-seeds")
-        data = SyntheticTrainingData(options, train_seeds)
-        val_data = SyntheticTrainingData(options.model_copy(update={"seed": options.seed + 7777}), val_seeds)
-        val_samples = [val_data.sample(i, ref=i % 3, scene_index=i % len(val_seeds)).to(device)
-                       for i in range(args.val_samples)]
-        extra["train_seeds"] = args.train_seeds
-        extra["val_seeds"] = args.val_seeds
-    elif args.data.startswith("rgbd:"):
-        from service.datasets import RgbdSequenceSet, RgbdTrainingData
-
-        seq = RgbdSequenceSet(args.data[len("rgbd:"):], exclude=_exclusion(args.exclude), num_sources=options.num_sources)
-        data = RgbdTrainingData(seq, options)
-        val_seeds = _int_list(args.val_seeds, "--val-seeds")
-        val_data = SyntheticTrainingData(options.model_copy(update={"seed": options.seed + 7777}), val_seeds)
-        val_samples = [val_data.sample(i, ref=i % 3, scene_index=i % len(val_seeds)).to(device)
-                       for i in range(args.val_samples)]
-        extra["val_seeds"] = args.val_seeds
-    else:
-        from service.datasets import MvsnetTrainingSet
-
-        data = MvsnetTrainingSet(args.data, options)
-        val_samples = []
-        if args.val_data:
-            vset = MvsnetTrainingSet(args.val_data, options.model_copy(update={"seed": options.seed + 7777}))
-            val_samples = [vset.sample(i).to(device) for i in range(args.val_samples)]
-    print(f"training options: {options.model_dump_json()}", file=sys.stderr)
-
-    def run_validation(tag: str) -> dict | None:
-        if not val_samples:
-            return None
-        m = validate(model, val_samples, options)
-        print(f"validation @ step {step} ({tag}): {_fmt_val(m)}", file=sys.stderr)
-        rec = {"step": step, **{k: v for k, v in m.items()}}
-        extra["history"] = list(extra.get("history", [])) + [rec]
-        (out / "validation.json").write_text(json.dumps(extra["history"], indent=2))
-        return m
-
-    def save() -> None:
-        atomic_torch_save(checkpoint_state(model, opt, step, options, extra), ckpt_path)
-
-    t_start = time.time()
-    wall0 = float(extra.get("wall_s", 0.0))
-    if step == 0:
-        run_validation("initial")
-    log = open(out / "log.jsonl", "a", encoding="utf-8")
-    bar = tqdm(total=args.steps, initial=min(step, args.steps), desc="train", unit="step", dynamic_ncols=True)
-    stopped_early = False
-    try:
-        while step < args.steps:
-            if args.max_minutes is not None and (time.time() - t_start) > 60.0 * args.max_minutes:
-                stopped_early = True
-                break
-            sample = data.sample(step).to(device)
-            parts = train_step(model, opt, sample, options, step)
-            step += 1
-            extra["wall_s"] = wall0 + (time.time() - t_start)
-            log.write(json.dumps({"step": step, "wall_s": round(extra["wall_s"], 2), **parts}) + "\n")
-            log.flush()
-            bar.update(1)
-            bar.set_postfix(loss=f"{parts['loss']:.3f}", reward=f"{parts['reward']:.3f}",
-                            abs_rel=f"{parts['abs_rel']:.3f}")
-            if step % args.val_every == 0 or step == args.steps:
-                run_validation("periodic" if step < args.steps else "final")
-            if step % args.checkpoint_every == 0 or step == args.steps:
-                save()
-    finally:
-        bar.close()
-        log.close()
-        extra["wall_s"] = wall0 + (time.time() - t_start)
-        save()
-    history = extra.get("history") or []
-    if stopped_early and (not history or history[-1].get("step") != step):
-        run_validation("final, time limit")
-        save()
-    meta = {
-        "steps": step, "wall_s": round(extra["wall_s"], 1), "data": extra.get("data"),
-        "train_seeds": extra.get("train_seeds"), "val_seeds": extra.get("val_seeds"),
-        "options": options.model_dump(mode="json"),
-        "validation": (extra.get("history") or [None])[-1],
-    }
-    save_weights(model, out / "weights.pt", meta=json.loads(json.dumps(meta)))
-    if args.export:
-        save_weights(model, Path(args.export), meta=json.loads(json.dumps(meta)))
-    state = "stopped at the time limit" if stopped_early else "done"
-    print(f"{state}: step {step}/{args.steps}, wall {extra['wall_s'] / 60:.1f} min; weights {out / 'weights.pt'}",
-          file=sys.stderr)
-    return 0
+    names = set(TrainConfig.model_fields) - {"out", "iterations", "export", "init", "pretrain_data", "pretrain_val"}
+    return TrainConfig(
+        out=Path(args.out), iterations=iters,
+        export=Path(args.export) if args.export else None, init=Path(args.init) if args.init else None,
+        pretrain_data=tuple(args.pretrain_data) if args.pretrain_data is not None else None,
+        pretrain_val=tuple(args.pretrain_val) if args.pretrain_val is not None else None,
+        **{n: getattr(args, n) for n in names})
 
 
-def _exclusion(text: str) -> set[int]:
-    from service.datasets import frame_exclusion
-
-    if text == "eval":
-        return frame_exclusion()
-    if text == "none":
-        return set()
-    return set(_int_list(text, "--exclude"))
-
-
-def run_pretraining(args: argparse.Namespace, out: Path, device) -> Path | None:
-    """The supervised stage (resumable); returns the path of its final weights (None if skipped)."""
+def main(args: argparse.Namespace) -> int:
     import torch
-    from tqdm import tqdm
 
-    from pipeline.networks import PatchflowModel, model_from_file, save_weights
-    from pipeline.pretrain import PretrainOptions, pretrain_step, pretrain_validate, random_crop
-    from service.checkpoints import load_pretrain_checkpoint, save_pretrain_checkpoint
-    from service.datasets import PretrainMixture, SyntheticPretrainSource, build_pretrain_sources
+    from service.training import compare_ncc, train
 
-    total = int(args.pretrain_steps)
-    if total <= 0:
-        return None
-    try:
-        ch, cw = (int(x) for x in args.crop.lower().split("x"))
-    except ValueError:
-        raise PatchflowInputError(f"'{args.crop}' is not like 288x384", field="--crop") from None
-    ckpt = out / "pretrain_checkpoint.pt"
-    final = out / "pretrain_weights.pt"
-    extra = {"wall_s": 0.0, "history": [], "sources": {}}
-    if ckpt.is_file() and not args.restart:
-        po, model, opt, step, extra = load_pretrain_checkpoint(ckpt, device, extra_default=extra)
-        print(f"resuming pre-training from {ckpt} at step {step}", file=sys.stderr)
-        if step >= total and final.is_file():
-            return final
-    else:
-        try:
-            po = PretrainOptions(crop_height=ch, crop_width=cw, learning_rate=args.pretrain_lr,
-                                 pixels_per_scale=args.pretrain_pixels, seed=args.seed)
-        except ValueError as e:
-            raise PatchflowInputError(f"invalid pre-training option: {e}", field="pretrain options") from None
-        torch.manual_seed(po.seed)
-        if args.init:
-            model = model_from_file(args.init, device)
-        else:
-            model = PatchflowModel(backbone=args.backbone, support=args.support).to(device)
-        opt = torch.optim.Adam(model.parameters(), lr=po.learning_rate)
-        step = 0
-    exclude = _exclusion(args.exclude)
-    ns = int(args.pretrain_sources)
-    sources = build_pretrain_sources(args.pretrain_data or ["synthetic"], exclude=exclude, num_sources=ns,
-                                     synthetic_seeds=_int_list(args.train_seeds, "--train-seeds")[:8],
-                                     synthetic_size=(po.crop_height, po.crop_width))
-    for label, data, w in sources:
-        print(f"pre-training source {label}: {len(data)} references/scenes, weight {w}", file=sys.stderr)
-    mix = PretrainMixture(sources, (po.crop_height, po.crop_width), seed=po.seed)
-    val_seeds = _int_list(args.val_seeds, "--val-seeds")
-    val_sources = build_pretrain_sources(args.pretrain_val, exclude=exclude, synthetic_seeds=val_seeds,
-                                         num_sources=ns, synthetic_size=(po.crop_height, po.crop_width)
-                                         ) if args.pretrain_val else [
-        ("synthetic-val", SyntheticPretrainSource(val_seeds, po.crop_height, po.crop_width, ns), 1.0)]
-    val_samples = []
-    for label, data, _ in val_sources:
-        for i in range(max(1, args.val_samples // len(val_sources))):
-            smp = data.sample(10_000 + i, 7777)
-            val_samples.append(random_crop(smp, po.crop_height, po.crop_width, np.random.default_rng(i)).to(device))
-
-    def validate(tag: str) -> None:
-        m = pretrain_validate(model, val_samples, po)
-        print(f"pre-training validation @ {step} ({tag}): ce {m['candidate_ce']:.3f} top1 {m['top1']:.3f} "
-              f"view_acc {m['view_acc']:.3f} coplanarity {m['coplanarity']:.4f}", file=sys.stderr)
-        extra["history"] = list(extra.get("history", [])) + [{"step": step, "wall_s": extra.get("wall_s", 0.0), **m}]
-        (out / "pretrain_validation.json").write_text(json.dumps(extra["history"], indent=2))
-
-    def save() -> None:
-        save_pretrain_checkpoint(ckpt, model, opt, step, po, extra)
-
-    t0 = time.time()
-    wall0 = float(extra.get("wall_s", 0.0))
-    if step == 0:
-        validate("initial")
-    log = open(out / "pretrain_log.jsonl", "a", encoding="utf-8")
-    bar = tqdm(total=total, initial=min(step, total), desc="pretrain", unit="sample", dynamic_ncols=True)
-    try:
-        while step < total:
-            if args.pretrain_minutes is not None and time.time() - t0 > 60.0 * args.pretrain_minutes:
-                break
-            smp, label = mix.sample(step)
-            ts = time.time()
-            parts = pretrain_step(model, opt, smp.to(device), po, step)
-            step += 1
-            extra["wall_s"] = wall0 + (time.time() - t0)
-            src = extra.setdefault("sources", {})
-            src[label] = int(src.get(label, 0)) + 1
-            log.write(json.dumps({"step": step, "wall_s": round(extra["wall_s"], 2), "source": label,
-                                  "step_s": round(time.time() - ts, 3), **parts}) + "\n")
-            log.flush()
-            bar.update(1)
-            bar.set_postfix(ce=f"{parts['candidate_ce']:.2f}", top1=f"{parts['top1']:.2f}")
-            if step % args.pretrain_val_every == 0 or step == total:
-                validate("periodic")
-            if step % args.checkpoint_every == 0:
-                save()
-    finally:
-        bar.close()
-        log.close()
-        extra["wall_s"] = wall0 + (time.time() - t0)
-        save()
-    hist = extra.get("history") or []
-    if not hist or hist[-1]["step"] != step:
-        validate("final")
-        save()
-    meta = {"stage": "pretrain", "steps": step, "wall_s": round(extra["wall_s"], 1),
-            "data": args.pretrain_data, "exclude": args.exclude, "samples_per_source": extra.get("sources"),
-            "options": po.model_dump(mode="json"), "validation": (extra.get("history") or [None])[-1]}
-    save_weights(model, final, meta=json.loads(json.dumps(meta)))
-    print(f"pre-training: step {step}/{total}, wall {extra['wall_s'] / 60:.1f} min; weights {final}", file=sys.stderr)
-    return final
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    if args.compare_ncc:
+        cfg = TrainConfig(out=Path(args.out), val_seeds=args.val_seeds, val_samples=args.val_samples,
+                          height=args.height, width=args.width, seed=args.seed, device=args.device)
+        rows = compare_ncc(cfg, Path(args.compare_ncc))
+        for name in ("ncc", "learned"):
+            r = rows[name]
+            wr = r["within_rel"]
+            print(f"{name:8s} abs_rel {r['abs_rel']:.4f}  <1% {wr['0.01']:.3f}  <2% {wr['0.02']:.3f}  "
+                  f"<5% {wr['0.05']:.3f}  ({r['num_gt_pixels']} px, {r['seconds']} s)")
+        return 0
+    outcome = train(config_from_args(args))
+    if outcome.weights is None:
+        return 0
+    state = "stopped at the time limit" if outcome.stopped_early else "done"
+    print(f"{state}: step {outcome.steps}/{outcome.target}, wall {outcome.wall_s / 60:.1f} min; weights "
+          f"{outcome.weights}", file=sys.stderr)
+    return 0
