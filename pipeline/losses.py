@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pipeline.geometry import pixel_rays, support_depths
+from pipeline.geometry import backproject, pixel_rays, support_depths
 
 SUPPORT_OFFSETS: tuple[tuple[int, int], ...] = tuple((dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1))
 """(row, column) unit offsets of the 3x3 supporting pattern, row-major, centre at index 4."""
@@ -157,8 +157,6 @@ def normals_from_depth(depth: Tensor, K: Tensor) -> Tensor:
     has an invalid depth (or a degenerate cross product) get (0, 0, 0), which makes every
     likelihood and coplanarity target there 0.
     """
-    from pipeline.geometry import backproject
-
     X = backproject(depth, K)  # 3 x H x W
     valid = depth > 0
     Xp = F.pad(X[None], (1, 1, 1, 1), mode="replicate")[0]

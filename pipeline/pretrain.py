@@ -34,10 +34,27 @@ from pydantic import Field
 from torch import Tensor
 
 from pipeline.camera import relative_pose, scale_intrinsics, scaled_size
-from pipeline.geometry import MIN_Z, face_camera, perturb_normals, propagate_plane_depth, random_normals, support_depths
+from pipeline.geometry import (
+    MIN_Z,
+    face_camera,
+    perturb_normals,
+    pixel_rays,
+    propagate_plane_depth,
+    random_normals,
+    support_depths,
+)
 from pipeline.losses import coplanarity_loss, coplanarity_targets, plane_likelihood
-from pipeline.networks import NETWORK_SCALES, PatchflowModel, _centre, _resize_to, normalize_groups
+from pipeline.networks import (
+    NETWORK_SCALES,
+    PatchflowModel,
+    _centre,
+    _resize_to,
+    attention_support_weights,
+    normalize_groups,
+)
 from pipeline.options import FrozenModel
+from pipeline.patchmatch import CANDIDATE_TEMPERATURE, PROPAGATION_OFFSETS
+from pipeline.train import downsample_ground_truth as ground_truth_at
 
 
 class PretrainOptions(FrozenModel):
@@ -257,8 +274,6 @@ def _features(model: PatchflowModel, images: Tensor, with_cop: bool):
         if model.coplanarity is not None:
             cops = [_resize_to(c, hw).clamp(0.0, 1.0) for c, hw in zip(model.coplanarity(images), sizes)]
         else:
-            from pipeline.networks import attention_support_weights
-
             cops = [attention_support_weights(f, model.support_dilation_px) for f in feats]
     return feats, cops
 
@@ -267,8 +282,6 @@ def _candidates(state_d: Tensor, state_n: Tensor, u: Tensor, v: Tensor, K: Tenso
                 depth_range: tuple[float, float], o: PretrainOptions, gen: torch.Generator) -> tuple[Tensor, Tensor]:
     """Candidates (N, 1, P), (N, 3, 1, P) at pixels (u, v) of a state map (h, w), (3, h, w):
     current, 12 propagated neighbours, 3 perturbed, 1 random, then the ground-truth plane."""
-    from pipeline.patchmatch import PROPAGATION_OFFSETS
-
     h, w = state_d.shape
     dt = state_d.dtype
     rays_p = _rays_at(K, u.to(dt), v.to(dt))
@@ -305,8 +318,6 @@ def _candidates(state_d: Tensor, state_n: Tensor, u: Tensor, v: Tensor, K: Tenso
 def _state(gt_d: Tensor, gt_n: Tensor, K: Tensor, depth_range, o: PretrainOptions, gen: torch.Generator):
     """Simulated mid-PatchMatch state (h, w), (3, h, w): the ground truth with per-sample noise in
     inverse depth and normal, some pixels random (and random where there is no ground truth)."""
-    from pipeline.geometry import pixel_rays
-
     h, w = gt_d.shape
     rays = pixel_rays(K.to(gt_d.dtype), h, w)
     dmin, dmax = depth_range
@@ -330,9 +341,6 @@ def pretrain_loss(model: PatchflowModel, sample: PretrainSample, o: PretrainOpti
                   gen: torch.Generator) -> tuple[Tensor, dict]:
     """Total supervised loss of one sample and its float parts (per term, summed over scales,
     plus candidate top-1 accuracy and view accuracy at the finest scale)."""
-    from pipeline.patchmatch import CANDIDATE_TEMPERATURE
-    from pipeline.train import downsample_ground_truth as ground_truth_at
-
     h0, w0 = sample.ref_image.shape[-2:]
     S, _, Hs, Ws = sample.src_images.shape
     feats_r, cops = _features(model, sample.ref_image[None], True)

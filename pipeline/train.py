@@ -23,18 +23,29 @@ from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
 from pipeline.camera import scale_intrinsics, scaled_size
+from pipeline.evaluation import DepthMetrics
 from pipeline.geometry import MIN_Z, pixel_rays, support_depths
 from pipeline.losses import (
     candidate_cross_entropy,
     coplanarity_loss,
     coplanarity_targets,
+    normals_from_depth,
     plane_likelihood,
     reinforce_loss,
 )
 from pipeline.networks import NETWORK_SCALES, PatchflowModel
-from pipeline.options import FrozenModel
+from pipeline.options import FrozenModel, PatchMatchOptions
+from pipeline.patchmatch import (
+    CANDIDATE_TEMPERATURE,
+    build_context,
+    init_planes,
+    propose_candidates,
+    reconstruct_views,
+    select_views,
+)
 from pipeline.scoring import learned_score
-from pipeline.types import StageProblem, ViewTensors
+from pipeline.synthetic import make_scene, view_pairs
+from pipeline.types import SceneMeta, StageProblem, ViewTensors
 
 
 class TrainOptions(FrozenModel):
@@ -135,8 +146,6 @@ def sample_from_arrays(
     depth (0 invalid); normal: (H, W, 3) or (3, H, W) reference normals, or None to derive
     them from the depth (`pipeline.losses.normals_from_depth`).
     """
-    from pipeline.losses import normals_from_depth
-
     idx = list(views)
     img = torch.from_numpy(np.ascontiguousarray(images[idx])).permute(0, 3, 1, 2).float() / 255.0
     Kt = torch.from_numpy(np.asarray(K, np.float64)[idx]).float()
@@ -166,8 +175,6 @@ class SyntheticTrainingData:
 
     def __init__(self, options: TrainOptions, seeds: list[int], kinds: tuple[str, ...] = ("training",),
                  num_views: int = 10):
-        from pipeline.synthetic import make_scene, view_pairs
-
         self._make_scene = make_scene
         self._view_pairs = view_pairs
         self.options = options
@@ -378,9 +385,6 @@ def run_episode(
     (validation). No geometric-consistency term (training has no source-view estimates; paper).
     Returns the losses and the final 1/2-resolution depth/normal.
     """
-    from pipeline.options import PatchMatchOptions
-    from pipeline.patchmatch import CANDIDATE_TEMPERATURE, build_context, init_planes, propose_candidates, select_views
-
     o = options
     dev = sample.images.device
     V, _, H, W = sample.images.shape
@@ -510,8 +514,6 @@ def train_step(
 def validate(model: PatchflowModel, samples: list[TrainSample], options: TrainOptions) -> dict:
     """Greedy episodes (arg-max choices, all 8 supports) on `samples`; pooled depth metrics at
     the output resolution (`pipeline.evaluation.DepthMetrics`) plus the mean final reward."""
-    from pipeline.evaluation import DepthMetrics
-
     model.eval()
     acc = DepthMetrics(rel_thresholds=(0.01, 0.02, 0.05))
     rewards = []
@@ -560,10 +562,6 @@ def engine_depth_metrics(samples: list[TrainSample], options, model: PatchflowMo
     This is the like-for-like comparison of the shipped learned scorer with ncc. Returns the
     pooled `pipeline.evaluation.DepthMetrics` result (rel thresholds 1%, 2%, 5%).
     """
-    from pipeline.evaluation import DepthMetrics
-    from pipeline.patchmatch import reconstruct_views
-    from pipeline.types import SceneMeta
-
     acc = DepthMetrics(rel_thresholds=(0.01, 0.02, 0.05))
     for smp in samples:
         V, _, H, W = smp.images.shape

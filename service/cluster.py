@@ -15,6 +15,8 @@ processes (and their descendants) by PID: SIGTERM, then SIGKILL after a grace pe
 """
 from __future__ import annotations
 
+import ctypes
+import logging
 import os
 import re
 import secrets
@@ -25,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +89,7 @@ def _auth_message(addr: str, err: BaseException) -> str:
 
 def _is_auth_error(err: BaseException) -> bool:
     try:
-        from ray.exceptions import AuthenticationError
+        from ray.exceptions import AuthenticationError  # noqa: PLC0415 - see jobs_client
     except ImportError:  # pragma: no cover - older Ray
         return False
     return isinstance(err, AuthenticationError)
@@ -95,9 +98,7 @@ def _is_auth_error(err: BaseException) -> bool:
 def jobs_client(address: str | None):
     """A `JobSubmissionClient` for the cluster's dashboard; PatchflowClusterError (one line)
     when it cannot be reached, the address is malformed or the cluster refuses the client."""
-    import logging
-
-    from ray.job_submission import JobSubmissionClient
+    from ray.job_submission import JobSubmissionClient  # noqa: PLC0415 - Ray only for a cluster (CLI start-up)
 
     # Ray's client logs each package upload at INFO on stderr; keep stderr for our own lines.
     for name in ("ray", "ray.dashboard.modules.dashboard_sdk", "ray._private.runtime_env.packaging"):
@@ -355,8 +356,6 @@ class LocalCluster:
             return 0
 
     def _wait_jobs_api(self) -> None:
-        import urllib.request
-
         deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
             self._check_procs()
@@ -393,8 +392,6 @@ class LocalCluster:
 
 def _die_with_parent() -> None:  # preexec_fn: runs in the child before exec
     try:
-        import ctypes
-
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except Exception:  # noqa: BLE001 - not Linux: the process group still carries the kill
         pass

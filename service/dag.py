@@ -22,10 +22,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.camera import NETWORK_SCALES
+from pipeline.camera import NETWORK_SCALES, scaled_size
 from service import steps
 from service.errors import PatchflowInputError
+from service.fusion_step import fusion_plan, write_ply
+from service.partition import (  # noqa: F401 - FUSION_GROUP_SIZE re-exported
+    FUSION_GROUP_SIZE,
+    fusion_layout,
+    partition_stage_views,
+    scene_partitions,
+    selected_partitions,
+)
 from service.spec import JobSpec
+from storage.store import JobStore, _fsspec_for, is_url
 
 __all__ = [
     "TaskId",
@@ -42,10 +51,6 @@ __all__ = [
     "WindowedSubmitter",
     "default_window",
 ]
-
-FUSION_GROUP_SIZE = 4
-"""Reference views fused per fusion task (fixed, so a restarted job finds the same parts)."""
-
 
 @dataclass(frozen=True, order=True)
 class TaskId:
@@ -130,8 +135,6 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
     if part_ids is not None:  # some partitions only: their fused parts and the maps these need
         plan.fusion_part_ids = part_ids
         mine = sorted({v for p in part_ids for v in groups[p]})
-        from service.partition import partition_stage_views
-
         plan.stage_views = stage_views = partition_stage_views(
             spec, meta, stage_views, mine, plan.finest_stage, plan.fusion_sources)
         used = {v for views in stage_views for v in views}
@@ -159,8 +162,6 @@ def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
 
 def _partition_plan(spec: JobSpec, meta, refs: list[int]) -> tuple[list[list[int]], list[int] | None]:
     """(fusion groups over the whole job, part ids of the selected partitions or None = all)."""
-    from service.partition import fusion_layout, scene_partitions, selected_partitions
-
     groups, owner = fusion_layout(spec, meta, refs)
     if spec.partition.only is None:
         return groups, None
@@ -169,8 +170,6 @@ def _partition_plan(spec: JobSpec, meta, refs: list[int]) -> tuple[list[list[int
 
 
 def _fusion_plan(spec: JobSpec, meta) -> tuple[dict[int, int], dict[int, list[int]]]:
-    from service.fusion_step import fusion_plan
-
     return fusion_plan(spec, meta)
 
 
@@ -223,8 +222,6 @@ def check_resources(opts: dict[str, Any], nodes: list[dict]) -> None:
 
 # ----------------------------------------------------------------------------- Ray tasks
 def _open_store(path: str):
-    from storage.store import JobStore
-
     return JobStore.open(path)
 
 
@@ -257,8 +254,6 @@ def cancel_marker(store_path: str, run_id: str) -> str:
     """The file that tells the tasks of run `run_id` to stop: beside the store (tasks can read
     it wherever they can read the store, S3 included), not inside it (the store holds only
     Zarr data). A path for a local store, a URL for an object store."""
-    from storage.store import is_url
-
     if is_url(store_path):
         base, name = str(store_path).rstrip("/").rsplit("/", 1)
         return f"{base}/{name}.cancel-{run_id}"
@@ -267,8 +262,6 @@ def cancel_marker(store_path: str, run_id: str) -> str:
 
 
 def _marker_fs(marker: str):
-    from storage.store import _fsspec_for, is_url
-
     return _fsspec_for(marker)[0] if is_url(marker) else None
 
 
@@ -339,11 +332,9 @@ def _fusion_task(spec, store_path, part, views, overwrite, run_id, *deps):
 
 
 def _ply_task(spec, store_path, overwrite, run_id, *deps):
-    from service import fusion_step as fs
-
     if (c := _cancelled(store_path, run_id, TaskId("ply").label())) is not None:
         return c
-    out = fs.write_ply(spec, _open_store(store_path), overwrite=overwrite)
+    out = write_ply(spec, _open_store(store_path), overwrite=overwrite)
     if not isinstance(out, dict):
         out = {"ply": str(out)}
     return {"step": "ply", **out}
@@ -440,8 +431,6 @@ class Unit:
 
 def stage_work(spec: JobSpec, meta, stage: int, view: int) -> float:
     """Estimated work of one (stage, view) task: map pixels x iterations x (sources + 1)."""
-    from pipeline.camera import scaled_size
-
     opts = spec.patchmatch
     h, w = (int(x) for x in meta.sizes[view])
     sh, sw = scaled_size(h, w, float(opts.scales[stage]))

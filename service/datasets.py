@@ -20,11 +20,21 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 from pipeline.camera import scale_intrinsics
-from pipeline.train import TrainOptions, TrainSample, choose_sources, sample_from_arrays
+from pipeline.fusion import consistency_mask
+from pipeline.losses import normals_from_depth
+from pipeline.options import FusionOptions
+from pipeline.pretrain import PretrainSample, from_train_sample, random_crop
+from pipeline.train import SyntheticTrainingData, TrainOptions, TrainSample, choose_sources, sample_from_arrays
 from service.errors import PatchflowInputError
-from service.scene import read_mvsnet_cam, read_pair_file
+from service.fusion_step import map_getter
+from service.scene import _read_colmap, read_mvsnet_cam, read_pair_file, read_scene
+from service.spec import ColmapSource, JobSpec, OutputSpec
+from storage.export import read_pfm
+from storage.store import JobStore
 
 IMAGE_DIRS = ("blended_images", "images")
 DEPTH_DIRS = ("rendered_depth_maps", "depths")
@@ -33,8 +43,6 @@ IMAGE_EXTS = (".jpg", ".png", ".jpeg")
 
 def read_depth_pfm(path: Path) -> np.ndarray:
     """(H, W) float32 depth of a PFM file; non-finite or negative values become 0 (invalid)."""
-    from storage.export import read_pfm
-
     try:
         d = read_pfm(path)
     except (OSError, ValueError) as e:
@@ -220,11 +228,6 @@ def smooth_normals(depth, K, radius: int = 2, max_rel_spread: float = 0.05):
     window's depths spread by less than max_rel_spread (no smoothing across discontinuities,
     whose pixels get no normal); then `pipeline.losses.normals_from_depth`.
     """
-    import torch
-    import torch.nn.functional as F
-
-    from pipeline.losses import normals_from_depth
-
     k = 2 * radius + 1
     valid = (depth > 0).to(depth.dtype)
     pad = (radius, radius, radius, radius)
@@ -264,9 +267,6 @@ class RgbdSequenceSet:
     def __init__(self, root: str | Path, exclude=(), num_sources: int = 6, source_pool: int = 16,
                  min_sources: int = 2, depth_dir: str = "depth_gt", depth_unit_m: float = 0.001,
                  rescale_to_sfm: bool = True, min_scale_points: int = 20):
-        from service.scene import _read_colmap, read_scene
-        from service.spec import ColmapSource, JobSpec, OutputSpec
-
         root = Path(root)
         self.root = root
         ddir = root / depth_dir
@@ -358,10 +358,6 @@ class RgbdSequenceSet:
 
     def sample(self, step: int, seed: int = 0):
         """`pipeline.pretrain.PretrainSample` (full-size reference and sources) of step `step`."""
-        import torch
-
-        from pipeline.pretrain import PretrainSample
-
         ref, srcs = self.sample_views(step, seed)
         views = [ref] + srcs
         imgs = [torch.from_numpy(_read_image(self.image_paths[v])).permute(2, 0, 1).float() / 255.0 for v in views]
@@ -389,11 +385,6 @@ class PseudoLabelSet:
                  max_relative_depth: float = 0.01, max_normal_deg: float = 10.0, num_sources: int = 6,
                  min_labelled_fraction: float = 0.01, cache_dir: str | Path | None = None, progress=None,
                  exclude=()):
-        from pipeline.fusion import consistency_mask
-        from pipeline.options import FusionOptions
-        from service.fusion_step import map_getter
-        from storage.store import JobStore
-
         self.store_path = Path(store_path)
         try:
             store = JobStore.open(self.store_path, read_only=True)
@@ -466,10 +457,6 @@ class PseudoLabelSet:
         return self.plan[int(rng.integers(len(self.plan)))]
 
     def sample(self, step: int, seed: int = 0):
-        import torch
-
-        from pipeline.pretrain import PretrainSample
-
         ref, srcs = self.sample_views(step, seed)
         views = [ref] + srcs
         imgs = [torch.from_numpy(np.ascontiguousarray(self.store.read_image(v))).permute(2, 0, 1).float() / 255.0
@@ -492,8 +479,6 @@ class SyntheticPretrainSource:
     the sources' exact depths for visibility labels. Rendered lazily at (height, width)."""
 
     def __init__(self, seeds: list[int], height: int = 288, width: int = 384, num_sources: int = 6):
-        from pipeline.train import SyntheticTrainingData, TrainOptions
-
         self.options = TrainOptions(height=height, width=width, num_sources=num_sources)
         self.data = SyntheticTrainingData(self.options, seeds)
 
@@ -501,11 +486,6 @@ class SyntheticPretrainSource:
         return len(self.data)
 
     def sample(self, step: int, seed: int = 0):
-        import torch
-
-        from pipeline.pretrain import from_train_sample
-        from pipeline.train import choose_sources, sample_from_arrays
-
         o = self.options
         rng = np.random.default_rng([int(seed), int(step), 47])
         sc, pairs = self.data.scene(int(rng.integers(len(self.data))))
@@ -544,9 +524,6 @@ def parse_data_sources(items: list[str]) -> list[tuple[str, str, float]]:
 def augment_photometric(sample, rng: np.random.Generator, strength: float = 1.0):
     """Per-view gain, bias, per-channel colour and gamma changes, sensor noise and sometimes a
     slight blur (real photos differ in exposure and sharpness between views)."""
-    import torch
-    import torch.nn.functional as F
-
     if strength <= 0:
         return sample
 
@@ -564,8 +541,6 @@ def augment_photometric(sample, rng: np.random.Generator, strength: float = 1.0)
         g.manual_seed(int(rng.integers(1 << 31)))
         x = x + torch.randn(x.shape, generator=g, dtype=x.dtype) * sigma
         return x.clamp(0, 1)
-
-    from pipeline.pretrain import PretrainSample
 
     return PretrainSample(one(sample.ref_image), torch.stack([one(s) for s in sample.src_images]), sample.K_ref,
                           sample.K_src, sample.ref_T_world, sample.src_T_world, sample.depth, sample.normal,
@@ -589,8 +564,6 @@ class PretrainMixture:
         self.augment = float(augment)
 
     def sample(self, step: int):
-        from pipeline.pretrain import random_crop
-
         rng = np.random.default_rng([self.seed, int(step), 53])
         i = int(rng.choice(len(self.sources), p=self.p))
         smp = self.sources[i][1].sample(step, self.seed)
@@ -625,10 +598,6 @@ class RgbdTrainingData:
         return len(self.data)
 
     def sample(self, step: int):
-        import torch
-
-        from pipeline.train import TrainSample
-
         o = self.options
         ref, srcs = self.data.sample_views(step, o.seed)
         views = [ref] + srcs[: o.num_sources]

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from pipeline.synthetic import SyntheticScene, make_scene, view_pairs
+from service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
 __all__ = [
     "rotmat_to_qvec",
@@ -194,8 +195,6 @@ def write_demo_job(out_dir: str | Path, preset: str = "fast", *, num_views: int 
     The job reads `scene/` and writes `job.zarr` next to job.yaml (paths relative to it), local
     compute, with `preset` ('fast', 'quality', 'paper', 'hr') applied. Returns the job.yaml path.
     """
-    from service.spec import apply_preset, spec_from_dict, spec_to_yaml
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scene = make_scene("demo", num_views=num_views, height=height, width=width, seed=seed)

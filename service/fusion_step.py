@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import pprint
+import tempfile
 import time
 from collections import OrderedDict
 from pathlib import Path
@@ -22,6 +23,10 @@ import numpy as np
 
 from pipeline.fusion import fuse_view_full, fusion_views
 from pipeline.options import FusionOptions
+from service.masks import filter_fused, roi_of_store
+from service.steps import needed_views
+from storage.export import PlyWriter, ply_vertex_count
+from storage.store import _fsspec_for, is_url
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +85,6 @@ def fusion_plan(spec, meta, refs: Sequence[int] | None = None) -> tuple[dict[int
     (`pipeline.fusion.fusion_views` over the views with maps), for every reference view of the
     job or only `refs` (a fusion task plans its own views, so a job's fusion costs O(views), not
     O(views^2)). Cameras only, so the DAG and the fusion step agree."""
-    from service.steps import needed_views
-
     stages = needed_views(meta, spec)
     finest: dict[int, int] = {}
     for k, views in enumerate(stages):
@@ -126,8 +129,6 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
     score_max = float(spec.patchmatch.score_max)
     max_src = max((len(plan_sources.get(v, [])) for v in views), default=0)
     get_image = _ImageCache(store, capacity=max_src + 2)
-    from service.masks import filter_fused, roi_of_store
-
     box = roi_of_store(store)  # region of interest resolved at import (None without one)
     pts, nrm, col = [], [], []
     pixels = 0
@@ -185,8 +186,6 @@ def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> 
     Without a path the PLY goes to `default_ply_path(store)`. With overwrite=False an existing
     PLY with the store's point count is kept. Returns {'ply': path, 'points': n, 'computed'}.
     """
-    from storage.export import PlyWriter, ply_vertex_count
-
     if len(args) == 2 and hasattr(args[1], "iter_fused"):
         store = args[1]
     elif len(args) == 2:
@@ -196,8 +195,6 @@ def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> 
     else:
         raise TypeError("write_ply(store, path=None) or write_ply(spec, store)")
     path = path if path is not None else default_ply_path(store)
-    from storage.store import is_url
-
     if is_url(path):
         return _write_remote_ply(store, str(path), overwrite)
     path = Path(path)
@@ -217,11 +214,6 @@ def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> 
 def _write_remote_ply(store, url: str, overwrite: bool) -> dict:
     """The PLY of an object-store job: streamed to a local temporary file, then uploaded in
     one put (S3 objects appear whole), kept when it already holds the store's point count."""
-    import tempfile
-
-    from storage.export import PlyWriter, ply_vertex_count
-    from storage.store import _fsspec_for
-
     fs = _fsspec_for(url)[0]
     count = int(store.fused_count())
     with tempfile.TemporaryDirectory(prefix="patchflow-ply-") as tmp:

@@ -13,6 +13,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.types import SceneMeta
 from service.errors import PatchflowInputError
@@ -96,8 +97,6 @@ def import_scene(spec: JobSpec, store, overwrite: bool = False, progress: bool =
         store.write_mask(v, m, attrs={"step": "import"}, overwrite=overwrite)
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(todo), desc="import images", unit="img")
 
     def load(v: int) -> tuple[int, np.ndarray]:

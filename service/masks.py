@@ -11,6 +11,7 @@ store by `service/importer.py`; stage steps and fusion read them from there.
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import Literal
 
@@ -111,8 +112,6 @@ def apply_roi_to_meta(meta, box: RoiBox | None):
     """meta with depth ranges clipped to the box (the same object when box is None)."""
     if box is None:
         return meta
-    from dataclasses import replace
-
     return replace(meta, depth_ranges=clip_depth_ranges(box, meta.cam_T_world, meta.depth_ranges))
 
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from pipeline.meshing import MeshOptions, poisson_mesh
 from service.errors import PatchflowInputError
+from storage.mesh_io import mesh_sidecar, write_mesh
 
 log = logging.getLogger(__name__)
 
@@ -75,8 +76,6 @@ def mesh_step(store, options: MeshOptions | None = None, out: str | Path | None 
         raise PatchflowInputError("the mesh file must end in .ply or .obj", path=str(path), field="--out")
     count = int(store.fused_count())
     opts_json = options.model_dump(mode="json")
-    from storage.mesh_io import mesh_sidecar, write_mesh
-
     side = mesh_sidecar(path)
     if not overwrite and path.is_file() and side.is_file():
         try:

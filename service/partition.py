@@ -9,11 +9,16 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import numpy as np
+
 from pipeline.partition import Partition, partition_views
 from service.errors import PatchflowInputError
 from service.spec import JobSpec
 
-__all__ = ["scene_partitions", "fusion_layout", "selected_partitions", "partition_stage_views"]
+__all__ = ["FUSION_GROUP_SIZE", "scene_partitions", "fusion_layout", "selected_partitions", "partition_stage_views"]
+
+FUSION_GROUP_SIZE = 4
+"""Reference views fused per fusion task (fixed, so a restarted job finds the same parts)."""
 
 def scene_partitions(spec: JobSpec, meta) -> list[Partition]:
     """Partitions of all views of the scene: one holding every view when partition.max_views
@@ -28,8 +33,6 @@ def scene_partitions(spec: JobSpec, meta) -> list[Partition]:
 
 @lru_cache(maxsize=8)
 def _cached(T: bytes, P: bytes, tshape, pshape, max_views: int, rings: int) -> list[Partition]:
-    import numpy as np
-
     cam = np.frombuffer(T, dtype=np.float64).reshape(tshape)
     pairs = np.frombuffer(P, dtype=np.int64).reshape(pshape)
     return partition_views(cam, pairs, max_views, rings)
@@ -54,8 +57,6 @@ def fusion_layout(spec: JobSpec, meta, refs: list[int]) -> tuple[list[list[int]]
     groups[p] = the reference views of part p (FUSION_GROUP_SIZE at a time, all from one
     partition's core); part_of_partition[p] = that partition. A reference view is in exactly
     one part: the border rule (pipeline.partition)."""
-    from service.dag import FUSION_GROUP_SIZE
-
     refset = set(int(v) for v in refs)
     groups: list[list[int]] = []
     owner: list[int] = []

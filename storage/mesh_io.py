@@ -134,7 +134,7 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) float64, faces (F, 3) int64) of a PLY/OBJ/OFF/STL/GLB mesh via Open3D.
 
     Raises ValueError when the file holds no triangles (a point cloud, say)."""
-    import open3d as o3d
+    import open3d as o3d  # noqa: PLC0415 - heavy import, only to read meshes other than our PLY/OBJ
 
     m = o3d.io.read_triangle_mesh(str(path))
     v = np.asarray(m.vertices, np.float64)

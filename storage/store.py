@@ -70,6 +70,7 @@ import os
 import shutil
 import time
 from collections.abc import Iterator
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -136,8 +137,6 @@ def _chunk_len(n: int, target: int) -> int:
 
 def _version() -> str:
     try:
-        from importlib.metadata import version
-
         return version("patchflow")
     except Exception:  # pragma: no cover - not installed
         return "unknown"
@@ -223,7 +222,7 @@ def s3_storage_options() -> dict:
 def _fsspec_for(url: str, *, asynchronous: bool = False):
     """(filesystem, root path without protocol) of an object-store URL."""
     try:
-        import fsspec
+        import fsspec  # noqa: PLC0415 - object-store URLs only (local stores never load it)
     except ImportError:  # pragma: no cover - fsspec comes with zarr
         raise StoreError("object-store URLs need fsspec", path=url) from None
     proto = url.split("://", 1)[0]
@@ -365,7 +364,7 @@ class JobStore:
         """The underlying zarr store (LocalStore, or FsspecStore for a URL), opened on first use."""
         if self._zstore is None:
             if self.remote:
-                from zarr.storage import FsspecStore
+                from zarr.storage import FsspecStore  # noqa: PLC0415 - loads fsspec; URLs only
 
                 fs, root = _fsspec_for(self.url, asynchronous=True)
                 self._zstore = FsspecStore(fs, path=root, read_only=self.read_only)

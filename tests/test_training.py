@@ -11,6 +11,7 @@ import torch
 
 from pipeline.losses import (
     candidate_cross_entropy,
+    coplanarity_loss,
     coplanarity_targets,
     discounted_returns,
     normals_from_depth,
@@ -111,6 +112,22 @@ def test_losses_known_values():
     loss = reinforce_loss(lp, torch.tensor([[1.0, 0.0]]), 0.9)
     loss.backward()
     assert lp.grad[0, 0] < 0 < lp.grad[0, 1]
+
+
+def test_coplanarity_loss_is_masked_mse_and_leaves_targets_alone():
+    pred = torch.zeros(1, 9, 2, 2, requires_grad=True)
+    target = torch.ones(1, 9, 2, 2, requires_grad=True)
+    valid = torch.zeros(1, 9, 2, 2, dtype=torch.bool)
+    valid[0, 0, 0, 0] = valid[0, 4, 1, 1] = True
+    with torch.no_grad():
+        target[0, 4, 1, 1] = 0.5
+    loss = coplanarity_loss(pred, target, valid)
+    assert abs(float(loss) - (1.0 + 0.25) / 2) < 1e-6  # mean over the 2 valid entries only
+    loss.backward()
+    assert target.grad is None  # targets are detached
+    assert float(pred.grad[0, 0, 0, 0]) == pytest.approx(-1.0) and float(pred.grad[0, 4, 1, 1]) == pytest.approx(-0.5)
+    assert int((pred.grad != 0).sum()) == 2
+    assert float(coplanarity_loss(pred, target, torch.zeros_like(valid))) == 0.0  # nothing valid: 0, not NaN
 
 
 def test_sampled_correlation_matches_engine_with_all_supports():
