@@ -104,15 +104,14 @@ def test_stage_step_skips_when_done_and_recomputes_on_overwrite(ncc_job):
     np.testing.assert_array_equal(store.read_maps(2, v).depth.numpy(), depth)  # same seed, same maps
 
 
-def test_stage_step_refuses_a_view_without_sources_or_inputs(ncc_job, temple, tmp_path):
-    spec, store, _ = ncc_job
-    # a stage-1 task whose stage-0 maps are missing fails instead of inventing them
-    other = temple_spec(temple, tmp_path / "job.zarr")
-    fresh = new_store(other)
-    v = sorted(fresh.read_scene().ref_views)[0]
-    with pytest.raises(Exception):
-        steps.stage_step(other, fresh, 1, v)
-    assert not fresh.maps_done(1, v)
+def test_stage_step_without_its_previous_stage_fails_and_writes_nothing(temple, tmp_path):
+    """A stage-1 task whose stage-0 maps are missing fails instead of inventing them."""
+    spec = temple_spec(temple, tmp_path / "job.zarr")
+    store = new_store(spec)
+    v = sorted(store.read_scene().ref_views)[0]
+    with pytest.raises(KeyError, match=f"stage 0 maps of view {v} are not written yet"):
+        steps.stage_step(spec, store, 1, v)
+    assert not store.maps_done(1, v)
 
 
 def test_service_maps_equal_library_maps(ncc_job):
