@@ -6,6 +6,7 @@ Sections (each prints a table; none is a test; timings depend on the machine's l
     job     a synthetic scene of N views (tiny images, preset fast) end to end in local mode:
             wall time, time per view, driver and worker peak RSS, store size, Ray units and
             tasks, fused points, Ray's per-task overhead against the work per task
+    whole   a partitioned job's maps fused again as one partition (store copy): equal clouds?
     nodes   the same job on a 1-node and a 2-node `ray start` cluster on 127.0.0.1 (1 CPU
             each): speed-up ratio
     model   predicted time and efficiency on 10-100 nodes from the measured per-task costs,
@@ -16,6 +17,9 @@ Sections (each prints a table; none is a test; timings depend on the machine's l
 
     .venv/bin/python benchmarks/large_scene.py store --views 10000
     .venv/bin/python benchmarks/large_scene.py job --views 2000 --size 40x30
+    .venv/bin/python benchmarks/large_scene.py job --views 2000 --partition-views 250 --workdir W
+            (then also `whole`: the same maps fused as one partition, clouds compared)
+    .venv/bin/python benchmarks/large_scene.py whole --workdir W   (only the comparison)
     .venv/bin/python benchmarks/large_scene.py nodes --views 64 --size 64x48
     .venv/bin/python benchmarks/large_scene.py select --views 2000 --views-per-tile 500
     .venv/bin/python benchmarks/large_scene.py all --json out.json
@@ -333,6 +337,76 @@ def print_job(r: dict, ov: dict | None) -> None:
               f"overhead against {total_work:.1f} CPU s of task work ({units * per / (units * per + total_work):.1%})")
 
 
+# ----------------------------------------------------------------------------- whole
+def _fuse_groups(args) -> float:
+    """Worker of bench_whole: fuse some parts of the whole-scene layout into a store copy."""
+    job, store_path, items = args
+    from service.fusion_step import fusion_step
+    from service.spec import load_spec
+    from storage.store import JobStore
+
+    spec = load_spec(job)
+    spec = spec.model_copy(update={"partition": spec.partition.model_copy(update={"max_views": 0})})
+    store = JobStore.open(store_path)
+    t0 = time.perf_counter()
+    for part, refs in items:
+        fusion_step(spec, store, refs, part, overwrite=True)
+    return time.perf_counter() - t0
+
+
+def _sorted_cloud(store) -> np.ndarray:
+    pts = [np.concatenate([p, n, c.astype(np.float32)], axis=1) for p, n, c in store.iter_fused()]
+    a = np.concatenate(pts) if pts else np.zeros((0, 9), np.float32)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def bench_whole(work: Path, processes: int = 2) -> dict:
+    """The finished job in `work` (run by the `job` section with --partition-views) fused again
+    as ONE partition on a copy of its store (same maps; only the fusion layout changes), and the
+    two clouds compared point by point (border rule: each reference view is fused by exactly one
+    partition, so the clouds must be equal as sets)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from service.partition import fusion_layout, scene_partitions
+    from service.spec import load_spec
+    from storage.store import JobStore
+
+    job = work / "job.yaml"
+    spec = load_spec(job)
+    src = JobStore.open(work / "job.zarr", read_only=True)
+    meta = src.read_scene()
+    n_parts = len(scene_partitions(spec, meta))
+    whole_spec = spec.model_copy(update={"partition": spec.partition.model_copy(update={"max_views": 0})})
+    groups, _ = fusion_layout(whole_spec, meta, list(meta.ref_views))
+    copy = work / "whole.zarr"
+    shutil.rmtree(copy, ignore_errors=True)
+    t0 = time.perf_counter()
+    shutil.copytree(work / "job.zarr", copy, ignore=shutil.ignore_patterns("stage0", "stage1"))
+    for sub in ("fused", "_done/fused"):
+        shutil.rmtree(copy / sub, ignore_errors=True)
+    t_copy = time.perf_counter() - t0
+    items = list(enumerate(groups))
+    chunks = [(str(job), str(copy), items[i::processes]) for i in range(processes)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(processes) as ex:
+        cpu = sum(ex.map(_fuse_groups, chunks))
+    t_fuse = time.perf_counter() - t0
+    a = _sorted_cloud(src)
+    b = _sorted_cloud(JobStore.open(copy, read_only=True))
+    equal = a.shape == b.shape and bool(np.array_equal(a, b))
+    return {"views": meta.num_views, "partitions": n_parts, "parts_partitioned": len(src.fused_parts()),
+            "parts_whole": len(groups), "points_partitioned": int(len(a)), "points_whole": int(len(b)),
+            "equal": equal, "copy_s": t_copy, "fusion_wall_s": t_fuse, "fusion_cpu_s": cpu}
+
+
+def print_whole(r: dict) -> None:
+    print(f"\nsame maps fused as {r['partitions']} partitions and as one ({r['views']} views)")
+    print(f"  partitioned: {r['parts_partitioned']} fused parts, {r['points_partitioned']} points")
+    print(f"  one partition: {r['parts_whole']} fused parts, {r['points_whole']} points "
+          f"({r['fusion_wall_s']:.0f} s on 2 processes)")
+    print(f"  clouds equal point by point (position, normal, colour): {'yes' if r['equal'] else 'NO'}")
+
+
 # ----------------------------------------------------------------------------- plan (driver)
 def bench_plan(views: int, width: int, height: int, work: Path, window_cpus: int = 64) -> dict:
     """The driver's side of a `views`-view job without running its tasks: import the scene
@@ -528,7 +602,7 @@ def print_model(m: dict) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("section", choices=["store", "job", "plan", "nodes", "model", "select", "all"])
+    ap.add_argument("section", choices=["store", "job", "whole", "plan", "nodes", "model", "select", "all"])
     ap.add_argument("--plan-views", type=int, default=2000, help="views of the driver/model job")
     ap.add_argument("--node-views", type=int, default=24, help="views of the nodes job")
     ap.add_argument("--from-json", type=Path, default=None, help="earlier results (model input)")
@@ -550,6 +624,9 @@ def main(argv=None) -> int:
         results["overhead"] = ray_overhead()
         results["job"] = bench_job(args.views or 2000, w, h, work, args.partition_views)
         print_job(results["job"], results["overhead"])
+    if args.section == "whole" or (args.section == "job" and args.partition_views):
+        results["whole"] = bench_whole(work)
+        print_whole(results["whole"])
     if args.section in ("plan", "all"):
         results["plan"] = bench_plan(args.plan_views, w, h, work / "plan")
         print_plan(results["plan"])
