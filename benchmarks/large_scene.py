@@ -464,7 +464,7 @@ import json, resource, sys, time
 sys.path.insert(0, sys.argv[2])
 from service.spec import load_spec
 t0 = time.perf_counter()
-from service.scene import read_scene
+from service.scenes import read_scene
 spec = load_spec(sys.argv[1])
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 t1 = time.perf_counter()

@@ -57,7 +57,7 @@ def demo_case():
 
 def dtu_case(max_size: int):
     from service.masks import prepare_view_masks
-    from service.scene import load_working_image, read_scene
+    from service.scenes import load_working_image, read_scene
     from service.spec import spec_from_dict
 
     spec = spec_from_dict({"name": "d", "scene": {"type": "colmap", "path": str(DATA / "dtu_scan24")},

@@ -51,7 +51,7 @@ def cluster_refs(spec, count: int, seed_view: int) -> list[str]:
     """`count` image names grown breadth-first from `seed_view` through the scene's source
     lists, so most reference views have their best sources among the references too (fusion
     checks each depth against the other references' maps: scattered references fuse little)."""
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     meta = read_scene(spec).meta
     order, queue = [], [seed_view]

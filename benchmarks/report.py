@@ -161,7 +161,7 @@ def load_subset(scene_dir: str | Path, size_px: int, views: list[int] | None = N
     Returns (meta, images (list of (H, W, 3) uint8), loaded scene, subset indices in the scene).
     """
     from pipeline.types import SceneMeta
-    from service.scene import load_working_image, read_scene
+    from service.scenes import load_working_image, read_scene
 
     spec = _spec(scene_dir, size_px, 32, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr")
     scene = read_scene(spec)
@@ -342,7 +342,7 @@ def prepare_single_view(scene_dir: str, size_px: int, num_sources: int, pm: dict
 
     from pipeline.options import PatchMatchOptions
     from pipeline.patchmatch import reconstruct_views
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     spec = _spec(scene_dir, size_px, num_sources, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr")
     names = sorted(read_scene(spec).meta.names)
@@ -896,7 +896,7 @@ def section_scaling(ctx: Context) -> str:
     from ray.cluster_utils import Cluster
 
     from service.runner import run_job
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     p = ctx.profile
     scene = ctx.scene(SCALING_SCENE)

@@ -75,7 +75,7 @@ def adapt(spec, cfg: AdaptConfig) -> AdaptOutcome | None:
     """Pseudo-label the job's scene, fine-tune on it for cfg.minutes and write the weights
     atomically; None when the pseudo-label run did not finish. PatchflowInputError for a
     scene with under MIN_VIEWS views or under MIN_LABELLED_PIXELS labelled pixels."""
-    from service.scene import read_scene
+    from service.scenes import read_scene
     from service.steps import adapt_dir
 
     scene = read_scene(spec)  # validates the scene (clear errors for bad files)

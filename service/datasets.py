@@ -31,7 +31,7 @@ from pipeline.pretrain import PretrainSample, from_train_sample, random_crop
 from pipeline.train import SyntheticTrainingData, TrainOptions, TrainSample, choose_sources, sample_from_arrays
 from service.errors import PatchflowInputError
 from service.fusion_step import map_getter
-from service.scene import _read_colmap, read_mvsnet_cam, read_pair_file, read_scene
+from service.scenes import read_colmap, read_mvsnet_cam, read_pair_file, read_scene
 from service.spec import ColmapSource, JobSpec, OutputSpec
 from storage.export import read_pfm
 from storage.store import JobStore
@@ -246,7 +246,7 @@ class RgbdSequenceSet:
     """(reference, sources) samples of a posed RGB-D sequence: images/, depth_gt/ (uint16 mm,
     0 = invalid, same grid and K as the image) and a COLMAP sparse model with the poses.
 
-    View selection is the one inference uses (`service.scene.read_scene`: sources ranked by
+    View selection is the one inference uses (`service.scenes.read_scene`: sources ranked by
     shared sparse points with a triangulation-angle check), computed with a pool of
     `source_pool` sources; sources in the exclusion list are dropped from a view's ranking and
     the best `num_sources` remaining ones are its sources. A view is a training reference when
@@ -298,7 +298,7 @@ class RgbdSequenceSet:
         self.scale = np.ones(N)
         self.has_scale = np.ones(N, dtype=bool)
         if rescale_to_sfm:
-            raw = _read_colmap(src, root)
+            raw = read_colmap(src, root)
             self.has_scale[:] = False
             for v in range(N):
                 sel = raw.obs_point[raw.obs_view == v]

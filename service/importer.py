@@ -18,7 +18,7 @@ from tqdm import tqdm
 from pipeline.types import SceneMeta
 from service.errors import PatchflowInputError
 from service.masks import apply_roi_to_meta, prepare_view_masks, resolve_scene_roi, scene_extent_attrs
-from service.scene import LoadedScene, load_working_image, read_scene, verify_image_decodes
+from service.scenes import LoadedScene, load_working_image, read_scene, verify_image_decodes
 from service.spec import JobSpec
 
 log = logging.getLogger(__name__)

@@ -3,7 +3,7 @@
 Owns `JobSpec` (scene source, view and size choices, PatchMatch/fusion options, output store,
 compute mode), loading it from YAML/JSON with user-facing errors, the named presets and a
 stable hash of the result-determining parts. It reads the spec file only: it never opens the
-scene (that is `service/scene.py`) nor the store.
+scene (that is `service/scenes/`) nor the store.
 """
 from __future__ import annotations
 

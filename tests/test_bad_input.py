@@ -19,10 +19,10 @@ import yaml
 
 from service.errors import PatchflowInputError
 from service.importer import import_scene
-from service.scene import read_scene
+from service.scenes import read_scene
 from service.spec import load_spec, spec_hash
 from storage.store import JobStore, StoreMismatchError
-from tests.test_scene import make_colmap_scene, make_mvsnet_scene
+from tests.scene_builders import make_colmap_scene, make_mvsnet_scene
 
 REPO = Path(__file__).resolve().parents[1]
 

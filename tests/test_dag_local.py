@@ -113,7 +113,7 @@ def shared_ray():
 
 def test_ref_view_subset_computes_geometric_closure(scene_dir, tmp_path, shared_ray):
     spec0 = tiny_spec(scene_dir, tmp_path / "job.zarr")
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     names = read_scene(spec0).meta.names
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr", ref_views=[names[0]])
@@ -279,7 +279,7 @@ def test_units_batch_cheap_stage_tasks_in_topological_order():
 
 def test_stage_batch_sizes_follow_the_work_per_task(scene_dir, tmp_path):
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     meta = read_scene(spec).meta
     plan = dag.plan_job(spec, meta, JobStore.create(tmp_path / "job.zarr", spec.model_dump_json()))
@@ -331,7 +331,7 @@ def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, share
     sources), and each reference's confidence is stored."""
     from pipeline.fusion import fuse_view
     from service.fusion_step import cloud_warnings, fusion_options, fusion_plan, map_getter
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     names = read_scene(tiny_spec(sequence_dir, tmp_path / "job.zarr")).meta.names
     refs = [names[i] for i in range(1, 30, 3)]
@@ -378,7 +378,7 @@ def test_empty_cloud_warns_in_summary_and_inspect(sequence_dir, tmp_path):
     import subprocess
     import sys
 
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     spec0 = tiny_spec(sequence_dir, tmp_path / "job.zarr")
     d = json.loads(spec0.model_dump_json())

@@ -261,8 +261,8 @@ def test_presets_run_on_a_reduced_scene(name: str, tmp_path: Path):
     from pipeline import networks
     from pipeline.camera import scaled_size
     from pipeline.patchmatch import reconstruct_views
-    from service.scene import load_working_image, read_scene
-    from tests.test_scene import colmap_spec, make_colmap_scene
+    from service.scenes import load_working_image, read_scene
+    from tests.scene_builders import colmap_spec, make_colmap_scene
 
     root = make_colmap_scene(tmp_path / "s", n=3, h=24, w=32)
     spec = apply_preset(colmap_spec(root), name)
@@ -478,7 +478,7 @@ def test_preset_warns_when_the_file_overrides_it(tmp_path: Path):
 
 def test_help_example_writes_a_template_that_the_preset_can_fill():
     """`patchflow --help` shows `spec ... > job.yaml` before `run job.yaml --preset fast`
-    (tests/test_scene.py::test_mvsnet_frame_ids_end_to_end runs exactly that)."""
+    (tests/test_scenes_mvsnet.py::test_mvsnet_frame_ids_end_to_end runs exactly that)."""
     from service.cli import EPILOG
 
     lines = [ln.strip() for ln in EPILOG.splitlines()]

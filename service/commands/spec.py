@@ -112,7 +112,7 @@ def _check(args: argparse.Namespace) -> int:
         print(f"learned weights ok: {path}")
     if args.no_scene:
         return 0
-    from service.scene import read_scene
+    from service.scenes import read_scene
 
     scene = read_scene(spec)
     m = scene.meta

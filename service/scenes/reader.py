@@ -1,0 +1,149 @@
+"""`read_scene`: the spec's scene from its files to working-resolution cameras and a view graph.
+
+Dispatches to the format readers (`colmap.py`, `mvsnet.py`), then resolves depth ranges
+(spec, cam files or sparse points) and source views (`views.py`), reference views by name and
+working sizes. It reads camera/model files and image headers, never pixels, and writes
+nothing; the importer (`service/importer.py`) copies the result into the store.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import scale_intrinsics
+from pipeline.types import SceneMeta
+from service.scene_paths import _err, _resolve_dir
+from service.scenes.colmap import read_colmap
+from service.scenes.images import working_size
+from service.scenes.mvsnet import read_mvsnet
+from service.scenes.types import LoadedScene
+from service.scenes.views import (
+    ViewSelectionOptions,
+    clamp_depth_ranges,
+    select_source_views,
+    sparse_depth_ranges,
+)
+from service.spec import ColmapSource, JobSpec
+
+log = logging.getLogger(__name__)
+
+__all__ = ["read_scene"]
+
+
+def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> LoadedScene:
+    """Read, validate and prepare the spec's scene at working resolution.
+
+    Reads camera/model files and image headers (not the pixels). Raises PatchflowInputError
+    naming the file and field for any bad input. `options`: view selection and depth-range
+    rules (defaults when None).
+    """
+    options = options or ViewSelectionOptions()
+    src = spec.scene
+    root = Path(src.path).expanduser()
+    if not root.is_dir():
+        raise _err("scene folder does not exist", root, "scene.path")
+    if isinstance(src, ColmapSource):
+        raw = read_colmap(src, root)
+        where = root / src.sparse_dir
+    else:
+        raw = read_mvsnet(src, root)
+        where = _resolve_dir(root, src.cams_dir)
+    N = len(raw.names)
+
+    if spec.depth_range is not None:
+        ranges = np.tile(np.asarray(spec.depth_range, dtype=np.float64), (N, 1))
+    elif raw.depth_ranges is not None:
+        ranges = raw.depth_ranges
+    elif raw.points3d is not None:
+        ranges = sparse_depth_ranges(raw.cam_T_world, raw.K, raw.original_sizes, raw.points3d,
+                                     raw.obs_view, raw.obs_point, options)
+        missing = np.flatnonzero(np.isnan(ranges[:, 0]))
+        if missing.size:
+            raise _err(
+                f"no depth range for view '{raw.names[missing[0]]}': it sees no sparse points; set "
+                "depth_range in the job spec",
+                where,
+                "depth_range",
+            )
+    else:
+        raise _err(
+            "the scene gives no depth range (no sparse points, no depth line): set depth_range "
+            "in the job spec",
+            where,
+            "depth_range",
+        )
+    ranges = clamp_depth_ranges(ranges, options)
+    pairs, pair_scores = select_source_views(
+        raw.cam_T_world, ranges, spec.num_source_views, points3d=raw.points3d, obs_view=raw.obs_view,
+        obs_point=raw.obs_point, listed_pairs=raw.pairs, options=options,
+    )
+
+    if spec.ref_views is None:
+        ref_views = list(range(N))
+    else:
+        index = {n: i for i, n in enumerate(raw.names)}
+        ref_views = []
+        for k, name in enumerate(spec.ref_views):
+            if name not in index:
+                stem = Path(name).stem
+                close = [n for n in raw.names if Path(n).stem == stem]
+                if not close and stem.isdigit():  # '12' for '00000012.jpg'
+                    close = [n for n in raw.names if Path(n).stem.isdigit() and int(Path(n).stem) == int(stem)]
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise _err(f"image '{name}' is not in the scene{hint}", root, f"ref_views[{k}]")
+            ref_views.append(index[name])
+
+    K_work = np.zeros_like(raw.K)
+    sizes = np.zeros_like(raw.original_sizes)
+    for v in range(N):
+        h0, w0 = (int(x) for x in raw.original_sizes[v])
+        h, w = working_size(h0, w0, spec.max_image_size_px)
+        sizes[v] = (h, w)
+        K_work[v] = scale_intrinsics(raw.K[v], w / w0, h / h0)
+
+    no_src = [v for v in ref_views if pairs[v, 0] < 0]
+    if no_src and spec.ref_views is not None:
+        v = no_src[0]
+        k = ref_views.index(v)
+        if raw.pair_file is not None:
+            line = raw.pair_lines.get(v)
+            why = (f"its row in {raw.pair_file.name} (line {line}) lists no source views" if line is not None
+                   else f"{raw.pair_file.name} does not list it")
+            raise _err(
+                f"reference view '{raw.names[v]}' has no usable source view: {why}; add sources "
+                "to its row in the pair file or remove it from ref_views (it can still serve as "
+                "a source of other views)",
+                raw.pair_file,
+                f"ref_views[{k}]",
+            )
+        raise _err(
+            f"reference view '{raw.names[v]}' has no usable source view (no other view shares "
+            "enough sparse points with a triangulation angle of at least "
+            f"{options.min_triangulation_angle_deg:g} degree); remove it from ref_views",
+            root,
+            f"ref_views[{k}]",
+        )
+    if no_src:
+        log.warning(
+            "%d view(s) without a usable source view are not reconstructed: %s",
+            len(no_src),
+            [raw.names[v] for v in no_src[:5]],
+        )
+        ref_views = [v for v in ref_views if v not in set(no_src)]
+        if not ref_views:
+            raise _err("no view has a usable source view: nothing to reconstruct", root, "ref_views")
+    meta = SceneMeta(
+        names=list(raw.names),
+        K=K_work.astype(np.float64),
+        cam_T_world=raw.cam_T_world.astype(np.float64),
+        sizes=sizes.astype(np.int64),
+        original_sizes=raw.original_sizes.astype(np.int64),
+        depth_ranges=ranges.astype(np.float64),
+        pairs=pairs,
+        pair_scores=pair_scores,
+        ref_views=ref_views,
+        points3d=raw.points3d,
+    )
+    return LoadedScene(meta=meta, image_paths=list(raw.image_paths), source=src, distortion=list(raw.distortion))
