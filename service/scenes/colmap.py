@@ -78,6 +78,22 @@ def validate_colmap_text(model: Path) -> None:
     for p in (cams_p, imgs_p, pts_p):
         if not p.is_file():
             raise _err("file of the COLMAP text model is missing", p)
+    cam_ids = _validate_cameras_txt(cams_p)
+    img_ids, obs_refs = _validate_images_txt(imgs_p, cam_ids)
+    pt_ids = _validate_points3d_txt(pts_p, img_ids)
+    for lineno, iid, pids in obs_refs:
+        for pid in pids:
+            if pid == -1 or pid in pt_ids:
+                continue
+            raise _err(
+                f"line {lineno}: image {iid} observes point {pid}, which is not in points3D.txt",
+                imgs_p,
+                "POINT3D_ID",
+            )
+
+
+def _validate_cameras_txt(cams_p: Path) -> set[int]:
+    """Camera ids of a valid cameras.txt (known model, positive size and focal lengths)."""
     cam_ids: set[int] = set()
     for lineno, ln in _data_lines(cams_p):
         s = ln.strip()
@@ -110,7 +126,12 @@ def validate_colmap_text(model: Path) -> None:
         cam_ids.add(cid)
     if not cam_ids:
         raise _err("no cameras in the model (empty sparse model)", cams_p, "CAMERA_ID")
+    return cam_ids
 
+
+def _validate_images_txt(imgs_p: Path, cam_ids: set[int]) -> tuple[dict[int, int], list[tuple[int, int, list[int]]]]:
+    """(image id -> number of points2D, (line, image id, point3D ids) per POINTS2D line) of a
+    valid images.txt whose cameras are `cam_ids` (at least two images, unique names)."""
     lines = _data_lines(imgs_p)
     img_ids: dict[int, int] = {}  # image id -> number of points2D
     names: set[str] = set()
@@ -159,20 +180,7 @@ def validate_colmap_text(model: Path) -> None:
                     imgs_p,
                     "POINTS2D",
                 )
-            try:  # fast path: the whole line at once; any bad token -> the checks one by one
-                pids = list(map(int, ptok[2::3]))
-                ok = all(map(math.isfinite, map(float, ptok[0::3]))) and all(
-                    map(math.isfinite, map(float, ptok[1::3]))
-                )
-            except ValueError:
-                ok = False
-            if not ok:
-                pids = []
-                for k in range(0, len(ptok), 3):
-                    _num(ptok[k], imgs_p, plineno, "POINTS2D")
-                    _num(ptok[k + 1], imgs_p, plineno, "POINTS2D")
-                    pids.append(_num(ptok[k + 2], imgs_p, plineno, "POINT3D_ID", int))
-            obs_refs.append((plineno, iid, pids))
+            obs_refs.append((plineno, iid, _points2d_ids(ptok, imgs_p, plineno)))
             npts = len(ptok) // 3
         img_ids[iid] = npts
     if not img_ids:
@@ -184,7 +192,27 @@ def validate_colmap_text(model: Path) -> None:
             imgs_p,
             "IMAGE_ID",
         )
+    return img_ids, obs_refs
 
+
+def _points2d_ids(ptok: list[str], imgs_p: Path, plineno: int) -> list[int]:
+    """POINT3D_IDs of one POINTS2D line (X, Y, POINT3D_ID triples), X and Y checked finite."""
+    try:  # fast path: the whole line at once; any bad token -> the checks one by one
+        pids = list(map(int, ptok[2::3]))
+        if all(map(math.isfinite, map(float, ptok[0::3]))) and all(map(math.isfinite, map(float, ptok[1::3]))):
+            return pids
+    except ValueError:
+        pass
+    pids = []
+    for k in range(0, len(ptok), 3):
+        _num(ptok[k], imgs_p, plineno, "POINTS2D")
+        _num(ptok[k + 1], imgs_p, plineno, "POINTS2D")
+        pids.append(_num(ptok[k + 2], imgs_p, plineno, "POINT3D_ID", int))
+    return pids
+
+
+def _validate_points3d_txt(pts_p: Path, img_ids: dict[int, int]) -> set[int]:
+    """Point ids of a valid points3D.txt whose tracks name images of `img_ids` and their points2D."""
     pt_ids: set[int] = set()
     for lineno, ln in _data_lines(pts_p):
         s = ln.strip()
@@ -218,15 +246,7 @@ def validate_colmap_text(model: Path) -> None:
                     "TRACK",
                 )
         pt_ids.add(pid)
-    for lineno, iid, pids in obs_refs:
-        for pid in pids:
-            if pid == -1 or pid in pt_ids:
-                continue
-            raise _err(
-                f"line {lineno}: image {iid} observes point {pid}, which is not in points3D.txt",
-                imgs_p,
-                "POINT3D_ID",
-            )
+    return pt_ids
 
 
 def _colmap_camera(cam, path: Path, field: str):
@@ -355,6 +375,28 @@ def read_colmap(src: ColmapSource, root: Path) -> RawScene:
     imgs_file = model / ("images.bin" if has_bin else "images.txt")
     folders = _scene_folders(root, images_dir)
 
+    images = _posed_images(rec, model, imgs_file)
+    names = [im.name for im in images]
+    K, cam_T_world, sizes, distortion, paths = _colmap_views(rec, images, images_dir, folders, cams_file, imgs_file)
+    view_of_image = {im.image_id: v for v, im in enumerate(images)}
+    pts, ov, op = _colmap_observations(rec, model, has_bin, view_of_image)
+    P = len(pts)
+    return RawScene(
+        names=names,
+        image_paths=paths,
+        K=K,
+        cam_T_world=cam_T_world,
+        original_sizes=sizes,
+        distortion=distortion,
+        points3d=pts if P else None,
+        obs_view=np.asarray(ov, dtype=np.int64),
+        obs_point=np.asarray(op, dtype=np.int64),
+    )
+
+
+def _posed_images(rec, model: Path, imgs_file: Path) -> list:
+    """The model's posed pycolmap images sorted by name (unposed ones left out with a
+    warning); at least two, with unique names."""
     images = sorted(rec.images.values(), key=lambda im: im.name)
     unposed = [im.name for im in images if not im.has_pose]
     if unposed:
@@ -374,16 +416,20 @@ def read_colmap(src: ColmapSource, root: Path) -> RawScene:
     dup = {n for n in names if names.count(n) > 1} if len(set(names)) != len(names) else set()
     if dup:
         raise _err(f"image name(s) {sorted(dup)} appear more than once", imgs_file, "NAME")
+    return images
+
+
+def _colmap_views(rec, images: list, images_dir: Path, folders: list[Path], cams_file: Path, imgs_file: Path):
+    """(K (N,3,3), cam_T_world (N,4,4), sizes (N,2) (H,W), distortion, image paths) of the
+    posed images, each camera and pose checked, each image confined and its header probed."""
     N = len(images)
     K = np.zeros((N, 3, 3))
     cam_T_world = np.tile(np.eye(4), (N, 1, 1))
     sizes = np.zeros((N, 2), dtype=np.int64)
     distortion: list = []
     paths: list[Path] = []
-    view_of_image: dict[int, int] = {}
     cam_cache: dict[int, tuple] = {}
     for v, im in enumerate(images):
-        view_of_image[im.image_id] = v
         if not rec.exists_camera(im.camera_id):
             raise _err(f"image '{im.name}' uses camera {im.camera_id}, which does not exist", imgs_file, "CAMERA_ID")
         cam = rec.cameras[im.camera_id]
@@ -405,7 +451,12 @@ def read_colmap(src: ColmapSource, root: Path) -> RawScene:
             )
         sizes[v] = hw
         paths.append(path)
+    return K, cam_T_world, sizes, distortion, paths
 
+
+def _colmap_observations(rec, model: Path, has_bin: bool, view_of_image: dict[int, int]):
+    """(points (P,3) world, obs_view (O,), obs_point (O,)): the sparse points by id and the
+    observations of them by posed views (tracks of other images dropped)."""
     pts_bin = model / "points3D.bin"
     if has_bin:
         pts, track_img, track_pt = read_points3d_bin(pts_bin)
@@ -423,15 +474,5 @@ def read_colmap(src: ColmapSource, root: Path) -> RawScene:
     op = track_pt[keep]
     if P and not np.all(np.isfinite(pts)):
         raise _err("sparse points contain NaN or infinite coordinates", model / "points3D", "XYZ")
-    return RawScene(
-        names=names,
-        image_paths=paths,
-        K=K,
-        cam_T_world=cam_T_world,
-        original_sizes=sizes,
-        distortion=distortion,
-        points3d=pts if P else None,
-        obs_view=np.asarray(ov, dtype=np.int64),
-        obs_point=np.asarray(op, dtype=np.int64),
-    )
+    return pts, ov, op
 

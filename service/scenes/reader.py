@@ -18,7 +18,7 @@ from service.scene_paths import _err, _resolve_dir
 from service.scenes.colmap import read_colmap
 from service.scenes.images import working_size
 from service.scenes.mvsnet import read_mvsnet
-from service.scenes.types import LoadedScene
+from service.scenes.types import LoadedScene, RawScene
 from service.scenes.views import (
     ViewSelectionOptions,
     clamp_depth_ranges,
@@ -50,8 +50,34 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
     else:
         raw = read_mvsnet(src, root)
         where = _resolve_dir(root, src.cams_dir)
-    N = len(raw.names)
+    ranges = _depth_ranges(spec, raw, where, options)
+    ranges = clamp_depth_ranges(ranges, options)
+    pairs, pair_scores = select_source_views(
+        raw.cam_T_world, ranges, spec.num_source_views, points3d=raw.points3d, obs_view=raw.obs_view,
+        obs_point=raw.obs_point, listed_pairs=raw.pairs, options=options,
+    )
 
+    ref_views = _ref_views_by_name(spec, raw, root)
+    K_work, sizes = _working_cameras(raw, spec.max_image_size_px)
+    ref_views = _with_sources(ref_views, pairs, spec, raw, root, options)
+    meta = SceneMeta(
+        names=list(raw.names),
+        K=K_work.astype(np.float64),
+        cam_T_world=raw.cam_T_world.astype(np.float64),
+        sizes=sizes.astype(np.int64),
+        original_sizes=raw.original_sizes.astype(np.int64),
+        depth_ranges=ranges.astype(np.float64),
+        pairs=pairs,
+        pair_scores=pair_scores,
+        ref_views=ref_views,
+        points3d=raw.points3d,
+    )
+    return LoadedScene(meta=meta, image_paths=list(raw.image_paths), source=src, distortion=list(raw.distortion))
+
+
+def _depth_ranges(spec: JobSpec, raw: RawScene, where: Path, options: ViewSelectionOptions) -> np.ndarray:
+    """(N, 2) unclamped depth ranges: the spec's, else the cam files', else from sparse points."""
+    N = len(raw.names)
     if spec.depth_range is not None:
         ranges = np.tile(np.asarray(spec.depth_range, dtype=np.float64), (N, 1))
     elif raw.depth_ranges is not None:
@@ -74,35 +100,45 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
             where,
             "depth_range",
         )
-    ranges = clamp_depth_ranges(ranges, options)
-    pairs, pair_scores = select_source_views(
-        raw.cam_T_world, ranges, spec.num_source_views, points3d=raw.points3d, obs_view=raw.obs_view,
-        obs_point=raw.obs_point, listed_pairs=raw.pairs, options=options,
-    )
+    return ranges
 
+
+def _ref_views_by_name(spec: JobSpec, raw: RawScene, root: Path) -> list[int]:
+    """View indices of spec.ref_views (every view when unset); an unknown name is an error
+    that suggests the closest image name."""
     if spec.ref_views is None:
-        ref_views = list(range(N))
-    else:
-        index = {n: i for i, n in enumerate(raw.names)}
-        ref_views = []
-        for k, name in enumerate(spec.ref_views):
-            if name not in index:
-                stem = Path(name).stem
-                close = [n for n in raw.names if Path(n).stem == stem]
-                if not close and stem.isdigit():  # '12' for '00000012.jpg'
-                    close = [n for n in raw.names if Path(n).stem.isdigit() and int(Path(n).stem) == int(stem)]
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise _err(f"image '{name}' is not in the scene{hint}", root, f"ref_views[{k}]")
-            ref_views.append(index[name])
+        return list(range(len(raw.names)))
+    index = {n: i for i, n in enumerate(raw.names)}
+    ref_views = []
+    for k, name in enumerate(spec.ref_views):
+        if name not in index:
+            stem = Path(name).stem
+            close = [n for n in raw.names if Path(n).stem == stem]
+            if not close and stem.isdigit():  # '12' for '00000012.jpg'
+                close = [n for n in raw.names if Path(n).stem.isdigit() and int(Path(n).stem) == int(stem)]
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise _err(f"image '{name}' is not in the scene{hint}", root, f"ref_views[{k}]")
+        ref_views.append(index[name])
+    return ref_views
 
+
+def _working_cameras(raw: RawScene, max_image_size_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(K (N,3,3), sizes (N,2) (H,W)) at working resolution."""
+    N = len(raw.names)
     K_work = np.zeros_like(raw.K)
     sizes = np.zeros_like(raw.original_sizes)
     for v in range(N):
         h0, w0 = (int(x) for x in raw.original_sizes[v])
-        h, w = working_size(h0, w0, spec.max_image_size_px)
+        h, w = working_size(h0, w0, max_image_size_px)
         sizes[v] = (h, w)
         K_work[v] = scale_intrinsics(raw.K[v], w / w0, h / h0)
+    return K_work, sizes
 
+
+def _with_sources(ref_views: list[int], pairs: np.ndarray, spec: JobSpec, raw: RawScene, root: Path,
+                  options: ViewSelectionOptions) -> list[int]:
+    """ref_views without the views that have no source view: an error naming the view when
+    the spec asked for it, else a warning (an error when none is left)."""
     no_src = [v for v in ref_views if pairs[v, 0] < 0]
     if no_src and spec.ref_views is not None:
         v = no_src[0]
@@ -134,16 +170,4 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
         ref_views = [v for v in ref_views if v not in set(no_src)]
         if not ref_views:
             raise _err("no view has a usable source view: nothing to reconstruct", root, "ref_views")
-    meta = SceneMeta(
-        names=list(raw.names),
-        K=K_work.astype(np.float64),
-        cam_T_world=raw.cam_T_world.astype(np.float64),
-        sizes=sizes.astype(np.int64),
-        original_sizes=raw.original_sizes.astype(np.int64),
-        depth_ranges=ranges.astype(np.float64),
-        pairs=pairs,
-        pair_scores=pair_scores,
-        ref_views=ref_views,
-        points3d=raw.points3d,
-    )
-    return LoadedScene(meta=meta, image_paths=list(raw.image_paths), source=src, distortion=list(raw.distortion))
+    return ref_views

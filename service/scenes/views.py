@@ -152,6 +152,26 @@ def _percentile_angles(keys: np.ndarray, A: sp.csr_matrix, points: np.ndarray, c
     return out
 
 
+class _PairAngles:
+    """Percentile triangulation angle of view pairs (keys a * N + b, a < b), each computed
+    once, when first asked for (`_percentile_angles`)."""
+
+    def __init__(self, A: sp.csr_matrix, points: np.ndarray, centers: np.ndarray, q: float):
+        self.A, self.points, self.centers, self.q = A, points, centers, q
+        self.keys = np.zeros(0, np.int64)  # sorted
+        self.vals = np.zeros(0)
+
+    def __call__(self, keys: np.ndarray) -> np.ndarray:
+        uk = np.unique(keys)
+        new = uk[~np.isin(uk, self.keys, assume_unique=True)]
+        if new.size:
+            vals = _percentile_angles(new, self.A, self.points, self.centers, self.q)
+            k = np.concatenate([self.keys, new])
+            o = np.argsort(k, kind="stable")
+            self.keys, self.vals = k[o], np.concatenate([self.vals, vals])[o]
+        return self.vals[np.searchsorted(self.keys, keys)]
+
+
 def covisible_sources(
     obs_view: np.ndarray,
     obs_point: np.ndarray,
@@ -179,8 +199,7 @@ def covisible_sources(
         return pairs, scores
     A = _incidence(obs_view, obs_point, N, points.shape[0])
     AT = A.T.tocsr()
-    cache_k = np.zeros(0, np.int64)  # sorted pair keys a * N + b (a < b) already evaluated
-    cache_v = np.zeros(0)
+    pair_angle = _PairAngles(A, points, centers, options.triangulation_angle_percentile)
     block = max(1, _COVIS_BLOCK // N)
     min_deg = options.min_triangulation_angle_deg
     for r0 in range(0, N, block):
@@ -207,17 +226,7 @@ def covisible_sources(
             within = np.arange(take.sum()) - np.repeat(np.cumsum(take) - take, take)
             idx = first + within
             r, c = rows[idx], cols[idx]
-            keys = np.minimum(r, c) * N + np.maximum(r, c)
-            uk = np.unique(keys)
-            new = uk[~np.isin(uk, cache_k, assume_unique=True)]
-            if new.size:
-                vals = _percentile_angles(new, A, points, centers, options.triangulation_angle_percentile)
-                cache_k = np.concatenate([cache_k, new])
-                cache_v = np.concatenate([cache_v, vals])
-                o2 = np.argsort(cache_k, kind="stable")
-                cache_k, cache_v = cache_k[o2], cache_v[o2]
-            angle = cache_v[np.searchsorted(cache_k, keys)]
-            good = angle >= min_deg
+            good = pair_angle(np.minimum(r, c) * N + np.maximum(r, c)) >= min_deg
             # rank of each good candidate among its view's good ones of this round
             seg = np.repeat(np.arange(active.size), take)
             csum = np.cumsum(good)
