@@ -36,6 +36,9 @@ from service.partition import (  # noqa: F401 - FUSION_GROUP_SIZE re-exported
 from service.spec import JobSpec
 from storage.store import JobStore, _fsspec_for, is_url
 
+# Ray is imported inside the functions that use it: planning and the steps work without Ray,
+# and importing this module loads no Ray.
+
 __all__ = [
     "TaskId",
     "JobPlan",

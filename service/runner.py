@@ -21,9 +21,18 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from tqdm import tqdm
+
+from pipeline import networks
 from service import dag, steps
 from service.errors import PatchflowInputError
-from service.spec import JobSpec
+from service.fusion_step import cloud_warnings, write_ply
+from service.mesh_step import mesh_step
+from service.spec import JobSpec, spec_hash
+from storage.store import JobStore
+
+# Ray is imported inside the functions that use it: planning and the steps work without Ray,
+# and importing this module loads no Ray.
 
 log = logging.getLogger(__name__)
 
@@ -38,10 +47,6 @@ class JobCancelled(Exception):
 
 def open_or_create_store(spec: JobSpec):
     """The job's store, created on first use (StoreMismatchError when it holds another job)."""
-    from storage.store import JobStore
-
-    from service.spec import spec_hash
-
     return JobStore.create(spec.output.store, spec.model_dump_json(), spec_hash=spec_hash(spec))
 
 
@@ -81,8 +86,6 @@ class _Progress:
         self.t0 = time.perf_counter()
         if not self.tty:
             return
-        from tqdm import tqdm
-
         for pos, (name, total) in enumerate(totals.items()):
             bar = tqdm(total=total, desc=f"{name:>8}", unit="task", position=pos, leave=True,
                        dynamic_ncols=True)
@@ -282,8 +285,6 @@ def _run_graph(spec: JobSpec, store, meta, plan: dag.JobPlan, tally: _Tally, ray
     todo = [t for t in plan.all_tasks() if t not in plan.complete and t.kind != "ply"]
     if not todo:
         # Everything is complete: no Ray needed, only (re)write the PLY if it is stale.
-        from service.fusion_step import write_ply
-
         bars = _Progress(tally.totals, tally.skipped, False)
         tally.finished(dag.TaskId("ply"), write_ply(spec, store, overwrite=overwrite), bars)
         return
@@ -360,8 +361,6 @@ def _mesh(spec: JobSpec, store, tally: _Tally, overwrite: bool) -> dict | None:
     """The job's closing mesh (service/mesh_step.py, in the driver) when spec.mesh.enabled."""
     if not spec.mesh.enabled:
         return None
-    from service.mesh_step import mesh_step
-
     t_mesh = time.perf_counter()
     res = mesh_step(store, spec.mesh, overwrite=overwrite)
     tally.group_end["mesh"] = time.perf_counter()
@@ -371,8 +370,6 @@ def _mesh(spec: JobSpec, store, tally: _Tally, overwrite: bool) -> dict | None:
 
 def _done_result(spec: JobSpec, store, run_id: str, imported: dict, plan: dag.JobPlan, tally: _Tally,
                  mesh: dict | None, t_import: float, t_start: float) -> RunResult:
-    from service.fusion_step import cloud_warnings
-
     timings = {g: round(tally.group_end[g] - tally.t_graph, 3) for g in tally.group_end}
     timings["import"] = round(t_import, 3)
     timings["total"] = round(time.perf_counter() - t_start, 3)
@@ -422,8 +419,6 @@ def _check_weights(spec: JobSpec) -> None:
     if getattr(spec, "learned_weights", None) is not None:
         steps.resolve_weights(spec)  # raises naming the missing file
         return
-    from pipeline import networks
-
     path = networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS
     if not path.is_file():
         raise PatchflowInputError(
