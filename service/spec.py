@@ -114,7 +114,8 @@ class ColmapSource(FrozenModel):
         ...,
         min_length=1,
         description="Scene folder holding the image folder and the sparse model; relative paths "
-        "resolve against the spec file's folder.",
+        "resolve against the spec file's folder. May be an s3://bucket/prefix URL (read through a "
+        "local mirror, service.scenes.remote).",
     )
     images_dir: str = Field(
         "images", min_length=1, description="Image folder, relative to `path` (or absolute)."
@@ -140,7 +141,7 @@ class MvsnetSource(FrozenModel):
         ...,
         min_length=1,
         description="Scene folder holding cams/ and pair.txt; relative paths resolve against the "
-        "spec file's folder.",
+        "spec file's folder. May be an s3://bucket/prefix URL (read through a local mirror).",
     )
     images_dir: str = Field(
         "images",
@@ -580,7 +581,8 @@ def _resolve_paths(d: dict, base_dir: Path) -> dict:
     cannot be paths are left as they are for validation to name."""
     d = dict(d)
     scene = d.get("scene")
-    if isinstance(scene, dict) and isinstance(scene.get("path"), str) and path_problem(scene["path"]) is None:
+    if (isinstance(scene, dict) and isinstance(scene.get("path"), str) and path_problem(scene["path"]) is None
+            and not _is_url(scene["path"])):  # s3://bucket/prefix scenes: service.scenes.remote
         p = Path(scene["path"]).expanduser()
         if not p.is_absolute():
             p = base_dir / p

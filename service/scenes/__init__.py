@@ -7,7 +7,8 @@ pixel-convention conversion (COLMAP's top-left pixel centre is (0.5, 0.5), patch
 `max_image_size_px`, view selection and per-view depth ranges. It writes nothing; the
 importer (`service/importer.py`) copies the result into the store.
 
-Modules: `images` (header probing, decoding, working size), `colmap` (text validator, binary
+Modules: `images` (header probing, decoding, working size), `remote` (s3:// scenes through a
+local mirror), `colmap` (text validator, binary
 points reader, pycolmap reading), `mvsnet` (cam and pair files, folder layouts), `views`
 (pure numerical view selection and depth ranges, `ViewSelectionOptions`), `reader`
 (`read_scene`), `types` (`RawScene`, `LoadedScene`), `checks` (pose and intrinsics checks).

@@ -18,6 +18,7 @@ from service.scene_paths import _err, _resolve_dir
 from service.scenes.colmap import read_colmap
 from service.scenes.images import working_size
 from service.scenes.mvsnet import read_mvsnet
+from service.scenes.remote import is_remote_scene, mirror_scene
 from service.scenes.types import LoadedScene, RawScene
 from service.scenes.views import (
     ViewSelectionOptions,
@@ -40,6 +41,8 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
     rules (defaults when None).
     """
     options = options or ViewSelectionOptions()
+    if is_remote_scene(spec):  # s3://bucket/prefix: read an up-to-date local mirror
+        spec = mirror_scene(spec)
     src = spec.scene
     root = Path(src.path).expanduser()
     if not root.is_dir():
