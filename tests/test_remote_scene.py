@@ -19,8 +19,7 @@ from service.errors import PatchflowInputError
 from service.scenes.remote import MANIFEST, mirror_scene
 from service.spec import spec_from_dict
 from storage.store import JobStore
-from tests.conftest import require_scene
-from tests.test_s3_store import BUCKET, s3_env  # noqa: F401 - the moto server fixture
+from tests.conftest import S3_BUCKET as BUCKET, require_scene
 
 REPO = Path(__file__).resolve().parents[1]
 TEMPLE = "middlebury_temple_sparse"
@@ -45,7 +44,7 @@ def _spec(path: str, store: str, **over) -> dict:
 
 
 @pytest.fixture(scope="module")
-def temple_on_s3(s3_env, shared_data, tmp_path_factory):  # noqa: F811
+def temple_on_s3(s3_env, shared_data, tmp_path_factory):
     local = require_scene(shared_data, TEMPLE)
     os.environ["PATCHFLOW_SCENE_CACHE"] = str(tmp_path_factory.mktemp("scene_cache"))
     _upload(local, "scenes/temple", s3_env)
@@ -66,7 +65,7 @@ def test_scene_read_from_s3_equals_the_local_read(temple_on_s3, tmp_path):
     assert a.ref_views == b.ref_views
 
 
-def test_mirror_downloads_only_what_changed_and_drops_deleted_files(temple_on_s3, s3_env, tmp_path):  # noqa: F811
+def test_mirror_downloads_only_what_changed_and_drops_deleted_files(temple_on_s3, s3_env, tmp_path):
     _, url = temple_on_s3
     spec = spec_from_dict(_spec(url, str(tmp_path / "a.zarr")))
     root = Path(mirror_scene(spec).scene.path)

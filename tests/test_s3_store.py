@@ -4,11 +4,7 @@ one LIST, and a `patchflow run` on an s3:// store that is killed and resumes wit
 recomputing finished maps. Only processes this module started are stopped."""
 from __future__ import annotations
 
-import os
 import pickle
-import socket
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -18,47 +14,7 @@ import torch
 from pipeline.types import SceneMeta, StageMaps
 from storage.store import JobStore, StoreError, StoreMismatchError, inspect_store
 
-BUCKET = "patchflow-test"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def s3_env():
-    """A moto S3 server on 127.0.0.1 with one bucket; the AWS variables that reach it (set in
-    os.environ for this module, so subprocesses and Ray workers inherit them)."""
-    import boto3
-
-    port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "testing",
-           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                boto3.client("s3", endpoint_url=env["AWS_ENDPOINT_URL"]).create_bucket(Bucket=BUCKET)
-                break
-            except Exception:  # noqa: BLE001 - server still starting
-                assert proc.poll() is None, "moto server exited"
-                assert time.monotonic() < deadline, "moto server did not come up"
-                time.sleep(0.2)
-        yield env
-    finally:
-        proc.terminate()
-        proc.wait(timeout=20)
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+from tests.conftest import S3_BUCKET as BUCKET
 
 
 def _meta(n: int = 6) -> SceneMeta:
