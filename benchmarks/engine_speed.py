@@ -61,10 +61,9 @@ def _child(cfg: dict) -> dict:
     model = None
     feats = {}
     if opts.fused_kernel != "off":  # build / load the fused kernel outside the timed region
-        from pipeline.scoring import correlation_fn, ncc_fn
+        from pipeline.kernels import unavailable_reason
 
-        ncc_fn("cpu", opts.fused_kernel)
-        correlation_fn("cpu", opts.fused_kernel)
+        unavailable_reason("cpu")
     cpu0 = time.process_time()
     t0 = time.perf_counter()
     if opts.scorer == "learned":

@@ -1,7 +1,8 @@
 """Time and peak memory of the fused supporting-pixel kernels against the plain PyTorch path.
 
-Measures `pipeline.scoring.support_correlation` / `support_ncc` (plain) and the kernels of
-`pipeline/kernels/` (fused: C++/OpenMP on cpu, Triton on cuda) on random plane-sweep problems:
+Measures the correlation and NCC scorers of `pipeline.scorers` (`make_scorer` with
+fused_kernel 'off': the plain `pipeline.scoring` functions; 'on': the kernels of
+`pipeline/kernels/`, C++/OpenMP on cpu, Triton on cuda), `full` calls, on random plane-sweep problems:
 270x180 with S=4 sources, N=16 candidates, Q=9 supporting pixels (dilation 3), C=16 channels,
 G=4 groups (the finest stage of a 540x360 job), and 800x600 (N=4 by default so the plain path
 finishes in minutes on 2 cores). Every (size, primitive, implementation) runs in its own
@@ -62,36 +63,44 @@ def make_inputs(H: int, W: int, S: int, N: int, C: int, G: int, dilation: int, d
     src_feat = torch.randn(S, C, H, W, generator=g)
     ref_img = torch.rand(1, H, W, generator=g)
     src_img = torch.rand(S, 1, H, W, generator=g)
-    geo = [depth, nrm, K, K_src, T, offsets, weights]
+    from pipeline.scorers import PhotometricInputs, Planes, Support, WarpGeometry
+
     dev = torch.device(device)
-    corr = [t.to(dev) for t in [ref_feat, src_feat, *geo]] + [G]
-    ncc = [t.to(dev) for t in [ref_img, src_img, *geo]]
-    return corr, ncc
+    geometry = WarpGeometry(K.to(dev), K_src.to(dev), T.to(dev))
+    planes = Planes(depth.to(dev), nrm.to(dev))
+    support = Support(offsets.to(dev), weights.to(dev))
+    corr = PhotometricInputs(ref_feat.to(dev), src_feat.to(dev), geometry, G)
+    ncc = PhotometricInputs(ref_img.to(dev), src_img.to(dev), geometry)
+    return corr, ncc, planes, support
 
 
 def child(cfg: dict) -> dict:
     import torch
 
     sys.path.insert(0, str(REPO))
-    from pipeline import scoring
-    from pipeline.kernels import get_support_correlation, get_support_ncc, unavailable_reason
+    from pipeline.kernels import unavailable_reason
+    from pipeline.options import PatchMatchOptions
+    from pipeline.scorers import make_scorer
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
     dev = cfg["device"]
-    corr_args, ncc_args = make_inputs(
+    corr_in, ncc_in, planes, support = make_inputs(
         cfg["H"], cfg["W"], cfg["S"], cfg["N"], cfg["C"], cfg["G"], cfg["dilation"], dev
     )
-    args = corr_args if cfg["kind"] == "corr" else ncc_args
+    kind, inputs = ("correlation", corr_in) if cfg["kind"] == "corr" else ("ncc", ncc_in)
     load_s = None
-    if cfg["impl"] == "plain":
-        fn = scoring.support_correlation if cfg["kind"] == "corr" else scoring.support_ncc
-    else:
-        t0 = time.perf_counter()
-        fn = (get_support_correlation if cfg["kind"] == "corr" else get_support_ncc)(dev)
+    t0 = time.perf_counter()
+    try:
+        opts = PatchMatchOptions(fused_kernel="off" if cfg["impl"] == "plain" else "on")
+        scorer = make_scorer(opts, dev, False, inputs, kind=kind)
+    except RuntimeError:
+        return {"error": f"fused kernel unavailable: {unavailable_reason(dev)}"}
+    if cfg["impl"] != "plain":
         load_s = time.perf_counter() - t0
-        if fn is None:
-            return {"error": f"fused kernel unavailable: {unavailable_reason(dev)}"}
+
+    def fn():
+        return scorer.full(planes, support)
     cuda = torch.device(dev).type == "cuda"
 
     def sync():
@@ -105,14 +114,14 @@ def child(cfg: dict) -> dict:
             torch.cuda.reset_peak_memory_stats()
             cuda0 = torch.cuda.memory_allocated()
         t0 = time.perf_counter()
-        out = fn(*args)
+        out = fn()
         sync()
         warm = time.perf_counter() - t0
         del out
         times, cpu = [], []
         for _ in range(int(cfg["repeats"])):
             t0, c0 = time.perf_counter(), time.process_time()
-            out = fn(*args)
+            out = fn()
             sync()
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
@@ -146,7 +155,7 @@ def run_child(cfg: dict, timeout: float) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="270x180,800x600", help="WxH list")
-    ap.add_argument("--kinds", default="corr,ncc", help="corr (support_correlation), ncc (support_ncc)")
+    ap.add_argument("--kinds", default="corr,ncc", help="corr (correlation scorer), ncc (ncc scorer)")
     ap.add_argument("--S", type=int, default=4)
     ap.add_argument("--N", type=int, default=16, help="candidates at the sizes below 400k pixels")
     ap.add_argument("--n-large", type=int, default=4, help="candidates at sizes of 400k pixels or more")

@@ -15,6 +15,13 @@ from torch import Tensor
 
 #: smallest camera z (scene units, relative to 1) treated as "in front of the camera"
 MIN_Z = 1e-6
+#: weighted NCC of the supporting pixels (`scoring.support_ncc` and the fused kernels): a
+#: variance (intensities in [0, 1]) below this makes the NCC invalid
+NCC_MIN_VAR = 1e-6
+#: weighted NCC: valid samples must carry at least this fraction of the pixel's total weight
+NCC_MIN_WEIGHT_FRACTION = 0.5
+#: weighted NCC: value returned where the NCC is invalid (the worst correlation)
+NCC_INVALID = -1.0
 
 
 def vec_norm(x: Tensor, dim: int) -> Tensor:

@@ -1,7 +1,7 @@
 """Coarse-to-fine PatchMatch inference (paper Sec. 3): one iteration, one stage, all stages.
 
 Owns plane initialisation, candidate propagation and perturbation, pixelwise view selection,
-candidate scoring (photometric via `pipeline.scoring` + geometric consistency, paper Eq. 5) and
+candidate scoring (photometric and geometric through the stage's `pipeline.scorers`, paper Eq. 5) and
 candidate selection (argmin at inference, sampled with log-probabilities for REINFORCE training).
 Pure tensor functions; no file or store access (the service reads/writes the maps).
 
@@ -31,21 +31,8 @@ from .geometry import (
 )
 from .masking import mask_source_scores, masked_support
 from .options import PatchMatchOptions
-from .scoring import (
-    adaptive_support_slots,
-    bilateral_weights,
-    compact_ncc_fns,
-    correlation_fn,
-    correlation_selected_fn,
-    dense_weights,
-    learned_score,
-    ncc_fn,
-    ncc_selected_fn,
-    ncc_to_score,
-    reprojection_fn,
-    reprojection_selected_fn,
-    support_offsets,
-)
+from .scorers import Planes, PhotometricInputs, Scorer, SourceDepths, Support, WarpGeometry, gather_views, make_scorer
+from .scoring import adaptive_support_slots, bilateral_weights, learned_score, ncc_to_score, support_offsets
 from .types import SceneMeta, StageMaps, StageProblem, ViewTensors
 
 log = logging.getLogger(__name__)
@@ -160,6 +147,8 @@ class StageContext:
     support (Q, H, W) base support weights (coplanarity or bilateral); ref (C, H, W) and src
     (S, C, Hs, Ws): features (learned) or intensities (ncc, C = 1); src_depth: per source a
     previous-stage depth map (Hm, Wm) or None; K_src_map: per source (3, 3) intrinsics of that map.
+    scorer: the photometric `Scorer` of the stage (correlation or ncc, plain or fused, chosen once
+    by `make_scorer`); reprojection: the geometric one (None without previous-stage source maps).
     """
 
     options: PatchMatchOptions
@@ -181,8 +170,9 @@ class StageContext:
     model: object = None
     prior: tuple[Tensor, Tensor, Tensor] | None = None
     src_mask: Tensor | None = None  # S x Hs x Ws bool, True = may support a match (pipeline/masking.py)
+    scorer: Scorer | None = None
+    reprojection: Scorer | None = None
     _propagation: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
-    _stacked_maps: tuple | None = field(default=None, repr=False)
     _mask_proj: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
 
     def propagation_tables(self) -> tuple[Tensor, Tensor]:
@@ -199,17 +189,6 @@ class StageContext:
             rays = self.rays.reshape(3, -1)[:, index].reshape(3, len(PROPAGATION_OFFSETS), self.H, self.W)
             self._propagation = (index, rays.transpose(0, 1).contiguous())
         return self._propagation
-
-    def stacked_source_maps(self) -> tuple[Tensor, Tensor] | None:
-        """(maps (S, Hm, Wm), K_maps (S, 3, 3)): the sources' previous-stage depth maps stacked,
-        or None when one is missing (the per-source path then skips it) or their sizes differ.
-        Built once per stage."""
-        if self._stacked_maps is None:
-            maps, Ks = list(self.src_depth), list(self.K_src_map)
-            ok = (len(maps) == self.num_sources and all(m is not None for m in maps)
-                  and all(k is not None for k in Ks) and len({tuple(m.shape) for m in maps}) == 1)
-            self._stacked_maps = (torch.stack(maps), torch.stack(Ks)) if ok else ()
-        return self._stacked_maps or None
 
     @property
     def num_sources(self) -> int:
@@ -283,6 +262,20 @@ def build_context(options: PatchMatchOptions, problem: StageProblem, model=None)
     dmin, dmax = float(problem.depth_range[0]), float(problem.depth_range[1])
     if not (0 < dmin < dmax):
         raise ValueError(f"depth_range must satisfy 0 < min < max, got {problem.depth_range}")
+    # one scorer per stage, plain or fused; the fused kernels are forward-only, so inputs or a
+    # model that carry gradients (training) need the plain path
+    needs_grad = torch.is_grad_enabled() and (
+        support.requires_grad or feat_ref.requires_grad or feat_src.requires_grad
+        or (options.scorer == "learned" and any(p.requires_grad for p in model.parameters()))
+    )
+    geometry = WarpGeometry(K_ref, K_src, src_T_ref)
+    groups = model.num_groups if options.scorer == "learned" else 1
+    scorer = make_scorer(options, dev, needs_grad, PhotometricInputs(feat_ref, feat_src, geometry, groups))
+    reprojection = None
+    if any(d is not None for d in src_depth):
+        maps = SourceDepths(geometry, tuple(src_depth), tuple(K_map), options.geometric_sampling,
+                            options.geometric_max_px)
+        reprojection = make_scorer(options, dev, needs_grad, maps)
     return StageContext(
         options=options,
         stage=int(problem.stage),
@@ -302,6 +295,8 @@ def build_context(options: PatchMatchOptions, problem: StageProblem, model=None)
         K_src_map=K_map,
         model=model,
         src_mask=src_mask,
+        scorer=scorer,
+        reprojection=reprojection,
     )
 
 
@@ -580,47 +575,27 @@ def prior_penalty(ctx: StageContext, depth: Tensor, normal: Tensor) -> Tensor:
 
 def photometric_scores(
     ctx: StageContext,
-    depth: Tensor,
-    normal: Tensor,
-    weights: Tensor,
+    planes: Planes,
+    support: Support,
     need_corr: bool = False,
     selected: Tensor | None = None,
-    slots: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor | None]:
-    """Per-view photometric log-disbelief (S, N, H, W) in [0, S_max] of candidates depth (N, H, W),
-    normal (N, 3, H, W), with dense support weights (Q, H, W). Also returns the learned
-    correlations of candidate 0 (S, G, H, W) when need_corr (learned scorer; None for ncc).
+    """Per-view photometric log-disbelief (S, N, H, W) in [0, S_max] of candidate planes (N) with
+    supporting pixels `support` (dense or compact), by the stage's scorer. Also returns the
+    learned correlations of candidate 0 (S, G, H, W) when need_corr (learned scorer; None for ncc).
 
     selected (k, H, W): score against those per-pixel sources only, (k, N, H, W) (fused kernels
-    warp just those; plain paths compute all and gather). slots: the adaptive-sampling draw
-    (indices, weights) that `weights` scatters; the fused CPU NCC kernels then warp only the
-    drawn supports.
+    warp just those; plain paths compute all and gather).
     """
     o = ctx.options
-    dev = depth.device
-    geo = (ctx.K_ref, ctx.K_src, ctx.src_T_ref, ctx.offsets)
-    sel = () if selected is None else (selected,)
-    if o.scorer == "ncc":
-        compact = compact_ncc_fns(dev, o.fused_kernel) if slots is not None else None
-        if compact is not None:
-            fn = compact[0] if selected is None else compact[1]
-            ncc = fn(ctx.ref, ctx.src, depth, normal, *geo, slots[1], *sel, slots=slots[0])
-        else:
-            fn = ncc_fn(dev, o.fused_kernel) if selected is None else ncc_selected_fn(dev, o.fused_kernel)
-            ncc = fn(ctx.ref, ctx.src, depth, normal, *geo, weights, *sel)
-        return mask_source_scores(ctx, ncc_to_score(ncc, o.score_max), depth, selected), None
-    model = ctx.model
-    grad = torch.is_grad_enabled() and (
-        weights.requires_grad or ctx.ref.requires_grad or ctx.src.requires_grad
-        or any(p.requires_grad for p in model.parameters())
-    )
     if selected is None:
-        fn = correlation_fn(dev, o.fused_kernel, needs_grad=grad)
+        raw = ctx.scorer.full(planes, support)
     else:
-        fn = correlation_selected_fn(dev, o.fused_kernel, needs_grad=grad)
-    corr = fn(ctx.ref, ctx.src, depth, normal, *geo, weights, model.num_groups, *sel)
-    score = mask_source_scores(ctx, learned_score(model, corr), depth, selected)
-    return score, (corr[:, 0] if need_corr else None)
+        raw = ctx.scorer.selected(planes, support, selected)
+    if o.scorer == "ncc":
+        return mask_source_scores(ctx, ncc_to_score(raw, o.score_max), planes.depth, selected), None
+    score = mask_source_scores(ctx, learned_score(ctx.model, raw), planes.depth, selected)
+    return score, (raw[:, 0] if need_corr else None)
 
 
 def geometric_errors(ctx: StageContext, depth: Tensor, selected: Tensor | None = None) -> Tensor | None:
@@ -629,32 +604,14 @@ def geometric_errors(ctx: StageContext, depth: Tensor, selected: Tensor | None =
     None when geometric consistency is off for this stage. With selected (k, H, W) per-pixel
     source indices: (k, N, H, W) through those sources only (the fused CPU kernel computes just
     those when every source has a map of one size; otherwise all are computed and gathered)."""
-    if not ctx.use_geometric:
+    if ctx.reprojection is None:
         return None
-    gmax = ctx.options.geometric_max_px
-    if selected is not None:
-        needs_grad = torch.is_grad_enabled() and depth.requires_grad
-        fn = reprojection_selected_fn(depth.device, ctx.options.fused_kernel, needs_grad=needs_grad)
-        stacked = ctx.stacked_source_maps() if fn is not None else None
-        if stacked is None:
-            return _gather_views(geometric_errors(ctx, depth), selected)
-        maps, K_maps = stacked
-        e = fn(depth, ctx.K_ref, ctx.K_src, ctx.src_T_ref, maps, selected, K_src_map=K_maps,
-               mode=ctx.options.geometric_sampling, invalid_value=gmax)
-        return e.clamp_max(gmax)
-    fn = reprojection_fn(depth.device, ctx.options.fused_kernel,
-                         needs_grad=torch.is_grad_enabled() and depth.requires_grad)
-    out = []
-    for i, d_src in enumerate(ctx.src_depth):
-        if d_src is None:
-            out.append(torch.full_like(depth, gmax))
-            continue
-        e = fn(
-            depth, ctx.K_ref, ctx.K_src[i : i + 1], ctx.src_T_ref[i : i + 1], d_src[None],
-            K_src_map=ctx.K_src_map[i][None], mode=ctx.options.geometric_sampling, invalid_value=gmax,
-        )[0]
-        out.append(e.clamp_max(gmax))
-    return torch.stack(out)
+    planes = Planes(depth)
+    if selected is None:
+        e = ctx.reprojection.full(planes)
+    else:
+        e = ctx.reprojection.selected(planes, None, selected)
+    return e.clamp_max(ctx.options.geometric_max_px)
 
 
 def geometric_priors(ctx: StageContext, depth: Tensor, normal: Tensor) -> Tensor:
@@ -793,12 +750,6 @@ def _argmin0(x: Tensor) -> Tensor:
     return torch.min(x, dim=0).indices
 
 
-def _gather_views(x: Tensor, selected: Tensor) -> Tensor:
-    """x (S, N, H, W) per-source values -> (k, N, H, W) at the per-pixel selected sources
-    selected (k, H, W)."""
-    return x.gather(0, selected[:, None].expand(-1, x.shape[1], -1, -1))
-
-
 def geometric_weight(options: PatchMatchOptions) -> float:
     """Weight w of min(E, G_max) in the candidate score. learned: options.resolved_geometric_weight().
     ncc: the resolved weight is relative to the ACMM cost 1 - NCC in [0, 2] (ACMM: 0.2), so it is
@@ -859,20 +810,19 @@ def patchmatch_iteration(
     joint = o.view_selection == "joint" and o.scorer == "ncc" and not sample
     if not checker:
         cd, cn = propose_candidates(ctx, depth, normal, iteration, generator)
-    weights = ctx.support
+    support = Support(ctx.offsets, ctx.support)
     Q = ctx.offsets.shape[0]
-    slots = None
     if o.adaptive_sampling_k < 8 and Q > 1:
         # k of the 8 non-centre supports of the 3x3 pattern; the same fraction of a denser window
         keep = max(1, round(o.adaptive_sampling_k * (Q - 1) / 8))
-        slots = adaptive_support_slots(weights, keep, generator, centre=Q // 2)
-        if slots is not None:
-            weights = dense_weights(*slots, Q)
+        drawn = adaptive_support_slots(ctx.support, keep, generator, centre=Q // 2)
+        if drawn is not None:
+            support = Support(ctx.offsets, drawn[1], slots=drawn[0])
     # View selection needs the current plane on every source; the other candidates are scored
     # on the k selected views only (the others get zero visibility, so scoring them would be
     # wasted work: (S - k) / S of the warps, and for the learned scorer of its MLP too).
     cur_d = depth.clamp(*ctx.depth_range)[None]
-    pho0, corr0 = photometric_scores(ctx, cur_d, normal[None], weights, need_corr=o.scorer == "learned", slots=slots)
+    pho0, corr0 = photometric_scores(ctx, Planes(cur_d, normal[None]), support, need_corr=o.scorer == "learned")
     sel = select_views(ctx, pho0[:, 0], corr0, depth, normal, sample=sample, generator=generator)
     vis_sel = sel.visibility.gather(0, sel.selected)  # k x H x W
     pho0_sel = pho0[:, 0].gather(0, sel.selected)[:, None]  # k x 1 x H x W
@@ -885,15 +835,15 @@ def patchmatch_iteration(
     if joint:
         # propagated planes on every source, then the views from all hypotheses
         P = num_candidates(o) - 1 - (NUM_PERTURBED if o.refinement == "paired" else NUM_PERTURBED_SEPARATE)
-        pho_prop, _ = photometric_scores(ctx, cd[1 : P + 1], cn[1 : P + 1], weights, slots=slots)
+        pho_prop, _ = photometric_scores(ctx, Planes(cd[1 : P + 1], cn[1 : P + 1]), support)
         sel = joint_view_selection(ctx, torch.cat([pho0, pho_prop], dim=1), iteration, sel, prev_visibility)
         vis_sel = sel.visibility.gather(0, sel.selected)
-        pho_pert, _ = photometric_scores(ctx, cd[P + 1 :], cn[P + 1 :], weights, selected=sel.selected, slots=slots)
-        pho_sel = torch.cat([_gather_views(torch.cat([pho0, pho_prop], dim=1), sel.selected), pho_pert], dim=1)
+        pho_pert, _ = photometric_scores(ctx, Planes(cd[P + 1 :], cn[P + 1 :]), support, selected=sel.selected)
+        pho_sel = torch.cat([gather_views(torch.cat([pho0, pho_prop], dim=1), sel.selected), pho_pert], dim=1)
         if checker and geo0 is not None:
             geo0 = geometric_errors(ctx, cur_d, sel.selected)
     else:
-        pho_rest, _ = photometric_scores(ctx, cd[1:], cn[1:], weights, selected=sel.selected, slots=slots)
+        pho_rest, _ = photometric_scores(ctx, Planes(cd[1:], cn[1:]), support, selected=sel.selected)
         pho_sel = torch.cat([pho0_sel, pho_rest], dim=1)  # k x N x H x W
     total = pho_sel
     if checker:

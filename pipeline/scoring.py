@@ -2,7 +2,9 @@
 
 Owns the two supporting-pixel primitives (`support_correlation` for learned features,
 `support_ncc` for intensities; `pipeline/kernels/` re-implements both as fused kernels with the
-same semantics) and the two scorers built on them (`learned`, `ncc`). Pure tensor functions,
+same semantics), the support weights and adaptive sampling, and the conversions of their results
+to scores (`learned_score`, `ncc_to_score`). Which implementation a stage calls is chosen in
+`pipeline/scorers.py`; this module never imports `pipeline.kernels`. Pure tensor functions,
 device-agnostic, memory-bounded by chunking over candidate planes and rows; no I/O.
 
 Warp of a supporting pixel (shared by both primitives and by the fused kernels):
@@ -21,23 +23,17 @@ contribute 0.
 """
 from __future__ import annotations
 
-import functools
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .geometry import MIN_Z, pixel_rays, reprojection_error, support_depths
+from .checks import check_shape
+from .geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION, pixel_rays, support_depths
 
 #: per-chunk budget of S x C x N_chunk x rows x W elements of one supporting-pixel sample
 CHUNK_ELEMENTS = 1 << 20
-#: support_ncc: a variance (intensities in [0, 1]) below this makes the NCC invalid
-NCC_MIN_VAR = 1e-6
-#: support_ncc: valid samples must carry at least this fraction of the pixel's total weight
-NCC_MIN_WEIGHT_FRACTION = 0.5
-#: support_ncc: value returned where the NCC is invalid (the worst correlation)
-NCC_INVALID = -1.0
 
 
 def support_offsets(dilation: int, radius: int = 1, device=None) -> Tensor:
@@ -48,23 +44,21 @@ def support_offsets(dilation: int, radius: int = 1, device=None) -> Tensor:
     return torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=1)
 
 
-def _check(ref, src, depth, normal, K_ref, K_src, src_T_ref, offsets, weights):
-    C, H, W = ref.shape
-    S = src.shape[0]
-    N = depth.shape[0]
-    if src.dim() != 4 or src.shape[1] != C:
-        raise ValueError(f"src must be (S, {C}, Hs, Ws), got {tuple(src.shape)}")
-    if depth.shape != (N, H, W):
-        raise ValueError(f"depth must be (N, {H}, {W}), got {tuple(depth.shape)}")
-    if normal.shape != (N, 3, H, W):
-        raise ValueError(f"normal must be ({N}, 3, {H}, {W}), got {tuple(normal.shape)}")
-    if K_ref.shape != (3, 3) or K_src.shape != (S, 3, 3) or src_T_ref.shape != (S, 4, 4):
-        raise ValueError("K_ref (3,3), K_src (S,3,3), src_T_ref (S,4,4) expected")
-    Q = offsets.shape[0]
-    if offsets.shape != (Q, 2):
-        raise ValueError(f"offsets must be (Q, 2), got {tuple(offsets.shape)}")
-    if weights.shape != (Q, H, W):
-        raise ValueError(f"weights must be ({Q}, {H}, {W}), got {tuple(weights.shape)}")
+def check_support_args(ref, src, depth, normal, K_ref, K_src, src_T_ref, offsets, weights) -> dict[str, int]:
+    """Shapes of the primitives' arguments (see `support_correlation`); returns the bound sizes
+    (C, H, W, S, Hs, Ws, N, Q). weights None: not checked (compact supports check their own)."""
+    d: dict[str, int] = {}
+    check_shape(ref, ["C", "H", "W"], "ref", d)
+    check_shape(src, ["S", "C", "Hs", "Ws"], "src", d)
+    check_shape(depth, ["N", "H", "W"], "depth", d)
+    check_shape(normal, ["N", "3", "H", "W"], "normal", d)
+    check_shape(K_ref, ["3", "3"], "K_ref", d)
+    check_shape(K_src, ["S", "3", "3"], "K_src", d)
+    check_shape(src_T_ref, ["S", "4", "4"], "src_T_ref", d)
+    check_shape(offsets, ["Q", "2"], "offsets", d)
+    if weights is not None:
+        check_shape(weights, ["Q", "H", "W"], "weights", d)
+    return d
 
 
 def _shift(x: Tensor, dx: int, dy: int, y0: int, y1: int) -> Tensor:
@@ -185,7 +179,7 @@ def support_correlation(
     in the module docstring. Differentiable w.r.t. ref_feat, src_feat, weights (and depth/normal
     through the bilinear coordinates).
     """
-    _check(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
+    check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
     C, H, W = ref_feat.shape
     S = src_feat.shape[0]
     N = depth.shape[0]
@@ -214,32 +208,6 @@ def support_correlation(
     out = torch.cat(row_parts, dim=3)
     assert out.shape == (S, N, groups, H, W)
     return out
-
-
-def support_correlation_selected(
-    ref_feat: Tensor,
-    src_feat: Tensor,
-    depth: Tensor,
-    normal: Tensor,
-    K_ref: Tensor,
-    K_src: Tensor,
-    src_T_ref: Tensor,
-    offsets: Tensor,
-    weights: Tensor,
-    groups: int,
-    view: Tensor,
-    corr: Callable | None = None,
-) -> Tensor:
-    """`support_correlation` against per-pixel selected sources only: view (J, H, W) integer
-    source indices in [0, S); returns (J, N, G, H, W), out[j, n, :, p] =
-    support_correlation(...)[view[j, p], n, :, p]. This plain version computes all S sources
-    (with `corr`, default `support_correlation`) and gathers, so it stays differentiable; the
-    fused CPU kernel warps only the selected ones."""
-    full = (corr or support_correlation)(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets,
-                                         weights, groups)
-    S, N, G, H, W = full.shape
-    idx = view.long()[:, None, None].expand(-1, N, G, -1, -1)
-    return full.gather(0, idx)
 
 
 def support_ncc(
@@ -274,9 +242,8 @@ def support_ncc(
     """
     if slots is not None:
         weights = dense_weights(slots, weights, offsets.shape[0])
-    if ref_img.dim() != 3 or ref_img.shape[0] != 1:
-        raise ValueError(f"ref_img must be (1, H, W), got {tuple(ref_img.shape)}")
-    _check(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
+    check_shape(ref_img, ["1", "H", "W"], "ref_img")
+    check_support_args(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
     _, H, W = ref_img.shape
     S = src_img.shape[0]
     N = depth.shape[0]
@@ -313,34 +280,6 @@ def support_ncc(
         )
         out[:, n0:n1, y0:y1] = torch.where(ok, ncc, torch.full_like(ncc, NCC_INVALID))
     return out
-
-
-def support_ncc_selected(
-    ref_img: Tensor,
-    src_img: Tensor,
-    depth: Tensor,
-    normal: Tensor,
-    K_ref: Tensor,
-    K_src: Tensor,
-    src_T_ref: Tensor,
-    offsets: Tensor,
-    weights: Tensor,
-    view: Tensor,
-    ncc: Callable | None = None,
-    slots: Tensor | None = None,
-) -> Tensor:
-    """`support_ncc` against per-pixel selected sources only: view (J, H, W) integer source
-    indices in [0, S); returns (J, N, H, W) with out[j, n, p] = support_ncc(...)[view[j, p], n, p].
-
-    This plain version computes all S sources (with `ncc`, default `support_ncc`) and gathers;
-    the fused CPU kernel warps only the selected ones, which is where the saving is: the engine
-    scores its candidates on the k views that view selection kept, not on all S.
-    """
-    if slots is not None:
-        weights = dense_weights(slots, weights, offsets.shape[0])
-    full = (ncc or support_ncc)(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
-    N = full.shape[1]
-    return full.gather(0, view.long()[:, None].expand(-1, N, -1, -1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -425,109 +364,18 @@ def learned_score(model, corr: Tensor) -> Tensor:
     return model.photometric_score(corr.permute(0, 1, 3, 4, 2))
 
 
-def _kernel(name: str, device, mode: str):
-    if mode == "off":
-        return None
-    try:
-        from pipeline import kernels  # noqa: PLC0415 - optional module of the KERNEL engineer
-    except Exception:  # noqa: BLE001
-        if mode == "on":
-            raise
-        return None
-    getter = getattr(kernels, name, None)
-    if getter is None:
-        return None
-    try:
-        return getter(device)
-    except Exception:  # noqa: BLE001
-        if mode == "on":
-            raise
-        return None
-
-
-def correlation_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
-    """`support_correlation` implementation to use: the fused kernel when options allow and it is
-    available (and no gradient is needed), else the plain path."""
-    if needs_grad:
-        return support_correlation
-    return _kernel("get_support_correlation", device, fused_kernel) or support_correlation
-
-
-def ncc_fn(device, fused_kernel: str = "auto"):
-    """`support_ncc` implementation to use (fused kernel or plain path)."""
-    return _kernel("get_support_ncc", device, fused_kernel) or support_ncc
-
-
-def correlation_selected_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
-    """`support_correlation_selected` implementation: the fused CPU kernel when allowed and no
-    gradient is needed, else the plain gather over `correlation_fn`'s full result."""
-    if not needs_grad:
-        fn = _kernel("get_support_correlation_selected", device, fused_kernel)
-        if fn is not None:
-            return fn
-    return functools.partial(support_correlation_selected,
-                             corr=correlation_fn(device, fused_kernel, needs_grad=needs_grad))
-
-
-def ncc_selected_fn(device, fused_kernel: str = "auto"):
-    """`support_ncc_selected` implementation: the fused per-pixel-source kernel where it exists
-    (CPU), else the plain gather over the full result of `ncc_fn` (fused full NCC on CUDA)."""
-    fn = _kernel("get_support_ncc_selected", device, fused_kernel)
-    if fn is not None:
-        return fn
-    return functools.partial(support_ncc_selected, ncc=ncc_fn(device, fused_kernel))
-
-
-def compact_ncc_fns(device, fused_kernel: str = "auto"):
-    """(full, selected) NCC implementations that take compact supports (`slots=`) natively,
-    warping only the kept samples: the fused CPU kernels; None where they are not available
-    (the engine then passes dense weights)."""
-    sel = _kernel("get_support_ncc_selected", device, fused_kernel)
-    full = _kernel("get_support_ncc", device, fused_kernel)
-    if sel is None or full is None or torch.device(device).type != "cpu":
-        return None
-    return full, sel
-
-
-def reprojection_selected_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
-    """Fused reprojection error through per-pixel selected sources (CPU kernel), or None (the
-    engine then computes all sources with `reprojection_fn` and gathers)."""
-    if needs_grad:
-        return None
-    return _kernel("get_reprojection_error_selected", device, fused_kernel)
-
-
-def reprojection_fn(device, fused_kernel: str = "auto", needs_grad: bool = False):
-    """`geometry.reprojection_error` implementation to use: the fused CPU kernel (same arguments
-    and result) when options allow, it is available and no gradient is needed, else the plain path."""
-    if needs_grad:
-        return reprojection_error
-    return _kernel("get_reprojection_error", device, fused_kernel) or reprojection_error
-
-
 __all__ = [
     "support_offsets",
     "support_correlation",
-    "support_correlation_selected",
     "support_ncc",
-    "support_ncc_selected",
     "bilateral_weights",
     "adaptive_support_slots",
     "dense_weights",
-    "compact_ncc_fns",
     "sample_support_mask",
     "ncc_to_score",
     "learned_score",
-    "correlation_fn",
-    "correlation_selected_fn",
-    "ncc_fn",
-    "ncc_selected_fn",
-    "reprojection_fn",
-    "reprojection_selected_fn",
     "iter_support_samples",
+    "check_support_args",
     "CHUNK_ELEMENTS",
-    "NCC_MIN_VAR",
-    "NCC_MIN_WEIGHT_FRACTION",
-    "NCC_INVALID",
 ]
 

@@ -1,27 +1,41 @@
-"""Fused supporting-pixel kernels: the engine asks here for a faster implementation of
-`pipeline.scoring.support_correlation` / `support_ncc` (and, on CPU, of
-`pipeline.geometry.reprojection_error`) and falls back to the plain path on None.
+"""Fused supporting-pixel kernels: faster implementations of `pipeline.scoring.support_correlation`
+/ `support_ncc` and, on CPU, of `pipeline.geometry.reprojection_error`, looked up by name.
 
-Owns selection only: C++/OpenMP extension for CPU tensors (`cpu.py`, JIT-built once per machine),
-Triton for CUDA tensors (`triton_kernels.py`, when `triton` imports). Both return the plain
-path's results (same warp, masks and constants; equal up to float rounding) without
-materialising the views x candidates x supporting pixels x channels warped tensor.
+Owns the lookup only (`lookup`, `unavailable_reason`); which implementation a stage uses is
+decided, and logged, by `pipeline.scorers.make_scorer`. C++/OpenMP extension for CPU tensors
+(`cpu.py`, JIT-built once per machine), Triton for CUDA tensors (`triton_kernels.py`, when
+`triton` imports). Both return the plain path's results (same warp, masks and constants; equal up
+to float rounding) without materialising the views x candidates x supporting pixels x channels
+warped tensor. This package never imports `pipeline.scoring` (shared constants live in
+`pipeline.geometry`).
 
-Forward only: the returned callables raise RuntimeError when grad mode is on and an input
-requires grad, so training (REINFORCE through the scores) must call the plain path; inference
-under `torch.no_grad()` or with plain tensors is fine. Unavailability (no compiler, no ninja, no
-triton, `PATCHFLOW_NO_CPU_EXTENSION=1`) is logged once per kind and device type.
+Forward only: the kernels raise RuntimeError when grad mode is on and an input requires grad,
+so training (REINFORCE through the scores) must call the plain path; inference under
+`torch.no_grad()` or with plain tensors is fine.
 """
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable
 
 import torch
 
-log = logging.getLogger(__name__)
+#: the fused kernels per device type (the plain path is the only implementation elsewhere):
+#: full-result kernels and, on CPU, kernels through per-pixel selected sources
+KERNELS: dict[str, tuple[str, ...]] = {
+    "cpu": (
+        "support_correlation",
+        "support_correlation_selected",
+        "support_ncc",
+        "support_ncc_selected",
+        "reprojection_error",
+        "reprojection_error_selected",
+    ),
+    "cuda": ("support_correlation", "support_ncc"),
+}
 
-_logged: set[tuple[str, str]] = set()
+
+class KernelUnavailable(RuntimeError):
+    """A fused kernel exists for this device type but cannot be built or loaded here."""
 
 
 def _device_type(device) -> str:
@@ -30,14 +44,8 @@ def _device_type(device) -> str:
     return torch.device(device).type
 
 
-def _note(kind: str, dtype: str, reason: str) -> None:
-    if (kind, dtype) not in _logged:
-        _logged.add((kind, dtype))
-        log.warning("fused %s kernel unavailable on %s, using the plain path: %s", kind, dtype, reason)
-
-
 def unavailable_reason(device) -> str | None:
-    """Why no fused kernel exists for `device` (None when one does). Builds/loads on first call."""
+    """Why no fused kernel can run on `device` (None when they can). Builds/loads on first call."""
     dt = _device_type(device)
     if dt == "cpu":
         from . import cpu
@@ -50,74 +58,25 @@ def unavailable_reason(device) -> str | None:
     return f"no fused kernel for device type {dt!r}"
 
 
-def _get(kind: str, device) -> Callable | None:
+def lookup(name: str, device) -> Callable | None:
+    """The fused kernel `name` (one of `KERNELS`, same arguments and result as the plain
+    function it replaces) for tensors on `device` (str, torch.device or a tensor).
+
+    None when patchflow has no such kernel for that device type (the plain path is the
+    implementation there); raises KernelUnavailable(reason) when it has one that cannot be built
+    or loaded on this machine (no compiler, no ninja, no triton, `PATCHFLOW_NO_CPU_EXTENSION=1`).
+    """
     dt = _device_type(device)
+    if name not in KERNELS.get(dt, ()):
+        return None
     reason = unavailable_reason(device)
     if reason is not None:
-        _note(kind, dt, reason)
-        return None
+        raise KernelUnavailable(reason)
     if dt == "cpu":
         from . import cpu as mod
     else:
         from . import triton_kernels as mod
-    return getattr(mod, kind)
+    return getattr(mod, name)
 
 
-def get_support_correlation(device) -> Callable | None:
-    """Fused `support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref,
-    offsets, weights, groups) -> (S, N, G, H, W)` for tensors on `device` (str, torch.device or a
-    tensor), or None when no fused kernel can be built/loaded there (reason logged once)."""
-    return _get("support_correlation", device)
-
-
-def get_support_ncc(device) -> Callable | None:
-    """Fused `support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets,
-    weights) -> (S, N, H, W)` for tensors on `device`, or None (reason logged once)."""
-    return _get("support_ncc", device)
-
-
-def get_support_correlation_selected(device) -> Callable | None:
-    """Fused `support_correlation_selected(ref_feat, src_feat, depth, normal, K_ref, K_src,
-    src_T_ref, offsets, weights, groups, view) -> (J, N, G, H, W)` for CPU tensors, or None (on
-    CUDA the engine gathers from the full fused result)."""
-    if _device_type(device) != "cpu":
-        return None
-    return _get("support_correlation_selected", device)
-
-
-def get_support_ncc_selected(device) -> Callable | None:
-    """Fused `support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref,
-    offsets, weights, view) -> (J, N, H, W)` (NCC against per-pixel selected sources only) for
-    CPU tensors, or None (on CUDA the engine gathers from the full fused result)."""
-    if _device_type(device) != "cpu":
-        return None
-    return _get("support_ncc_selected", device)
-
-
-def get_reprojection_error(device) -> Callable | None:
-    """Fused `pipeline.geometry.reprojection_error(depth, K_ref, K_src, src_T_ref, src_depth,
-    K_src_map=None, mode="nearest", invalid_value=inf) -> (S, N, H, W)` for CPU tensors (the
-    geometric-consistency hotspot of the CPU engine), or None (no CUDA version: the plain path
-    is already fast there)."""
-    if _device_type(device) != "cpu":
-        return None
-    return _get("reprojection_error", device)
-
-
-def get_reprojection_error_selected(device) -> Callable | None:
-    """Fused `reprojection_error_selected(depth, K_ref, K_src, src_T_ref, src_depth, view,
-    K_src_map=None, mode="nearest", invalid_value=inf) -> (J, N, H, W)` for CPU tensors, or None."""
-    if _device_type(device) != "cpu":
-        return None
-    return _get("reprojection_error_selected", device)
-
-
-__all__ = [
-    "get_support_correlation",
-    "get_support_correlation_selected",
-    "get_support_ncc",
-    "get_support_ncc_selected",
-    "get_reprojection_error",
-    "get_reprojection_error_selected",
-    "unavailable_reason",
-]
+__all__ = ["KERNELS", "KernelUnavailable", "lookup", "unavailable_reason"]

@@ -23,7 +23,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from pipeline.geometry import MIN_Z
+from pipeline.checks import check_shape
+from pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
 
 log = logging.getLogger(__name__)
 
@@ -178,38 +179,35 @@ def _check_no_grad(*tensors: Tensor) -> None:
 def check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, hw, num_src):
     """Validate the geometric arguments shared by both kernels (shapes as in `scoring.py`);
     weights None: the caller checks them (compact supports, `_slot_tensor`)."""
-    h, w = hw
-    if depth.dim() != 3 or tuple(depth.shape[1:]) != (h, w):
-        raise ValueError(f"depth must be (N, {h}, {w}), got {tuple(depth.shape)}")
-    n = depth.shape[0]
-    if tuple(normal.shape) != (n, 3, h, w):
-        raise ValueError(f"normal must be ({n}, 3, {h}, {w}), got {tuple(normal.shape)}")
-    if tuple(K_ref.shape) != (3, 3):
-        raise ValueError(f"K_ref must be (3, 3), got {tuple(K_ref.shape)}")
-    if tuple(K_src.shape) != (num_src, 3, 3):
-        raise ValueError(f"K_src must be ({num_src}, 3, 3), got {tuple(K_src.shape)}")
-    if tuple(src_T_ref.shape) != (num_src, 4, 4):
-        raise ValueError(f"src_T_ref must be ({num_src}, 4, 4), got {tuple(src_T_ref.shape)}")
-    if offsets.dim() != 2 or offsets.shape[1] != 2:
-        raise ValueError(f"offsets must be (Q, 2), got {tuple(offsets.shape)}")
-    q = offsets.shape[0]
-    if weights is not None and tuple(weights.shape) != (q, h, w):
-        raise ValueError(f"weights must be ({q}, {h}, {w}), got {tuple(weights.shape)}")
+    d = {"H": hw[0], "W": hw[1], "S": num_src}
+    check_shape(depth, ["N", "H", "W"], "depth", d)
+    check_shape(normal, ["N", "3", "H", "W"], "normal", d)
+    check_shape(K_ref, ["3", "3"], "K_ref", d)
+    check_shape(K_src, ["S", "3", "3"], "K_src", d)
+    check_shape(src_T_ref, ["S", "4", "4"], "src_T_ref", d)
+    check_shape(offsets, ["Q", "2"], "offsets", d)
+    if weights is not None:
+        check_shape(weights, ["Q", "H", "W"], "weights", d)
 
 
 def check_features(ref_feat: Tensor, src_feat: Tensor, groups) -> tuple[int, int, int, int]:
     """Validate (C, H, W) reference and (S, C, Hs, Ws) source features and G | C; returns
     (C, H, W, G)."""
-    if ref_feat.dim() != 3 or src_feat.dim() != 4 or src_feat.shape[1] != ref_feat.shape[0]:
-        raise ValueError(
-            f"ref_feat (C, H, W) and src_feat (S, C, Hs, Ws) expected, got {tuple(ref_feat.shape)} "
-            f"and {tuple(src_feat.shape)}"
-        )
+    d: dict[str, int] = {}
+    check_shape(ref_feat, ["C", "H", "W"], "ref_feat", d)
+    check_shape(src_feat, ["S", "C", "Hs", "Ws"], "src_feat", d)
     c, h, w = ref_feat.shape
     g = int(groups)
     if g < 1 or c % g:
         raise ValueError(f"groups={g} must divide C={c}")
     return c, h, w, g
+
+
+def check_images(ref_img: Tensor, src_img: Tensor) -> tuple[int, int]:
+    """Validate (1, H, W) reference and (S, 1, Hs, Ws) source intensities; returns (H, W)."""
+    check_shape(ref_img, ["1", "H", "W"], "ref_img")
+    check_shape(src_img, ["S", "1", "Hs", "Ws"], "src_img")
+    return int(ref_img.shape[1]), int(ref_img.shape[2])
 
 
 def _slot_tensor(slots, weights, offsets, hw) -> Tensor:
@@ -298,7 +296,7 @@ def _check_view(view, hw, num_src) -> Tensor:
 
 def support_correlation_selected(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights,
                                  groups, view):
-    """Fused `pipeline.scoring.support_correlation_selected`: (J, N, G, H, W) correlations of
+    """Fused `support_correlation` through per-pixel sources: (J, N, G, H, W) correlations of
     every candidate against the per-pixel selected sources view (J, H, W) only; out[j, n, :, p]
     equals support_correlation(...)[view[j, p], n, :, p]. Forward only. All sources are held
     channel-last at once (S x Hs x Ws x C)."""
@@ -341,7 +339,7 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
 
 def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view,
                          slots=None):
-    """Fused `pipeline.scoring.support_ncc_selected`: the weighted NCC of every candidate against
+    """Fused `support_ncc` through per-pixel sources: the weighted NCC of every candidate against
     per-pixel selected sources only. view: (J, H, W) integer source indices in [0, S). Returns
     (J, N, H, W); out[j, n, p] equals support_ncc(...)[view[j, p], n, p]. slots: compact supports
     as in `support_ncc`. Forward only."""
@@ -351,17 +349,11 @@ def support_ncc_selected(ref_img, src_img, depth, normal, K_ref, K_src, src_T_re
 def _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, view, slots):
     """Validate, convert and call the extension's support_ncc (view None) or
     support_ncc_selected."""
-    from pipeline import scoring
-
     ext = load_extension()
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
     _check_no_grad(ref_img, src_img, depth, normal, weights)
-    if ref_img.dim() != 3 or ref_img.shape[0] != 1:
-        raise ValueError(f"ref_img must be (1, H, W), got {tuple(ref_img.shape)}")
-    if src_img.dim() != 4 or src_img.shape[1] != 1:
-        raise ValueError(f"src_img must be (S, 1, Hs, Ws), got {tuple(src_img.shape)}")
-    _, h, w = ref_img.shape
+    h, w = check_images(ref_img, src_img)
     num_src = src_img.shape[0]
     check_common(depth, normal, K_ref, K_src, src_T_ref, offsets,
                  weights if slots is None else None, (h, w), num_src)
@@ -380,8 +372,7 @@ def _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weig
             offsets.detach().to(torch.int64).contiguous(),
             weights.detach().to(dt).contiguous(),
         ]
-        consts = (MIN_Z, float(scoring.NCC_MIN_VAR), float(scoring.NCC_MIN_WEIGHT_FRACTION),
-                  float(scoring.NCC_INVALID))
+        consts = (MIN_Z, float(NCC_MIN_VAR), float(NCC_MIN_WEIGHT_FRACTION), float(NCC_INVALID))
         if view_t is None:
             return ext.support_ncc(*args, slot_t, *consts)
         return ext.support_ncc_selected(*args, view_t, slot_t, *consts)
@@ -419,13 +410,13 @@ def _reprojection_args(depth, K_ref, K_src, src_T_ref, src_depth, K_src_map, mod
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
     _check_no_grad(depth, src_depth)
-    if depth.dim() != 3:
-        raise ValueError(f"depth must be (N, H, W), got {tuple(depth.shape)}")
-    if src_depth.dim() != 3:
-        raise ValueError(f"src_depth must be (S, Hm, Wm), got {tuple(src_depth.shape)}")
+    d: dict[str, int] = {}
+    check_shape(depth, ["N", "H", "W"], "depth", d)
+    check_shape(src_depth, ["S", "Hm", "Wm"], "src_depth", d)
+    check_shape(K_ref, ["3", "3"], "K_ref", d)
+    check_shape(K_src, ["S", "3", "3"], "K_src", d)
+    check_shape(src_T_ref, ["S", "4", "4"], "src_T_ref", d)
     S = src_depth.shape[0]
-    if tuple(K_ref.shape) != (3, 3) or tuple(K_src.shape) != (S, 3, 3) or tuple(src_T_ref.shape) != (S, 4, 4):
-        raise ValueError("K_ref (3, 3), K_src (S, 3, 3), src_T_ref (S, 4, 4) expected")
     if mode not in ("nearest", "bilinear"):
         raise ValueError(f"unknown sampling mode {mode!r}")
     dt = _float_dtype(depth, src_depth)

@@ -15,9 +15,9 @@ import os
 import torch
 from torch import Tensor
 
-from pipeline.geometry import MIN_Z
+from pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
 
-from .cpu import _check_no_grad, _float_dtype, check_common, check_features, source_geometry
+from .cpu import _check_no_grad, check_common, check_features, check_images, source_geometry
 
 try:  # optional dependency
     import triton
@@ -328,16 +328,10 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
 
 def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights):
     """Triton `pipeline.scoring.support_ncc` for CUDA tensors (same arguments, result (S, N, H, W)
-    in float32, constants read from `pipeline.scoring`). Forward only."""
-    from pipeline import scoring
-
+    in float32, constants from `pipeline.geometry`). Forward only."""
     _require()
     _check_no_grad(ref_img, src_img, depth, normal, weights)
-    if ref_img.dim() != 3 or ref_img.shape[0] != 1:
-        raise ValueError(f"ref_img must be (1, H, W), got {tuple(ref_img.shape)}")
-    if src_img.dim() != 4 or src_img.shape[1] != 1:
-        raise ValueError(f"src_img must be (S, 1, Hs, Ws), got {tuple(src_img.shape)}")
-    _, h, w = ref_img.shape
+    h, w = check_images(ref_img, src_img)
     S, _, hs, ws = src_img.shape
     check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), S)
     N, Q = depth.shape[0], offsets.shape[0]
@@ -359,8 +353,7 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
             offsets.detach().to(device=dev, dtype=torch.int64).contiguous(),
             wts, total, out,
             N, h, w, hs, ws, Q,
-            MIN_Z, float(scoring.NCC_MIN_VAR), float(scoring.NCC_MIN_WEIGHT_FRACTION),
-            float(scoring.NCC_INVALID),
+            MIN_Z, float(NCC_MIN_VAR), float(NCC_MIN_WEIGHT_FRACTION), float(NCC_INVALID),
             BLOCK_P=block_p,
         )
     return out

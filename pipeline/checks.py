@@ -1,0 +1,47 @@
+"""Shape checks at the entry of public tensor functions (in the style of kornia's
+KORNIA_CHECK_SHAPE): one helper instead of a hand-written check per module.
+
+Owns `check_shape` only; imports nothing from the rest of `pipeline` (so `scoring`, `kernels`
+and `scorers` can all use it without importing each other).
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from torch import Tensor
+
+
+def check_shape(x: Tensor, dims: Sequence[str], name: str, sizes: dict[str, int] | None = None) -> dict[str, int]:
+    """Check that tensor `x` has one axis per entry of `dims` and return the sizes bound so far.
+
+    dims: per axis a number ("3": that size exactly), a name ("H": any size, but the same size
+    wherever the name recurs, here and in `sizes`) or "*" (any size). sizes: names already bound
+    by earlier checks of the same call (updated in place), so
+    `check_shape(depth, ["N", "H", "W"], "depth", s)` after `check_shape(ref, ["C", "H", "W"], "ref", s)`
+    checks that both share (H, W). Raises ValueError "<name> must be (<dims with the bound
+    sizes>), got (<shape>)".
+    """
+    bound = {} if sizes is None else sizes
+    shape = tuple(x.shape)
+    ok = len(shape) == len(dims)
+    new: dict[str, int] = {}
+    if ok:
+        for d, n in zip(dims, shape):
+            if d == "*":
+                continue
+            if d.isdigit():
+                ok = int(d) == n
+            else:
+                want = bound.get(d, new.get(d))
+                ok = want is None or want == n
+                new.setdefault(d, n)
+            if not ok:
+                break
+    if not ok:
+        want = ", ".join(d if d.isdigit() or d == "*" or d not in bound else f"{d}={bound[d]}" for d in dims)
+        raise ValueError(f"{name} must be ({want}), got {shape}")
+    bound.update(new)
+    return bound
+
+
+__all__ = ["check_shape"]
