@@ -1,7 +1,7 @@
 """Shape checks at the entry of public tensor functions (in the style of kornia's
 KORNIA_CHECK_SHAPE): one helper instead of a hand-written check per module.
 
-Owns `check_shape` only; imports nothing from the rest of `pipeline` (so `scoring`, `kernels`
+Owns `check_shape` and the argument check of the supporting-pixel primitives; imports nothing from the rest of `pipeline` (so `scoring`, `kernels`
 and `scorers` can all use it without importing each other).
 """
 from __future__ import annotations
@@ -44,4 +44,24 @@ def check_shape(x: Tensor, dims: Sequence[str], name: str, sizes: dict[str, int]
     return bound
 
 
-__all__ = ["check_shape"]
+def check_support_args(ref, src, depth, normal, K_ref, K_src, src_T_ref, offsets, weights) -> dict[str, int]:
+    """Shapes of the supporting-pixel primitives' arguments (`pipeline.scoring.support_correlation`
+    and `support_ncc`, and their fused kernels): ref (C, H, W), src (S, C, Hs, Ws), depth
+    (N, H, W), normal (N, 3, H, W), K_ref (3, 3), K_src (S, 3, 3), src_T_ref (S, 4, 4), offsets
+    (Q, 2), weights (Q, H, W). Returns the bound sizes; weights None: not checked (compact
+    supports are checked by their caller)."""
+    d: dict[str, int] = {}
+    check_shape(ref, ["C", "H", "W"], "ref", d)
+    check_shape(src, ["S", "C", "Hs", "Ws"], "src", d)
+    check_shape(depth, ["N", "H", "W"], "depth", d)
+    check_shape(normal, ["N", "3", "H", "W"], "normal", d)
+    check_shape(K_ref, ["3", "3"], "K_ref", d)
+    check_shape(K_src, ["S", "3", "3"], "K_src", d)
+    check_shape(src_T_ref, ["S", "4", "4"], "src_T_ref", d)
+    check_shape(offsets, ["Q", "2"], "offsets", d)
+    if weights is not None:
+        check_shape(weights, ["Q", "H", "W"], "weights", d)
+    return d
+
+
+__all__ = ["check_shape", "check_support_args"]

@@ -150,7 +150,8 @@ class PatchMatchOptions(FrozenModel):
     fused_kernel: Literal["auto", "on", "off"] = Field(
         "auto",
         description="Use the fused supporting-pixel correlation kernel (C++/OpenMP on CPU, Triton on "
-        "CUDA) instead of plain PyTorch; 'auto' uses it where it builds.",
+        "CUDA) instead of plain PyTorch; 'auto' uses it where it builds (a warning when it cannot), "
+        "'on' fails when it cannot.",
     )
     seed: int = Field(0, ge=0, description="Seed of the random initialisation and perturbations.")
 

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .checks import check_shape
+from .checks import check_shape, check_support_args
 from .geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION, pixel_rays, support_depths
 
 #: per-chunk budget of S x C x N_chunk x rows x W elements of one supporting-pixel sample
@@ -42,23 +42,6 @@ def support_offsets(dilation: int, radius: int = 1, device=None) -> Tensor:
     r = torch.arange(-radius, radius + 1, device=device, dtype=torch.int64) * dilation
     dy, dx = torch.meshgrid(r, r, indexing="ij")
     return torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=1)
-
-
-def check_support_args(ref, src, depth, normal, K_ref, K_src, src_T_ref, offsets, weights) -> dict[str, int]:
-    """Shapes of the primitives' arguments (see `support_correlation`); returns the bound sizes
-    (C, H, W, S, Hs, Ws, N, Q). weights None: not checked (compact supports check their own)."""
-    d: dict[str, int] = {}
-    check_shape(ref, ["C", "H", "W"], "ref", d)
-    check_shape(src, ["S", "C", "Hs", "Ws"], "src", d)
-    check_shape(depth, ["N", "H", "W"], "depth", d)
-    check_shape(normal, ["N", "3", "H", "W"], "normal", d)
-    check_shape(K_ref, ["3", "3"], "K_ref", d)
-    check_shape(K_src, ["S", "3", "3"], "K_src", d)
-    check_shape(src_T_ref, ["S", "4", "4"], "src_T_ref", d)
-    check_shape(offsets, ["Q", "2"], "offsets", d)
-    if weights is not None:
-        check_shape(weights, ["Q", "H", "W"], "weights", d)
-    return d
 
 
 def _shift(x: Tensor, dx: int, dy: int, y0: int, y1: int) -> Tensor:
@@ -375,7 +358,6 @@ __all__ = [
     "ncc_to_score",
     "learned_score",
     "iter_support_samples",
-    "check_support_args",
     "CHUNK_ELEMENTS",
 ]
 

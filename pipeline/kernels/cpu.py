@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from pipeline.checks import check_shape
+from pipeline.checks import check_shape, check_support_args
 from pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
 
 log = logging.getLogger(__name__)
@@ -176,26 +176,9 @@ def _check_no_grad(*tensors: Tensor) -> None:
         )
 
 
-def check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, hw, num_src):
-    """Validate the geometric arguments shared by both kernels (shapes as in `scoring.py`);
-    weights None: the caller checks them (compact supports, `_slot_tensor`)."""
-    d = {"H": hw[0], "W": hw[1], "S": num_src}
-    check_shape(depth, ["N", "H", "W"], "depth", d)
-    check_shape(normal, ["N", "3", "H", "W"], "normal", d)
-    check_shape(K_ref, ["3", "3"], "K_ref", d)
-    check_shape(K_src, ["S", "3", "3"], "K_src", d)
-    check_shape(src_T_ref, ["S", "4", "4"], "src_T_ref", d)
-    check_shape(offsets, ["Q", "2"], "offsets", d)
-    if weights is not None:
-        check_shape(weights, ["Q", "H", "W"], "weights", d)
-
-
-def check_features(ref_feat: Tensor, src_feat: Tensor, groups) -> tuple[int, int, int, int]:
-    """Validate (C, H, W) reference and (S, C, Hs, Ws) source features and G | C; returns
-    (C, H, W, G)."""
-    d: dict[str, int] = {}
-    check_shape(ref_feat, ["C", "H", "W"], "ref_feat", d)
-    check_shape(src_feat, ["S", "C", "Hs", "Ws"], "src_feat", d)
+def check_groups(ref_feat: Tensor, groups) -> tuple[int, int, int, int]:
+    """(C, H, W, G) of (C, H, W) reference features (shapes checked by `check_support_args`)
+    after checking G | C."""
     c, h, w = ref_feat.shape
     g = int(groups)
     if g < 1 or c % g:
@@ -251,8 +234,8 @@ def _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
     _check_no_grad(ref_feat, src_feat, depth, normal, weights)
-    _, h, w, groups = check_features(ref_feat, src_feat, groups)
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), src_feat.shape[0])
+    check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
+    _, h, w, groups = check_groups(ref_feat, groups)
     return ext, h, w, groups
 
 
@@ -355,8 +338,8 @@ def _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weig
     _check_no_grad(ref_img, src_img, depth, normal, weights)
     h, w = check_images(ref_img, src_img)
     num_src = src_img.shape[0]
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets,
-                 weights if slots is None else None, (h, w), num_src)
+    check_support_args(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets,
+                       weights if slots is None else None)
     slot_t = _slot_tensor(slots, weights, offsets, (h, w))
     view_t = None if view is None else _check_view(view, (h, w), num_src)
     dt = _float_dtype(ref_img, src_img, depth, normal, weights)

@@ -17,7 +17,9 @@ from torch import Tensor
 
 from pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
 
-from .cpu import _check_no_grad, check_common, check_features, check_images, source_geometry
+from pipeline.checks import check_support_args
+
+from .cpu import _check_no_grad, check_groups, check_images, source_geometry
 
 try:  # optional dependency
     import triton
@@ -299,9 +301,9 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     (S, N, G, H, W); computed and returned in float32). Forward only."""
     _require()
     _check_no_grad(ref_feat, src_feat, depth, normal, weights)
-    c, h, w, G = check_features(ref_feat, src_feat, groups)
+    check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
+    c, h, w, G = check_groups(ref_feat, groups)
     S, _, hs, ws = src_feat.shape
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), S)
     N, Q = depth.shape[0], offsets.shape[0]
     f32 = torch.float32
     dev = ref_feat.device
@@ -333,7 +335,7 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
     _check_no_grad(ref_img, src_img, depth, normal, weights)
     h, w = check_images(ref_img, src_img)
     S, _, hs, ws = src_img.shape
-    check_common(depth, normal, K_ref, K_src, src_T_ref, offsets, weights, (h, w), S)
+    check_support_args(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
     N, Q = depth.shape[0], offsets.shape[0]
     f32 = torch.float32
     dev = ref_img.device
