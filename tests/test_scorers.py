@@ -554,7 +554,7 @@ def test_make_scorer_choice_and_reason(device):
     learned = PatchMatchOptions(scorer="learned", fused_kernel="off")
     assert make_scorer(learned, device, False, PhotometricInputs(inputs.ref, inputs.src, inputs.geometry)).kind == "correlation"
     grad = make_scorer(PatchMatchOptions(fused_kernel="on"), device, True, inputs)
-    assert grad.implementation == "plain" and ("gradient" in grad.reason or impl == "plain")
+    assert grad.implementation == "plain" and "gradient" in grad.reason
     meta = make_scorer(PatchMatchOptions(fused_kernel="on"), "meta", False, inputs)
     assert meta.implementation == "plain" and "no fused ncc kernel for meta" in meta.reason
     maps, _, _ = _reprojection_problem(0, device)
