@@ -50,6 +50,16 @@ def require_scene(root: Path, name: str) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def shared_ray():
+    """One embedded 2-CPU Ray for a module's tests (run_job reuses a connection it finds)."""
+    import ray
+
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
 # ----------------------------------------------------------------------------- S3 test server
 S3_BUCKET = "patchflow-test"
 

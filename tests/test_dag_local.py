@@ -101,16 +101,6 @@ def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
     assert ply.stat().st_mtime_ns == ply_mtime
 
 
-@pytest.fixture(scope="module")
-def shared_ray():
-    """One embedded Ray for the remaining tests (run_job reuses a connection it finds)."""
-    import ray
-
-    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    yield ray
-    ray.shutdown()
-
-
 def test_ref_view_subset_computes_geometric_closure(scene_dir, tmp_path, shared_ray):
     spec0 = tiny_spec(scene_dir, tmp_path / "job.zarr")
     from service.scenes import read_scene

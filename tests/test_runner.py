@@ -23,15 +23,6 @@ def scene_dir(tmp_path_factory) -> Path:
     return write_tiny_scene(tmp_path_factory.mktemp("runner_scene"))
 
 
-@pytest.fixture(scope="module")
-def shared_ray():
-    import ray
-
-    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    yield ray
-    ray.shutdown()
-
-
 def test_run_job_returns_a_done_result_then_a_resumed_one(scene_dir, tmp_path, shared_ray):
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
     result = run_job(spec, progress=False)
