@@ -266,7 +266,8 @@ def test_selected_equals_full_gathered(impl, device, kind, dtype):
     want_full = reference(p, kind)
     idx = view.cpu().reshape(3, *([1] * (want_full.dim() - 3)), 14, 18).expand(3, *want_full.shape[1:])
     want = want_full.gather(0, idx)
-    assert got.shape == want.shape and got.dtype == dtype
+    # the Triton kernels compute and return float32 whatever the input dtype
+    assert got.shape == want.shape and got.dtype == (torch.float32 if impl == "fused-cuda" else dtype)
     assert_mostly_close(got, want, *tolerance(impl, dtype, kind), f"{kind} selected")
     # the same view twice gives the same rows
     twice = scorer.selected(planes, support, view[:1].expand(2, -1, -1).contiguous())
