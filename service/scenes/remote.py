@@ -16,7 +16,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 from pathlib import Path, PurePosixPath
 
 from service.errors import PatchflowInputError
@@ -66,6 +65,7 @@ def mirror_scene(spec: JobSpec) -> JobSpec:
         fs, root = _fsspec_for(url)
     except Exception as err:  # noqa: BLE001 - StoreError / missing s3fs: one message
         raise PatchflowInputError(f"cannot open {url}: {err}", field="scene.path") from None
+    folders = [(field, _relative_inside(rel, field, url), is_dir) for field, rel, is_dir in _folders(spec)]
     local = scene_cache_root() / hashlib.sha1(url.encode()).hexdigest()[:16]
     local.mkdir(parents=True, exist_ok=True)
     wanted: dict[str, dict] = {}
@@ -73,8 +73,7 @@ def mirror_scene(spec: JobSpec) -> JobSpec:
         if not fs.exists(root):
             raise PatchflowInputError(f"{url}: no such scene prefix (bucket or key missing)",
                                       field="scene.path")
-        for field, rel, is_dir in _folders(spec):
-            rel = _relative_inside(rel, field, url)
+        for field, rel, is_dir in folders:
             remote = f"{root}/{rel}"
             if is_dir:
                 infos = fs.find(remote, detail=True)
@@ -110,7 +109,7 @@ def mirror_scene(spec: JobSpec) -> JobSpec:
         except (PermissionError, OSError) as err:
             raise PatchflowInputError(f"cannot download {url}: {type(err).__name__}: {err}",
                                       field="scene.path") from None
-    for field, rel, is_dir in _folders(spec):  # files the prefix no longer has
+    for _, rel, is_dir in folders:  # files the prefix no longer has
         base = local / rel
         if is_dir and base.is_dir():
             for f in base.rglob("*"):
@@ -121,8 +120,3 @@ def mirror_scene(spec: JobSpec) -> JobSpec:
     os.replace(tmp, manifest_path)
     return spec.model_copy(update={"scene": spec.scene.model_copy(update={"path": str(local)})})
 
-
-def clear_mirror(url: str) -> None:
-    """Remove the local mirror of one scene URL (tests, or to reclaim disk)."""
-    shutil.rmtree(scene_cache_root() / hashlib.sha1(url.rstrip("/").encode()).hexdigest()[:16],
-                  ignore_errors=True)
