@@ -43,35 +43,18 @@ def voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def sensor_cloud(scene_dir: Path, stride: int) -> np.ndarray:
-    """World points (P, 3) of every view's sensor depth (every stride-th pixel)."""
-    import cv2
-    import pycolmap
+    """World points (P, 3) of every view's sensor depth (every stride-th pixel), through the
+    project's reader (cameras in patchflow's pixel convention) and report.py's back-projection."""
+    import tempfile
 
-    rec = pycolmap.Reconstruction(str(scene_dir / "sparse"))
-    pts = []
-    for image in rec.images.values():
-        d_path = scene_dir / "depth_gt" / (Path(image.name).stem + ".png")
-        if not d_path.is_file():
-            continue
-        depth = cv2.imread(str(d_path), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0
-        cam = rec.cameras[image.camera_id]
-        K = cam.calibration_matrix().copy()
-        K[0, 2] -= 0.5  # COLMAP's top-left pixel centre is (0.5, 0.5); pixel indices here are centres
-        K[1, 2] -= 0.5
-        gh, gw = depth.shape
-        sy, sx = gh / cam.height, gw / cam.width
-        K[0] *= sx
-        K[1] *= sy
-        vv, uu = np.mgrid[0:gh:stride, 0:gw:stride]
-        z = depth[vv, uu]
-        ok = z > 0
-        rays = np.stack([uu[ok], vv[ok], np.ones(int(ok.sum()))], axis=1) @ np.linalg.inv(K).T
-        x_cam = rays * z[ok][:, None]
-        cam_from_world = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
-        M = np.asarray(cam_from_world.matrix())  # 3x4 world -> camera
-        R, t = M[:, :3], M[:, 3]
-        pts.append((x_cam - t) @ R)  # world = R^T (x_cam - t)
-    return np.concatenate(pts) if pts else np.zeros((0, 3))
+    from report import _spec, gt_cloud, load_gt_depth
+
+    from service.scenes import read_scene
+
+    spec = _spec(scene_dir, 16384, 1, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr")
+    meta = read_scene(spec).meta  # original size: the sensor grid is the image grid
+    gts = [load_gt_depth(scene_dir, n) for n in meta.names]
+    return gt_cloud(meta, gts, stride, max_points=sys.maxsize)
 
 
 def run_job(scene: Path, work: Path, preset: str, stride: int, extra: list[str]) -> dict:
