@@ -12,7 +12,9 @@ Configs: ncc, ncc+gc (paper stages 1/8, 1/4, 1/2 with 8/3/3 iterations), ncc+gc+
 issue-11 ablations on top of ncc+gc (ncc+gc+checker: adaptive checkerboard propagation and
 separate refinement; ncc+gc+joint: joint view selection; ncc+gc+prior: planar prior;
 ncc+gc+bilateral: bilateral plane upsampling; ncc+gc+full: a final 1-iteration stage at the
-working resolution), full (preset `full`), default (PatchMatchOptions() as is), learned, learned+gc.
+working resolution), full (preset `full`), default (PatchMatchOptions() as is: since issue 11 the
+`full` engine with a 'local' last stage), learned, learned+gc (paper engine). Every config but
+full and default pins the paper's engine (PAPER), whatever PatchMatchOptions' defaults are.
 Timing: wall s/view and process CPU s/view (all threads), the latter steadier on a shared machine.
 
 Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc]
@@ -137,30 +139,36 @@ def build_meta(frames, names, K, T, sparse, size, num_src=4):
     return meta, [index[f"{f:05d}.png"] for f in frames], needed
 
 
+#: the paper's engine (stages 1/8, 1/4, 1/2 with 8/3/3 iterations, fixed propagation, paired
+#: refinement, nearest upsampling): the base of the ncc ablations and the learned rows, pinned so
+#: that they stay comparable when PatchMatchOptions' defaults change
+PAPER = dict(scales=(0.125, 0.25, 0.5), iterations_per_scale=(8, 3, 3), propagation="fixed",
+             refinement="paired", upsampling="nearest", last_stage_search="full")
+
 CONFIGS = {
-    "ncc": dict(scorer="ncc", geometric_consistency=False),
-    "ncc+gc": dict(scorer="ncc", geometric_consistency=True),
+    "ncc": dict(PAPER, scorer="ncc", geometric_consistency=False),
+    "ncc+gc": dict(PAPER, scorer="ncc", geometric_consistency=True),
     # the `quality` preset: a 4th stage at 1/2 whose geometric consistency sees the sources'
     # 1/2-scale maps (ACMM-style final pass)
-    "ncc+gc+refine": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 0.5),
+    "ncc+gc+refine": dict(PAPER, scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 0.5),
                           iterations_per_scale=(8, 3, 3, 2)),
     # issue 11 ablations, each on top of ncc+gc (paper stages 1/8, 1/4, 1/2, 8/3/3)
-    "ncc+gc+checker": dict(scorer="ncc", geometric_consistency=True, propagation="checkerboard",
+    "ncc+gc+checker": dict(PAPER, scorer="ncc", geometric_consistency=True, propagation="checkerboard",
                            refinement="separate"),
-    "ncc+gc+joint": dict(scorer="ncc", geometric_consistency=True, view_selection="joint"),
-    "ncc+gc+prior": dict(scorer="ncc", geometric_consistency=True, planar_prior=True),
-    "ncc+gc+bilateral": dict(scorer="ncc", geometric_consistency=True, upsampling="bilateral"),
+    "ncc+gc+joint": dict(PAPER, scorer="ncc", geometric_consistency=True, view_selection="joint"),
+    "ncc+gc+prior": dict(PAPER, scorer="ncc", geometric_consistency=True, planar_prior=True),
+    "ncc+gc+bilateral": dict(PAPER, scorer="ncc", geometric_consistency=True, upsampling="bilateral"),
     # a final stage at the working resolution
-    "ncc+gc+full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
+    "ncc+gc+full": dict(PAPER, scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
                         iterations_per_scale=(8, 3, 3, 1)),
     # the engine settings of preset `full` (service/spec.py)
     "full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
                  iterations_per_scale=(8, 3, 1, 1), propagation="checkerboard", refinement="separate",
-                 upsampling="bilateral"),
+                 upsampling="bilateral", last_stage_search="full"),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)
     "default": dict(),
-    "learned": dict(scorer="learned", geometric_consistency=False),
-    "learned+gc": dict(scorer="learned", geometric_consistency=True),
+    "learned": dict(PAPER, scorer="learned", geometric_consistency=False),
+    "learned+gc": dict(PAPER, scorer="learned", geometric_consistency=True),
 }
 
 

@@ -1,6 +1,7 @@
 """Colour-mapped depth and normal PNG previews of the engine's output on real scenes.
 
-Runs `reconstruct_views` (ncc scorer, geometric consistency, paper stages) for a few views of
+Runs `reconstruct_views` (PatchMatchOptions defaults unless --set: ncc, geometric consistency, the
+default engine of issue 11 with a last stage at the working size) for a few views of
 middlebury_temple_sparse and dtu_scan24 (sources: the views sharing most sparse points) and
 writes, per view, <out>/<scene>_<view>.png = [image | depth (turbo, depth range of the view) |
 normal (RGB = (1 - n) / 2, reference frame)] at the final stage resolution.

@@ -107,7 +107,7 @@ PROFILES: dict[str, Profile] = {
         ablation_start=40, ablation_count=3, ablation_size_px=135,
         num_sources=3, size_scale=0.125, sources_counts=(2, 4, 8), sources_size_px=200,
         scaling_job_views=6, scaling_views=(10, 20, 40), scaling_size_px=96,
-        options={"iterations_per_scale": (4, 2, 1)}, gt_stride=4, max_cloud_points=100_000,
+        options={"scales": (0.125, 0.25, 0.5), "iterations_per_scale": (4, 2, 1)}, gt_stride=4, max_cloud_points=100_000,
         child_timeout_s=900.0,
     ),
     # for tests/test_report.py on tiny synthetic scenes: single runs, tiny images
@@ -117,7 +117,7 @@ PROFILES: dict[str, Profile] = {
         ablation_start=0, ablation_count=3, ablation_size_px=48,
         num_sources=2, size_scale=0.5, sources_counts=(1, 2), sources_size_px=48,
         scaling_job_views=3, scaling_views=(2, 3), scaling_size_px=48,
-        options={"iterations_per_scale": (2, 1, 1)}, gt_stride=2, max_cloud_points=20_000,
+        options={"scales": (0.125, 0.25, 0.5), "iterations_per_scale": (2, 1, 1)}, gt_stride=2, max_cloud_points=20_000,
         child_timeout_s=300.0,
     ),
 }

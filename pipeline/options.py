@@ -21,12 +21,15 @@ class PatchMatchOptions(FrozenModel):
     """Coarse-to-fine PatchMatch inference (paper Sec. 3)."""
 
     scales: tuple[float, ...] = Field(
-        (0.125, 0.25, 0.5),
+        (0.125, 0.25, 0.5, 1.0),
         description="Resolution of each stage as a fraction of the working image, coarse to fine "
-        "(paper: 1/8, 1/4, 1/2).",
+        "(paper: 1/8, 1/4, 1/2; the default adds a last stage at the working resolution, so the "
+        "maps have the working size).",
     )
     iterations_per_scale: tuple[int, ...] = Field(
-        (8, 3, 3), description="PatchMatch iterations run at each stage (paper inference: 8, 3, 3)."
+        (8, 3, 1, 1),
+        description="PatchMatch iterations run at each stage (paper inference: 8, 3, 3; default "
+        "8, 3, 1, 1).",
     )
     scorer: Literal["learned", "ncc"] = Field(
         "ncc",
@@ -107,17 +110,25 @@ class PatchMatchOptions(FrozenModel):
         2, ge=1, le=8, description="ncc scorer: spacing of the window samples when ncc_window_radius > 1, pixels."
     )
     propagation: Literal["fixed", "checkerboard"] = Field(
-        "fixed",
+        "checkerboard",
         description="Candidate propagation: 'fixed' (PatchMatch-RL: the neighbours at +-1, 3, 5 on "
         "the row and column) or 'checkerboard' (ACMH-style adaptive sampling: of the other "
         "checkerboard colour, the lowest-cost plane of each of 8 regions, 4 near V-shaped ones "
         "and 4 far strips up to 23 px away).",
     )
     refinement: Literal["paired", "separate"] = Field(
-        "paired",
+        "separate",
         description="Random refinement candidates: 'paired' (perturbed depth / normal / both, one "
         "random plane) or 'separate' (ACMH-style: also a random depth with the current normal "
         "and the current depth with a random normal).",
+    )
+    last_stage_search: Literal["full", "local"] = Field(
+        "local",
+        description="Candidates of the last stage (when there is more than one): 'full' (the same "
+        "as every stage) or 'local' (a refinement of the upsampled planes: only the nearest "
+        "neighbours propagate, the 4 near checkerboard regions or the +-1 row/column neighbours, "
+        "and only the perturbations of the current plane are tried, no random planes; 8 "
+        "candidates instead of 15-17, about half the cost of a full-resolution last stage).",
     )
     view_selection: Literal["current", "joint"] = Field(
         "current",
@@ -127,7 +138,7 @@ class PatchMatchOptions(FrozenModel):
         "previous iteration's selected sources as a prior).",
     )
     upsampling: Literal["nearest", "bilateral"] = Field(
-        "nearest",
+        "bilateral",
         description="How a stage starts from the previous stage's planes: 'nearest' (paper: "
         "nearest-neighbour copy of depth and normal) or 'bilateral' (joint bilateral selection: "
         "of the 3x3 coarse planes around a pixel, the one whose coarse pixel is closest in "
@@ -158,9 +169,14 @@ class PatchMatchOptions(FrozenModel):
     @model_validator(mode="after")
     def _check(self) -> "PatchMatchOptions":
         if len(self.scales) != len(self.iterations_per_scale):
+            hint = ""
+            if "scales" not in self.model_fields_set:
+                hint = (f" (scales is left at its default {tuple(self.scales)}, which ends with a stage at "
+                        f"the working resolution; set scales as well, e.g. the paper's [0.125, 0.25, 0.5] "
+                        f"for three entries)")
             raise ValueError(
                 f"scales has {len(self.scales)} entries but iterations_per_scale has "
-                f"{len(self.iterations_per_scale)}"
+                f"{len(self.iterations_per_scale)}{hint}"
             )
         if not self.scales:
             raise ValueError("scales must name at least one stage")

@@ -69,12 +69,36 @@ CHECKERBOARD_REGIONS: tuple[tuple[tuple[int, int], ...], ...] = tuple(
 NUM_PERTURBED_SEPARATE = 6
 
 
-def num_candidates(options: PatchMatchOptions) -> int:
-    """Candidates per pixel and iteration under `options` (current plane first), not counting
-    the planar prior's plane (appended last at stages that have one)."""
-    props = len(PROPAGATION_OFFSETS) if options.propagation == "fixed" else len(CHECKERBOARD_REGIONS)
-    pert = NUM_PERTURBED if options.refinement == "paired" else NUM_PERTURBED_SEPARATE
-    return 1 + props + pert
+#: last_stage_search 'local': the propagated neighbours kept (indices into PROPAGATION_OFFSETS:
+#: the +-1 row and column neighbours; into CHECKERBOARD_REGIONS: the 4 near V-shaped regions)
+#: and the perturbations kept (d', n), (d, n'), (d', n') (no random planes)
+LOCAL_PROPAGATION = (0, 1, 6, 7)
+LOCAL_REGIONS = (0, 1, 2, 3)
+NUM_PERTURBED_LOCAL = 3
+
+
+def is_local_stage(options: PatchMatchOptions, stage: int) -> bool:
+    """True when `stage` is the last one of several and last_stage_search is 'local'."""
+    return options.last_stage_search == "local" and stage > 0 and stage == len(options.scales) - 1
+
+
+def num_perturbed(options: PatchMatchOptions, stage: int | None = None) -> int:
+    """Random candidates per pixel after the propagated ones at `stage` (None: a full stage)."""
+    if stage is not None and is_local_stage(options, stage):
+        return NUM_PERTURBED_LOCAL
+    return NUM_PERTURBED if options.refinement == "paired" else NUM_PERTURBED_SEPARATE
+
+
+def num_candidates(options: PatchMatchOptions, stage: int | None = None) -> int:
+    """Candidates per pixel and iteration under `options` at `stage` (None: a stage that is not
+    a 'local' last stage), current plane first, not counting the planar prior's plane (appended
+    last at stages that have one)."""
+    local = stage is not None and is_local_stage(options, stage)
+    if options.propagation == "fixed":
+        props = len(LOCAL_PROPAGATION) if local else len(PROPAGATION_OFFSETS)
+    else:
+        props = len(LOCAL_REGIONS) if local else len(CHECKERBOARD_REGIONS)
+    return 1 + props + num_perturbed(options, stage)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -394,20 +418,21 @@ def upsample_planes(prev: StageMaps, ctx: StageContext, generator=None) -> tuple
     return d, face_camera(n, ctx.rays)
 
 
-def checkerboard_index(ctx: StageContext, cost: Tensor) -> Tensor:
+def checkerboard_index(ctx: StageContext, cost: Tensor, regions: tuple[int, ...] | None = None) -> Tensor:
     """Adaptive checkerboard sampling: (R, H*W) int64 flat pixel index of the neighbour with the
     lowest `cost` (H, W) (the current planes' aggregated cost at their own pixels) in each of the
-    R = 8 CHECKERBOARD_REGIONS around every pixel (offsets outside the image never win; a region
-    wholly outside falls back to the border-clamped first offset)."""
+    R CHECKERBOARD_REGIONS named by `regions` (default all 8) around every pixel (offsets outside
+    the image never win; a region wholly outside falls back to the border-clamped first offset)."""
     H, W = ctx.H, ctx.W
-    pad = max(max(abs(dx), abs(dy)) for reg in CHECKERBOARD_REGIONS for dx, dy in reg)
+    chosen = [CHECKERBOARD_REGIONS[i] for i in (range(len(CHECKERBOARD_REGIONS)) if regions is None else regions)]
+    pad = max(max(abs(dx), abs(dy)) for reg in chosen for dx, dy in reg)
     c = torch.nan_to_num(cost.detach().float(), nan=float("inf"))
     cp = F.pad(c[None, None], (pad, pad, pad, pad), value=float("inf"))[0, 0]
     dev = cost.device
     v = torch.arange(H, device=dev)[:, None]
     u = torch.arange(W, device=dev)[None, :]
     out = []
-    for reg in CHECKERBOARD_REGIONS:
+    for reg in chosen:
         stack = torch.stack([cp[pad + dy : pad + dy + H, pad + dx : pad + dx + W] for dx, dy in reg])
         j = _argmin0(stack)
         off = torch.tensor(reg, device=dev, dtype=torch.int64)
@@ -421,7 +446,8 @@ def propose_candidates(
     ctx: StageContext, depth: Tensor, normal: Tensor, iteration: int, generator=None,
     cost: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Candidate planes (N, H, W), (N, 3, H, W) for every pixel (N = num_candidates(options)).
+    """Candidate planes (N, H, W), (N, 3, H, W) for every pixel (N = num_candidates(options,
+    ctx.stage)).
 
     Order: current plane; the propagated neighbour planes re-intersected with this pixel's ray
     (propagation 'fixed': the 12 neighbours at PROPAGATION_OFFSETS; 'checkerboard': the
@@ -429,19 +455,24 @@ def propose_candidates(
     (perturbed depth, current normal), (current depth, perturbed normal), (both perturbed),
     (random depth, random normal), and with refinement 'separate' also (random depth, current
     normal), (current depth, random normal); last, where the context has a planar prior, the
-    prior plane (the current plane at pixels without one). Perturbations: inverse depth by
+    prior plane (the current plane at pixels without one). A 'local' last stage
+    (last_stage_search) keeps only the LOCAL_PROPAGATION / LOCAL_REGIONS neighbours and the first
+    three perturbations (no random planes). Perturbations: inverse depth by
     U(-a, a) * (1/d_min - 1/d_max), a = depth_perturbation * decay^iteration; normals rotated by
     up to normal_perturbation_deg * decay^iteration. Depths clamped to the depth range.
     """
     o = ctx.options
     rays = ctx.rays
+    local = is_local_stage(o, ctx.stage)
     if o.propagation == "checkerboard":
         if cost is None:
             raise ValueError("propagation 'checkerboard' needs the current planes' cost")
-        index = checkerboard_index(ctx, cost)
+        index = checkerboard_index(ctx, cost, LOCAL_REGIONS if local else None)
         rays_nb = rays.reshape(3, -1)[:, index].reshape(3, index.shape[0], ctx.H, ctx.W).transpose(0, 1)
     else:
         index, rays_nb = ctx.propagation_tables()
+        if local:
+            index, rays_nb = index[list(LOCAL_PROPAGATION)], rays_nb[list(LOCAL_PROPAGATION)]
     P = index.shape[0]
     d_nb = depth.reshape(-1)[index].reshape(P, ctx.H, ctx.W)
     n_nb = normal.reshape(3, -1)[:, index].reshape(3, P, ctx.H, ctx.W).transpose(0, 1)
@@ -456,11 +487,15 @@ def propose_candidates(
     inv = inv.clamp(1.0 / dmax, 1.0 / dmin)
     d_pert = 1.0 / inv
     n_pert = perturb_normals(normal[None].expand(2, -1, -1, -1), rays, o.normal_perturbation_deg * f, generator)
-    d_rand = random_depths((1, ctx.H, ctx.W), ctx.depth_range, generator, dev)[0]
-    n_rand = random_normals(1, rays, generator=generator, max_angle_deg=60.0)[0]
-    ds.append(torch.stack([d_pert[0], depth, d_pert[1], d_rand]))
-    ns.append(torch.stack([normal, n_pert[0], n_pert[1], n_rand]))
-    if o.refinement == "separate":
+    if local:
+        ds.append(torch.stack([d_pert[0], depth, d_pert[1]]))
+        ns.append(torch.stack([normal, n_pert[0], n_pert[1]]))
+    else:
+        d_rand = random_depths((1, ctx.H, ctx.W), ctx.depth_range, generator, dev)[0]
+        n_rand = random_normals(1, rays, generator=generator, max_angle_deg=60.0)[0]
+        ds.append(torch.stack([d_pert[0], depth, d_pert[1], d_rand]))
+        ns.append(torch.stack([normal, n_pert[0], n_pert[1], n_rand]))
+    if o.refinement == "separate" and not local:
         d_rand2 = random_depths((1, ctx.H, ctx.W), ctx.depth_range, generator, dev)[0]
         n_rand2 = random_normals(1, rays, generator=generator, max_angle_deg=60.0)[0]
         ds.append(torch.stack([d_rand2, depth]))
@@ -834,7 +869,7 @@ def patchmatch_iteration(
         cd, cn = propose_candidates(ctx, depth, normal, iteration, generator, cost=cost0)
     if joint:
         # propagated planes on every source, then the views from all hypotheses
-        P = num_candidates(o) - 1 - (NUM_PERTURBED if o.refinement == "paired" else NUM_PERTURBED_SEPARATE)
+        P = num_candidates(o, ctx.stage) - 1 - num_perturbed(o, ctx.stage)
         pho_prop, _ = photometric_scores(ctx, Planes(cd[1 : P + 1], cn[1 : P + 1]), support)
         sel = joint_view_selection(ctx, torch.cat([pho0, pho_prop], dim=1), iteration, sel, prev_visibility)
         vis_sel = sel.visibility.gather(0, sel.selected)

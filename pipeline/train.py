@@ -393,6 +393,8 @@ def run_episode(
         support_dilation_px=o.support_dilation_px, depth_perturbation=o.depth_perturbation,
         normal_perturbation_deg=o.normal_perturbation_deg, perturbation_decay=o.perturbation_decay,
         score_max=model.score_max, fused_kernel="off",
+        # the paper's PatchMatch-RL iteration, whatever the inference defaults are
+        propagation="fixed", refinement="paired", upsampling="nearest", last_stage_search="full",
     )
     feats, cops = model.extract(sample.images)
     eps = 0.0 if greedy else epsilon

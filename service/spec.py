@@ -360,7 +360,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "fast": {
         "num_source_views": 4,
         "patchmatch": {
+            "scales": (0.125, 0.25, 0.5),
             "iterations_per_scale": (4, 2, 1),
+            "propagation": "fixed",
+            "refinement": "paired",
+            "upsampling": "nearest",
+            "last_stage_search": "full",
             "adaptive_sampling_k": 8,
             "num_selected_views": 2,
             "geometric_consistency": True,
@@ -379,6 +384,12 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_selected_views": 3,
             "geometric_consistency": True,
             "adaptive_sampling_k": 8,
+            "propagation": "fixed",
+            "refinement": "paired",
+            "upsampling": "nearest",
+            "view_selection": "current",
+            "planar_prior": False,
+            "last_stage_search": "full",
         },
         "fusion": {
             "max_reprojection_px": 2.0,
@@ -399,15 +410,22 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_selected_views": 3,
             "geometric_consistency": True,
             "adaptive_sampling_k": 8,
+            "propagation": "fixed",
+            "refinement": "paired",
+            "upsampling": "nearest",
+            "view_selection": "current",
+            "planar_prior": False,
+            "last_stage_search": "full",
         },
         "fusion": {"upsample_median": True},
     },
     # ncc with a final stage at the working resolution (issue 11): stages 1/8, 1/4, 1/2, 1 with
     # 8/3/1/1 iterations, ACMH-style adaptive checkerboard propagation, separate random
-    # refinement and joint bilateral plane upsampling between stages. hololens_000_dev frames 19,
-    # 84, 159 (docs/results.md): 46.0 % within 5 cm and 66.7 % within 10 cm against 43.2 / 63.9
-    # for the default, AbsRel 0.084 against 0.087. Its finest maps have the working size (four
-    # times the pixels of the default's 1/2), so fusion and the store hold 4x as much per view.
+    # refinement and joint bilateral plane upsampling between stages, and a full candidate search
+    # at the last stage. Since the default engine became this with a 'local' last stage (8
+    # candidates instead of 15), `full` differs from the default only there: on the 9
+    # hololens_000_dev frames 39.7 / 60.5 % within 5 / 10 cm against 39.7 / 60.5 for the
+    # default, at 1.68 against 1.19 s/view (docs/results.md).
     "full": {
         "patchmatch": {
             "scales": (0.125, 0.25, 0.5, 1.0),
@@ -418,6 +436,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "propagation": "checkerboard",
             "refinement": "separate",
             "upsampling": "bilateral",
+            "last_stage_search": "full",
         },
     },
     # Paper high-resolution setting: 3200 px longest side (ETH3D 3200x2112).
@@ -431,6 +450,12 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_selected_views": 3,
             "geometric_consistency": True,
             "adaptive_sampling_k": 8,
+            "propagation": "fixed",
+            "refinement": "paired",
+            "upsampling": "nearest",
+            "view_selection": "current",
+            "planar_prior": False,
+            "last_stage_search": "full",
         },
         "fusion": {"max_reprojection_px": 2.0, "rows_per_chunk": 64},
     },

@@ -31,7 +31,7 @@ def _job(tmp: Path, scene: Path, **over) -> Path:
     d = {"name": "adapt-test", "scene": {"type": "colmap", "path": str(scene)}, "num_source_views": 4,
          "max_image_size_px": 80, "output": {"store": str(tmp / "job.zarr")},
          "compute": {"mode": "local", "num_cpus": 2},
-         "patchmatch": {"scorer": "learned", "iterations_per_scale": [2, 1, 1]}, **over}
+         "patchmatch": {"scorer": "learned", "scales": [0.125, 0.25, 0.5], "iterations_per_scale": [2, 1, 1]}, **over}
     p = tmp / "job.yaml"
     p.write_text(yaml.safe_dump(d))
     return p

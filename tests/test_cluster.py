@@ -93,7 +93,7 @@ def test_submitted_job_uses_both_nodes_and_matches_local_mode(cluster, tmp_path)
 def test_cancel_and_unknown_job(cluster, tmp_path):
     scene = write_tiny_scene(tmp_path)
     # long enough (a minute or more on one CPU per node) to be stopped while it runs
-    spec = tiny_spec(scene, tmp_path / "c.zarr", patchmatch={"iterations_per_scale": [12, 12, 12]})
+    spec = tiny_spec(scene, tmp_path / "c.zarr", patchmatch={"scales": [0.125, 0.25, 0.5], "iterations_per_scale": [12, 12, 12]})
     store = Path(spec.output.store)
     job = tmp_path / "job.yaml"
     _write_job(job, spec)

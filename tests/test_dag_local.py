@@ -37,7 +37,7 @@ def tiny_spec(scene_dir: Path, store: Path, **over) -> JobSpec:
         "scene": {"type": "colmap", "path": str(scene_dir)},
         "num_source_views": 2,
         "max_image_size_px": 64,
-        "patchmatch": {"iterations_per_scale": [2, 1, 1], "scorer": "ncc", "fused_kernel": "off"},
+        "patchmatch": {"scales": [0.125, 0.25, 0.5], "iterations_per_scale": [2, 1, 1], "scorer": "ncc", "fused_kernel": "off"},
         "fusion": {"min_consistent_views": 1},
         "output": {"store": str(store)},
         "compute": {"mode": "local", "num_cpus": 2},

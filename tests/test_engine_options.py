@@ -67,7 +67,7 @@ def test_checkerboard_index_picks_the_lowest_cost_neighbour(scene, device):
 def test_candidate_counts_and_separate_refinement(scene, device):
     ctx = _ctx(scene, device, propagation="checkerboard", refinement="separate")
     assert num_candidates(ctx.options) == 1 + 8 + 6
-    assert num_candidates(PatchMatchOptions()) == 17
+    assert num_candidates(PatchMatchOptions(propagation="fixed", refinement="paired")) == 17
     g = torch.Generator(device=device).manual_seed(0)
     d, n = init_planes(ctx, g)
     with pytest.raises(ValueError, match="cost"):
@@ -80,12 +80,48 @@ def test_candidate_counts_and_separate_refinement(scene, device):
     torch.testing.assert_close(cn.norm(dim=1), torch.ones(15, ctx.H, ctx.W, device=device))
 
 
+@pytest.mark.parametrize("propagation", ["checkerboard", "fixed"])
+def test_local_last_stage_keeps_near_neighbours_and_perturbations(scene, device, propagation):
+    """last_stage_search 'local': the last of several stages proposes the current plane, 4 near
+    neighbours and 3 perturbations of the current plane (no random plane); other stages and a
+    single stage keep the full set."""
+    opts = PatchMatchOptions(scales=(0.5, 1.0), iterations_per_scale=(1, 1), propagation=propagation,
+                             refinement="separate", last_stage_search="local")
+    full = 1 + (8 if propagation == "checkerboard" else 12) + 6
+    assert num_candidates(opts) == num_candidates(opts, 0) == full
+    assert num_candidates(opts, 1) == 1 + 4 + 3
+    single = PatchMatchOptions(scales=(1.0,), iterations_per_scale=(1,), last_stage_search="local")
+    assert num_candidates(single, 0) == 1 + 8 + 6
+    ctx = build_context(opts, _problem(scene, stage=1, device=device))
+    g = torch.Generator(device=device).manual_seed(0)
+    d, n = init_planes(ctx, g)
+    cd, cn = propose_candidates(ctx, d, n, 0, g, cost=torch.rand(ctx.H, ctx.W, device=device))
+    assert cd.shape[0] == cn.shape[0] == 8
+    assert torch.equal(cd[0], d) and torch.equal(cn[0], n)
+    # (d', n), (d, n'), (d', n'): the current normal / depth kept in turn, no random plane
+    assert torch.equal(cn[5], n) and not torch.equal(cd[5], d)
+    assert torch.equal(cd[6], d) and not torch.equal(cn[6], n)
+    assert not torch.equal(cd[7], d) and not torch.equal(cn[7], n)
+    torch.testing.assert_close(cn.norm(dim=1), torch.ones(8, ctx.H, ctx.W, device=device))
+    # after a coarse stage, a local last stage refines the upsampled planes (on this small
+    # scene from ~0.22 to ~0.67 (checkerboard) / ~0.56 (fixed) within 1 %; a full one ~0.72 / ~0.70)
+    coarse = run_stage(opts.model_copy(update={"iterations_per_scale": (6, 1)}),
+                       _problem(scene, scale=0.5, device=device))
+    start = torch.nn.functional.interpolate(coarse.depth[None, None], scale_factor=2, mode="nearest")[0, 0]
+    good = {"start": float((_rel_err(start, scene[3][0]) < 0.01).float().mean())}
+    for search in ("full", "local"):
+        o = opts.model_copy(update={"iterations_per_scale": (6, 2), "last_stage_search": search})
+        m = run_stage(o, _problem(scene, stage=1, prev_ref=coarse, device=device))
+        good[search] = float((_rel_err(m.depth, scene[3][0]) < 0.01).float().mean())
+    assert good["local"] > 2 * good["start"] and good["local"] > good["full"] - 0.15, good
+
+
 def test_checkerboard_propagation_recovers_the_plane_faster(scene, device):
     def rel(iters, **kw):
         opts = PatchMatchOptions(scales=(1.0,), iterations_per_scale=(iters,), num_selected_views=2, **kw)
         return _rel_err(run_stage(opts, _problem(scene, device=device)).depth, scene[3][0])
 
-    fixed2 = float((rel(2) < 0.01).float().mean())
+    fixed2 = float((rel(2, propagation="fixed") < 0.01).float().mean())
     checker2 = float((rel(2, propagation="checkerboard") < 0.01).float().mean())
     assert checker2 > fixed2 + 0.05, (checker2, fixed2)
     r6 = rel(6, propagation="checkerboard", refinement="separate")
@@ -171,7 +207,8 @@ def test_planar_prior_fits_the_plane_of_confident_pixels(device):
         return s
 
     prev, n = _coarse_plane_maps(sc, sparse_confident, device)
-    opts = PatchMatchOptions(scales=(0.5, 1.0), iterations_per_scale=(1, 1), planar_prior=True)
+    opts = PatchMatchOptions(scales=(0.5, 1.0), iterations_per_scale=(1, 1), planar_prior=True,
+                             propagation="fixed", refinement="paired", last_stage_search="full")
     ctx = build_context(opts, _problem(sc, stage=1, prev_ref=prev, device=device))
     d_p, n_p, mask = planar_prior(ctx, prev)
     gt = torch.as_tensor(sc[3][0], dtype=torch.float32, device=device)
@@ -209,7 +246,10 @@ def test_planar_prior_stage_recovers_the_plane(device):
     junk = 1.0 + 3.0 * torch.rand(prev.depth.shape, generator=g, device=device)
     prev = StageMaps(depth=torch.where(prev.score < 1.0, prev.depth, junk), normal=prev.normal,
                      visibility=prev.visibility, score=prev.score)
-    base = dict(scales=(0.5, 1.0), iterations_per_scale=(1, 1), num_selected_views=2)
+    # the paper's engine, so that the prior is what is measured (checkerboard propagation alone
+    # already reaches ~0.8 of these pixels)
+    base = dict(scales=(0.5, 1.0), iterations_per_scale=(1, 1), num_selected_views=2, propagation="fixed",
+                refinement="paired", upsampling="nearest", last_stage_search="full")
     ctx = build_context(PatchMatchOptions(**base, planar_prior=True), _problem(sc, stage=1, prev_ref=prev, device=device))
     mask = planar_prior(ctx, prev)[2].cpu()
     assert mask.float().mean() > 0.7

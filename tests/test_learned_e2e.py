@@ -153,7 +153,7 @@ def test_paper_preset_runs_on_a_reduced_copy(scene_dir, tmp_path, shared_ray):
         "scene": {"type": "colmap", "path": str(scene_dir)},
         "num_source_views": 2,
         "max_image_size_px": 64,
-        "patchmatch": {"iterations_per_scale": [2, 1, 1], "fused_kernel": "off"},
+        "patchmatch": {"scales": [0.125, 0.25, 0.5], "iterations_per_scale": [2, 1, 1], "fused_kernel": "off"},
         "fusion": {"min_consistent_views": 1},
         "output": {"store": str(tmp_path / "paper.zarr")},
         "compute": {"mode": "local", "num_cpus": 2},

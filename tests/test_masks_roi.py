@@ -51,7 +51,7 @@ def job(root: Path, store: str, **over):
         "scene": {"type": "colmap", "path": str(root / "scene")},
         "num_source_views": 3,
         "max_image_size_px": 128,
-        "patchmatch": {"iterations_per_scale": [2, 1, 1], "scorer": "ncc", "fused_kernel": "off"},
+        "patchmatch": {"scales": [0.125, 0.25, 0.5], "iterations_per_scale": [2, 1, 1], "scorer": "ncc", "fused_kernel": "off"},
         "fusion": {"min_consistent_views": 1},
         "output": {"store": str(root / store)},
     }

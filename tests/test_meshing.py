@@ -147,7 +147,7 @@ def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
         "scene": {"type": "colmap", "path": str(tmp_path / "scene")},
         "num_source_views": 3,
         "max_image_size_px": 128,
-        "patchmatch": {"iterations_per_scale": [4, 2, 2], "scorer": "ncc", "fused_kernel": "off"},
+        "patchmatch": {"scales": [0.125, 0.25, 0.5], "iterations_per_scale": [4, 2, 2], "scorer": "ncc", "fused_kernel": "off"},
         "fusion": {"min_consistent_views": 1},
         "mesh": {"enabled": True, "depth": 8, "density_quantile": 0.2},
         "output": {"store": str(tmp_path / "job.zarr")},

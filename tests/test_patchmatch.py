@@ -109,7 +109,7 @@ def test_make_view_tensors_scales_image_and_K(device):
 
 
 def test_candidates_shape_and_range(scene, device):
-    opts = PatchMatchOptions(scales=(1.0,), iterations_per_scale=(1,))
+    opts = PatchMatchOptions(scales=(1.0,), iterations_per_scale=(1,), propagation="fixed", refinement="paired")
     ctx = build_context(opts, _problem(scene, device=device))
     g = torch.Generator(device=device).manual_seed(0)
     d, n = init_planes(ctx, g)
@@ -278,7 +278,8 @@ def test_learned_fused_and_plain_engine_agree(scene, device):
 
 def test_sample_hook_log_probs_are_differentiable(scene, device):
     model = TinyModel().to(device)
-    opts = PatchMatchOptions(scorer="learned", scales=(1.0,), iterations_per_scale=(1,), num_selected_views=1, fused_kernel="off")
+    opts = PatchMatchOptions(scorer="learned", scales=(1.0,), iterations_per_scale=(1,), num_selected_views=1, fused_kernel="off",
+                             propagation="fixed", refinement="paired")
     pb = _feature_problem(scene, device, requires_grad=True)
     ctx = build_context(opts, pb, model)
     g = torch.Generator(device=device).manual_seed(0)

@@ -462,9 +462,9 @@ def test_preset_warns_when_the_file_overrides_it(tmp_path: Path):
     code, _, err = _cli(["run", str(ghost), "--preset", "fast", "--no-progress"])
     assert code == 2 and "--preset fast changes nothing" in err and "field 'scene.path'" in err
     part = tmp_path / "part.yaml"
-    part.write_text(yaml.safe_dump(_d(patchmatch={"iterations_per_scale": [2, 2, 2]})))
+    part.write_text(yaml.safe_dump(_d(patchmatch={"scales": [0.125, 0.25, 0.5], "iterations_per_scale": [2, 2, 2]})))
     code, _, err = _cli(["spec", "--check", str(part), "--preset", "fast", "--no-scene"])
-    assert code == 0 and "1 of the 6 fields" in err and "patchmatch.iterations_per_scale" in err
+    assert code == 0 and "1 of the 11 fields" in err and "patchmatch.iterations_per_scale" in err
     assert "changes nothing" not in err
     same = tmp_path / "same.yaml"  # setting a field to the preset's own value loses nothing
     same.write_text(yaml.safe_dump(_d(num_source_views=4)))
@@ -473,7 +473,7 @@ def test_preset_warns_when_the_file_overrides_it(tmp_path: Path):
     from service.spec import preset_overrides
 
     lost, total = preset_overrides(load_spec(full), "paper")
-    assert total == 12 and "patchmatch.scorer" in lost and "max_image_size_px" in lost
+    assert total == 18 and "patchmatch.scorer" in lost and "max_image_size_px" in lost
 
 
 def test_help_example_writes_a_template_that_the_preset_can_fill():

@@ -27,7 +27,7 @@ def temple_spec(root, store, **patchmatch) -> JobSpec:
         "ref_views": REFS,
         "num_source_views": 2,
         "max_image_size_px": 64,
-        "patchmatch": {"iterations_per_scale": [2, 1, 1], "scorer": "ncc", "fused_kernel": "off",
+        "patchmatch": {"scales": [0.125, 0.25, 0.5], "iterations_per_scale": [2, 1, 1], "scorer": "ncc", "fused_kernel": "off",
                        **patchmatch},
         "output": {"store": str(store)},
         "compute": {"mode": "local", "num_cpus": 1},
