@@ -351,6 +351,18 @@ class JobSpec(FrozenModel):
 # ------------------------------------------------------------------------------ presets
 # Defaults for the fields a spec leaves unset: a field the user wrote in the spec (or passed to
 # `spec_from_dict`) wins over the preset. Nested dicts (patchmatch, fusion) merge field by field.
+#: the paper's PatchMatch-RL iteration (fixed +-1/3/5 propagation, paired refinement, nearest
+#: upsampling, the same search at every stage): presets built on the paper's three stages pin it,
+#: so that they do not change with the default engine of PatchMatchOptions
+_PAPER_ENGINE: dict[str, Any] = {
+    "propagation": "fixed",
+    "refinement": "paired",
+    "upsampling": "nearest",
+    "view_selection": "current",
+    "planar_prior": False,
+    "last_stage_search": "full",
+}
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Cheaper than `paper`: about half the iterations and fewer sources. All 8 supporting
     # pixels are kept. Adaptive sampling of 3 (paper "Adapt-3"; the fused kernels then warp 10
@@ -362,10 +374,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "patchmatch": {
             "scales": (0.125, 0.25, 0.5),
             "iterations_per_scale": (4, 2, 1),
-            "propagation": "fixed",
-            "refinement": "paired",
-            "upsampling": "nearest",
-            "last_stage_search": "full",
+            **_PAPER_ENGINE,
             "adaptive_sampling_k": 8,
             "num_selected_views": 2,
             "geometric_consistency": True,
@@ -384,12 +393,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_selected_views": 3,
             "geometric_consistency": True,
             "adaptive_sampling_k": 8,
-            "propagation": "fixed",
-            "refinement": "paired",
-            "upsampling": "nearest",
-            "view_selection": "current",
-            "planar_prior": False,
-            "last_stage_search": "full",
+            **_PAPER_ENGINE,
         },
         "fusion": {
             "max_reprojection_px": 2.0,
@@ -410,12 +414,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_selected_views": 3,
             "geometric_consistency": True,
             "adaptive_sampling_k": 8,
-            "propagation": "fixed",
-            "refinement": "paired",
-            "upsampling": "nearest",
-            "view_selection": "current",
-            "planar_prior": False,
-            "last_stage_search": "full",
+            **_PAPER_ENGINE,
         },
         "fusion": {"upsample_median": True},
     },
@@ -450,12 +449,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_selected_views": 3,
             "geometric_consistency": True,
             "adaptive_sampling_k": 8,
-            "propagation": "fixed",
-            "refinement": "paired",
-            "upsampling": "nearest",
-            "view_selection": "current",
-            "planar_prior": False,
-            "last_stage_search": "full",
+            **_PAPER_ENGINE,
         },
         "fusion": {"max_reprojection_px": 2.0, "rows_per_chunk": 64},
     },
