@@ -193,42 +193,26 @@ class _Base:
         return f"<{self.kind} scorer: {self.implementation} ({self.reason})>"
 
 
-class CorrelationScorer(_Base):
-    """Group-wise supporting-pixel correlation (`scoring.support_correlation`) of learned
-    features, with dense weights (compact supports are scattered)."""
-
-    kind = "correlation"
-
-    def _args(self, planes: Planes, support: Support) -> tuple:
-        i, g = self.inputs, self.inputs.geometry
-        return (i.ref, i.src, planes.depth, planes.normal, g.K_ref, g.K_src, g.src_T_ref, support.offsets,
-                support.dense_weights, i.groups)
-
-    def full(self, planes: Planes, support: Support | None = None) -> Tensor:
-        return self._full(*self._args(planes, support))
-
-    def selected(self, planes: Planes, support: Support | None, views: Tensor) -> Tensor:
-        if self._selected is None:
-            return gather_views(self.full(planes, support), views)
-        return self._selected(*self._args(planes, support), views)
-
-
-class NCCScorer(_Base):
-    """Weighted NCC over the supporting pixels (`scoring.support_ncc`); compact supports are
-    passed as such to kernels that take them (`compact`: warp only the kept samples)."""
-
-    kind = "ncc"
+class _PhotometricScorer(_Base):
+    """A supporting-pixel scorer over `PhotometricInputs`: the kernel takes (ref, src, depth,
+    normal, K_ref, K_src, src_T_ref, offsets, weights, *`_tail()`[, views]). Compact supports
+    are passed as such (weights (J, H, W) and slots=) to kernels that take them (`compact`:
+    warp only the kept samples); other implementations get the dense (Q, H, W) weights."""
 
     def __init__(self, *args, compact: bool = False, **kw):
         super().__init__(*args, **kw)
         self.compact = compact
 
+    def _tail(self) -> tuple:
+        """The kernel's arguments after the weights (before the views)."""
+        return ()
+
     def _args(self, planes: Planes, support: Support) -> tuple[tuple, dict]:
         i, g = self.inputs, self.inputs.geometry
         head = (i.ref, i.src, planes.depth, planes.normal, g.K_ref, g.K_src, g.src_T_ref, support.offsets)
         if self.compact and support.compact:
-            return head + (support.weights,), {"slots": support.slots}
-        return head + (support.dense_weights,), {}
+            return head + (support.weights, *self._tail()), {"slots": support.slots}
+        return head + (support.dense_weights, *self._tail()), {}
 
     def full(self, planes: Planes, support: Support | None = None) -> Tensor:
         args, kw = self._args(planes, support)
@@ -239,6 +223,22 @@ class NCCScorer(_Base):
             return gather_views(self.full(planes, support), views)
         args, kw = self._args(planes, support)
         return self._selected(*args, views, **kw)
+
+
+class CorrelationScorer(_PhotometricScorer):
+    """Group-wise supporting-pixel correlation (`scoring.support_correlation`) of learned
+    features (`inputs.groups` groups)."""
+
+    kind = "correlation"
+
+    def _tail(self) -> tuple:
+        return (self.inputs.groups,)
+
+
+class NCCScorer(_PhotometricScorer):
+    """Weighted NCC over the supporting pixels (`scoring.support_ncc`)."""
+
+    kind = "ncc"
 
 
 class ReprojectionScorer(_Base):
@@ -281,7 +281,7 @@ class _Kind:
 
 KINDS: dict[str, _Kind] = {
     "correlation": _Kind(CorrelationScorer, PhotometricInputs, support_correlation,
-                         ("support_correlation", "support_correlation_selected")),
+                         ("support_correlation", "support_correlation_selected"), compact=True),
     "ncc": _Kind(NCCScorer, PhotometricInputs, support_ncc, ("support_ncc", "support_ncc_selected"), compact=True),
     "reprojection": _Kind(ReprojectionScorer, SourceDepths, reprojection_error,
                           ("reprojection_error", "reprojection_error_selected")),
@@ -339,7 +339,7 @@ def make_scorer(options, device, needs_grad: bool, inputs, kind: str | None = No
     if full is None:
         scorer = spec.cls(inputs, "plain", reason, spec.plain)
     else:
-        extra = {"compact": spec.compact and dt == "cpu"} if spec.cls is NCCScorer else {}
+        extra = {"compact": spec.compact and dt == "cpu"} if issubclass(spec.cls, _PhotometricScorer) else {}
         scorer = spec.cls(inputs, f"fused-{dt}", reason, full, selected, **extra)
     log.debug("%s scorer on %s: %s (%s)", kind, dt, scorer.implementation, reason)
     return scorer

@@ -146,6 +146,7 @@ def support_correlation(
     weights: Tensor,
     groups: int,
     chunk_elements: int = CHUNK_ELEMENTS,
+    slots: Tensor | None = None,
 ) -> Tensor:
     """Supporting-pixel-weighted group-wise correlation of every candidate plane and source view.
 
@@ -161,7 +162,11 @@ def support_correlation(
     with channels grouped contiguously (group g = channels g*C/G .. (g+1)*C/G - 1) and `valid` as
     in the module docstring. Differentiable w.r.t. ref_feat, src_feat, weights (and depth/normal
     through the bilinear coordinates).
+    slots: optional compact supports (J, H, W) indices into offsets, weights then (J, H, W)
+    (`adaptive_support_slots`); the same as their `dense_weights`.
     """
+    if slots is not None:
+        weights = dense_weights(slots, weights, offsets.shape[0])
     check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
     C, H, W = ref_feat.shape
     S = src_feat.shape[0]

@@ -11,9 +11,9 @@
 // a sample is valid iff q is inside the reference image, d_q > 0, x_2 > MIN_Z and q' lies in
 // [0, Ws-1] x [0, Hs-1]; source values are bilinear with border-clamped corners, pixel
 // centres at integers. Invalid samples and zero-weight samples contribute nothing.
-// Variants: per-pixel selected sources (SEL: only the views that view selection kept are
-// warped) and, for NCC, compact supports (COMPACT: per-pixel offset slots, so adaptive
-// sampling warps only the drawn samples).
+// Variants of both: per-pixel selected sources (SEL: only the views that view selection kept
+// are warped) and compact supports (COMPACT: per-pixel offset slots, so adaptive sampling
+// warps only the drawn samples).
 
 #include <torch/extension.h>
 
@@ -243,6 +243,16 @@ inline void select_row_geometry(const Problem<T>& P, const int32_t* vw, Scratch<
   }
 }
 
+// Per-pixel offsets of slot j of row v (compact supports) for row_warp<T, SEL, true>.
+template <typename T>
+inline void compact_row_offsets(const Problem<T>& P, int64_t j, int64_t v, Scratch<T>& sc) {
+  const int32_t* sl = P.slot + (j * P.H + v) * P.W;
+  for (int64_t u = 0; u < P.W; ++u) {
+    sc.sdx[u] = static_cast<int32_t>(P.dx[sl[u]]);
+    sc.sdy[u] = static_cast<int32_t>(P.dy[sl[u]]);
+  }
+}
+
 // acc[c] += r[c] * (w00 p00[c] + w01 p01[c] + w10 p10[c] + w11 p11[c]) for c < C (CC = C when
 // known at compile time, else 0 and the runtime C).
 template <typename T, int CC>
@@ -262,7 +272,8 @@ __attribute__((always_inline)) inline void channel_madd(T* __restrict acc, const
 // out[s, n, g, v, u] = sum_q a_q(u) mean_{c in g} ref[c](q) src[s, c](q'), accumulated per
 // channel and reduced to groups once per pixel.
 // SEL: row = (j, n, v) over the per-pixel selected sources P.view[j] (output J x N x G x H x W).
-template <typename T, int CC, bool SEL = false>
+// COMPACT: P.Q slots with per-pixel offsets P.slot and weights (Q x H x W), see row_warp.
+template <typename T, int CC, bool SEL = false, bool COMPACT = false>
 __attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
   const int64_t N = P.N, H = P.H, W = P.W, C = P.C, G = P.G, HW = H * W;
   const int64_t s = row / (N * H);  // SEL: j
@@ -275,18 +286,22 @@ __attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>
   T* acc = sc.acc.data();
   std::fill(sc.acc.begin(), sc.acc.end(), T(0));
   for (int64_t q = 0; q < P.Q; ++q) {
-    if (!row_warp<T, SEL>(P, g, q, v, sc)) continue;
-    const int64_t qy = v + P.dy[q], dx = P.dx[q];
+    if constexpr (COMPACT) compact_row_offsets(P, q, v, sc);
+    if (!row_warp<T, SEL, COMPACT>(P, g, q, v, sc)) continue;
+    const int64_t qy = COMPACT ? v : v + P.dy[q], dx = COMPACT ? 0 : P.dx[q];
     const T* ref_row = P.ref + qy * W * C;
+    const int32_t* ridx = sc.ridx.data();
     for (int64_t u = 0; u < W; ++u) {
       const T wq = sc.a[u];
       if (wq == T(0)) continue;
+      // the sample's reference pixel (valid samples only, so it lies inside the image)
+      const T* r = COMPACT ? P.ref + int64_t(ridx[u]) * C : ref_row + (u + dx) * C;
       const T fx = sc.fx[u], fy = sc.fy[u];
       const T* p00 = src_s + int64_t(sc.i00[u]) * C;
       const T* p01 = p00 + int64_t(sc.ox[u]) * C;
       const T* p10 = p00 + int64_t(sc.oy[u]) * C;
       const T* p11 = p10 + int64_t(sc.ox[u]) * C;
-      channel_madd<T, CC>(acc + u * C, ref_row + (u + dx) * C, p00, p01, p10, p11, wq * ((T(1) - fx) * (T(1) - fy)),
+      channel_madd<T, CC>(acc + u * C, r, p00, p01, p10, p11, wq * ((T(1) - fx) * (T(1) - fy)),
                           wq * (fx * (T(1) - fy)), wq * ((T(1) - fx) * fy), wq * (fx * fy), C);
     }
   }
@@ -306,16 +321,6 @@ __attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>
 // ---------------------------------------------------------------------------------------------
 // Weighted NCC of one row (formula and accumulation order of `pipeline.scoring.support_ncc`;
 // moments in double: the single-pass variance E[x^2] - E[x]^2 cancels badly in float32).
-// Per-pixel offsets of slot j of row v (compact supports) for row_warp<T, SEL, true>.
-template <typename T>
-inline void compact_row_offsets(const Problem<T>& P, int64_t j, int64_t v, Scratch<T>& sc) {
-  const int32_t* sl = P.slot + (j * P.H + v) * P.W;
-  for (int64_t u = 0; u < P.W; ++u) {
-    sc.sdx[u] = static_cast<int32_t>(P.dx[sl[u]]);
-    sc.sdy[u] = static_cast<int32_t>(P.dy[sl[u]]);
-  }
-}
-
 // SEL: row = (j, n, v) over the per-pixel selected sources P.view[j] (output J x N x H x W);
 // else row = (s, n, v) (output S x N x H x W).
 // COMPACT: P.Q slots with per-pixel offsets P.slot and weights (Q x H x W), see row_warp.
@@ -396,14 +401,14 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
   }
 }
 
-template <typename T, bool SEL = false>
+template <typename T, bool SEL = false, bool COMPACT = false>
 __attribute__((always_inline)) inline void correlation_row_any(const Problem<T>& P, int64_t row, Scratch<T>& sc) {
   switch (P.C) {
-    case 8: return correlation_row_impl<T, 8, SEL>(P, row, sc);
-    case 16: return correlation_row_impl<T, 16, SEL>(P, row, sc);
-    case 32: return correlation_row_impl<T, 32, SEL>(P, row, sc);
-    case 64: return correlation_row_impl<T, 64, SEL>(P, row, sc);
-    default: return correlation_row_impl<T, 0, SEL>(P, row, sc);
+    case 8: return correlation_row_impl<T, 8, SEL, COMPACT>(P, row, sc);
+    case 16: return correlation_row_impl<T, 16, SEL, COMPACT>(P, row, sc);
+    case 32: return correlation_row_impl<T, 32, SEL, COMPACT>(P, row, sc);
+    case 64: return correlation_row_impl<T, 64, SEL, COMPACT>(P, row, sc);
+    default: return correlation_row_impl<T, 0, SEL, COMPACT>(P, row, sc);
   }
 }
 
@@ -418,6 +423,18 @@ PF_CLONES void correlation_sel_row(const Problem<float>& P, int64_t row, Scratch
 }
 PF_CLONES void correlation_sel_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
   correlation_row_any<double, true>(P, row, sc);
+}
+PF_CLONES void correlation_compact_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
+  correlation_row_any<float, false, true>(P, row, sc);
+}
+PF_CLONES void correlation_compact_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
+  correlation_row_any<double, false, true>(P, row, sc);
+}
+PF_CLONES void correlation_sel_compact_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) {
+  correlation_row_any<float, true, true>(P, row, sc);
+}
+PF_CLONES void correlation_sel_compact_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) {
+  correlation_row_any<double, true, true>(P, row, sc);
 }
 PF_CLONES void ncc_row(const Problem<float>& P, int64_t row, Scratch<float>& sc) { ncc_row_impl(P, row, sc); }
 PF_CLONES void ncc_row(const Problem<double>& P, int64_t row, Scratch<double>& sc) { ncc_row_impl(P, row, sc); }
@@ -477,6 +494,16 @@ int64_t attach_view(Problem<T>& P, const at::Tensor* view, const at::Tensor& geo
   return (view != nullptr ? P.J : P.S) * P.N * P.H;
 }
 
+// Points P at the compact supports (slot, Q' x H x W, with weights Q' x H x W) if any: P.Q
+// becomes the slot count.
+template <typename T>
+void attach_slot(Problem<T>& P, const at::Tensor* slot) {
+  if (slot != nullptr) {
+    P.slot = slot->data_ptr<int32_t>();
+    P.Q = slot->size(0);
+  }
+}
+
 // Runs row(P, r, scratch) for r in [0, rows) on the OpenMP threads, one Scratch per thread.
 template <typename T, typename RowFn>
 void parallel_rows(const Problem<T>& P, int64_t rows, bool ncc, bool sel, RowFn row) {
@@ -493,16 +520,20 @@ template <typename T>
 void correlation_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& depth,
                       const at::Tensor& normal, const at::Tensor& kinv, const at::Tensor& geo,
                       const at::Tensor& offsets, const at::Tensor& weights, int64_t G, T min_z,
-                      at::Tensor& out, const at::Tensor* view = nullptr) {
+                      at::Tensor& out, const at::Tensor* view = nullptr, const at::Tensor* slot = nullptr) {
   const auto sgeo = unpack_geo<T>(geo);
   const Offsets off(offsets);
   Problem<T> P = make_problem<T>(ref, src, depth, normal, kinv, sgeo, off, weights, out);
+  attach_slot(P, slot);
   P.C = ref.size(2);
   P.G = G;
   P.min_z = min_z;
   const int64_t rows = attach_view(P, view, geo);
   using Row = void (*)(const Problem<T>&, int64_t, Scratch<T>&);
-  const Row row = view != nullptr ? static_cast<Row>(correlation_sel_row) : static_cast<Row>(correlation_row);
+  const bool compact = slot != nullptr;
+  const Row row = view != nullptr
+                      ? (compact ? static_cast<Row>(correlation_sel_compact_row) : static_cast<Row>(correlation_sel_row))
+                      : (compact ? static_cast<Row>(correlation_compact_row) : static_cast<Row>(correlation_row));
   parallel_rows(P, rows, false, view != nullptr, row);
 }
 
@@ -514,10 +545,7 @@ void ncc_impl(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& de
   const auto sgeo = unpack_geo<T>(geo);
   const Offsets off(offsets);
   Problem<T> P = make_problem<T>(ref, src, depth, normal, kinv, sgeo, off, weights, out);
-  if (slot != nullptr) {  // compact supports: Q slots per pixel instead of the offset count
-    P.slot = slot->data_ptr<int32_t>();
-    P.Q = slot->size(0);
-  }
+  attach_slot(P, slot);  // compact supports: Q slots per pixel instead of the offset count
   P.C = 1;
   P.G = 1;
   P.min_z = min_z;
@@ -652,23 +680,6 @@ at::Tensor reprojection_error_selected(at::Tensor depth, at::Tensor kref, at::Te
   return out;
 }
 
-// out: (S, N, G, H, W) contiguous, written in full (the wrapper passes one source at a time).
-at::Tensor support_correlation(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
-                               at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
-                               int64_t G, double min_z, at::Tensor out) {
-  TORCH_CHECK(ref.dim() == 3 && src.dim() == 4, "ref (H,W,C), src (S,Hs,Ws,C) expected");
-  TORCH_CHECK(G >= 1 && ref.size(2) % G == 0, "C must be divisible by G");
-  const int64_t S = src.size(0), N = depth.size(0), H = ref.size(0), W = ref.size(1);
-  TORCH_CHECK(out.is_contiguous() && out.dim() == 5 && out.size(0) == S && out.size(1) == N && out.size(2) == G &&
-                  out.size(3) == H && out.size(4) == W && out.scalar_type() == ref.scalar_type(),
-              "out must be a contiguous (S, N, G, H, W) tensor of ref's dtype");
-  AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_correlation", [&] {
-    correlation_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, G,
-                               static_cast<scalar_t>(min_z), out);
-  });
-  return out;
-}
-
 // slot: empty, or (Q', H, W) int32 offset indices per pixel with weights (Q', H, W) (compact
 // supports: only the kept samples of adaptive sampling are warped).
 void check_slot(const at::Tensor& slot, const at::Tensor& weights, int64_t H, int64_t W) {
@@ -678,11 +689,31 @@ void check_slot(const at::Tensor& slot, const at::Tensor& weights, int64_t H, in
               "slot must be a contiguous int32 (Q', H, W) tensor matching the weights");
 }
 
+// out: (S, N, G, H, W) contiguous, written in full (the wrapper passes one source at a time).
+// slot: compact supports as in check_slot (empty: dense (Q, H, W) weights).
+at::Tensor support_correlation(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
+                               at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
+                               at::Tensor slot, int64_t G, double min_z, at::Tensor out) {
+  TORCH_CHECK(ref.dim() == 3 && src.dim() == 4, "ref (H,W,C), src (S,Hs,Ws,C) expected");
+  TORCH_CHECK(G >= 1 && ref.size(2) % G == 0, "C must be divisible by G");
+  const int64_t S = src.size(0), N = depth.size(0), H = ref.size(0), W = ref.size(1);
+  TORCH_CHECK(out.is_contiguous() && out.dim() == 5 && out.size(0) == S && out.size(1) == N && out.size(2) == G &&
+                  out.size(3) == H && out.size(4) == W && out.scalar_type() == ref.scalar_type(),
+              "out must be a contiguous (S, N, G, H, W) tensor of ref's dtype");
+  check_slot(slot, weights, H, W);
+  AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_correlation", [&] {
+    correlation_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, G,
+                               static_cast<scalar_t>(min_z), out, nullptr, slot.numel() ? &slot : nullptr);
+  });
+  return out;
+}
+
 // view: (J, H, W) int32 source index per pixel; src (S, Hs, Ws, C) all sources channel-last.
 // Returns (J, N, G, H, W): the correlation of candidate n at pixel p with source view[j, p].
+// slot: compact supports as in check_slot (empty: dense weights).
 at::Tensor support_correlation_selected(at::Tensor ref, at::Tensor src, at::Tensor depth, at::Tensor normal,
                                         at::Tensor kinv, at::Tensor geo, at::Tensor offsets, at::Tensor weights,
-                                        at::Tensor view, int64_t G, double min_z) {
+                                        at::Tensor view, at::Tensor slot, int64_t G, double min_z) {
   TORCH_CHECK(ref.dim() == 3 && src.dim() == 4, "ref (H,W,C), src (S,Hs,Ws,C) expected");
   TORCH_CHECK(G >= 1 && ref.size(2) % G == 0, "C must be divisible by G");
   const int64_t N = depth.size(0), H = ref.size(0), W = ref.size(1);
@@ -691,10 +722,11 @@ at::Tensor support_correlation_selected(at::Tensor ref, at::Tensor src, at::Tens
               "view must be a contiguous int32 (J, H, W) tensor");
   TORCH_CHECK(src.size(0) * src.size(1) * src.size(2) < (int64_t(1) << 31),
               "source stack too large for int32 pixel indexing");
+  check_slot(slot, weights, H, W);
   auto out = at::empty({view.size(0), N, G, H, W}, ref.options());
   AT_DISPATCH_FLOATING_TYPES(ref.scalar_type(), "support_correlation_selected", [&] {
     correlation_impl<scalar_t>(ref, src, depth, normal, kinv, geo, offsets, weights, G,
-                               static_cast<scalar_t>(min_z), out, &view);
+                               static_cast<scalar_t>(min_z), out, &view, slot.numel() ? &slot : nullptr);
   });
   return out;
 }

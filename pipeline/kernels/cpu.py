@@ -228,18 +228,21 @@ def _float_dtype(*tensors: Tensor) -> torch.dtype:
 # public wrappers (CPU tensors)
 
 
-def _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, groups):
-    """The loaded extension and the validated (H, W, G) of a correlation call."""
+def _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, groups,
+                          slots):
+    """The loaded extension, the validated (H, W, G) of a correlation call and its slot tensor."""
     ext = load_extension()
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
     _check_no_grad(ref_feat, src_feat, depth, normal, weights)
-    check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
+    check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets,
+                       weights if slots is None else None)
     _, h, w, groups = check_groups(ref_feat, groups)
-    return ext, h, w, groups
+    return ext, h, w, groups, _slot_tensor(slots, weights, offsets, (h, w))
 
 
-def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, groups):
+def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights, groups,
+                        slots=None):
     """Fused `pipeline.scoring.support_correlation` on CPU tensors (same semantics).
 
     ref_feat: (C, H, W) reference features; src_feat: (S, C, Hs, Ws); depth: (N, H, W) candidate
@@ -247,9 +250,12 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     src_T_ref (S, 4, 4); offsets (Q, 2) int64 (dx, dy); weights (Q, H, W); groups G | C.
     Returns (S, N, G, H, W) in float32 (float64 when any float input is float64).
     Computes in that dtype with accumulators of that dtype; forward only.
+    slots: optional (J, H, W) indices into offsets with weights (J, H, W): compact supports as in
+    `support_ncc` (the dense result up to the order of the weighted sum; J samples warped per
+    pixel instead of Q).
     """
-    ext, h, w, groups = _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref,
-                                              offsets, weights, groups)
+    ext, h, w, groups, slot_t = _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref,
+                                                      offsets, weights, groups, slots)
     dt = _float_dtype(ref_feat, src_feat, depth, normal, weights)
     kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
     n_src = src_feat.shape[0]
@@ -263,7 +269,8 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
         # one source at a time: only one channel-last source copy is alive (memory)
         for s in range(n_src):
             src = src_feat[s : s + 1].detach().to(dt).permute(0, 2, 3, 1).contiguous()  # 1 x Hs x Ws x C
-            ext.support_correlation(ref, src, dep, nrm, kinv, geo[s : s + 1].contiguous(), off, wts, groups, MIN_Z, out[s : s + 1])
+            ext.support_correlation(ref, src, dep, nrm, kinv, geo[s : s + 1].contiguous(), off, wts, slot_t, groups,
+                                    MIN_Z, out[s : s + 1])
     return out
 
 
@@ -278,13 +285,14 @@ def _check_view(view, hw, num_src) -> Tensor:
 
 
 def support_correlation_selected(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights,
-                                 groups, view):
+                                 groups, view, slots=None):
     """Fused `support_correlation` through per-pixel sources: (J, N, G, H, W) correlations of
     every candidate against the per-pixel selected sources view (J, H, W) only; out[j, n, :, p]
-    equals support_correlation(...)[view[j, p], n, :, p]. Forward only. All sources are held
-    channel-last at once (S x Hs x Ws x C)."""
-    ext, h, w, groups = _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref,
-                                              offsets, weights, groups)
+    equals support_correlation(...)[view[j, p], n, :, p]. slots: compact supports as in
+    `support_correlation`. Forward only. All sources are held channel-last at once
+    (S x Hs x Ws x C)."""
+    ext, h, w, groups, slot_t = _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref,
+                                                      offsets, weights, groups, slots)
     view_t = _check_view(view, (h, w), src_feat.shape[0])
     dt = _float_dtype(ref_feat, src_feat, depth, normal, weights)
     kinv, geo = source_geometry(K_ref, K_src, src_T_ref, dt)
@@ -299,6 +307,7 @@ def support_correlation_selected(ref_feat, src_feat, depth, normal, K_ref, K_src
             offsets.detach().to(torch.int64).contiguous(),
             weights.detach().to(dt).contiguous(),
             view_t,
+            slot_t,
             groups,
             MIN_Z,
         )
