@@ -82,6 +82,15 @@ def test_cpu_kernels_check_index_ranges():
         lookup("support_ncc", "cpu")(*head, w[:2], slots=torch.full_like(slots, 9))
     with pytest.raises(ValueError, match="weights must be"):
         lookup("support_ncc", "cpu")(*head, w, slots=slots)
+    *chead, cw, groups = cargs
+    view = torch.zeros(1, 12, 15, dtype=torch.int64)
+    for name, tail in (("support_correlation", ()), ("support_correlation_selected", (view,))):
+        with pytest.raises(ValueError, match="slot indices"):
+            lookup(name, "cpu")(*chead, cw[:2], groups, *tail, slots=torch.full_like(slots, -1))
+        with pytest.raises(ValueError, match="weights must be"):
+            lookup(name, "cpu")(*chead, cw, groups, *tail, slots=slots)
+        with pytest.raises(ValueError, match="slots must be"):
+            lookup(name, "cpu")(*chead, cw[:2], groups, *tail, slots=slots.float())
     depth, K, Ks, T = p["depth"], p["K_ref"], p["K_src"], p["src_T_ref"]
     maps = torch.ones(3, 6, 8, dtype=depth.dtype)
     with pytest.raises(ValueError, match="view indices"):

@@ -268,12 +268,16 @@ def test_run_stage_learned_scorer_tiny_model(scene, device):
 def test_learned_fused_and_plain_engine_agree(scene, device):
     """Learned scorer: the fused path (selected-view correlations) finds the plain path's planes."""
     model = TinyModel().to(device)
-    base = dict(scorer="learned", scales=(1.0,), iterations_per_scale=(3,), num_selected_views=1)
-    with torch.no_grad():
-        plain = run_stage(PatchMatchOptions(**base, fused_kernel="off"), _feature_problem(scene, device), model=model)
-        fused = run_stage(PatchMatchOptions(**base, fused_kernel="on"), _feature_problem(scene, device), model=model)
-    same = ((fused.depth - plain.depth).abs() <= 1e-4 * plain.depth).float().mean()
-    assert same > 0.97, same
+    for k in (8, 3):  # k = 3: the fused CPU path warps only the drawn supports (compact slots)
+        base = dict(scorer="learned", scales=(1.0,), iterations_per_scale=(3,), num_selected_views=1,
+                    adaptive_sampling_k=k)
+        with torch.no_grad():
+            plain = run_stage(PatchMatchOptions(**base, fused_kernel="off"), _feature_problem(scene, device),
+                              model=model)
+            fused = run_stage(PatchMatchOptions(**base, fused_kernel="on"), _feature_problem(scene, device),
+                              model=model)
+        same = ((fused.depth - plain.depth).abs() <= 1e-4 * plain.depth).float().mean()
+        assert same > 0.97, (k, same)
 
 
 def test_sample_hook_log_probs_are_differentiable(scene, device):

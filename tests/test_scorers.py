@@ -277,7 +277,7 @@ def test_selected_equals_full_gathered(impl, device, kind, dtype):
 @pytest.mark.parametrize("kind", ["correlation", "ncc"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_compact_support_equals_dense(impl, device, kind, dtype):
-    """Adaptive sampling as compact slots (the CPU NCC kernels warp only the drawn samples) =
+    """Adaptive sampling as compact slots (the fused CPU kernels warp only the drawn samples) =
     the dense weights with zeros elsewhere, for the full and the selected-view results."""
     p = make_problem(31, S=3, N=4, C=8, G=2, H=14, W=18, dtype=dtype)
     inputs, planes, support = scoring_inputs(p, device, kind)
@@ -299,6 +299,76 @@ def test_compact_support_equals_dense(impl, device, kind, dtype):
     got = scorer.selected(planes, compact, view)
     idx = view.cpu().reshape(2, *([1] * (want.dim() - 3)), 14, 18).expand(2, *want.shape[1:])
     assert_mostly_close(got, want.gather(0, idx), rtol, frac, "compact selected")
+
+
+COMPACT_CASES = [
+    # id, (adaptive k of the 8 outer supports, support radius, dilation)
+    ("k1", (1, 1, 3)),
+    ("k3", (3, 1, 3)),
+    ("k7", (7, 1, 2)),
+    ("k3_5x5", (3, 2, 2)),  # a denser window: Q = 25, k scaled as the engine does
+]
+
+
+@pytest.mark.parametrize("case", [c[1] for c in COMPACT_CASES], ids=[c[0] for c in COMPACT_CASES])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compact_correlation_at_borders_and_masked_supports(impl, device, case, dtype):
+    """The learned correlation with compact supports, as the engine draws them: the fused CPU
+    kernels take the slots themselves (only the drawn samples are warped), every other flavour
+    their dense weights; all equal the plain float64 path, full and through selected views, at
+    border pixels (wide dilation on a small image: drawn supports outside the reference image;
+    wide baseline: samples leaving the sources) and next to masked reference pixels
+    (`masking.masked_support`: drawn slots of weight 0, one pixel with only its centre)."""
+    from pipeline.masking import masked_support
+
+    k, radius, dilation = case
+    p = make_problem(33, S=3, N=3, C=8, G=4, H=15, W=17, baseline=0.9, rot=0.2, dtype=dtype)
+    offsets = scoring.support_offsets(dilation, radius)
+    Q = offsets.shape[0]
+    mask = torch.ones(15, 17, dtype=torch.bool)
+    mask[3:14, 4:15] = False
+    mask[8, 9] = True  # an unmasked pixel whose every outer support is masked
+    mask[:, 0] = False  # and a masked border column
+    g = torch.Generator().manual_seed(7)
+    weights = masked_support(torch.rand(Q, 15, 17, generator=g, dtype=torch.float64).to(dtype), mask, offsets)
+    keep = max(1, round(k * (Q - 1) / 8))
+    slots, wc = scoring.adaptive_support_slots(weights, keep, torch.Generator().manual_seed(8), centre=Q // 2)
+    assert slots.shape == (keep + 1, 15, 17)
+    p = dict(p, offsets=offsets, weights=scoring.dense_weights(slots, wc, Q))
+    # the case exercises what it claims: drawn supports off the reference image, zero-weight slots
+    u = torch.arange(17)[None, None] + offsets[slots, 0]
+    v = torch.arange(15)[None, :, None] + offsets[slots, 1]
+    assert bool(((u < 0) | (u >= 17) | (v < 0) | (v >= 15)).any())
+    assert bool((wc == 0).any()) and bool((wc[1:, 8, 9] == 0).all()) and float(wc[0, 8, 9]) > 0
+    inputs, planes, _ = scoring_inputs(p, device, "correlation")
+    compact = Support(offsets.to(device), wc.to(device), slots=slots.to(device))
+    want = reference(p, "correlation")
+    plain_slots = scoring.support_correlation(*to_dtype(corr_args(dict(p, weights=wc), "cpu"), torch.float64),
+                                              slots=slots)
+    torch.testing.assert_close(plain_slots, want, atol=1e-12, rtol=0)
+    scorer = scorer_for(impl, "correlation", inputs)
+    assert scorer.compact == (impl == "fused-cpu")  # CUDA and plain take the dense weights
+    seen = []
+
+    def recording(fn):
+        def call(*args, **kw):
+            seen.append("slots" in kw)
+            return fn(*args, **kw)
+        return call
+
+    scorer._full = recording(scorer._full)
+    if scorer._selected is not None:
+        scorer._selected = recording(scorer._selected)
+    rtol, frac = tolerance(impl, dtype)
+    got = scorer.full(planes, compact)
+    assert got.shape == want.shape and got.dtype == (torch.float32 if impl == "fused-cuda" else dtype)
+    assert_mostly_close(got, want, rtol, frac, "compact correlation full")
+    view = random_views(3, 2, (15, 17), 9, device)
+    idx = view.cpu().reshape(2, 1, 1, 15, 17).expand(2, *want.shape[1:])
+    assert_mostly_close(scorer.selected(planes, compact, view), want.gather(0, idx), rtol, frac,
+                        "compact correlation selected")
+    assert seen and all(s == scorer.compact for s in seen)
+    assert float(want[:, :, :, 8, 9].abs().max()) > 0  # the centre sample alone still scores
 
 
 def test_correlation_with_grad(impl, device):
