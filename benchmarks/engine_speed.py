@@ -7,10 +7,12 @@ fused kernel auto / off. Each configuration runs in a fresh subprocess so its pe
 (ru_maxrss) is its own. With geometric consistency every stage > 0 uses the reference's own
 previous-stage maps as the sources' maps (same shapes and cost as real source maps).
 "cpu s" is the process CPU time of the timed region (less sensitive to a shared, loaded machine
-than wall time). Anchor: PatchmatchNet 0.97 s/view and 608 MiB peak RSS at 540x360 with 4 sources on this CPU.
+than wall time). --repeats R times the view R times in the same process (features included)
+and reports the fastest run ("s/view", its "cpu s" and stages) and the median wall time
+("med s"); the learned weights are loaded before the timed region. Anchor: PatchmatchNet 0.97 s/view and 608 MiB peak RSS at 540x360 with 4 sources on this CPU.
 
 Usage: .venv/bin/python benchmarks/engine_speed.py [--scenes hololens,dtu] [--scorers ncc,learned]
-       [--k 3,5,8] [--gc on,off] [--kernel auto,off] [--threads N] [--set key=json ...]
+       [--k 3,5,8] [--gc on,off] [--kernel auto,off] [--threads N] [--repeats R] [--set key=json ...]
 """
 from __future__ import annotations
 
@@ -31,16 +33,13 @@ ANCHOR = {"seconds_per_view": 0.97, "peak_rss_mib": 608}
 def _child(cfg: dict) -> dict:
     """Run one configuration in this process; returns timing and memory figures."""
     import cv2
-    import numpy as np
     import torch
 
     sys.path.insert(0, str(REPO / "benchmarks"))
     sys.path.insert(0, str(REPO))
-    from depth_quality import best_sources, depth_range, read_colmap
+    from depth_quality import best_sources, read_colmap
 
     from pipeline.options import PatchMatchOptions
-    from pipeline.patchmatch import make_view_tensors, run_stage
-    from pipeline.types import StageProblem
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
@@ -59,17 +58,37 @@ def _child(cfg: dict) -> dict:
         fused_kernel=cfg["kernel"], **cfg.get("overrides", {}),
     )
     model = None
-    feats = {}
     if opts.fused_kernel != "off":  # build / load the fused kernel outside the timed region
         from pipeline.kernels import unavailable_reason
 
         unavailable_reason("cpu")
-    cpu0 = time.process_time()
-    t0 = time.perf_counter()
-    if opts.scorer == "learned":
+    if opts.scorer == "learned":  # the weights are read before the timed region
         from pipeline.networks import load_pretrained
 
         model = load_pretrained("cpu")
+    runs = [_time_view(opts, model, imgs, K, T, sparse, ref, srcs) for _ in range(max(1, int(cfg.get("repeats", 1))))]
+    best = min(runs, key=lambda r: r["seconds_per_view"])
+    walls = sorted(r["seconds_per_view"] for r in runs)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {
+        **best, "median_seconds_per_view": walls[len(walls) // 2], "runs": len(runs),
+        "peak_rss_mib": rss, "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads(),
+    }
+
+
+def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
+    """One timed reconstruction of view `ref` (features and all stages)."""
+    import torch
+
+    from depth_quality import depth_range
+
+    from pipeline.patchmatch import make_view_tensors, run_stage
+    from pipeline.types import StageProblem
+
+    feats = {}
+    cpu0 = time.process_time()
+    t0 = time.perf_counter()
+    if opts.scorer == "learned":
         with torch.no_grad():
             for v, im in imgs.items():
                 x = torch.from_numpy(im).permute(2, 0, 1).float()[None] / 255
@@ -97,11 +116,7 @@ def _child(cfg: dict) -> dict:
         stage_s.append(time.perf_counter() - ts)
     total = time.perf_counter() - t0
     cpu = time.process_time() - cpu0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return {
-        "seconds_per_view": total, "cpu_seconds_per_view": cpu, "feature_seconds": t_feat, "stage_seconds": stage_s,
-        "peak_rss_mib": rss, "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads(),
-    }
+    return {"seconds_per_view": total, "cpu_seconds_per_view": cpu, "feature_seconds": t_feat, "stage_seconds": stage_s}
 
 
 def main(argv=None) -> int:
@@ -112,6 +127,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gc", default="on,off")
     ap.add_argument("--kernel", default="auto")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=1, help="timed runs per configuration (fastest reported)")
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
     ap.add_argument("--child", default="", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -123,14 +139,15 @@ def main(argv=None) -> int:
         k, v = kv.split("=", 1)
         overrides[k] = json.loads(v)
     rows = []
-    print(f"{'scene':<9} {'scorer':<8} {'gc':<4} {'k':>2} {'kernel':<6} {'s/view':>8} {'cpu s':>7} {'peak MiB':>9} stages [s]", flush=True)
+    print(f"{'scene':<9} {'scorer':<8} {'gc':<4} {'k':>2} {'kernel':<6} {'s/view':>8} {'med s':>7} {'cpu s':>7} "
+          f"{'feat s':>6} {'peak MiB':>9} stages [s]", flush=True)
     for scene in args.scenes.split(","):
         for scorer in args.scorers.split(","):
             for gc in args.gc.split(","):
                 for k in [int(x) for x in args.k.split(",")]:
                     for kernel in args.kernel.split(","):
                         cfg = dict(scene=scene, scorer=scorer, gc=gc == "on", k=k, kernel=kernel,
-                                   threads=args.threads, overrides=overrides)
+                                   threads=args.threads, repeats=args.repeats, overrides=overrides)
                         p = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)],
                                            capture_output=True, text=True)
                         line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -141,7 +158,9 @@ def main(argv=None) -> int:
                         r = json.loads(line[0][7:])
                         rows.append({**cfg, **r})
                         print(f"{scene:<9} {scorer:<8} {gc:<4} {k:>2} {kernel:<6} {r['seconds_per_view']:8.2f} "
-                              f"{r['cpu_seconds_per_view']:7.2f} {r['peak_rss_mib']:9.0f} " + " ".join(f"{s:.2f}" for s in r["stage_seconds"]), flush=True)
+                              f"{r['median_seconds_per_view']:7.2f} {r['cpu_seconds_per_view']:7.2f} "
+                              f"{r['feature_seconds']:6.2f} {r['peak_rss_mib']:9.0f} "
+                              + " ".join(f"{s:.2f}" for s in r["stage_seconds"]), flush=True)
     print(f"anchor: PatchmatchNet {ANCHOR['seconds_per_view']} s/view, {ANCHOR['peak_rss_mib']} MiB at 540x360, 4 sources")
     return 0
 

@@ -5,7 +5,11 @@ fused_kernel 'off': the plain `pipeline.scoring` functions; 'on': the kernels of
 `pipeline/kernels/`, C++/OpenMP on cpu, Triton on cuda), `full` calls, on random plane-sweep problems:
 270x180 with S=4 sources, N=16 candidates, Q=9 supporting pixels (dilation 3), C=16 channels,
 G=4 groups (the finest stage of a 540x360 job), and 800x600 (N=4 by default so the plain path
-finishes in minutes on 2 cores). Every (size, primitive, implementation) runs in its own
+finishes in minutes on 2 cores). --k K < 8 scores adaptive-sampling supports instead (the centre
+and K drawn of the 8 others, `scoring.adaptive_support_slots`, as the engine draws them at
+adaptive_sampling_k=K): the scorers get them compact and pass them on as their
+implementation takes them (fused CPU: the slots, so only the drawn samples are warped; plain:
+dense weights with zeros). Every (size, primitive, implementation) runs in its own
 subprocess: one warm-up call, then `--repeats` timed calls (median and min wall time, median
 process CPU time, which a busy shared machine disturbs less than wall time); peak memory is
 the rise of the peak RSS (/proc/self/status VmHWM) over the RSS before the first call (inputs
@@ -13,7 +17,8 @@ excluded), or the CUDA allocator's peak over its level before the first call. Pr
 and the plain / fused ratios. It is a benchmark, not a test.
 
 Usage: .venv/bin/python benchmarks/kernel_speed.py [--sizes 270x180,800x600] [--kinds corr,ncc]
-       [--repeats 3] [--threads N] [--device cpu|cuda] [--n-large 4]
+       [--repeats 3] [--threads N] [--device cpu|cuda] [--n-large 4] [--k 8]
+       [--impls fused,plain]
 """
 from __future__ import annotations
 
@@ -89,6 +94,12 @@ def child(cfg: dict) -> dict:
         cfg["H"], cfg["W"], cfg["S"], cfg["N"], cfg["C"], cfg["G"], cfg["dilation"], dev
     )
     kind, inputs = ("correlation", corr_in) if cfg["kind"] == "corr" else ("ncc", ncc_in)
+    if int(cfg.get("k", 8)) < 8:
+        from pipeline.scorers import Support
+        from pipeline.scoring import adaptive_support_slots
+
+        slots, kept = adaptive_support_slots(support.weights, int(cfg["k"]), torch.Generator().manual_seed(1))
+        support = Support(support.offsets, kept, slots=slots)
     load_s = None
     t0 = time.perf_counter()
     try:
@@ -163,6 +174,8 @@ def main(argv=None) -> int:
     ap.add_argument("--G", type=int, default=4)
     ap.add_argument("--dilation", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--impls", default="fused,plain", help="implementations to time (fused, plain)")
+    ap.add_argument("--k", type=int, default=8, help="adaptive sampling: centre + k of the 8 other supports")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per subprocess")
@@ -179,7 +192,7 @@ def main(argv=None) -> int:
 
     rows = []
     print(f"# kernel_speed: device={a.device} S={a.S} C={a.C} G={a.G} Q=9 (dilation {a.dilation}) "
-          f"threads={a.threads or 'default'} repeats={a.repeats} cpus={os.cpu_count()}")
+          f"k={a.k} threads={a.threads or 'default'} repeats={a.repeats} cpus={os.cpu_count()}")
     hdr = (f"{'size':>9} {'kind':>4} {'N':>3} {'impl':>5} {'median s':>9} {'min s':>9} {'cpu s':>9} "
            f"{'warm-up s':>9} {'peak+ MiB':>9}")
     print(hdr)
@@ -188,9 +201,9 @@ def main(argv=None) -> int:
         N = a.N if W * H < 400_000 else a.n_large
         for kind in a.kinds.split(","):
             res = {}
-            for impl in ("fused", "plain"):
+            for impl in a.impls.split(","):
                 cfg = dict(H=H, W=W, S=a.S, N=N, C=a.C, G=a.G, dilation=a.dilation, kind=kind, impl=impl,
-                           repeats=a.repeats, threads=a.threads, device=a.device)
+                           repeats=a.repeats, threads=a.threads, device=a.device, k=a.k)
                 r = run_child(cfg, a.timeout)
                 res[impl] = r
                 rows.append({**cfg, **r})
@@ -201,7 +214,7 @@ def main(argv=None) -> int:
                 cpu_s = r["cpu_s"] if r.get("cpu_s") is not None else float("nan")
                 print(f"{size:>9} {kind:>4} {N:>3} {impl:>5} {r['median_s']:9.3f} {r['min_s']:9.3f} {cpu_s:9.3f} "
                       f"{r['warmup_s']:9.3f} {mem:9.1f}", flush=True)
-            if all("error" not in res[i] for i in res):
+            if set(res) == {"fused", "plain"} and all("error" not in res[i] for i in res):
                 p, f = res["plain"], res["fused"]
                 key = "cuda_peak_extra_mib" if "cuda_peak_extra_mib" in p else "peak_extra_mib"
                 mem_ratio = p[key] / max(f[key], 0.1)
