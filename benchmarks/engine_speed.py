@@ -82,6 +82,7 @@ def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
 
     from depth_quality import depth_range
 
+    from pipeline.camera import nearest_network_scale
     from pipeline.patchmatch import make_view_tensors, run_stage
     from pipeline.types import StageProblem
 
@@ -99,7 +100,7 @@ def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
     prev = None
     stage_s = []
     for stage, scale in enumerate(opts.scales):
-        si = stage if opts.scorer == "learned" else None
+        si = nearest_network_scale(scale) if opts.scorer == "learned" else None  # as reconstruct_views
 
         def vt(v):
             f = c = None
