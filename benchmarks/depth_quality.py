@@ -13,7 +13,8 @@ issue-11 ablations on top of ncc+gc (ncc+gc+checker: adaptive checkerboard propa
 separate refinement; ncc+gc+joint: joint view selection; ncc+gc+prior: planar prior;
 ncc+gc+bilateral: bilateral plane upsampling; ncc+gc+full: a final 1-iteration stage at the
 working resolution), full (preset `full`), default (PatchMatchOptions() as is: since issue 11 the
-`full` engine with a 'local' last stage), learned, learned+gc (paper engine). Every config but
+`full` engine with a 'local' last stage and joint view selection), default-joint (its view
+selection per plane instead), learned, learned+gc (paper engine). Every config but
 full and default pins the paper's engine (PAPER), whatever PatchMatchOptions' defaults are.
 Timing: wall s/view and process CPU s/view (all threads), the latter steadier on a shared machine.
 
@@ -167,6 +168,8 @@ CONFIGS = {
                  upsampling="bilateral", last_stage_search="full"),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)
     "default": dict(),
+    # ablation: the default engine with the per-plane view selection instead of ACMH's joint one
+    "default-joint": dict(view_selection="current"),
     "learned": dict(PAPER, scorer="learned", geometric_consistency=False),
     "learned+gc": dict(PAPER, scorer="learned", geometric_consistency=True),
 }

@@ -131,11 +131,12 @@ class PatchMatchOptions(FrozenModel):
         "candidates instead of 15-17, about half the cost of a full-resolution last stage).",
     )
     view_selection: Literal["current", "joint"] = Field(
-        "current",
-        description="Pixelwise view selection (ncc scorer): 'current' (the k sources that match the "
-        "current plane best) or 'joint' (ACMH multi-hypothesis: a source's weight comes from its "
-        "costs over the current and all propagated planes, counting good and bad matches, with the "
-        "previous iteration's selected sources as a prior).",
+        "joint",
+        description="Pixelwise view selection of the ncc scorer: 'current' (the k sources that match "
+        "the current plane best) or 'joint' (default; ACMH multi-hypothesis: a source's weight comes "
+        "from its costs over the current and all propagated planes, counting good and bad matches, "
+        "with the previous iteration's selected sources as a prior). The learned scorer ignores it: "
+        "it always selects with its view network.",
     )
     upsampling: Literal["nearest", "bilateral"] = Field(
         "bilateral",
@@ -185,9 +186,6 @@ class PatchMatchOptions(FrozenModel):
                 raise ValueError(f"scales entries must be in (0, 1], got {s}")
         if list(self.scales) != sorted(self.scales):
             raise ValueError("scales must increase from coarse to fine")
-        if self.view_selection == "joint" and self.scorer != "ncc":
-            raise ValueError("view_selection 'joint' needs scorer 'ncc' (the learned scorer has its "
-                             "own view-selection network)")
         for n in self.iterations_per_scale:
             if not (1 <= n <= 64):
                 raise ValueError(f"iterations_per_scale entries must be in [1, 64], got {n}")

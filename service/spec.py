@@ -422,9 +422,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 8/3/1/1 iterations, ACMH-style adaptive checkerboard propagation, separate random
     # refinement and joint bilateral plane upsampling between stages, and a full candidate search
     # at the last stage. Since the default engine became this with a 'local' last stage (8
-    # candidates instead of 15), `full` differs from the default only there: on the 9
-    # hololens_000_dev frames 39.7 / 60.5 % within 5 / 10 cm against 39.7 / 60.5 for the
-    # default, at 1.68 against 1.19 s/view (docs/results.md).
+    # candidates instead of 15) and joint view selection, `full` differs from the default only
+    # in the last stage's search: with per-plane view selection, on the 9 hololens_000_dev frames
+    # 39.7 / 60.5 % within 5 / 10 cm either way, at 1.68 against 1.19 s/view (docs/results.md).
     "full": {
         "patchmatch": {
             "scales": (0.125, 0.25, 0.5, 1.0),

@@ -154,8 +154,19 @@ def test_joint_view_selection_drops_a_bad_source_and_uses_the_prior(scene, devic
     pho[:] = 1.9 * smax / 2
     c = joint_view_selection(ctx, pho, 0, fb)
     assert torch.equal(c.visibility, fb.visibility) and torch.equal(c.selected, fb.selected)
-    with pytest.raises(ValueError, match="joint"):
-        PatchMatchOptions(scorer="learned", view_selection="joint")
+
+
+def test_learned_scorer_ignores_joint_view_selection(scene, device):
+    """'joint' is the default view selection; the learned scorer keeps its view network, so the
+    same learned stage gives the same maps with either setting."""
+    from .test_patchmatch import TinyModel, _feature_problem
+
+    model = TinyModel().to(device)
+    base = dict(scorer="learned", scales=(1.0,), iterations_per_scale=(2,), num_selected_views=2, fused_kernel="off")
+    assert PatchMatchOptions(**base).view_selection == "joint"
+    a = run_stage(PatchMatchOptions(**base), _feature_problem(scene, device), model=model)
+    b = run_stage(PatchMatchOptions(**base, view_selection="current"), _feature_problem(scene, device), model=model)
+    assert torch.equal(a.depth, b.depth) and torch.equal(a.visibility, b.visibility)
 
 
 def test_joint_view_selection_recovers_the_plane(device):
