@@ -170,6 +170,30 @@ def test_paper_preset_runs_on_a_reduced_copy(scene_dir, tmp_path, shared_ray):
     assert Path(summary.ply).is_file()
 
 
+def test_learned_scorer_runs_the_default_four_stage_engine(scene_dir, tmp_path, shared_ray):
+    """`scorer: learned` alone gets the default engine (a last stage at the working size, whose
+    features come from the network's finest 1/2 scale, checkerboard propagation, local last stage):
+    the job finishes every stage and fuses at the working size."""
+    spec = spec_from_dict({
+        "name": "tiny-learned-default",
+        "scene": {"type": "colmap", "path": str(scene_dir)},
+        "num_source_views": 2,
+        "max_image_size_px": 64,
+        "patchmatch": {"scorer": "learned", "iterations_per_scale": [1, 1, 1, 1], "fused_kernel": "off"},
+        "fusion": {"min_consistent_views": 1},
+        "output": {"store": str(tmp_path / "learned4.zarr")},
+        "compute": {"mode": "local", "num_cpus": 2},
+    }, source="<test>")
+    assert spec.patchmatch.scales[-1] == 1.0 and spec.patchmatch.last_stage_search == "local"
+    summary = run_job(spec, progress=False)
+    assert summary.state == "done" and summary.computed["stage3"] == N
+    store = JobStore.open(spec.output.store)
+    maps = store.read_maps(3, 0)
+    assert tuple(maps.depth.shape) == tuple(int(x) for x in store.read_scene(with_points=False).sizes[0])
+    assert bool((maps.depth > 0).all())
+    assert Path(summary.ply).is_file()
+
+
 def test_select_device_follows_spec_and_cuda(scene_dir, tmp_path, monkeypatch):
     local = tiny_spec(scene_dir, tmp_path / "a.zarr")
     cpu_cluster = tiny_spec(scene_dir, tmp_path / "b.zarr",
