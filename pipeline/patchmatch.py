@@ -200,17 +200,21 @@ class StageContext:
     _mask_proj: tuple[Tensor, Tensor] | None = field(default=None, repr=False)
 
     def propagation_tables(self) -> tuple[Tensor, Tensor]:
-        """(index (P, H*W) int64 flat source pixel of each PROPAGATION_OFFSETS neighbour, border
-        replicated; rays (P, 3, H, W) of those neighbours), built once per stage."""
+        """(index (P, H*W) int64 flat source pixel of each propagated neighbour, border
+        replicated; rays (P, 3, H, W) of those neighbours), built once per stage: the
+        PROPAGATION_OFFSETS, or at a 'local' last stage only its LOCAL_PROPAGATION ones."""
         if self._propagation is None:
+            offsets = PROPAGATION_OFFSETS
+            if is_local_stage(self.options, self.stage):
+                offsets = [PROPAGATION_OFFSETS[i] for i in LOCAL_PROPAGATION]
             dev = self.rays.device
             v = torch.arange(self.H, device=dev)[:, None]
             u = torch.arange(self.W, device=dev)[None, :]
             index = torch.stack([
                 ((v + dy).clamp(0, self.H - 1) * self.W + (u + dx).clamp(0, self.W - 1)).reshape(-1)
-                for dx, dy in PROPAGATION_OFFSETS
+                for dx, dy in offsets
             ])
-            rays = self.rays.reshape(3, -1)[:, index].reshape(3, len(PROPAGATION_OFFSETS), self.H, self.W)
+            rays = self.rays.reshape(3, -1)[:, index].reshape(3, len(offsets), self.H, self.W)
             self._propagation = (index, rays.transpose(0, 1).contiguous())
         return self._propagation
 
@@ -471,8 +475,6 @@ def propose_candidates(
         rays_nb = rays.reshape(3, -1)[:, index].reshape(3, index.shape[0], ctx.H, ctx.W).transpose(0, 1)
     else:
         index, rays_nb = ctx.propagation_tables()
-        if local:
-            index, rays_nb = index[list(LOCAL_PROPAGATION)], rays_nb[list(LOCAL_PROPAGATION)]
     P = index.shape[0]
     d_nb = depth.reshape(-1)[index].reshape(P, ctx.H, ctx.W)
     n_nb = normal.reshape(3, -1)[:, index].reshape(3, P, ctx.H, ctx.W).transpose(0, 1)
