@@ -141,10 +141,12 @@ def build_meta(frames, names, K, T, sparse, size, num_src=4):
 
 
 #: the paper's engine (stages 1/8, 1/4, 1/2 with 8/3/3 iterations, fixed propagation, paired
-#: refinement, nearest upsampling): the base of the ncc ablations and the learned rows, pinned so
-#: that they stay comparable when PatchMatchOptions' defaults change
+#: refinement, per-plane view selection, nearest upsampling, no planar prior, the same search at
+#: every stage): the base of the ncc ablations and the learned rows, pinned so that they stay
+#: comparable when PatchMatchOptions' defaults change
 PAPER = dict(scales=(0.125, 0.25, 0.5), iterations_per_scale=(8, 3, 3), propagation="fixed",
-             refinement="paired", upsampling="nearest", last_stage_search="full")
+             refinement="paired", view_selection="current", upsampling="nearest", planar_prior=False,
+             last_stage_search="full")
 
 CONFIGS = {
     "ncc": dict(PAPER, scorer="ncc", geometric_consistency=False),
