@@ -86,6 +86,19 @@ def best_sources(idsets: list[set], view: int, num: int) -> list[int]:
     return [j for c, j in sorted(counts, reverse=True)[:num]]
 
 
+def load_images(meta: SceneMeta, views) -> list[np.ndarray | None]:
+    """RGB uint8 images of `views` and of their sources, indexed like meta.names (None elsewhere)."""
+    images: list[np.ndarray | None] = [None] * len(meta.names)
+    for v in set(views) | {j for v in views for j in meta.sources(v)}:
+        images[v] = cv2.cvtColor(cv2.imread(str(SCENE / "images" / meta.names[v])), cv2.COLOR_BGR2RGB)
+    return images
+
+
+def sensor_depth(name: str) -> np.ndarray:
+    """Sensor depth (H, W) float64 metres of image `name` (depth_gt/, uint16 mm; 0 = invalid)."""
+    return cv2.imread(str(SCENE / "depth_gt" / name), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0
+
+
 def depth_range(z: np.ndarray) -> tuple[float, float]:
     lo, hi = np.percentile(z, [1, 99])
     return float(lo * 0.75), float(hi * 1.25)
@@ -195,10 +208,8 @@ def main(argv=None) -> int:
     frames = [int(f) for f in args.frames.split(",")]
     names, K, T, sparse, size = read_colmap(SCENE)
     meta, refs, needed = build_meta(frames, names, K, T, sparse, size)
-    images = [None] * len(names)
-    for v in set(needed) | {j for v in needed for j in meta.sources(v)}:
-        images[v] = cv2.cvtColor(cv2.imread(str(SCENE / "images" / names[v])), cv2.COLOR_BGR2RGB)
-    gts = {r: cv2.imread(str(SCENE / "depth_gt" / names[r]), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0 for r in refs}
+    images = load_images(meta, needed)
+    gts = {r: sensor_depth(names[r]) for r in refs}
     overrides = {}
     for kv in args.set:
         k, v = kv.split("=", 1)

@@ -43,21 +43,17 @@ def within(err: np.ndarray) -> list[float]:
     return [float(np.mean(err <= t)) if err.size else float("nan") for t in THRESHOLDS]
 
 
-def sensor_depth(name: str) -> np.ndarray:
-    return cv2.imread(str(dq.SCENE / "depth_gt" / name), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0
-
-
 def cross_frame(names, K, T, ref: int, srcs: list[int]) -> np.ndarray:
     """|z moved into each source - that source's sensor z| over the pixels of `ref` that land on
     a valid sensor pixel of the source (all sources concatenated)."""
-    g = sensor_depth(names[ref])
+    g = dq.sensor_depth(names[ref])
     H, W = g.shape
     v, u = np.nonzero(g > 0)
     X = np.linalg.inv(K[ref]) @ np.stack([u, v, np.ones_like(u)]).astype(np.float64) * g[v, u]
     Xw = np.linalg.inv(T[ref]) @ np.vstack([X, np.ones(X.shape[1])])
     errs = []
     for s in srcs:
-        gs = sensor_depth(names[s])
+        gs = dq.sensor_depth(names[s])
         Xs = (T[s] @ Xw)[:3]
         p = K[s] @ Xs
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -90,17 +86,16 @@ def sparse_samples(rec, name: str, gt: np.ndarray):
     return uv[ok, 0], uv[ok, 1], z[ok]
 
 
-def run_config(name: str, frames: list[int]) -> dict[int, np.ndarray]:
+def run_config(name: str, frames: list[int], colmap: tuple) -> dict[int, np.ndarray]:
+    """Depth (H, W) per evaluation frame of depth_quality config `name`, nearest-resized to the
+    image size; colmap: `depth_quality.read_colmap`'s result."""
     from pipeline.options import PatchMatchOptions
     from pipeline.patchmatch import reconstruct_views
 
-    names, K, T, sparse, size = dq.read_colmap(dq.SCENE)
-    meta, refs, needed = dq.build_meta(frames, names, K, T, sparse, size)
-    images = [None] * len(names)
-    for v in set(needed) | {j for v in needed for j in meta.sources(v)}:
-        images[v] = cv2.cvtColor(cv2.imread(str(dq.SCENE / "images" / names[v])), cv2.COLOR_BGR2RGB)
+    meta, refs, needed = dq.build_meta(frames, *colmap)
+    images = dq.load_images(meta, needed)
     maps = reconstruct_views(PatchMatchOptions(**dq.CONFIGS[name]), meta, images, views=needed)
-    H, W = size
+    H, W = colmap[-1]
     return {r: cv2.resize(maps[r].depth.numpy().astype(np.float32), (W, H), interpolation=cv2.INTER_NEAREST)
             for r in refs}
 
@@ -115,10 +110,11 @@ def main(argv=None) -> int:
     import pycolmap
 
     frames = [int(f) for f in args.frames.split(",")]
-    names, K, T, _, _ = dq.read_colmap(dq.SCENE)
+    colmap = dq.read_colmap(dq.SCENE)
+    names, K, T = colmap[:3]
     index = {n: i for i, n in enumerate(names)}
     rec = pycolmap.Reconstruction(str(dq.SCENE / "sparse"))
-    preds = run_config(args.config, frames) if args.config else {}
+    preds = run_config(args.config, frames, colmap) if args.config else {}
     if args.save and preds:
         np.savez(f"/tmp/gt_ceiling_{args.config}.npz", **{str(k): v for k, v in preds.items()})
     rows, acc = {}, {"cross": [], "sparse": [], "pred_sparse": [], "pred_gt": [], "pred_all": []}
@@ -127,7 +123,7 @@ def main(argv=None) -> int:
     for f in frames:
         ref = index[f"{f:05d}.png"]
         srcs = [index[f"{f + d:05d}.png"] for d in (-1, -2, -3, 1)]
-        gt = sensor_depth(names[ref])
+        gt = dq.sensor_depth(names[ref])
         e_cross = cross_frame(names, K, T, ref, srcs)
         u, v, z = sparse_samples(rec, names[ref], gt)
         e_sp = np.abs(z - gt[v, u])
