@@ -88,6 +88,12 @@ class PretrainOptions(FrozenModel):
     weight_coplanarity: float = Field(1.0, ge=0, description="Weight of the coplanarity MSE.")
     coplanarity_rel_tol: float = Field(0.01, gt=0, le=1, description="Relative tolerance of coplanarity targets.")
     learning_rate: float = Field(1e-3, gt=0, le=1, description="Adam learning rate.")
+    source_gradients: bool = Field(
+        False, description="Backpropagate through the sources' features as well. Off (default): the "
+        "sources' features are a stop-gradient target and the shared feature network learns through "
+        "the reference crop only, which makes a 288x384 step with 4 whole 360x540 sources about 2x "
+        "faster on CPU (benchmarks/pretrain_speed.py)."
+    )
     grad_clip: float = Field(1.0, gt=0, description="Gradient norm clip.")
     seed: int = Field(0, ge=0, description="Seed of pixel draws and simulated states.")
 
@@ -344,7 +350,8 @@ def pretrain_loss(model: PatchflowModel, sample: PretrainSample, o: PretrainOpti
     h0, w0 = sample.ref_image.shape[-2:]
     S, _, Hs, Ws = sample.src_images.shape
     feats_r, cops = _features(model, sample.ref_image[None], True)
-    feats_s, _ = _features(model, sample.src_images, False)
+    with torch.set_grad_enabled(o.source_gradients and torch.is_grad_enabled()):
+        feats_s, _ = _features(model, sample.src_images, False)
     src_T_ref = torch.stack([
         torch.as_tensor(relative_pose(sample.src_T_world[i].double().cpu().numpy(),
                                       sample.ref_T_world.double().cpu().numpy()), dtype=torch.float32)

@@ -62,6 +62,7 @@ class TrainConfig(FrozenModel):
     pretrain_lr: float = Field(1e-3, description="Pre-training Adam learning rate.")
     pretrain_sources: int = Field(4, description="Source views per pre-training sample.")
     pretrain_pixels: int = Field(512, description="Ground-truth pixels drawn per scale.")
+    pretrain_source_gradients: bool = Field(False, description="Backpropagate through the sources' features too.")
     pretrain_val_every: int = Field(100, description="Pre-training steps between validations.")
     pretrain_val: tuple[str, ...] | None = Field(None, description="Held-out pre-training validation sources.")
 
@@ -396,7 +397,8 @@ def pretrain(cfg: TrainConfig, device) -> Path | None:
 
         try:
             po = PretrainOptions(crop_height=ch, crop_width=cw, learning_rate=cfg.pretrain_lr,
-                                 pixels_per_scale=cfg.pretrain_pixels, seed=cfg.seed)
+                                 pixels_per_scale=cfg.pretrain_pixels, seed=cfg.seed,
+                                 source_gradients=cfg.pretrain_source_gradients)
         except ValueError as e:
             raise PatchflowInputError(f"invalid pre-training option: {e}", field="pretrain options") from None
         torch.manual_seed(po.seed)

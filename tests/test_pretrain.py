@@ -3,6 +3,8 @@ evaluation-frame exclusion, the sensor-to-SfM depth scale, the pixel-list correl
 pre-training step."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -116,6 +118,35 @@ def test_pretrain_steps_lower_the_loss_on_a_fixed_sample():
     g.manual_seed(1)
     after, _ = pretrain_loss(model, crop, po, g)
     assert float(after) < float(before)
+
+
+def test_source_gradients_option_only_changes_the_backward_pass():
+    """Off (default), the sources' features are a stop-gradient target: the same loss, no
+    gradient through the source images, but the shared feature network still gets one (through
+    the reference); on, the gradient also flows through the sources."""
+    o = TrainOptions(height=64, width=80, num_sources=3)
+    smp = from_train_sample(SyntheticTrainingData(o, [0]).sample(0))
+    crop = random_crop(smp, 48, 64, np.random.default_rng(0))
+    torch.manual_seed(0)
+    model = PatchflowModel()
+    out = {}
+    for flag in (False, True):
+        po = PretrainOptions(crop_height=48, crop_width=64, pixels_per_scale=128, source_gradients=flag)
+        src = crop.src_images.clone().requires_grad_(True)
+        ref = crop.ref_image.clone().requires_grad_(True)
+        sample = dataclasses.replace(crop, src_images=src, ref_image=ref)
+        model.zero_grad(set_to_none=True)
+        g = torch.Generator()
+        g.manual_seed(3)
+        loss, _ = pretrain_loss(model, sample, po, g)
+        loss.backward()
+        feat_grad = sum(float(p.grad.abs().sum()) for p in model.features.parameters() if p.grad is not None)
+        out[flag] = (float(loss), src.grad, float(ref.grad.abs().sum()), feat_grad)
+    assert out[False][0] == pytest.approx(out[True][0], rel=1e-6)
+    assert out[False][1] is None
+    assert out[True][1] is not None and float(out[True][1].abs().sum()) > 0
+    assert out[False][2] > 0 and out[False][3] > 0
+    assert out[True][3] != pytest.approx(out[False][3], rel=1e-3)
 
 
 def test_train_command_pretrains_resumes_then_reinforces(tmp_path):

@@ -84,6 +84,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pretrain-lr", type=float, default=1e-3, help="pre-training Adam learning rate")
     parser.add_argument("--pretrain-sources", type=int, default=4, help="source views per pre-training sample (default 4)")
     parser.add_argument("--pretrain-pixels", type=int, default=512, help="ground-truth pixels drawn per scale")
+    parser.add_argument("--pretrain-source-gradients", action=argparse.BooleanOptionalAction, default=False,
+                        help="backpropagate through the sources' features too (about 2x slower per step on "
+                        "CPU; default off: the sources' features are a stop-gradient target)")
     parser.add_argument("--pretrain-val-every", type=int, default=100, help="pre-training steps between validations")
     parser.add_argument("--pretrain-val", action="append", default=None, metavar="KIND[:PATH]",
                         help="held-out pre-training validation source (same syntax; default: synthetic "
