@@ -118,21 +118,41 @@ def metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
     return out
 
 
-def build_meta(frames, names, K, T, sparse, size, num_src=4):
+def job_sources(scene: Path, names, num_src: int = 4) -> dict[int, list[int]]:
+    """Per view (index into `names`) the sources `patchflow run` picks for this scene: the job
+    reader's view selection (`service.scenes.read_scene`, shared sparse points with the
+    triangulation-angle check) with `num_source_views: num_src`."""
+    from service.scenes import read_scene
+    from service.spec import spec_from_dict
+
+    spec = spec_from_dict({"name": "depth-quality", "scene": {"type": "colmap", "path": str(scene)},
+                           "num_source_views": num_src, "output": {"store": "unused.zarr"}})
+    meta = read_scene(spec).meta
     index = {n: i for i, n in enumerate(names)}
-    views: list[int] = []
+    return {index[meta.names[v]]: [index[meta.names[j]] for j in meta.sources(v)] for v in range(len(meta.names))}
+
+
+def build_meta(frames, names, K, T, sparse, size, num_src=4, sources: dict[int, list[int]] | None = None):
+    """SceneMeta of `frames` and their sources: by default the 3 previous frames and the next one
+    (every reconstructed view uses the same pattern); `sources` (per view index, e.g.
+    `job_sources`) replaces the pattern."""
+    index = {n: i for i, n in enumerate(names)}
     pairs = {}
+
+    def pick(v: int) -> list[int]:
+        if sources is not None:
+            return list(sources[v])[:num_src]
+        num = int(names[v][:5])
+        return [index[f"{num + d:05d}.png"] for d in (-1, -2, -3, 1) if f"{num + d:05d}.png" in index][:num_src]
+
     for f in frames:
         ref = index[f"{f:05d}.png"]
-        srcs = [index[f"{f + d:05d}.png"] for d in (-1, -2, -3, 1)][:num_src]
-        pairs[ref] = srcs
-    # reconstruct refs and their sources (so geometric consistency has the sources' maps); every
-    # reconstructed view uses the same 3-previous + 1-next pattern
+        pairs[ref] = pick(ref)
+    # reconstruct refs and their sources (so geometric consistency has the sources' maps)
     needed = sorted({v for r, s in pairs.items() for v in [r, *s]})
     for v in needed:
         if v not in pairs:
-            num = int(names[v][:5])
-            pairs[v] = [index[f"{num + d:05d}.png"] for d in (-1, -2, -3, 1) if f"{num + d:05d}.png" in index][:num_src]
+            pairs[v] = pick(v)
     N = len(names)
     S = max(len(s) for s in pairs.values())
     pair_arr = -np.ones((N, S), dtype=np.int64)
@@ -187,6 +207,9 @@ CONFIGS = {
     "default-joint": dict(view_selection="current"),
     "learned": dict(PAPER, scorer="learned", geometric_consistency=False),
     "learned+gc": dict(PAPER, scorer="learned", geometric_consistency=True),
+    # the learned scorer on the default engine (4 stages, checkerboard propagation, bilateral
+    # upsampling, local last stage; the learned scorer keeps its own view scorer)
+    "learned-default": dict(scorer="learned"),
 }
 
 
@@ -194,6 +217,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--configs", default="ncc,ncc+gc,ncc+gc+refine,learned,learned+gc")
     ap.add_argument("--frames", default=",".join(str(f) for f in FRAMES))
+    ap.add_argument("--sources", choices=["fixed", "job"], default="fixed",
+                    help="sources of every view: 'fixed' (the 3 previous frames and the next one, the "
+                    "protocol of the figures in docs/) or 'job' (the ones `patchflow run` selects)")
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave)")
     ap.add_argument("--weights", default="",
@@ -207,7 +233,8 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     frames = [int(f) for f in args.frames.split(",")]
     names, K, T, sparse, size = read_colmap(SCENE)
-    meta, refs, needed = build_meta(frames, names, K, T, sparse, size)
+    sources = job_sources(SCENE, names) if args.sources == "job" else None
+    meta, refs, needed = build_meta(frames, names, K, T, sparse, size, sources=sources)
     images = load_images(meta, needed)
     gts = {r: sensor_depth(names[r]) for r in refs}
     overrides = {}

@@ -2,6 +2,8 @@
 REINFORCE step (`pipeline/train.py`) on the same 288x384 synthetic sample, same machine, same
 threads, interleaved so that machine load affects both alike.
 
+The pre-training step runs twice: as `patchflow train` does by default (the sources' features
+a stop-gradient target) and with `--pretrain-source-gradients`.
 Prints seconds per step (median of --repeats after one warm-up each), samples/s and the ratio.
 Usage: .venv/bin/python benchmarks/pretrain_speed.py [--height 288 --width 384] [--sources 6]
        [--pretrain-sources 4] [--repeats 3] [--threads 1] [--device cpu]
@@ -46,7 +48,10 @@ def main(argv=None) -> int:
     m_rl, m_pt = PatchflowModel().to(dev), PatchflowModel().to(dev)
     opt_rl, opt_pt = make_optimizer(m_rl, o), make_optimizer(m_pt, o)
     po = PretrainOptions(pixels_per_scale=args.pixels)
-    t_rl, t_pt = [], []
+    po_src = po.model_copy(update={"source_gradients": True})
+    m_src = PatchflowModel().to(dev)
+    opt_src = make_optimizer(m_src, o)
+    t_rl, t_pt, t_src = [], [], []
 
     def sync():
         if dev.type == "cuda":
@@ -61,16 +66,22 @@ def main(argv=None) -> int:
         pretrain_step(m_pt, opt_pt, ps_small, po, i)
         sync()
         t2 = time.perf_counter()
+        pretrain_step(m_src, opt_src, ps_small, po_src, i)
+        sync()
+        t3 = time.perf_counter()
         if i > 0:
             t_rl.append(t1 - t0)
             t_pt.append(t2 - t1)
-    rl, pt = float(np.median(t_rl)), float(np.median(t_pt))
+            t_src.append(t3 - t2)
+    rl, pt, ps_ = float(np.median(t_rl)), float(np.median(t_pt)), float(np.median(t_src))
     print(f"{args.height}x{args.width}, {args.threads} thread(s), device {args.device}")
     print(f"REINFORCE step (1 ref + {args.sources} sources, iterations {o.iterations}): {rl:.2f} s/step "
           f"({1 / rl:.3f} samples/s)  runs: {', '.join(f'{x:.2f}' for x in t_rl)}")
     print(f"pre-training step (1 ref + {args.pretrain_sources} sources, {args.pixels} px/scale): {pt:.2f} s/step "
           f"({1 / pt:.3f} samples/s)  runs: {', '.join(f'{x:.2f}' for x in t_pt)}")
-    print(f"speed-up: {rl / pt:.1f}x")
+    print(f"  the same with gradients through the sources (--pretrain-source-gradients): {ps_:.2f} s/step "
+          f"({1 / ps_:.3f} samples/s)  runs: {', '.join(f'{x:.2f}' for x in t_src)}")
+    print(f"speed-up: {rl / pt:.1f}x (with source gradients {rl / ps_:.1f}x)")
     return 0
 
 
