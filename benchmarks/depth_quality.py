@@ -12,10 +12,13 @@ Configs: ncc, ncc+gc (paper stages 1/8, 1/4, 1/2 with 8/3/3 iterations), ncc+gc+
 issue-11 ablations on top of ncc+gc (ncc+gc+checker: adaptive checkerboard propagation and
 separate refinement; ncc+gc+joint: joint view selection; ncc+gc+prior: planar prior;
 ncc+gc+bilateral: bilateral plane upsampling; ncc+gc+full: a final 1-iteration stage at the
-working resolution), full (preset `full`), default (PatchMatchOptions() as is: since issue 11 the
-`full` engine with a 'local' last stage and joint view selection), default-joint (its view
-selection per plane instead), learned, learned+gc (paper engine). Every config but
-full and default pins the paper's engine (PAPER), whatever PatchMatchOptions' defaults are.
+working resolution), default (PatchMatchOptions() as is: since issue 11 stages 1/8 to 1 with
+checkerboard propagation, bilateral upsampling, a 'local' last stage and joint view selection),
+default-joint (its view selection per plane instead), default-fullsearch (its last stage
+searched in full), full (preset `full`: the default plus a second local stage at the working
+resolution), learned, learned+gc (paper engine), learned-default (the learned scorer on the
+default engine). Every config but full and the default ones pins the paper's engine (PAPER),
+whatever PatchMatchOptions' defaults are.
 Timing: wall s/view and process CPU s/view (all threads), the latter steadier on a shared machine.
 
 Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc]
@@ -197,10 +200,13 @@ CONFIGS = {
     # a final stage at the working resolution
     "ncc+gc+full": dict(PAPER, scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
                         iterations_per_scale=(8, 3, 3, 1)),
-    # the engine settings of preset `full` (service/spec.py)
-    "full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
-                 iterations_per_scale=(8, 3, 1, 1), propagation="checkerboard", refinement="separate",
-                 upsampling="bilateral", last_stage_search="full"),
+    # the engine settings of preset `full` (service/spec.py): the default plus a second local
+    # stage at the working resolution (geometric consistency on the sources' final maps)
+    "full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0, 1.0),
+                 iterations_per_scale=(8, 3, 1, 1, 1), propagation="checkerboard", refinement="separate",
+                 upsampling="bilateral", view_selection="joint", last_stage_search="local"),
+    # the default with the last stage searched in full (15 candidates instead of 8)
+    "default-fullsearch": dict(last_stage_search="full"),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)
     "default": dict(),
     # ablation: the default engine with the per-plane view selection instead of ACMH's joint one

@@ -124,8 +124,9 @@ class PatchMatchOptions(FrozenModel):
     )
     last_stage_search: Literal["full", "local"] = Field(
         "local",
-        description="Candidates of the last stage (when there is more than one): 'full' (the same "
-        "as every stage) or 'local' (a refinement of the upsampled planes: only the nearest "
+        description="Candidates of the last stage (when there is more than one) and of any stage "
+        "before it at the same scale: 'full' (the same as every stage) or 'local' (a refinement of "
+        "the upsampled planes: only the nearest "
         "neighbours propagate, the 4 near checkerboard regions or the +-1 row/column neighbours, "
         "and only the perturbations of the current plane are tried, no random planes; 8 "
         "candidates instead of 15-17, about half the cost of a full-resolution last stage).",

@@ -78,8 +78,9 @@ NUM_PERTURBED_LOCAL = 3
 
 
 def is_local_stage(options: PatchMatchOptions, stage: int) -> bool:
-    """True when `stage` is the last one of several and last_stage_search is 'local'."""
-    return options.last_stage_search == "local" and stage > 0 and stage == len(options.scales) - 1
+    """True when last_stage_search is 'local' and `stage` (not the first) runs at the last
+    stage's resolution (the last stage, and any stage before it at that same scale)."""
+    return options.last_stage_search == "local" and stage > 0 and options.scales[stage] == options.scales[-1]
 
 
 def num_perturbed(options: PatchMatchOptions, stage: int | None = None) -> int:

@@ -418,24 +418,26 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
         "fusion": {"upsample_median": True},
     },
-    # ncc with a final stage at the working resolution (issue 11): stages 1/8, 1/4, 1/2, 1 with
-    # 8/3/1/1 iterations, ACMH-style adaptive checkerboard propagation, separate random
-    # refinement and joint bilateral plane upsampling between stages, and a full candidate search
-    # at the last stage. Since the default engine became this with a 'local' last stage (8
-    # candidates instead of 15) and joint view selection, `full` differs from the default only
-    # in the last stage's search: with per-plane view selection, on the 9 hololens_000_dev frames
-    # 39.7 / 60.5 % within 5 / 10 cm either way, at 1.68 against 1.19 s/view (docs/results.md).
+    # ncc at full resolution, doing more than the default (issue 11): up to 3200 px, and after
+    # the default's four stages (1/8, 1/4, 1/2, 1) a second local stage at the working
+    # resolution whose geometric consistency sees the sources' working-resolution maps instead
+    # of their 1/2-scale ones (ACMM's final geometric-consistency pass at the finest scale).
+    # On the 9 hololens_000_dev frames (540x360, so no larger than the default there): 41.8 /
+    # 62.9 % within 5 / 10 cm and AbsRel 0.066 against the default's 40.8 / 61.8 % and 0.068,
+    # for about 1.5x the default's time per view (docs/results.md).
     "full": {
+        "max_image_size_px": 3200,
         "patchmatch": {
-            "scales": (0.125, 0.25, 0.5, 1.0),
-            "iterations_per_scale": (8, 3, 1, 1),
+            "scales": (0.125, 0.25, 0.5, 1.0, 1.0),
+            "iterations_per_scale": (8, 3, 1, 1, 1),
             "scorer": "ncc",
             "num_selected_views": 3,
             "geometric_consistency": True,
             "propagation": "checkerboard",
             "refinement": "separate",
             "upsampling": "bilateral",
-            "last_stage_search": "full",
+            "view_selection": "joint",
+            "last_stage_search": "local",
         },
     },
     # Paper high-resolution setting: 3200 px longest side (ETH3D 3200x2112).

@@ -92,6 +92,11 @@ def test_local_last_stage_keeps_near_neighbours_and_perturbations(scene, device,
     assert num_candidates(opts, 1) == 1 + 4 + 3
     single = PatchMatchOptions(scales=(1.0,), iterations_per_scale=(1,), last_stage_search="local")
     assert num_candidates(single, 0) == 1 + 8 + 6
+    # preset `full`: a second stage at the last scale refines locally too, the stages before it
+    # at other scales keep the full search
+    twice = PatchMatchOptions(scales=(0.25, 0.5, 1.0, 1.0), iterations_per_scale=(1, 1, 1, 1),
+                              propagation=propagation, refinement="separate", last_stage_search="local")
+    assert [num_candidates(twice, s) for s in range(4)] == [full, full, 8, 8]
     ctx = build_context(opts, _problem(scene, stage=1, device=device))
     g = torch.Generator(device=device).manual_seed(0)
     d, n = init_planes(ctx, g)
