@@ -25,6 +25,7 @@ Pure tensors: no file I/O (data sets live in `service/datasets.py`).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,7 +107,10 @@ class PretrainSample:
     K_src (S, 3, 3) at (Hs, Ws) ((0, 0) pixel centres); ref_T_world (4, 4), src_T_world (S, 4, 4)
     world-to-camera; depth (h, w) (0 = no label) and normal (3, h, w) of the reference (camera
     frame); src_depth (S, Hs, Ws) or None: source depths for visibility labels (0 = unknown);
-    depth_range (min, max); names: image names (reference first), for bookkeeping.
+    depth_range (min, max); names: image names (reference first), for bookkeeping;
+    depth_sigma_floor: the least relative depth sigma of the candidate likelihood for this
+    sample (the precision of its labels against the image geometry: 0 for exact depth, a few
+    percent for sensor depth), applied over `PretrainOptions.sigma_depth_rel`.
     """
 
     ref_image: Tensor
@@ -120,12 +124,14 @@ class PretrainSample:
     src_depth: Tensor | None
     depth_range: tuple[float, float]
     names: tuple[str, ...] = ()
+    depth_sigma_floor: float = 0.0
 
     def to(self, device) -> "PretrainSample":
-        return PretrainSample(
-            self.ref_image.to(device), self.src_images.to(device), self.K_ref.to(device), self.K_src.to(device),
-            self.ref_T_world.to(device), self.src_T_world.to(device), self.depth.to(device), self.normal.to(device),
-            None if self.src_depth is None else self.src_depth.to(device), self.depth_range, self.names,
+        return dataclasses.replace(
+            self, ref_image=self.ref_image.to(device), src_images=self.src_images.to(device),
+            K_ref=self.K_ref.to(device), K_src=self.K_src.to(device), ref_T_world=self.ref_T_world.to(device),
+            src_T_world=self.src_T_world.to(device), depth=self.depth.to(device), normal=self.normal.to(device),
+            src_depth=None if self.src_depth is None else self.src_depth.to(device),
         )
 
 
@@ -149,10 +155,9 @@ def random_crop(sample: PretrainSample, h: int, w: int, rng: np.random.Generator
     K = sample.K_ref.clone()
     K[0, 2] -= x0
     K[1, 2] -= y0
-    return PretrainSample(
-        sample.ref_image[:, y0 : y0 + h, x0 : x0 + w], sample.src_images, K, sample.K_src, sample.ref_T_world,
-        sample.src_T_world, sample.depth[y0 : y0 + h, x0 : x0 + w], sample.normal[:, y0 : y0 + h, x0 : x0 + w],
-        sample.src_depth, sample.depth_range, sample.names,
+    return dataclasses.replace(
+        sample, ref_image=sample.ref_image[:, y0 : y0 + h, x0 : x0 + w], K_ref=K,
+        depth=sample.depth[y0 : y0 + h, x0 : x0 + w], normal=sample.normal[:, y0 : y0 + h, x0 : x0 + w],
     )
 
 
@@ -388,7 +393,8 @@ def pretrain_loss(model: PatchflowModel, sample: PretrainSample, o: PretrainOpti
             st_d, st_n = _state(gt_d, gt_n, K_s, sample.depth_range, o, gen)
             pd, pn = gt_d.reshape(-1)[idx], gt_n.reshape(3, -1)[:, idx]
             cand_d, cand_n = _candidates(st_d, st_n, u, v, K_s, pd, pn, sample.depth_range, o, gen)
-            lik = plane_likelihood(cand_d, cand_n, pd[None], pn[:, None], o.sigma_depth_rel[s],
+            sigma_d = max(o.sigma_depth_rel[s], float(sample.depth_sigma_floor))
+            lik = plane_likelihood(cand_d, cand_n, pd[None], pn[:, None], sigma_d,
                                    o.sigma_normal_deg[s])[:, 0]  # N x P
         wts = cop.reshape(9, -1)[:, idx]
         corr = pixel_support_correlation(feats_r[s][0], feats_s[s], u, v, cand_d, cand_n, K_s, K_src, src_T_ref,

@@ -14,6 +14,7 @@ BlendedMVS has no normals: they are derived from the depth (`pipeline.losses.nor
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -262,13 +263,20 @@ class RgbdSequenceSet:
 
     exclude: image names and/or frame numbers (ints, matched to numeric file stems) that must
     never be a reference or a source of any sample.
+
+    label_sigma_rel: the samples' `depth_sigma_floor`. Sensor depth is not as precise as the
+    image geometry the scorer is asked to resolve: on hololens_000_dev the rescaled sensor
+    depth and the sparse points differ by 2.2 % (median |z_sparse - z_sensor| / z_sensor, its
+    README), so a likelihood sharper than about 3 % (the 1/4 and 1/2 scales' 2 and 1 %) would
+    rank candidates by the sensor's noise. Synthetic samples keep the sharp sigmas.
     """
 
     def __init__(self, root: str | Path, exclude=(), num_sources: int = 6, source_pool: int = 16,
                  min_sources: int = 2, depth_dir: str = "depth_gt", depth_unit_m: float = 0.001,
-                 rescale_to_sfm: bool = True, min_scale_points: int = 20):
+                 rescale_to_sfm: bool = True, min_scale_points: int = 20, label_sigma_rel: float = 0.03):
         root = Path(root)
         self.root = root
+        self.label_sigma_rel = float(label_sigma_rel)
         ddir = root / depth_dir
         if not ddir.is_dir():
             raise PatchflowInputError(f"no {depth_dir} folder (sensor depth)", path=str(root), field="depth_dir")
@@ -369,7 +377,7 @@ class RgbdSequenceSet:
         sd = torch.stack([torch.from_numpy(self.depth(j)) for j in srcs])
         dr = tuple(float(x) for x in self.meta.depth_ranges[ref])
         return PretrainSample(imgs[0], torch.stack(imgs[1:]), K[0], K[1:], T[0], T[1:], d, n, sd, dr,
-                              tuple(self.names[v] for v in views))
+                              tuple(self.names[v] for v in views), depth_sigma_floor=self.label_sigma_rel)
 
 
 class PseudoLabelSet:
@@ -542,9 +550,8 @@ def augment_photometric(sample, rng: np.random.Generator, strength: float = 1.0)
         x = x + torch.randn(x.shape, generator=g, dtype=x.dtype) * sigma
         return x.clamp(0, 1)
 
-    return PretrainSample(one(sample.ref_image), torch.stack([one(s) for s in sample.src_images]), sample.K_ref,
-                          sample.K_src, sample.ref_T_world, sample.src_T_world, sample.depth, sample.normal,
-                          sample.src_depth, sample.depth_range, sample.names)
+    return dataclasses.replace(sample, ref_image=one(sample.ref_image),
+                               src_images=torch.stack([one(s) for s in sample.src_images]))
 
 
 class PretrainMixture:

@@ -74,6 +74,28 @@ def test_rgbd_depth_is_rescaled_to_the_sparse_points(hololens):
     a, b = ds.depth(v), ds_raw.depth(v)
     m = b > 0
     np.testing.assert_allclose(a[m] / b[m], ds.scale[v], rtol=1e-5)
+    # sensor labels carry their precision: the candidate likelihood is no sharper than 3 %
+    assert ds.label_sigma_rel == 0.03
+    assert ds.sample(0).depth_sigma_floor == 0.03
+
+
+def test_depth_sigma_floor_softens_the_candidate_targets():
+    """A sample's depth_sigma_floor replaces sharper per-scale sigmas in the likelihood (so the
+    loss changes), and a floor below every sigma changes nothing."""
+    o = TrainOptions(height=64, width=80, num_sources=3)
+    crop = random_crop(from_train_sample(SyntheticTrainingData(o, [0]).sample(0)), 48, 64, np.random.default_rng(0))
+    po = PretrainOptions(crop_height=48, crop_width=64, pixels_per_scale=128)
+    torch.manual_seed(0)
+    model = PatchflowModel()
+    ce = {}
+    for floor in (0.0, 0.001, 0.08):
+        g = torch.Generator()
+        g.manual_seed(5)
+        with torch.no_grad():
+            _, parts = pretrain_loss(model, dataclasses.replace(crop, depth_sigma_floor=floor), po, g)
+        ce[floor] = parts["candidate_ce"]
+    assert ce[0.001] == pytest.approx(ce[0.0], rel=1e-6)
+    assert abs(ce[0.08] - ce[0.0]) > 1e-3
 
 
 def test_pixel_correlation_matches_map_correlation():
