@@ -424,7 +424,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # of their 1/2-scale ones (ACMM's final geometric-consistency pass at the finest scale).
     # On the 9 hololens_000_dev frames (540x360, so no larger than the default there): 41.8 /
     # 62.9 % within 5 / 10 cm and AbsRel 0.066 against the default's 40.8 / 61.8 % and 0.068,
-    # for about 1.5x the default's time per view (docs/results.md).
+    # for about 1.3x the default's CPU time per view (docs/results.md).
     "full": {
         "max_image_size_px": 3200,
         "patchmatch": {
