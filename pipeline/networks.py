@@ -38,7 +38,7 @@ NUM_PRIORS = 3
 incidence angle, log depth ratio (see `pipeline/scoring.py`)."""
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = "patchflow_synthetic.pt"
+DEFAULT_WEIGHTS = "patchflow_real.pt"
 
 
 def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:

@@ -74,9 +74,10 @@ def test_rgbd_depth_is_rescaled_to_the_sparse_points(hololens):
     a, b = ds.depth(v), ds_raw.depth(v)
     m = b > 0
     np.testing.assert_allclose(a[m] / b[m], ds.scale[v], rtol=1e-5)
-    # sensor labels carry their precision: the candidate likelihood is no sharper than 3 %
-    assert ds.label_sigma_rel == 0.03
-    assert ds.sample(0).depth_sigma_floor == 0.03
+    # the samples carry the loader's label precision (off by default)
+    assert ds.sample(0).depth_sigma_floor == 0.0
+    soft = RgbdSequenceSet(hololens, exclude=frame_exclusion(), label_sigma_rel=0.03)
+    assert soft.sample(0).depth_sigma_floor == 0.03
 
 
 def test_depth_sigma_floor_softens_the_candidate_targets():
