@@ -418,15 +418,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
         "fusion": {"upsample_median": True},
     },
-    # ncc at full resolution, doing more than the default (issue 11): up to 3200 px, and after
-    # the default's four stages (1/8, 1/4, 1/2, 1) a second local stage at the working
-    # resolution whose geometric consistency sees the sources' working-resolution maps instead
-    # of their 1/2-scale ones (ACMM's final geometric-consistency pass at the finest scale).
-    # On the 9 hololens_000_dev frames (540x360, so no larger than the default there): 41.8 /
+    # ncc doing more at the working resolution than the default (issue 11): after the
+    # default's four stages (1/8, 1/4, 1/2, 1) a second local stage at the working resolution
+    # whose geometric consistency sees the sources' working-resolution maps instead of their
+    # 1/2-scale ones (ACMM's final geometric-consistency pass at the finest scale). The image
+    # cap stays the default's 1600 px: the memory of a 3200 px working-resolution stage was not
+    # measured. On the 9 hololens_000_dev frames (540x360): 41.8 /
     # 62.9 % within 5 / 10 cm and AbsRel 0.066 against the default's 40.8 / 61.8 % and 0.068,
     # for about 1.3x the default's CPU time per view (docs/results.md).
     "full": {
-        "max_image_size_px": 3200,
         "patchmatch": {
             "scales": (0.125, 0.25, 0.5, 1.0, 1.0),
             "iterations_per_scale": (8, 3, 1, 1, 1),
