@@ -47,6 +47,7 @@ from pipeline.fusion import median_filter  # noqa: E402
 from pipeline.options import PatchMatchOptions  # noqa: E402
 from pipeline.patchmatch import reconstruct_views  # noqa: E402
 from pipeline.types import SceneMeta  # noqa: E402
+from service.spec import PRESETS  # noqa: E402
 
 SCENE = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data")) / "hololens_000_dev"
 FRAMES = (19, 34, 49, 68, 84, 109, 132, 159, 174)
@@ -200,11 +201,9 @@ CONFIGS = {
     # a final stage at the working resolution
     "ncc+gc+full": dict(PAPER, scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0),
                         iterations_per_scale=(8, 3, 3, 1)),
-    # the engine settings of preset `full` (service/spec.py): the default plus a second local
-    # stage at the working resolution (geometric consistency on the sources' final maps)
-    "full": dict(scorer="ncc", geometric_consistency=True, scales=(0.125, 0.25, 0.5, 1.0, 1.0),
-                 iterations_per_scale=(8, 3, 1, 1, 1), propagation="checkerboard", refinement="separate",
-                 upsampling="bilateral", view_selection="joint", last_stage_search="local"),
+    # the engine settings of preset `full`, read from the preset itself: the default plus a
+    # second local stage at the working resolution (geometric consistency on the sources' final maps)
+    "full": dict(PRESETS["full"]["patchmatch"]),
     # the default with the last stage searched in full (15 candidates instead of 8)
     "default-fullsearch": dict(last_stage_search="full"),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)
