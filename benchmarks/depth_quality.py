@@ -188,8 +188,8 @@ PAPER = dict(scales=(0.125, 0.25, 0.5), iterations_per_scale=(8, 3, 3), propagat
 CONFIGS = {
     "ncc": dict(PAPER, scorer="ncc", geometric_consistency=False),
     "ncc+gc": dict(PAPER, scorer="ncc", geometric_consistency=True),
-    # the `quality` preset, read from the preset: a 4th stage at 1/2 whose geometric consistency sees the sources'
-    # 1/2-scale maps (ACMM-style final pass)
+    # the `quality` preset, read from the preset: a 4th stage at 1/2 whose geometric
+    # consistency sees the sources' 1/2-scale maps (ACMM-style final pass)
     "ncc+gc+refine": dict(PRESETS["quality"]["patchmatch"]),
     # issue 11 ablations, each on top of ncc+gc (paper stages 1/8, 1/4, 1/2, 8/3/3)
     "ncc+gc+checker": dict(PAPER, scorer="ncc", geometric_consistency=True, propagation="checkerboard",
