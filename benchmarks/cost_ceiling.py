@@ -7,9 +7,9 @@ the sparse points. This benchmark asks the engine's own cost, on the evaluation 
 1. It reconstructs the frames and their sources with a depth_quality config (`--config`,
    default `default`) and scores the maps as depth_quality does.
 2. Sensor-depth start: the config's last stage runs again on each evaluation frame, but starts
-   from the planes of the sensor depth instead of the upsampled previous stage (normals from the
-   back-projected sensor points smoothed over 5x5 pixels; pixels without sensor depth keep the
-   engine's plane). It runs photometric only and with geometric consistency on the sources' maps
+   from the planes of the sensor depth instead of the upsampled previous stage (normals as the
+   RGB-D training labels have them, `service.datasets.smooth_normals`; pixels without a sensor
+   depth or normal keep the engine's). It runs photometric only and with geometric consistency on the sources' maps
    of step 1, for each count of `--iterations`. A cost whose minima lie at the sensor depth keeps
    the scores near 1.0; where they end after several iterations is where the cost itself puts the
    geometry, whatever the search.
@@ -50,18 +50,20 @@ NUM_RANDOM_NORMALS = 12
 RANDOM_NORMAL_DEG = 25.0
 
 
-def sensor_planes(gt: np.ndarray, fallback: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(depth (H, W), normal (3, H, W)) of the sensor depth `gt` (0 = invalid, filled from
-    `fallback`), normals from the 5x5-smoothed back-projected points, facing the camera."""
-    d = np.where(gt > 0, gt, fallback).astype(np.float32)
-    H, W = d.shape
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    X = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d])
-    X = np.stack([cv2.blur(c.astype(np.float32), (5, 5)) for c in X]).astype(np.float64)
-    n = np.cross(np.gradient(X, axis=2), np.gradient(X, axis=1), axis=0)
-    n /= np.linalg.norm(n, axis=0, keepdims=True) + 1e-12
-    n *= -np.sign((n * X).sum(0, keepdims=True) + 1e-30)  # facing the camera: n . ray < 0
-    return d, n.astype(np.float32)
+def sensor_planes(gt: np.ndarray, fallback_depth: np.ndarray, fallback_normal: np.ndarray,
+                  K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(depth (H, W), normal (3, H, W)) of the sensor depth `gt` (0 = invalid), normals as the
+    RGB-D training labels have them (`service.datasets.smooth_normals`: 5x5 smoothing that
+    stops at discontinuities, facing the camera). Pixels without a sensor depth or normal keep
+    `fallback_depth` / `fallback_normal` (the engine's plane)."""
+    from service.datasets import smooth_normals
+
+    g = torch.from_numpy(np.ascontiguousarray(gt, dtype=np.float32))
+    n = smooth_normals(g, torch.from_numpy(np.asarray(K, dtype=np.float32))).numpy()
+    has_n = np.abs(n).sum(0) > 0
+    d = np.where(gt > 0, gt, fallback_depth).astype(np.float32)
+    n = np.where(has_n[None], n, fallback_normal).astype(np.float32)
+    return d, n
 
 
 def scores(preds: dict[int, np.ndarray], gts: dict[int, np.ndarray]) -> dict:
@@ -109,22 +111,22 @@ def main(argv=None) -> int:
     print(f"[{args.config}] {len(needed)} views in {time.perf_counter() - t0:.0f} s; "
           f"within 2 / 5 / 10 cm {fmt(out['engine'])}", flush=True)
 
-    def view(j: int):
-        return make_view_tensors(images[j], meta.K[j], meta.cam_T_world[j], scale)
+    views = {j: make_view_tensors(images[j], meta.K[j], meta.cam_T_world[j], scale) for j in needed}
 
     def problem(r: int, prev_ref: StageMaps | None, gc: bool) -> StageProblem:
         srcs = meta.sources(r)
-        return StageProblem(stage=last, ref=view(r), sources=[view(j) for j in srcs],
+        return StageProblem(stage=last, ref=views[r], sources=[views[j] for j in srcs],
                             depth_range=(float(meta.depth_ranges[r][0]), float(meta.depth_ranges[r][1])),
                             prev_ref=prev_ref, prev_sources=[maps.get(j) for j in srcs] if gc else None,
                             extra={"view": r})
 
+    # the sensor depth on each map's grid (the last stage's scale)
+    gt_maps = {r: cv2.resize(gts[r], tuple(maps[r].depth.shape[::-1]), interpolation=cv2.INTER_NEAREST)
+               for r in refs}
     starts = {}
     for r in refs:
         e = maps[r]
-        h, w = e.depth.shape
-        gt = cv2.resize(gts[r], (w, h), interpolation=cv2.INTER_NEAREST)
-        d, n = sensor_planes(gt, e.depth.numpy(), view(r).K.double().numpy())
+        d, n = sensor_planes(gt_maps[r], e.depth.numpy(), e.normal.numpy(), views[r].K.numpy())
         starts[r] = StageMaps(depth=torch.from_numpy(d), normal=torch.from_numpy(n),
                               visibility=torch.ones_like(e.visibility), score=torch.zeros_like(e.score))
     out["sensor_start"] = {}
@@ -142,7 +144,6 @@ def main(argv=None) -> int:
     # cost order: the engine's plane against the cheapest plane through the sensor depth
     o = base.model_copy(update={"geometric_consistency": False})
     g = torch.Generator().manual_seed(0)
-    k = min(o.num_selected_views, max(len(meta.sources(r)) for r in refs))
     n_px = n_cheaper = n_miss = n_miss_cheaper = 0
     print("\ncost order: pixels where the engine's plane costs less than every sensor-depth plane")
     for r in refs:
@@ -152,7 +153,7 @@ def main(argv=None) -> int:
         def cost(d: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
             p, _ = photometric_scores(ctx, Planes(d[None], n[None]), support)
             p = p[:, 0]
-            return p.topk(min(k, p.shape[0]), dim=0, largest=False).values.mean(0)
+            return p.topk(min(o.num_selected_views, p.shape[0]), dim=0, largest=False).values.mean(0)
 
         de, ne = maps[r].depth, maps[r].normal
         ds, ns = starts[r].depth, starts[r].normal
@@ -160,8 +161,7 @@ def main(argv=None) -> int:
                                             RANDOM_NORMAL_DEG, g)]
         c_sensor = torch.stack([cost(ds, n) for n in normals]).min(0).values
         cheaper = (cost(de, ne) < c_sensor).numpy()
-        h, w = de.shape
-        gt = cv2.resize(gts[r], (w, h), interpolation=cv2.INTER_NEAREST)
+        gt = gt_maps[r]
         valid = gt > 0
         miss = valid & (np.abs(de.numpy() - gt) > 0.05)
         n_px += int(valid.sum())
