@@ -1,13 +1,18 @@
 """End-to-end run of patchflow on the real scenes, as a new user would do it, with pictures.
 
 Per scene: job spec (the `patchflow spec` template, defaults or a preset, plus a working size
-and reference views) -> `run_job` (embedded Ray, ncc scorer, geometric consistency) -> fused PLY ->
+and reference views) -> `run_job` (embedded Ray, ncc or learned scorer, geometric consistency) -> fused PLY ->
 orbit snapshot PNG (benchmarks/render_clouds.py) and, for a few views, colour-mapped depth
 (raw final stage | after fusion filtering) and normal previews (storage/export.py). Prints
 point counts, timings, machine load and where every file went. Stores stay outside the repo.
 
     .venv/bin/python benchmarks/real_scenes.py [--scenes temple,dtu24] [--work /tmp/patchflow_real]
-        [--images docs/images] [--preset none|fast] [--dtu-refs 16] [--dtu-max-size 800] [--overwrite]
+        [--images docs/images] [--preset none|fast] [--scorer ncc|learned] [--dtu-refs 16]
+        [--dtu-max-size 800] [--overwrite]
+
+Also scores each run's final raw depth maps against the sparse SfM points their views observe
+(relative depth error at the observation's pixel), the one geometry reference these scenes
+ship, so `--scorer ncc` and `--scorer learned` runs compare on the same pixels.
 
 Each spec is also written as <work>/<scene>.yaml, so `patchflow run <work>/<scene>.yaml`
 reproduces (and, thanks to the store, resumes) the same job.
@@ -39,12 +44,7 @@ def scene_config(key: str, dtu_refs: int, dtu_max_size: int) -> dict:
         return {"dir": "middlebury_temple_sparse", "max_size": 640, "refs": None, "previews": [0, 5, 11]}
     if key == "dtu24":
         return {"dir": "dtu_scan24", "max_size": dtu_max_size, "refs": dtu_refs, "seed_view": 24}
-    if key == "temple_learned":
-        # the learned scorer on a cluster of temple views, for a per-view comparison with the
-        # ncc maps of the full temple run (run 'temple' first)
-        return {"dir": "middlebury_temple_sparse", "max_size": 640, "refs": 6, "seed_view": 5,
-                "patchmatch": {"scorer": "learned"}}
-    raise SystemExit(f"unknown scene {key!r} (temple, dtu24, temple_learned)")
+    raise SystemExit(f"unknown scene {key!r} (temple, dtu24)")
 
 
 def cluster_refs(spec, count: int, seed_view: int) -> list[str]:
@@ -64,10 +64,14 @@ def cluster_refs(spec, count: int, seed_view: int) -> list[str]:
     return [meta.names[v] for v in sorted(order)]
 
 
-def make_spec(key: str, cfg: dict, work: Path, preset: str):
-    """The `patchflow spec --preset` template for the scene, with size and reference views."""
+def make_spec(key: str, cfg: dict, work: Path, preset: str, scorer: str = "ncc"):
+    """The `patchflow spec --preset` template for the scene, with size, reference views and, for
+    scorer 'learned', the learned scorer with the shipped weights (files and store then carry
+    the suffix `_learned`, so both runs of a scene sit side by side)."""
     from service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
+    if scorer != "ncc":
+        key = f"{key}_{scorer}"
     base = {"name": key, "scene": {"type": "colmap", "path": str(DATA / cfg["dir"])},
             "output": {"store": str(work / f"{key}.zarr")}}
     spec = spec_from_dict(base, source="<real_scenes>")
@@ -76,6 +80,7 @@ def make_spec(key: str, cfg: dict, work: Path, preset: str):
     d = spec.model_dump(mode="json")
     d["max_image_size_px"] = cfg["max_size"]
     d["patchmatch"].update(cfg.get("patchmatch", {}))
+    d["patchmatch"]["scorer"] = scorer
     spec = spec_from_dict(d, source="<real_scenes>")
     if isinstance(cfg["refs"], int):
         d["ref_views"] = cluster_refs(spec, cfg["refs"], cfg["seed_view"])
@@ -156,6 +161,48 @@ def sparse_depth_range(meta, v: int, hw: tuple[int, int]) -> tuple[float, float]
     return float(lo), float(hi)
 
 
+def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
+    """How well the final-stage raw depth maps of `views` agree with the sparse SfM points each
+    view observes (the only geometry reference these scenes ship): |z_map - z_point| / z_point
+    at the observation's pixel (map nearest-resized to the original image), pooled over views.
+    The sparse points sit at the most distinctive pixels, so this scores matching where it is
+    best determined, not completeness; it compares scorers on the same pixels."""
+    from service.scenes.colmap import read_colmap
+    from storage import export as ex
+
+    meta = store.read_scene()
+    raw = read_colmap(spec.scene, Path(spec.scene.path))
+    if raw.points3d is None or raw.obs_view is None or len(raw.obs_view) == 0:
+        return {}
+    name_to_raw = {n: i for i, n in enumerate(raw.names)}
+    rel = []
+    for v in views:
+        if not store.maps_done(stage, v) or meta.names[v] not in name_to_raw:
+            continue
+        rv = name_to_raw[meta.names[v]]
+        pts = raw.points3d[raw.obs_point[raw.obs_view == rv]]
+        T = meta.cam_T_world[v]
+        x = pts @ T[:3, :3].T + T[:3, 3]
+        Ho, Wo = (int(a) for a in meta.original_sizes[v])
+        Ko = raw.K[rv]
+        z = x[:, 2]
+        ok = z > 0
+        # RawScene.K puts the top-left pixel's centre at (0, 0)
+        u = np.round(Ko[0, 0] * x[ok, 0] / z[ok] + Ko[0, 2]).astype(int)
+        w = np.round(Ko[1, 1] * x[ok, 1] / z[ok] + Ko[1, 2]).astype(int)
+        d = ex.resize_nearest(np.asarray(store.map_array(stage, v, "depth")[...], np.float32), (Ho, Wo))
+        inside = (u >= 0) & (u < Wo) & (w >= 0) & (w < Ho)
+        zm = d[w[inside], u[inside]].astype(np.float64)
+        zp = z[ok][inside]
+        rel.append(np.where(zm > 0, np.abs(zm - zp) / zp, np.inf))
+    if not rel:
+        return {}
+    r = np.concatenate(rel)
+    return {"observations": int(r.size), "within_0.2pct": float(np.mean(r < 0.002)), "within_0.5pct": float(np.mean(r < 0.005)),
+            "within_1pct": float(np.mean(r < 0.01)), "within_2pct": float(np.mean(r < 0.02)),
+            "median_rel": float(np.median(r))}
+
+
 def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str]:
     """[photo | raw depth | depth kept by fusion] and [raw normal | fused normal] per view."""
     from service.export import filtered_maps
@@ -194,7 +241,8 @@ def run_scene(key: str, args) -> dict:
     from storage.store import JobStore
 
     cfg = scene_config(key, args.dtu_refs, args.dtu_max_size)
-    spec, spec_path = make_spec(key, cfg, args.work, args.preset)
+    spec, spec_path = make_spec(key, cfg, args.work, args.preset, args.scorer)
+    key = spec.name
     n_refs = len(spec.ref_views) if spec.ref_views else "all"
     print(f"[{key}] spec {spec_path}: {n_refs} reference views, max {spec.max_image_size_px} px, "
           f"scorer {spec.patchmatch.scorer}, geometric consistency {spec.patchmatch.geometric_consistency}",
@@ -220,6 +268,9 @@ def run_scene(key: str, args) -> dict:
         res["final_map_hw"] = list(store.map_array(stage, refs[0], "depth").shape)
     if summary.get("computed"):
         res["s_per_ref_view"] = round(wall / max(len(refs), 1), 1)
+    res["sparse_agreement"] = sparse_agreement(spec, store, list(refs), stage)
+    print(f"[{key}] final raw depth against the sparse points the views observe: {res['sparse_agreement']}",
+          flush=True)
     args.images.mkdir(parents=True, exist_ok=True)
     if summary.get("ply"):
         snap = snapshot(Path(summary["ply"]), store, args.images / f"{key}_fused.png")
@@ -241,6 +292,8 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="none", help="none (the spec defaults), fast, quality, paper or hr")
     ap.add_argument("--dtu-refs", type=int, default=16, help="dtu_scan24 reference views: a cluster grown from view 24 through its source lists")
     ap.add_argument("--dtu-max-size", type=int, default=800, help="dtu_scan24 working size, longest side px")
+    ap.add_argument("--scorer", default="ncc", choices=["ncc", "learned"],
+                    help="photometric scorer; 'learned' (shipped weights) names its files <scene>_learned*")
     ap.add_argument("--overwrite", action="store_true", help="recompute complete outputs")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--plain", action="store_true",
@@ -262,7 +315,7 @@ def main(argv=None) -> int:
     out.write_text(json.dumps(results, indent=2, default=str))
     print(f"\nsummary ({out}):")
     for r in results:
-        print(f"  {r['scene']:7s} {r.get('points', 0):>9} points  {r['ref_views']} refs  working {r['working_hw']} "
+        print(f"  {r['scene']:15s} {r.get('points', 0):>9} points  {r['ref_views']} refs  working {r['working_hw']} "
               f"final maps {r['final_map_hw']}  wall {r['wall_s']} s  ({r.get('s_per_ref_view', '-')} s/ref view)  "
               f"load {r['load_before'][0]}->{r['load_after'][0]} on {r['cpus']} cpus  ply {r['ply']}")
     return 0
