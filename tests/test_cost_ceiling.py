@@ -2,21 +2,13 @@
 camera, and the engine's plane where the sensor has none."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.benchmark_modules import load_benchmark
 
 
 def _load():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("bench_cost_ceiling", REPO / "benchmarks" / "cost_ceiling.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("cost_ceiling")
 
 
 def test_sensor_planes_recover_a_slanted_plane():

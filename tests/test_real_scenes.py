@@ -3,8 +3,6 @@ scene's sparse points at their observed pixels agrees everywhere, one that is 3 
 nowhere within 2 %, and views without maps are left out."""
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,17 +12,12 @@ from pipeline.types import StageMaps
 from service.importer import import_scene
 from service.spec import spec_hash
 from storage.store import JobStore
+from tests.benchmark_modules import load_benchmark
 from tests.scene_builders import colmap_spec, make_colmap_scene, synthetic_rig
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _load():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("bench_real_scenes", REPO / "benchmarks" / "real_scenes.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("real_scenes")
 
 
 def _maps(depth: np.ndarray) -> StageMaps:

@@ -7,28 +7,19 @@ two-node Ray cluster for the scaling section.
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
-import sys
 from pathlib import Path
 
 import cv2
 
 from pipeline.synthetic import make_scene
 from service.demo_scene import write_colmap_scene, write_depth_png_mm
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.benchmark_modules import load_benchmark
 
 
 def _load(name: str):
-    path = REPO / "benchmarks" / f"{name}.py"
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark(name)
 
 
 def _tiny_root(root: Path) -> Path:
