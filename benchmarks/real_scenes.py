@@ -170,6 +170,8 @@ def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
     from service.scenes.colmap import read_colmap
     from storage import export as ex
 
+    if spec.scene.type != "colmap":  # MVSNet folders carry no sparse observations
+        return {}
     meta = store.read_scene()
     raw = read_colmap(spec.scene, Path(spec.scene.path))
     if raw.points3d is None or raw.obs_view is None or len(raw.obs_view) == 0:
@@ -198,9 +200,11 @@ def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
     if not rel:
         return {}
     r = np.concatenate(rel)
-    return {"observations": int(r.size), "within_0.2pct": float(np.mean(r < 0.002)), "within_0.5pct": float(np.mean(r < 0.005)),
-            "within_1pct": float(np.mean(r < 0.01)), "within_2pct": float(np.mean(r < 0.02)),
-            "median_rel": float(np.median(r))}
+    out = {"observations": int(r.size)}
+    for tag, t in (("0.2", 0.002), ("0.5", 0.005), ("1", 0.01), ("2", 0.02)):
+        out[f"within_{tag}pct"] = float(np.mean(r < t))
+    out["median_rel"] = float(np.median(r))
+    return out
 
 
 def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str]:
