@@ -143,17 +143,22 @@ def snapshot(ply: Path, store, out: Path, size=(480, 360), azimuths=(0.0, 60.0, 
     return {"points": n, "png": str(out), "png_wh": wh, "png_kb": round(out.stat().st_size / 1024)}
 
 
+def camera_pixels(points: np.ndarray, cam_T_world: np.ndarray, K: np.ndarray):
+    """(u, v, z) of world points (P, 3) in a camera: pixel coordinates in K's convention and
+    camera depth (u, v meaningless where z <= 0)."""
+    x = points @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    z = x[:, 2]
+    zs = np.maximum(z, 1e-9)
+    return K[0, 0] * x[:, 0] / zs + K[0, 2], K[1, 1] * x[:, 1] / zs + K[1, 2], z
+
+
 def sparse_depth_range(meta, v: int, hw: tuple[int, int]) -> tuple[float, float] | None:
     """1st-99th percentile camera depth of the sparse points inside view v (the object's
     depths; the view's depth range prior is much wider and would flatten the colours)."""
     if meta.points3d is None or len(meta.points3d) == 0:
         return None
-    T = meta.cam_T_world[v]
-    x = meta.points3d @ T[:3, :3].T + T[:3, 3]
-    z = x[:, 2]
+    u, vv, z = camera_pixels(meta.points3d, meta.cam_T_world[v], meta.K[v])
     H, W = (int(s) for s in meta.sizes[v])
-    u = meta.K[v][0, 0] * x[:, 0] / np.maximum(z, 1e-9) + meta.K[v][0, 2]
-    vv = meta.K[v][1, 1] * x[:, 1] / np.maximum(z, 1e-9) + meta.K[v][1, 2]
     ok = (z > 0) & (u >= 0) & (u < W) & (vv >= 0) & (vv < H)
     if ok.sum() < 10:
         return None
@@ -174,7 +179,7 @@ def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
         return {}
     meta = store.read_scene()
     raw = read_colmap(spec.scene, Path(spec.scene.path))
-    if raw.points3d is None or raw.obs_view is None or len(raw.obs_view) == 0:
+    if raw.points3d is None or len(raw.obs_view) == 0:
         return {}
     name_to_raw = {n: i for i, n in enumerate(raw.names)}
     rel = []
@@ -183,19 +188,14 @@ def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
             continue
         rv = name_to_raw[meta.names[v]]
         pts = raw.points3d[raw.obs_point[raw.obs_view == rv]]
-        T = meta.cam_T_world[v]
-        x = pts @ T[:3, :3].T + T[:3, 3]
         Ho, Wo = (int(a) for a in meta.original_sizes[v])
-        Ko = raw.K[rv]
-        z = x[:, 2]
-        ok = z > 0
         # RawScene.K puts the top-left pixel's centre at (0, 0)
-        u = np.round(Ko[0, 0] * x[ok, 0] / z[ok] + Ko[0, 2]).astype(int)
-        w = np.round(Ko[1, 1] * x[ok, 1] / z[ok] + Ko[1, 2]).astype(int)
+        u, w, z = camera_pixels(pts, meta.cam_T_world[v], raw.K[rv])
+        u, w = np.round(u).astype(int), np.round(w).astype(int)
+        ok = (z > 0) & (u >= 0) & (u < Wo) & (w >= 0) & (w < Ho)
         d = ex.resize_nearest(np.asarray(store.map_array(stage, v, "depth")[...], np.float32), (Ho, Wo))
-        inside = (u >= 0) & (u < Wo) & (w >= 0) & (w < Ho)
-        zm = d[w[inside], u[inside]].astype(np.float64)
-        zp = z[ok][inside]
+        zm = d[w[ok], u[ok]].astype(np.float64)
+        zp = z[ok]
         rel.append(np.where(zm > 0, np.abs(zm - zp) / zp, np.inf))
     if not rel:
         return {}
