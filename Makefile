@@ -20,7 +20,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# CPU build of torch from the local wheel cache; an unpinned torch pulls a CUDA build.
 	$(BIN)/python -m pip install -q "torch==2.13.0"
-	$(BIN)/python -m pip install -q -e ".[test]"
+	# torch named again: with an extra (".[test]") pip 26 otherwise swaps the installed CPU build
+	# for the newest torch the range admits, a CUDA build of several GB.
+	$(BIN)/python -m pip install -q -e ".[test]" "torch==2.13.0"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -8,7 +8,10 @@ point counts, timings, machine load and where every file went. Stores stay outsi
 
     .venv/bin/python benchmarks/real_scenes.py [--scenes temple,dtu24] [--work /tmp/patchflow_real]
         [--images docs/images] [--preset none|fast] [--scorer ncc|learned] [--dtu-refs 16]
-        [--dtu-max-size 800] [--overwrite]
+        [--dtu-max-size 800] [--weights FILE --tag NAME] [--overwrite]
+
+Scenes: temple, dino (Middlebury sparse rings, 640x480), fountain (Strecha fountain-P11 at
+768x512), dtu24 (16 views of DTU scan24 at 800x600).
 
 Also scores each run's final raw depth maps against the sparse SfM points their views observe
 (relative depth error at the observation's pixel), the one geometry reference these scenes
@@ -42,9 +45,13 @@ def scene_config(key: str, dtu_refs: int, dtu_max_size: int) -> dict:
     (indices; for a subset, the seed view and two of its cluster)."""
     if key == "temple":
         return {"dir": "middlebury_temple_sparse", "max_size": 640, "refs": None, "previews": [0, 5, 11]}
+    if key == "dino":
+        return {"dir": "middlebury_dino_sparse", "max_size": 640, "refs": None, "previews": [0, 5, 11]}
+    if key == "fountain":
+        return {"dir": "strecha_fountain_p11", "max_size": 768, "refs": None, "previews": [0, 5, 10]}
     if key == "dtu24":
         return {"dir": "dtu_scan24", "max_size": dtu_max_size, "refs": dtu_refs, "seed_view": 24}
-    raise SystemExit(f"unknown scene {key!r} (temple, dtu24)")
+    raise SystemExit(f"unknown scene {key!r} (temple, dino, fountain, dtu24)")
 
 
 def cluster_refs(spec, count: int, seed_view: int) -> list[str]:
@@ -64,14 +71,15 @@ def cluster_refs(spec, count: int, seed_view: int) -> list[str]:
     return [meta.names[v] for v in sorted(order)]
 
 
-def make_spec(key: str, cfg: dict, work: Path, preset: str, scorer: str = "ncc"):
+def make_spec(key: str, cfg: dict, work: Path, preset: str, scorer: str = "ncc", weights: Path | None = None,
+              tag: str = ""):
     """The `patchflow spec --preset` template for the scene, with size, reference views and, for
-    scorer 'learned', the learned scorer with the shipped weights (files and store then carry
-    the suffix `_learned`, so both runs of a scene sit side by side)."""
+    scorer 'learned', the learned scorer with the shipped weights or `weights` (files and store
+    then carry the suffix `_learned` or `_learned_<tag>`, so the runs of a scene sit side by side)."""
     from service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
     if scorer != "ncc":
-        key = f"{key}_{scorer}"
+        key = f"{key}_{scorer}" + (f"_{tag}" if tag else "")
     base = {"name": key, "scene": {"type": "colmap", "path": str(DATA / cfg["dir"])},
             "output": {"store": str(work / f"{key}.zarr")}}
     spec = spec_from_dict(base, source="<real_scenes>")
@@ -81,6 +89,8 @@ def make_spec(key: str, cfg: dict, work: Path, preset: str, scorer: str = "ncc")
     d["max_image_size_px"] = cfg["max_size"]
     d["patchmatch"].update(cfg.get("patchmatch", {}))
     d["patchmatch"]["scorer"] = scorer
+    if weights is not None:
+        d["learned_weights"] = str(weights.resolve())
     spec = spec_from_dict(d, source="<real_scenes>")
     if isinstance(cfg["refs"], int):
         d["ref_views"] = cluster_refs(spec, cfg["refs"], cfg["seed_view"])
@@ -245,7 +255,7 @@ def run_scene(key: str, args) -> dict:
     from storage.store import JobStore
 
     cfg = scene_config(key, args.dtu_refs, args.dtu_max_size)
-    spec, spec_path = make_spec(key, cfg, args.work, args.preset, args.scorer)
+    spec, spec_path = make_spec(key, cfg, args.work, args.preset, args.scorer, args.weights, args.tag)
     key = spec.name
     n_refs = len(spec.ref_views) if spec.ref_views else "all"
     print(f"[{key}] spec {spec_path}: {n_refs} reference views, max {spec.max_image_size_px} px, "
@@ -298,12 +308,20 @@ def main(argv=None) -> int:
     ap.add_argument("--dtu-max-size", type=int, default=800, help="dtu_scan24 working size, longest side px")
     ap.add_argument("--scorer", default="ncc", choices=["ncc", "learned"],
                     help="photometric scorer; 'learned' (shipped weights) names its files <scene>_learned*")
+    ap.add_argument("--weights", type=Path, default=None,
+                    help="weights file of the learned scorer (e.g. `patchflow adapt --out`); needs --tag")
+    ap.add_argument("--tag", default="", help="with --weights: files are named <scene>_learned_<tag>*")
     ap.add_argument("--overwrite", action="store_true", help="recompute complete outputs")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--plain", action="store_true",
                     help="skip the fused C++ kernel (PATCHFLOW_NO_CPU_EXTENSION=1): its first use "
                     "compiles it, which takes minutes on a busy machine")
     args = ap.parse_args(argv)
+    if args.weights is not None:
+        if args.scorer != "learned" or not args.tag.isidentifier():
+            ap.error("--weights needs --scorer learned and a --tag of letters, digits and _")
+        if not args.weights.is_file():
+            ap.error(f"--weights {args.weights}: no such file")
     if args.plain:
         os.environ["PATCHFLOW_NO_CPU_EXTENSION"] = "1"  # inherited by the local Ray workers
     args.work = args.work.resolve()
@@ -312,7 +330,7 @@ def main(argv=None) -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     from pipeline import networks
 
-    weights = networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS
+    weights = args.weights or networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS
     print(f"learned weights {weights}: {'present' if weights.is_file() else 'missing (no ncc vs learned comparison)'}")
     results = [run_scene(k, args) for k in args.scenes.split(",")]
     out = args.work / "real_scenes.json"

@@ -74,7 +74,10 @@ class Profile:
     # 'process': a fresh process per configuration; 'section': one process per section with the
     # peak RSS reset between configurations; 'inline': in the report process (tiny/test mode)
     isolate: str
-    quality_start: int  # index into the sorted image names of the quality scene
+    # index into the sorted image names of the quality scene; the full and quick windows lie inside
+    # the training exclusion list (service.datasets.frame_exclusion), so the shipped learned
+    # weights never saw them
+    quality_start: int
     quality_count: int
     quality_size_px: int
     ablation_start: int
@@ -91,20 +94,22 @@ class Profile:
     gt_stride: int = 2
     max_cloud_points: int = 400_000
     child_timeout_s: float = 7200.0
+    # say whether the quality frames are held out from the shipped weights' training (real scene)
+    exclusion_note: bool = True
 
 
 PROFILES: dict[str, Profile] = {
     "full": Profile(
         name="full", repeats=3, warmup=1, isolate="process",
-        quality_start=37, quality_count=10, quality_size_px=540,
-        ablation_start=40, ablation_count=4, ablation_size_px=540,
+        quality_start=27, quality_count=9, quality_size_px=540,  # frames 30-38
+        ablation_start=42, ablation_count=4, ablation_size_px=540,  # frames 45-48
         num_sources=4, size_scale=1.0, sources_counts=(2, 4, 8), sources_size_px=800,
         scaling_job_views=10, scaling_views=(10, 20, 40), scaling_size_px=400,
     ),
     "quick": Profile(
         name="quick", repeats=3, warmup=1, isolate="section",
-        quality_start=37, quality_count=5, quality_size_px=270,
-        ablation_start=40, ablation_count=3, ablation_size_px=135,
+        quality_start=29, quality_count=5, quality_size_px=270,  # frames 32-36
+        ablation_start=43, ablation_count=3, ablation_size_px=135,  # frames 46-48
         num_sources=3, size_scale=0.125, sources_counts=(2, 4, 8), sources_size_px=200,
         scaling_job_views=6, scaling_views=(10, 20, 40), scaling_size_px=96,
         options={"scales": (0.125, 0.25, 0.5), "iterations_per_scale": (4, 2, 1)}, gt_stride=4, max_cloud_points=100_000,
@@ -118,7 +123,7 @@ PROFILES: dict[str, Profile] = {
         num_sources=2, size_scale=0.5, sources_counts=(1, 2), sources_size_px=48,
         scaling_job_views=3, scaling_views=(2, 3), scaling_size_px=48,
         options={"scales": (0.125, 0.25, 0.5), "iterations_per_scale": (2, 1, 1)}, gt_stride=2, max_cloud_points=20_000,
-        child_timeout_s=300.0,
+        child_timeout_s=300.0, exclusion_note=False,
     ),
 }
 
@@ -622,6 +627,29 @@ class Context:
         return os.path.relpath(path, self.out)
 
 
+def _image_names(scene: Path, views: list[int]) -> list[str]:
+    names = sorted(f.name for f in (scene / "images").iterdir() if f.is_file())
+    return [names[v] for v in views if v < len(names)]
+
+
+def unseen_note(names: list[str]) -> str:
+    """Whether the frames are ones the shipped learned weights never trained on: all of them lie in
+    the training exclusion list of hololens_000_dev (service.datasets.frame_exclusion)."""
+    from service.datasets import frame_exclusion
+
+    excluded = frame_exclusion()
+    nums = [int(Path(n).stem) for n in names if Path(n).stem.isdigit()]
+    if not nums:  # not frame-numbered (a synthetic test scene)
+        return ""
+    seen = [n for n in nums if n not in excluded]
+    if not seen and len(nums) == len(names):
+        return (f"All {len(names)} frames are in the training exclusion list: the shipped learned "
+                f"weights never saw them.")
+    return (f"**{len(seen)} of these {len(names)} frames were training frames of the shipped learned "
+            f"weights** (not in service.datasets.frame_exclusion): their learned figures are not "
+            f"held-out figures.")
+
+
 def section_quality(ctx: Context) -> str:
     p = ctx.profile
     scene = ctx.scene(QUALITY_SCENE)
@@ -648,7 +676,7 @@ def section_quality(ctx: Context) -> str:
                f"sensor depth grid; a valid sensor pixel without a prediction counts as a miss. "
                f"The reference cloud is the sensor depth of the same frames back-projected with "
                f"the ground-truth poses (pixel stride {p.gt_stride}, {r.get('num_gt_points', 0)} "
-               f"points).\n")
+               f"points). {unseen_note([v['name'] for v in r.get('per_view', [])]) if p.exclusion_note else ''}\n")
     if "depth" not in r:
         raise RuntimeError(f"{QUALITY_SCENE} has no depth_gt/ folder")
     rows = []
@@ -765,7 +793,7 @@ def section_ablations(ctx: Context) -> str:
            f"{p.repeats} runs after {p.warmup} warm-up; peak memory = "
            f"{'CUDA allocator peak' if ctx.device.startswith('cuda') else 'peak RSS of the measuring process'}"
            f", peak - runtime = that peak minus the process's resident size before the call "
-           f"(Python, torch, inputs).\n"]
+           f"(Python, torch, inputs). {unseen_note(_image_names(scene, views)) if p.exclusion_note else ''}\n"]
     out.append(table(["configuration", "<5 cm %", "AbsRel", "completeness %", "F1 5 cm %",
                       "F1 2 cm %", "fused points", "peak memory", "peak - runtime", "s/view"], rows))
     base_lab = configs[0][0]

@@ -117,3 +117,20 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
     assert report.main(["--scene-root", str(tmp_path / "missing")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert report.main(["--scene-root", str(tmp_path), "--sections", "9"]) == 2
+
+
+def test_quality_windows_are_held_out_frames(shared_data):
+    """The full and quick profiles score the learned scorer on hololens_000_dev frames that the
+    shipped weights never trained on, and the report says so; a training frame is flagged."""
+    from tests.conftest import require_scene
+
+    report = _load("report")
+    scene = require_scene(shared_data, "hololens_000_dev")
+    for prof in ("full", "quick"):
+        p = report.PROFILES[prof]
+        for start, count in ((p.quality_start, p.quality_count), (p.ablation_start, p.ablation_count)):
+            names = report._image_names(scene, list(range(start, start + count)))
+            assert len(names) == count
+            assert report.unseen_note(names).startswith(f"All {count} frames"), (prof, names)
+    assert "2 of these 3 frames were training frames" in report.unseen_note(["00034.png", "00040.png", "00041.png"])
+    assert report.unseen_note(["view_a.png"]) == ""
