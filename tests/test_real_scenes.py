@@ -65,3 +65,27 @@ def test_sparse_agreement_scores_maps_at_the_observed_pixels(tmp_path: Path):
     off = mod.sparse_agreement(spec, store, [0, 1], stage=0)
     assert off["observations"] == exact["observations"]
     assert off["within_2pct"] < 0.1 and abs(off["median_rel"] - 0.03) < 1e-3
+
+
+def test_spec_for_adapted_weights(tmp_path: Path, shared_data):
+    """`--weights F --tag T` gives a learned spec that names the file and its own store, and the
+    new scenes resolve to shared-data folders; bad combinations are refused before any run."""
+    import pytest
+
+    rs = _load()
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(b"x")
+    for key in ("temple", "dino", "fountain", "dtu24"):
+        assert (shared_data / rs.scene_config(key, 4, 200)["dir"]).is_dir(), key
+    spec, path = rs.make_spec("dino", rs.scene_config("dino", 4, 200), tmp_path, "none", "learned",
+                              weights, "adapted")
+    assert spec.name == "dino_learned_adapted" and path.name == "dino_learned_adapted.yaml"
+    assert spec.learned_weights == str(weights.resolve()) and spec.patchmatch.scorer == "learned"
+    assert Path(spec.output.store).name == "dino_learned_adapted.zarr"
+    plain, _ = rs.make_spec("dino", rs.scene_config("dino", 4, 200), tmp_path, "none", "learned")
+    assert plain.learned_weights is None and plain.output.store != spec.output.store
+    for argv in (["--weights", str(weights), "--tag", "a"],  # scorer ncc
+                 ["--scorer", "learned", "--weights", str(weights)],  # no tag
+                 ["--scorer", "learned", "--weights", str(tmp_path / "missing.pt"), "--tag", "a"]):
+        with pytest.raises(SystemExit):
+            rs.main(argv + ["--work", str(tmp_path / "w")])
