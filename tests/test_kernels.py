@@ -147,3 +147,17 @@ def test_build_folder_is_per_checkout(tmp_path, monkeypatch):
     copy.write_bytes(cpu.SOURCES[0].read_bytes())
     monkeypatch.setattr(cpu, "SOURCES", [copy])
     assert cpu.source_hash() != here
+
+
+def test_build_folder_is_per_torch_build(tmp_path, monkeypatch):
+    """Under TORCH_EXTENSIONS_DIR too, the folder names the Python and torch versions: a .so of
+    one torch build never loads into another, and one release's leftover build lock (torch 2.14
+    leaves the file) never stalls another's load."""
+    from pipeline.kernels import cpu
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    a = cpu.build_dir()
+    assert a.parent.parent == tmp_path and a.parent.name.endswith(f"torch{cpu.torch.__version__}")
+    monkeypatch.setattr(cpu.torch, "__version__", "9.9.9+other")
+    b = cpu.build_dir()
+    assert b != a and b.parent.name.endswith("torch9.9.9+other") and b.name == a.name

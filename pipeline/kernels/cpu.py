@@ -4,8 +4,8 @@ support_ncc, `pipeline/geometry.py` reprojection_error).
 
 Owns building, caching and calling the extension; it must not change the results of the plain
 path (same conventions, same masks). Forward only: the wrappers refuse inputs that need a
-gradient. The build runs once per machine into `TORCH_EXTENSIONS_DIR` (when set) or
-`~/.cache/patchflow/torch_extensions/<python>-<torch>`, in a folder keyed by a hash of the
+gradient. The build runs once per machine and torch build into
+`<TORCH_EXTENSIONS_DIR or ~/.cache/patchflow/torch_extensions>/<python>-<torch>`, in a folder keyed by a hash of the
 source (an edited source never overwrites a loaded .so), with a one-line note on stderr when it
 compiles; it needs `ninja` (a dependency) and a C++ compiler with OpenMP.
 """
@@ -62,13 +62,13 @@ def build_dir() -> Path:
     One folder per source hash (`<EXT_NAME>-<source_hash()>`): an edited source builds into a
     new folder and never replaces a .so that a running process has loaded.
     """
+    # the Python and torch versions are part of the path under TORCH_EXTENSIONS_DIR too: a .so
+    # built against one torch does not load into another, and two torch releases' build locks
+    # differ (a lock file that one leaves behind makes the other wait for ever)
+    tag = f"py{sys.version_info.major}{sys.version_info.minor}-torch{torch.__version__}"
     root = os.environ.get("TORCH_EXTENSIONS_DIR")
-    if root:
-        base = Path(root)
-    else:
-        tag = f"py{sys.version_info.major}{sys.version_info.minor}-torch{torch.__version__.split('+')[0]}"
-        base = Path.home() / ".cache" / "patchflow" / "torch_extensions" / tag
-    path = base / f"{EXT_NAME}-{source_hash()}"
+    base = Path(root) if root else Path.home() / ".cache" / "patchflow" / "torch_extensions"
+    path = base / tag / f"{EXT_NAME}-{source_hash()}"
     path.mkdir(parents=True, exist_ok=True)
     return path
 
