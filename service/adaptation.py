@@ -40,6 +40,10 @@ class AdaptConfig(FrozenModel):
     crop_height: int = Field(288, description="Reference crop height, px.")
     crop_width: int = Field(384, description="Reference crop width, px.")
     lr: float = Field(3e-4, description="Adam learning rate.")
+    label_sigma: float | None = Field(
+        None, gt=0, le=0.2,
+        description="Relative depth sigma of the candidate likelihood at the finest scale (the 1/4 and "
+        "1/8 scales get 2x and 4x); default: the pre-training sigmas (0.01 at 1/2 scale).")
     max_steps: int | None = Field(None, description="Stop after this many steps in total.")
     seed: int = Field(0, description="Seed of crops and pixel draws.")
     progress: bool = Field(True, description="Progress bars on stderr.")
@@ -144,8 +148,11 @@ def _start(ckpt: Path, cfg: AdaptConfig):
     from service.training import start_supervised
 
     def fresh():
+        extra = {}
+        if cfg.label_sigma is not None:
+            extra["sigma_depth_rel"] = (4 * cfg.label_sigma, 2 * cfg.label_sigma, cfg.label_sigma)
         po = PretrainOptions(crop_height=cfg.crop_height, crop_width=cfg.crop_width, learning_rate=cfg.lr,
-                             seed=cfg.seed)
+                             seed=cfg.seed, **extra)
         if cfg.init:
             if not Path(cfg.init).is_file():
                 raise PatchflowInputError("weights file does not exist", path=str(cfg.init), field="--init")

@@ -90,3 +90,19 @@ def test_adapt_resumes_writes_weights_and_run_uses_them(tmp_path, scene5):
     # inspect still reads the store with adapt/ inside it
     r = _cli("inspect", str(tmp_path / "job.zarr"))
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_label_sigma_sets_the_candidate_targets(tmp_path, scene5):
+    """`--label-sigma` narrows the candidate likelihood (finest scale; 2x and 4x coarser), the
+    default keeps the pre-training sigmas, and an out-of-range value is a clear error."""
+    from pipeline.pretrain import PretrainOptions
+    from service.adaptation import AdaptConfig, _start
+
+    run = _start(tmp_path / "a.pt", AdaptConfig(minutes=1, label_sigma=0.0025, progress=False))
+    assert run.options.sigma_depth_rel == pytest.approx((0.01, 0.005, 0.0025))
+    run = _start(tmp_path / "b.pt", AdaptConfig(minutes=1, progress=False))
+    assert run.options.sigma_depth_rel == PretrainOptions().sigma_depth_rel
+    for bad in ("0", "0.5"):
+        r = _cli("adapt", str(_job(tmp_path, scene5)), "--minutes", "1", "--label-sigma", bad, "--no-progress")
+        assert r.returncode == 2 and "--label-sigma" in r.stderr, r.stderr
+    assert not (tmp_path / "job.zarr").exists()

@@ -39,6 +39,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--restart", action="store_true", help="ignore an earlier adaptation checkpoint")
     parser.add_argument("--crop", default="288x384", help="reference crop HxW (default 288x384)")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4)")
+    parser.add_argument("--label-sigma", type=float, default=None,
+                        help="relative depth sigma of the candidate targets at the finest scale (1/4 and 1/8 "
+                        "scale: 2x and 4x; default 0.01, the pre-training value); ignored when resuming")
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this many steps in total")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -53,6 +56,10 @@ def main(args: argparse.Namespace) -> int:
 
     if not args.minutes > 0:
         raise PatchflowInputError("must be > 0", field="--minutes")
+    if not args.lr > 0:
+        raise PatchflowInputError(f"{args.lr} is not a learning rate > 0", field="--lr")
+    if args.label_sigma is not None and not 0 < args.label_sigma <= 0.2:
+        raise PatchflowInputError(f"{args.label_sigma} is not a relative sigma in (0, 0.2]", field="--label-sigma")
     try:
         ch, cw = (int(x) for x in args.crop.lower().split("x"))
     except ValueError:
@@ -62,7 +69,7 @@ def main(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     cfg = AdaptConfig(minutes=args.minutes, out=Path(args.out) if args.out else None,
                       init=Path(args.init) if args.init else None, restart=args.restart, crop_height=ch,
-                      crop_width=cw, lr=args.lr, max_steps=args.max_steps, seed=args.seed,
+                      crop_width=cw, lr=args.lr, label_sigma=args.label_sigma, max_steps=args.max_steps, seed=args.seed,
                       progress=not args.no_progress)
     outcome = adapt(spec, cfg)
     if outcome is None:
