@@ -18,10 +18,9 @@ $(STAMP): pyproject.toml
 	$(MAKE) system-deps
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	# CPU build of torch from the local wheel cache; an unpinned torch pulls a CUDA build.
-	$(BIN)/python -m pip install -q "torch==2.13.0"
-	# torch named again: with an extra (".[test]") pip 26 otherwise swaps the installed CPU build
-	# for the newest torch the range admits, a CUDA build of several GB.
+	# torch pinned in the same command: the CPU build from the local wheel cache. Unpinned, or
+	# pinned in an earlier command, pip 26 takes the newest torch the range admits once it
+	# installs the project with an extra (".[test]"): a CUDA build of several GB.
 	$(BIN)/python -m pip install -q -e ".[test]" "torch==2.13.0"
 	touch $(STAMP)
 

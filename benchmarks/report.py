@@ -156,6 +156,13 @@ def _spec(scene_dir: str | Path, size_px: int, num_sources: int, store: str | Pa
     return spec_from_dict(d, source="<benchmark>")
 
 
+def _read(scene_dir: str | Path, size_px: int):
+    """The loaded scene of a scene folder at a working size (its spec's store is never written)."""
+    from service.scenes import read_scene
+
+    return read_scene(_spec(scene_dir, size_px, 32, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr"))
+
+
 def load_subset(scene_dir: str | Path, size_px: int, views: list[int] | None = None,
                 names: list[str] | None = None, num_sources: int = 4, ref_only: bool = False):
     """A self-contained sub-scene (SceneMeta re-indexed to the chosen views) and its images.
@@ -166,10 +173,9 @@ def load_subset(scene_dir: str | Path, size_px: int, views: list[int] | None = N
     Returns (meta, images (list of (H, W, 3) uint8), loaded scene, subset indices in the scene).
     """
     from pipeline.types import SceneMeta
-    from service.scenes import load_working_image, read_scene
+    from service.scenes import load_working_image
 
-    spec = _spec(scene_dir, size_px, 32, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr")
-    scene = read_scene(spec)
+    scene = _read(scene_dir, size_px)
     meta = scene.meta
     order = sorted(range(meta.num_views), key=lambda i: meta.names[i])
     if names is not None:
@@ -628,17 +634,18 @@ class Context:
 
 
 def _image_names(scene: Path, views: list[int]) -> list[str]:
-    names = sorted(f.name for f in (scene / "images").iterdir() if f.is_file())
+    """Names of `views`, indices into the scene's sorted image names as load_subset takes them."""
+    names = sorted(_read(scene, 64).meta.names)
     return [names[v] for v in views if v < len(names)]
 
 
 def unseen_note(names: list[str]) -> str:
     """Whether the frames are ones the shipped learned weights never trained on: all of them lie in
     the training exclusion list of hololens_000_dev (service.datasets.frame_exclusion)."""
-    from service.datasets import frame_exclusion
+    from service.datasets import _frame_number, frame_exclusion
 
     excluded = frame_exclusion()
-    nums = [int(Path(n).stem) for n in names if Path(n).stem.isdigit()]
+    nums = [k for k in map(_frame_number, names) if k is not None]
     if not nums:  # not frame-numbered (a synthetic test scene)
         return ""
     seen = [n for n in nums if n not in excluded]
