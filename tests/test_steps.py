@@ -3,6 +3,8 @@ from a real scene (Middlebury temple at 64 px): import, features with their done
 stage tasks that skip when done, per-(stage, view) seeds, and the same maps as the library."""
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -90,8 +92,14 @@ def test_stage_steps_write_maps_with_their_seed(ncc_job):
     assert len(set(seeds)) == len(seeds)
 
 
-def test_stage_step_skips_when_done_and_recomputes_on_overwrite(ncc_job):
-    spec, store, _ = ncc_job
+def test_stage_step_skips_when_done_and_recomputes_on_overwrite(ncc_job, tmp_path):
+    """On a copy of the module's store: overwriting here must not change what the other tests
+    of this module read (they pass alone, in any order and after this one)."""
+    spec, shared, _ = ncc_job
+    copy = tmp_path / "job.zarr"
+    shutil.copytree(shared.path, copy)
+    spec = spec.model_copy(update={"output": spec.output.model_copy(update={"store": str(copy)})})
+    store = JobStore.open(copy)
     v = sorted(store.read_scene().ref_views)[0]
     before = store.marker("maps", 2, v)
     depth = store.read_maps(2, v).depth.numpy()
