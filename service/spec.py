@@ -154,6 +154,16 @@ class MvsnetSource(FrozenModel):
     pair_file: str = Field(
         "pair.txt", min_length=1, description="View-pair file, relative to `path`."
     )
+    depth_line: Literal["auto", "interval", "max"] = Field(
+        "auto",
+        description="How to read a cam file's depth line of two or three values (four values, "
+        "'depth_min depth_interval num_depth depth_max', are unambiguous). 'interval': "
+        "'depth_min depth_interval [num_depth]' (MVSNet's convention; max = min + interval x "
+        "(num_depth - 1), num_depth 192 when absent). 'max': 'depth_min depth_max [num_depth]' "
+        "(PatchmatchNet's tools). 'auto': the MVSNet reading, refused with an error naming the "
+        "cam file when it is implausible (an interval larger than the minimum, or a maximum "
+        "beyond any parallax between the cameras).",
+    )
 
     @field_validator("path", "images_dir", "cams_dir", "pair_file")
     @classmethod
@@ -757,5 +767,7 @@ def spec_hash(spec: JobSpec) -> str:
     for optional in ("masks", "roi"):  # unset: the hash of a spec from before these fields
         if data.get(optional) is None:
             data.pop(optional, None)
+    if data["scene"].get("depth_line") in ("auto", "interval"):  # what every spec before
+        data["scene"].pop("depth_line")  # the field meant: stores made then keep their hash
     canon = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canon.encode("utf-8")).hexdigest()

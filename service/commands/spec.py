@@ -125,6 +125,8 @@ def _check(args: argparse.Namespace) -> int:
         f"depth {m.depth_ranges[:, 0].min():.4g}..{m.depth_ranges[:, 1].max():.4g}"
         + (f", {no_src} reference view(s) without a source view" if no_src else "")
     )
+    if scene.depth_origin:
+        print(f"depth ranges from {scene.depth_origin}")
     return 0
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,14 +23,52 @@ from service.spec import MvsnetSource
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MVSNET_DEFAULT_NUM_DEPTH", "read_mvsnet", "read_mvsnet_cam", "read_pair_file"]
+__all__ = [
+    "MVSNET_DEFAULT_NUM_DEPTH",
+    "DepthLine",
+    "check_interval_reading",
+    "depth_line_range",
+    "implied_interval_max",
+    "mvsnet_depth_ranges",
+    "parallax_limits",
+    "read_cam_file",
+    "read_mvsnet",
+    "read_mvsnet_cam",
+    "read_pair_file",
+]
 
 MVSNET_DEFAULT_NUM_DEPTH = 192  # depth planes of a depth line 'min interval' without a count
+PARALLAX_LIMIT_PX = 1.0  # parallax below which depths are indistinguishable (parallax_limits)
 _CAM_RE = re.compile(r"^(\d+)_cam\.txt$")
 
 
-def read_mvsnet_cam(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[float, float] | None]:
-    """(cam_T_world (4,4), K (3,3), depth range or None) of one MVSNet cam file."""
+@dataclass(frozen=True)
+class DepthLine:
+    """The depth line of one cam file: its numbers, 1-based line number and text."""
+
+    values: tuple[float, ...]
+    lineno: int
+    text: str
+
+
+def read_mvsnet_cam(
+    path: Path, depth_line: str = "interval"
+) -> tuple[np.ndarray, np.ndarray, tuple[float, float] | None]:
+    """(cam_T_world (4,4), K (3,3), depth range (min, max) scene units or None) of one MVSNet
+    cam file; `depth_line` ('interval', 'max' or 'auto', as `MvsnetSource.depth_line`) reads
+    a depth line of two or three values ('auto' without the camera-geometry check)."""
+    E, K, line = read_cam_file(path)
+    if line is None:
+        return E, K, None
+    reading = depth_line
+    if depth_line == "auto":
+        check_interval_reading([line], [path])
+        reading = "interval"
+    return E, K, depth_line_range(line, reading, path)
+
+
+def read_cam_file(path: Path) -> tuple[np.ndarray, np.ndarray, DepthLine | None]:
+    """(cam_T_world (4,4), K (3,3), its depth line or None) of one MVSNet cam file."""
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
@@ -67,26 +106,140 @@ def read_mvsnet_cam(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[float, fl
     if abs(K[0, 1]) < 1e-2:
         K[0, 1] = 0.0
     check_K(K, path, "intrinsic")
-    depth = None
-    rest = [ln for ln in lines[end:] if ln]
-    if rest:
-        try:
-            d = [float(t) for t in rest[0].split()]
-        except ValueError:
-            raise _err(f"depth line '{rest[0]}' is not numeric", path, "depth") from None
-        if len(d) >= 2 and all(math.isfinite(x) for x in d):
-            dmin, dint = d[0], d[1]
-            if len(d) >= 4:
-                dmax = d[3]
-            else:
-                num = int(d[2]) if len(d) >= 3 else MVSNET_DEFAULT_NUM_DEPTH
-                dmax = dmin + dint * (num - 1)
-            if not (dmin > 0 and dmax > dmin):
-                raise _err(f"depth range min must be > 0 and < max, got ({dmin:g}, {dmax:g})", path, "depth")
-            depth = (dmin, dmax)
-        elif d:
-            raise _err(f"depth line needs 'depth_min depth_interval [num] [max]', got '{rest[0]}'", path, "depth")
-    return E, K, depth
+    at = next((j for j in range(end, len(lines)) if lines[j]), None)
+    if at is None:
+        return E, K, None
+    try:
+        d = tuple(float(t) for t in lines[at].split())
+    except ValueError:
+        raise _err(f"line {at + 1}: depth line '{lines[at]}' is not numeric", path, "depth") from None
+    if len(d) < 2 or not all(math.isfinite(x) for x in d):
+        raise _err(
+            f"line {at + 1}: depth line needs 'depth_min depth_interval [num_depth] [depth_max]' "
+            f"(or 'depth_min depth_max' with scene.depth_line: max), got '{lines[at]}'",
+            path,
+            "depth",
+        )
+    return E, K, DepthLine(d, at + 1, lines[at])
+
+
+def depth_line_range(line: DepthLine, reading: str, path: Path) -> tuple[float, float]:
+    """(min, max) scene units of a depth line read as `reading`: 'interval' ('depth_min
+    depth_interval [num_depth]', max = min + interval x (num_depth - 1)) or 'max' ('depth_min
+    depth_max [num_depth]'); four values ('min interval num max') give (min, max) either way."""
+    d = line.values
+    if len(d) >= 4:
+        lo, hi, how = d[0], d[3], "'depth_min depth_interval num_depth depth_max'"
+    elif reading == "max":
+        lo, hi, how = d[0], d[1], "'depth_min depth_max' (scene.depth_line: max)"
+    else:
+        lo, hi = d[0], implied_interval_max(d)
+        how = "'depth_min depth_interval [num_depth]' (MVSNet's convention)"
+    if not (lo > 0 and hi > lo):
+        raise _err(
+            f"line {line.lineno} '{line.text}' read as {how}: depth range min must be > 0 and < max, "
+            f"got ({lo:g}, {hi:g})",
+            path,
+            "depth",
+        )
+    return lo, hi
+
+
+def implied_interval_max(d: tuple[float, ...]) -> float:
+    """Depth max of a line 'depth_min depth_interval [num_depth]': min + interval x (num - 1)."""
+    num = int(d[2]) if len(d) >= 3 else MVSNET_DEFAULT_NUM_DEPTH
+    return d[0] + d[1] * (num - 1)
+
+
+def parallax_limits(cam_T_world: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,) depth, scene units, reference camera, beyond which a point moves less than
+    `PARALLAX_LIMIT_PX` between view v and every other camera: f_v x b_v / 1 px with b_v an
+    upper bound of v's longest baseline (its distance to the centroid of the camera centres
+    plus the largest such distance), so the limit errs on the far side. inf where the
+    cameras share one centre.
+
+    cam_T_world: (N, 4, 4); K: (N, 3, 3) file pixels.
+    """
+    R, t = cam_T_world[:, :3, :3], cam_T_world[:, :3, 3]
+    centres = -np.einsum("nji,nj->ni", R, t)  # N x 3, world
+    r = np.linalg.norm(centres - centres.mean(axis=0), axis=1)
+    baseline = r + r.max()
+    f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    limit = f * baseline / PARALLAX_LIMIT_PX
+    return np.where(baseline > 0, limit, np.inf)
+
+
+def check_interval_reading(lines: list[DepthLine], paths: list[Path], limits: np.ndarray | None = None) -> None:
+    """Raise PatchflowInputError naming the first cam file whose depth line of two or three
+    values is implausible read as 'depth_min depth_interval [num_depth]': an interval larger
+    than the minimum (max/min above num_depth, as a 'depth_min depth_max' line reads), or an
+    implied maximum beyond `limits` (N,) (`parallax_limits`; None skips that check)."""
+    short = np.array([len(ln.values) < 4 for ln in lines])
+    d0 = np.array([ln.values[0] for ln in lines])
+    d1 = np.array([ln.values[1] for ln in lines])
+    hi = np.array([implied_interval_max(ln.values) for ln in lines])
+    too_wide = short & (d1 > d0)
+    beyond = short & (hi > limits) if limits is not None else np.zeros_like(short)
+    bad = np.flatnonzero(too_wide | beyond)
+    if bad.size == 0:
+        return
+    i = int(bad[0])
+    reasons = []
+    if too_wide[i]:
+        reasons.append(f"the interval {d1[i]:g} is larger than the minimum {d0[i]:g}")
+    if beyond[i]:
+        reasons.append(f"beyond {limits[i]:.4g} no camera pair sees 1 px of parallax")
+    raise _err(_ambiguity_message(lines[i], hi[i], reasons, bad.size, len(lines)), paths[i], "depth")
+
+
+def _ambiguity_message(line: DepthLine, hi: float, reasons: list[str], n_bad: int, n: int) -> str:
+    d = line.values
+    num = int(d[2]) if len(d) >= 3 else MVSNET_DEFAULT_NUM_DEPTH
+    msg = (
+        f"line {line.lineno} '{line.text}' is ambiguous: read as 'depth_min depth_interval' (MVSNet's "
+        f"convention, {num} planes) it gives depth {d[0]:g}..{hi:.6g}, implausible ({'; '.join(reasons)})"
+    )
+    if d[1] > d[0]:
+        step = (d[1] - d[0]) / (num - 1)
+        msg += (
+            f"; read as 'depth_min depth_max' (PatchmatchNet's tools) it gives {d[0]:g}..{d[1]:g}. "
+            f"{n_bad} of {n} cam files have such a line. Set scene.depth_line: max in the job spec for "
+            f"'depth_min depth_max' lines (interval keeps MVSNet's reading), or write the line "
+            f"unambiguously as 'depth_min depth_interval num_depth depth_max', e.g. "
+            f"'{d[0]:g} {step:.6g} {num} {d[1]:g}'"
+        )
+    else:
+        msg += (
+            f". {n_bad} of {n} cam files have such a line. Check it; write it as 'depth_min "
+            f"depth_interval num_depth depth_max', or set scene.depth_line: interval to use it as it is"
+        )
+    return msg
+
+
+def mvsnet_depth_ranges(
+    lines: list[DepthLine | None], paths: list[Path], cam_T_world: np.ndarray, K: np.ndarray, depth_line: str
+) -> tuple[np.ndarray | None, str | None]:
+    """((N, 2) depth ranges, scene units, or None when a cam file has no depth line; how the
+    lines were read) of a folder's cam files under `depth_line` ('auto', 'interval', 'max').
+
+    'auto' reads two or three values as 'depth_min depth_interval [num_depth]' after
+    `check_interval_reading` with the cameras' `parallax_limits`; cam_T_world: (N, 4, 4);
+    K: (N, 3, 3) file pixels.
+    """
+    if any(ln is None for ln in lines):
+        return None, None
+    reading = depth_line
+    if depth_line == "auto":
+        check_interval_reading(lines, paths, parallax_limits(cam_T_world, K))
+        reading = "interval"
+    ranges = np.array([depth_line_range(ln, reading, p) for ln, p in zip(lines, paths)])
+    if all(len(ln.values) >= 4 for ln in lines):
+        how = "'depth_min depth_interval num_depth depth_max'"
+    elif reading == "max":
+        how = "'depth_min depth_max' (scene.depth_line: max)"
+    else:
+        how = f"'depth_min depth_interval' (MVSNet's convention, scene.depth_line: {depth_line})"
+    return ranges, f"the cam files' depth lines, read as {how}"
 
 
 def read_pair_file(path: Path, num_views: int) -> list[list[tuple[int, float]]]:
@@ -190,10 +343,11 @@ def _mvsnet_image_of(fid: int, by_stem: dict[str, Path]) -> Path | None:
     return img
 
 
-def read_mvsnet(src: MvsnetSource, root: Path) -> RawScene:
+def read_mvsnet(src: MvsnetSource, root: Path, use_depth_lines: bool = True) -> RawScene:
     """The MVSNet folder of `src` (scene folder `root`) as a RawScene: one view per camera
     file in frame order, image headers probed (one size for all), depth ranges from the cam
-    files when every file has a depth line, source lists from pair.txt."""
+    files when every file has a depth line (read as `src.depth_line` says; not read when
+    `use_depth_lines` is False, e.g. the job spec sets depth_range), source lists from pair.txt."""
     cams_dir = _resolve_dir(root, src.cams_dir)
     if not cams_dir.is_dir():
         raise _err("camera folder does not exist", cams_dir, "scene.cams_dir")
@@ -217,17 +371,11 @@ def read_mvsnet(src: MvsnetSource, root: Path) -> RawScene:
     K = np.zeros((N, 3, 3))
     cam_T_world = np.zeros((N, 4, 4))
     sizes = np.zeros((N, 2), dtype=np.int64)
-    ranges = np.zeros((N, 2))
-    have_range = True
+    depth_lines: list[DepthLine | None] = []
     paths = []
     for i, fid in enumerate(ids):
-        E, Ki, dr = read_mvsnet_cam(cam_files[fid])
-        cam_T_world[i] = E
-        K[i] = Ki
-        if dr is None:
-            have_range = False
-        else:
-            ranges[i] = dr
+        cam_T_world[i], K[i], line = read_cam_file(cam_files[fid])
+        depth_lines.append(line)
         img = _mvsnet_image_of(fid, by_stem)
         if img is None:
             raise _err(f"image of view {fid} not found (expected {fid:08d}.<png|jpg|...>)", images_dir, "image")
@@ -242,6 +390,10 @@ def read_mvsnet(src: MvsnetSource, root: Path) -> RawScene:
             )
         sizes[i] = hw
         paths.append(img)
+    ranges, depth_origin = None, None
+    if use_depth_lines:
+        ranges, depth_origin = mvsnet_depth_ranges(depth_lines, [cam_files[f] for f in ids], cam_T_world, K,
+                                                   src.depth_line)
     pair_path = _resolve_dir(root, src.pair_file)
     pairs, pair_lines = _read_pair_file(pair_path, ids)
     unlisted = [paths[v].name for v in range(N) if v not in pair_lines]
@@ -258,7 +410,8 @@ def read_mvsnet(src: MvsnetSource, root: Path) -> RawScene:
         points3d=None,
         obs_view=np.zeros(0, dtype=np.int64),
         obs_point=np.zeros(0, dtype=np.int64),
-        depth_ranges=ranges if have_range else None,
+        depth_ranges=ranges,
+        depth_origin=depth_origin,
         pairs=pairs,
         pair_file=pair_path,
         pair_lines=pair_lines,

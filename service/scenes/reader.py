@@ -51,10 +51,11 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
         raw = read_colmap(src, root)
         where = root / src.sparse_dir
     else:
-        raw = read_mvsnet(src, root)
+        raw = read_mvsnet(src, root, use_depth_lines=spec.depth_range is None)
         where = _resolve_dir(root, src.cams_dir)
-    ranges = _depth_ranges(spec, raw, where, options)
-    ranges = clamp_depth_ranges(ranges, options)
+    given, origin = _depth_ranges(spec, raw, where, options)
+    ranges = clamp_depth_ranges(given, options)
+    origin += _raised_minima_note(given, ranges, raw.names, options)
     pairs, pair_scores = select_source_views(
         raw.cam_T_world, ranges, spec.num_source_views, points3d=raw.points3d, obs_view=raw.obs_view,
         obs_point=raw.obs_point, listed_pairs=raw.pairs, options=options,
@@ -75,19 +76,42 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
         ref_views=ref_views,
         points3d=raw.points3d,
     )
-    return LoadedScene(meta=meta, image_paths=list(raw.image_paths), source=src, distortion=list(raw.distortion))
+    return LoadedScene(meta=meta, image_paths=list(raw.image_paths), source=src, distortion=list(raw.distortion),
+                       depth_origin=origin)
 
 
-def _depth_ranges(spec: JobSpec, raw: RawScene, where: Path, options: ViewSelectionOptions) -> np.ndarray:
-    """(N, 2) unclamped depth ranges: the spec's, else the cam files', else from sparse points."""
+def _raised_minima_note(given: np.ndarray, clamped: np.ndarray, names: list[str],
+                        options: ViewSelectionOptions) -> str:
+    """'' or a note (also logged as a warning) on the views whose depth min the degenerate-range
+    guard raised; given, clamped: (N, 2) scene units."""
+    raised = np.flatnonzero(clamped[:, 0] > given[:, 0])
+    if raised.size == 0:
+        return ""
+    v = int(raised[0])
+    note = (
+        f"depth min of {raised.size} view(s) raised to max x {options.min_depth_fraction:g} "
+        f"(max/min at most {1 / options.min_depth_fraction:g}), e.g. '{names[v]}' "
+        f"{given[v, 0]:.4g} -> {clamped[v, 0]:.4g}"
+    )
+    log.warning("%s", note)
+    return "; " + note
+
+
+def _depth_ranges(spec: JobSpec, raw: RawScene, where: Path,
+                  options: ViewSelectionOptions) -> tuple[np.ndarray, str]:
+    """((N, 2) unclamped depth ranges, scene units; where they came from): the spec's, else
+    the cam files', else from sparse points."""
     N = len(raw.names)
     if spec.depth_range is not None:
         ranges = np.tile(np.asarray(spec.depth_range, dtype=np.float64), (N, 1))
+        origin = "the job spec's depth_range"
     elif raw.depth_ranges is not None:
         ranges = raw.depth_ranges
+        origin = raw.depth_origin or "the scene files"
     elif raw.points3d is not None:
         ranges = sparse_depth_ranges(raw.cam_T_world, raw.K, raw.original_sizes, raw.points3d,
                                      raw.obs_view, raw.obs_point, options)
+        origin = "the sparse points each view sees"
         missing = np.flatnonzero(np.isnan(ranges[:, 0]))
         if missing.size:
             raise _err(
@@ -103,7 +127,7 @@ def _depth_ranges(spec: JobSpec, raw: RawScene, where: Path, options: ViewSelect
             where,
             "depth_range",
         )
-    return ranges
+    return ranges, origin
 
 
 def _ref_views_by_name(spec: JobSpec, raw: RawScene, root: Path) -> list[int]:

@@ -25,12 +25,15 @@ class LoadedScene:
     source: the spec's scene source.
     distortion: per view None (pinhole) or (K_orig (3,3) (0,0)-convention at the file's
         resolution, cv2 distortion coefficients): images are undistorted to K_orig, then resized.
+    depth_origin: where meta.depth_ranges came from (job spec, cam files and how their depth
+        lines were read, sparse points) and how many minima the degenerate-range guard raised.
     """
 
     meta: SceneMeta
     image_paths: list[Path]
     source: ColmapSource | MvsnetSource
     distortion: list[tuple[np.ndarray, np.ndarray] | None] = field(default_factory=list)
+    depth_origin: str = ""  # where meta.depth_ranges came from and how they were guarded
 
 
 
@@ -44,7 +47,8 @@ class RawScene:
         (K_orig (3, 3), cv2 distortion coefficients).
     points3d: (P, 3) world sparse points or None; obs_view / obs_point: (O,) int64 view and
         point index of each observation (empty without points).
-    depth_ranges: (N, 2) from the source files (MVSNet cam files) or None.
+    depth_ranges: (N, 2) from the source files (MVSNet cam files) or None; depth_origin: how
+        they were read (e.g. "the cam files' depth lines, read as 'depth_min depth_max' ...").
     pairs: per view (source view, score) pairs of an MVSNet pair.txt or None; pair_file: that
         file; pair_lines: view -> line number of its source line there.
     """
@@ -63,4 +67,5 @@ class RawScene:
     pairs: list[list[tuple[int, float]]] | None = None  # from pair.txt (MVSNet)
     pair_file: Path | None = None  # the pair.txt read (MVSNet)
     pair_lines: dict[int, int] = field(default_factory=dict)  # view -> line of its sources in pair.txt
+    depth_origin: str | None = None  # where depth_ranges came from, for messages
 
