@@ -172,3 +172,145 @@ def test_mvsnet_frame_ids_end_to_end(shared_data, tmp_path: Path):
     res = cli("spec", "--check", "bad.yaml", timeout=300)
     assert res.returncode == 2 and "pair.txt" in res.stderr and "ref_views[0]" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
+
+
+# --- issue 24 item 2: depth lines written 'depth_min depth_max' (PatchmatchNet's tools) ----------
+DTU_FRAMES = (10, 11, 12, 13, 27)
+
+
+def _dtu_depth_line_folder(shared_data, out: Path, fmt) -> tuple[Path, str, np.ndarray]:
+    """dtu_scan24_mvsnet's cams of DTU_FRAMES in `out`, each depth line ('min interval num max')
+    rewritten as fmt(min, interval, num, max); every view pairs with all others. Returns the
+    folder, the absolute image folder (../dtu_scan24/images) and the files' (5, 2) ranges."""
+    mv = require_scene(shared_data, "dtu_scan24_mvsnet")
+    images = require_scene(shared_data, "dtu_scan24") / "images"
+    (out / "cams").mkdir(parents=True)
+    ranges = []
+    for fid in DTU_FRAMES:
+        lines = (mv / "cams" / f"{fid:08d}_cam.txt").read_text().splitlines()
+        k = max(i for i, ln in enumerate(lines) if ln.strip())
+        lo, step, num, hi = (float(t) for t in lines[k].split())
+        lines[k] = fmt(lo, step, int(num), hi)
+        (out / "cams" / f"{fid:08d}_cam.txt").write_text("\n".join(lines) + "\n")
+        ranges.append((lo, hi))
+    pair = [str(len(DTU_FRAMES))]
+    for fid in DTU_FRAMES:
+        pair += [str(fid), "4 " + " ".join(f"{j} 10" for j in DTU_FRAMES if j != fid)]
+    (out / "pair.txt").write_text("\n".join(pair) + "\n")
+    return out, str(images), np.array(ranges)
+
+
+def _dtu_spec(root: Path, images: str, **scene):
+    from service.spec import spec_from_dict
+
+    return spec_from_dict({"name": "t", "scene": {"type": "mvsnet", "path": str(root), "images_dir": images,
+                                                  **scene}, "output": {"store": str(root / "o.zarr")}})
+
+
+def test_depth_line_min_max_on_dtu_cams(shared_data, tmp_path: Path):
+    """Real DTU cams whose depth lines say 'min max': before, read as 'min interval' without a
+    word (max = min + max x 191, ~190 m for a scene 0.4-1 m away); now refused under auto,
+    naming the file, line, both readings and the fixes; `depth_line: max` gives the files'
+    ranges, `interval` is obeyed; MVSNet's own 'min interval' lines still read silently."""
+    root, images, want = _dtu_depth_line_folder(shared_data, tmp_path / "mm", lambda lo, s, n, hi: f"{lo:g} {hi:g}")
+    with pytest.raises(PatchflowInputError) as ei:
+        read_scene(_dtu_spec(root, images))
+    msg, lo, hi = str(ei.value), want[0, 0], want[0, 1]
+    assert ei.value.path.endswith("00000010_cam.txt") and ei.value.field == "depth", msg
+    assert f"line 12 '{lo:g} {hi:g}' is ambiguous" in msg, msg
+    assert f"larger than the minimum {lo:g}" in msg and f"gives {lo:g}..{hi:g}" in msg, msg
+    assert "5 of 5 cam files" in msg and "scene.depth_line: max" in msg, msg
+    assert "'depth_min depth_interval num_depth depth_max'" in msg, msg
+    got = read_scene(_dtu_spec(root, images, depth_line="max")).meta.depth_ranges
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    got = read_scene(_dtu_spec(root, images, depth_line="interval")).meta.depth_ranges
+    np.testing.assert_allclose(got, np.stack([want[:, 0], want[:, 0] + want[:, 1] * 191], axis=1), rtol=1e-9)
+    # The job spec's depth_range replaces the lines: they are not read, nothing is refused.
+    from service.spec import spec_from_dict
+
+    spec = _dtu_spec(root, images)
+    spec = spec_from_dict({**spec.model_dump(mode="json"), "depth_range": [400.0, 1000.0]})
+    assert np.all(read_scene(spec).meta.depth_ranges == [400.0, 1000.0])
+    # MVSNet's convention 'min interval' (two values): read under auto, the files' ranges.
+    root, images, want = _dtu_depth_line_folder(shared_data, tmp_path / "mi", lambda lo, s, n, hi: f"{lo:g} {s:.9g}")
+    got = read_scene(_dtu_spec(root, images)).meta.depth_ranges
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def _cli(argv: list[str]) -> tuple[int, str, str]:
+    import contextlib
+    import io
+
+    from service import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_spec_check_depth_line_0_5_7_5(tmp_path: Path):
+    """The issue's folder: lines '0.5 7.5'. Before, `spec --check` said 'depth 1.433..1433'
+    and exit 0: 7.5 read as an interval (max 0.5 + 7.5 x 191 = 1433), then the degenerate-range
+    guard (max/min at most 1000) raised the min to 1433 / 1000 without a word. Now auto exits 2
+    naming the cam file; `max` reads 0.5..7.5; `interval` is obeyed and the raised min is said."""
+    import yaml
+
+    root = make_mvsnet_scene(tmp_path / "m", n=3)
+    for cam in (root / "cams").iterdir():
+        cam.write_text(cam.read_text().replace("3.0 0.05 64 6.15", "0.5 7.5"))
+
+    def check(**scene):
+        f = tmp_path / "job.yaml"
+        f.write_text(yaml.safe_dump({"name": "t", "scene": {"type": "mvsnet", "path": str(root), **scene},
+                                     "output": {"store": "out/job.zarr"}}))
+        return _cli(["spec", "--check", str(f)])
+
+    code, out, err = check()
+    assert code == 2 and "00000000_cam.txt: field 'depth': line 12 '0.5 7.5' is ambiguous" in err, err
+    assert "gives depth 0.5..1433" in err and "'0.5 0.0366492 192 7.5'" in err, err
+    code, out, err = check(depth_line="max")
+    assert code == 0 and "depth 0.5..7.5" in out and "read as 'depth_min depth_max'" in out, out + err
+    assert "raised" not in out
+    code, out, err = check(depth_line="interval")
+    assert code == 0 and "depth 1.433..1433" in out, out + err
+    assert "depth min of 3 view(s) raised to max x 0.001" in out and "0.5 -> 1.433" in out, out
+    assert not (tmp_path / "out").exists()  # --check writes no store
+
+
+def test_depth_line_beyond_parallax(tmp_path: Path):
+    """A 'min interval' line whose interval is below the minimum but whose implied max lies
+    beyond any parallax between the cameras is refused under auto (no 'min max' reading is
+    offered: it would be empty); `parallax_limits` of a known rig; explicit interval obeyed."""
+    from service.scenes.mvsnet import parallax_limits
+
+    root = make_mvsnet_scene(tmp_path / "m", n=3)  # centres x = -0.5, 0, 0.5; f = 28.8 px
+    meta = read_scene(mvsnet_spec(root)).meta
+    np.testing.assert_allclose(parallax_limits(meta.cam_T_world, meta.K), [28.8, 14.4, 28.8])
+    cam = root / "cams" / "00000001_cam.txt"
+    cam.write_text(cam.read_text().replace("3.0 0.05 64 6.15", "3.0 0.5"))  # max 3 + 0.5 x 191
+    with pytest.raises(PatchflowInputError) as ei:
+        read_scene(mvsnet_spec(root))
+    msg = str(ei.value)
+    assert ei.value.path.endswith("00000001_cam.txt") and "1 of 3 cam files" in msg, msg
+    assert "beyond 14.4 no camera pair sees 1 px of parallax" in msg and "larger than" not in msg, msg
+    assert "PatchmatchNet" not in msg and "scene.depth_line: interval" in msg, msg
+    spec = mvsnet_spec(root, scene={"type": "mvsnet", "path": str(root), "depth_line": "interval"})
+    np.testing.assert_allclose(read_scene(spec).meta.depth_ranges[1], [3.0, 98.5])
+    with pytest.raises(PatchflowInputError, match=r"line 12 '3.0 0.5' read as 'depth_min depth_max'"):
+        read_scene(mvsnet_spec(root, scene={"type": "mvsnet", "path": str(root), "depth_line": "max"}))
+
+
+def test_depth_line_keeps_store_hashes():
+    """Stores made before scene.depth_line existed keep resuming: auto and interval (what every
+    older spec meant) hash as before; max, which changes the ranges, hashes differently."""
+    from service.spec import spec_from_dict, spec_hash
+
+    def h(**scene):
+        return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "mvsnet", "path": "/data/scene", **scene},
+                                         "output": {"store": "/data/o.zarr"}}))
+
+    # spec_hash of this spec computed by patchflow at 186c175, before the field existed.
+    before = "6910d901f34e90687dccb61c5bd12cf477642fbc2d0823603347a262eb11ee29"
+    assert h() == h(depth_line="interval") == before
+    assert h(depth_line="max") != before
