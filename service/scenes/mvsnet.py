@@ -1,7 +1,10 @@
 """MVSNet / PatchmatchNet folders: `cams/<frame>_cam.txt` camera files (extrinsic, intrinsic,
 optional depth line), `pair.txt` source lists, and `read_mvsnet`, which reads a folder into a
 `RawScene` (views numbered by frame; a pair file may list only some views, or none of a
-view's sources). Errors name file, line and field.
+view's sources). A depth line of two or three values is read as `scene.depth_line` says:
+MVSNet's 'depth_min depth_interval [num_depth]' or 'depth_min depth_max [num_depth]'; under
+'auto' the MVSNet reading is refused when implausible (`check_interval_reading`). Errors name
+file, line and field.
 
 No view selection and no working-resolution scaling here (`views.py`, `reader.py`).
 """
