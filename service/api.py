@@ -17,7 +17,8 @@ Endpoints (all under bearer auth except /healthz and the OpenAPI pages /docs, /r
 /openapi.json; the pages' Swagger UI / ReDoc assets are served from the `fastapi-offline`
 package under /docs-assets, so they render without network):
   POST   /jobs                       JobSpec JSON -> 202 {"id", "state", ...}; 422 field errors
-  GET    /jobs                       newest first; ?state=&limit=&offset=
+  GET    /jobs                       newest first; ?state= (as shown: starting, running,
+                                     cancelling... each exactly), &limit=, &offset=
   GET    /jobs/{id}                  state (queued, starting, running, cancelling, done, failed,
                                      cancelled), per-stage progress, timings, error, warnings,
                                      summary

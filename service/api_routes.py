@@ -20,7 +20,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, ValidationError
 
 from service.executor import Executor
-from service.jobs_db import FINAL_STATES, JobsDB, new_job_id
+from service.jobs_db import FINAL_STATES, PUBLIC_STATES, JobsDB, new_job_id, shown_state
 from service.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
 
 if TYPE_CHECKING:
@@ -155,9 +155,11 @@ async def submit(request: Request) -> JSONResponse:
             responses=_AUTH)
 def list_jobs(state: str | None = None, limit: int = 100, offset: int = 0,
               ctx: ServerContext = Depends(context)) -> dict:
-    """Jobs, newest first."""
-    if state is not None and state not in ("queued", "running") + FINAL_STATES:
-        raise HTTPException(422, detail=[{"field": "state", "msg": f"unknown state {state!r}",
+    """Jobs, newest first; `state` filters by the state each job is shown in (queued,
+    starting, running, cancelling, done, failed, cancelled)."""
+    if state is not None and state not in PUBLIC_STATES:
+        raise HTTPException(422, detail=[{"field": "state", "msg": f"unknown state {state!r} "
+                                          f"(one of {', '.join(PUBLIC_STATES)})",
                                           "type": "value_error"}])
     if not (1 <= limit <= 1000) or offset < 0:
         raise HTTPException(422, detail=[{"field": "limit", "msg": "limit must be in [1, 1000] "
@@ -223,11 +225,7 @@ def _get_job(ctx: ServerContext, job_id: str) -> dict:
 def public(job: dict, full: bool = True) -> dict:
     """The JSON of a job row: state (with 'cancelling' and 'starting'), progress with
     fractions, links; with full, also timings, warnings, the run summary and the spec."""
-    state = job["state"]
-    if state == "running" and job.get("cancel_requested"):
-        state = "cancelling"
-    elif state == "running" and job.get("phase") == "starting":
-        state = "starting"  # claimed; scene import, Ray workers, kernels: no task done yet
+    state = shown_state(job)
     prog = {
         g: {**p, "fraction": round(p["done"] / p["total"], 4) if p.get("total") else None}
         for g, p in (job.get("progress") or {}).items()

@@ -23,6 +23,15 @@ from typing import Any
 
 FINAL_STATES = ("done", "failed", "cancelled")
 STATES = ("queued", "running") + FINAL_STATES
+# States a job is shown in (REST job JSON): a running row is 'cancelling' once a cancel is
+# requested, else 'starting' in its starting phase, else 'running'.
+PUBLIC_STATES = ("queued", "starting", "running", "cancelling") + FINAL_STATES
+
+_STATE_WHERE = {
+    "starting": "state='running' AND cancel_requested=0 AND phase='starting'",
+    "running": "state='running' AND cancel_requested=0 AND (phase IS NULL OR phase!='starting')",
+    "cancelling": "state='running' AND cancel_requested=1",
+}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -48,6 +57,16 @@ CREATE INDEX IF NOT EXISTS jobs_state ON jobs (state, seq);
 """
 
 _JSON_FIELDS = {"summary_json": "summary", "progress_json": "progress", "spec_json": "spec"}
+
+
+def shown_state(job: dict) -> str:
+    """The state a job row is shown in (one of PUBLIC_STATES); `JobsDB.list(state=...)`
+    selects by the same rule."""
+    if job["state"] == "running" and job.get("cancel_requested"):
+        return "cancelling"
+    if job["state"] == "running" and job.get("phase") == "starting":
+        return "starting"  # claimed; scene import, Ray workers, kernels: no task done yet
+    return job["state"]
 
 
 def new_job_id() -> str:
@@ -107,8 +126,18 @@ class JobsDB:
             return self._row(self._exec("SELECT * FROM jobs WHERE id=?", (job_id,)).fetchone())
 
     def list(self, state: str | None = None, limit: int = 100, offset: int = 0) -> tuple[list[dict], int]:
-        """Jobs newest first (without their spec), and the total count."""
-        where, args = ("WHERE state=?", (state,)) if state else ("", ())
+        """Jobs newest first (without their spec), and the total count.
+
+        state: one of PUBLIC_STATES, matching exactly the jobs shown in that state ('running'
+        leaves out the starting and cancelling ones); None for all jobs.
+        """
+        if state is not None and state not in PUBLIC_STATES:
+            raise ValueError(f"unknown state {state!r} (one of {', '.join(PUBLIC_STATES)})")
+        where, args = "", ()
+        if state in _STATE_WHERE:
+            where = f"WHERE {_STATE_WHERE[state]}"
+        elif state:
+            where, args = "WHERE state=?", (state,)
         cols = ("seq, id, name, state, store, created_at, started_at, finished_at, attempts, "
                 "interruptions, cancel_requested, error, note, progress_json, phase")
         with self._lock:

@@ -514,6 +514,45 @@ def test_jobs_db_transitions(tmp_path):
     assert db.counts() == {"done": 1, "failed": 1, "cancelled": 2}
 
 
+def test_state_filter_matches_the_state_each_job_is_shown_in(tmp_path):
+    """?state= selects by the state of the job JSON: 'starting' is a filter, and 'running'
+    leaves out starting and cancelling jobs (all of them 'running' rows in the table)."""
+    from service.api_routes import public
+    from service.jobs_db import PUBLIC_STATES, JobsDB
+
+    db = JobsDB(tmp_path / "jobs.sqlite")
+    for i, name in enumerate(["done", "failed", "cancelled", "cancelling", "running", "starting",
+                              "queued"]):
+        db.add(name, name, f"/s/{i}", "{}")
+    for name in ["done", "failed", "cancelled", "cancelling", "running", "starting"]:
+        assert db.claim_next(set())["id"] == name
+    db.finish("done", "done")
+    db.finish("failed", "failed", error="boom")
+    db.set_progress("cancelled", "stage0", 1, 2)
+    db.request_cancel("cancelled")
+    db.finish("cancelled", "cancelled")
+    db.set_progress("running", "stage0", 1, 2)
+    db.request_cancel("cancelling")  # still in its starting phase: shown as cancelling
+    shown = {j["id"]: public(j, full=False)["state"] for j in db.list(limit=1000)[0]}
+    assert shown == {n: n for n in shown} and len(shown) == len(PUBLIC_STATES)
+    for state in PUBLIC_STATES:
+        jobs, total = db.list(state=state)
+        assert [j["id"] for j in jobs] == [state] and total == 1, (state, jobs)
+    with pytest.raises(ValueError, match="unknown state"):
+        db.list(state="weird")
+    db.close()
+
+
+def test_state_filter_over_http(server):
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        for state in ("queued", "starting", "running", "cancelling", "done", "failed", "cancelled"):
+            r = c.get("/jobs", params={"state": state, "limit": 1000}, headers=auth())
+            assert r.status_code == 200, (state, r.text)
+            assert all(j["state"] == state for j in r.json()["jobs"]), (state, r.json())
+        r = c.get("/jobs", params={"state": "weird"}, headers=auth())
+        assert r.status_code == 422 and "starting" in r.json()["detail"][0]["msg"]
+
+
 def test_jobs_db_opens_a_table_of_an_older_server(tmp_path):
     import sqlite3
 
