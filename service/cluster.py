@@ -34,11 +34,38 @@ from typing import Any
 from service.errors import PatchflowClusterError, PatchflowInputError
 
 __all__ = ["jobs_client", "resolve_address", "LocalCluster", "PrivateRay", "free_port",
-           "RAY_DEFAULT_PORTS"]
+           "local_ray_temp_dir", "RAY_DEFAULT_PORTS", "RAY_TMPDIR_ENV"]
 
 # Ports a Ray node binds by default (`ray start` / `ray.init()`): GCS, dashboard, Ray client
 # server, dashboard agent. Two Ray instances on one host collide on them unless told otherwise.
 RAY_DEFAULT_PORTS = (6379, 8265, 10001, 52365)
+
+# Parent folder of the temp dirs of local Rays (`patchflow run`, `demo`); /tmp when unset.
+RAY_TMPDIR_ENV = "PATCHFLOW_RAY_TMPDIR"
+# Ray's AF_UNIX sockets lie at <temp dir>/session_<date>_<time>_<us>_<pid>/sockets/<name>
+# (about 70 characters below the temp dir) and Linux allows 107: the parent must stay short.
+_MAX_RAY_TMP_PARENT = 32
+
+
+def local_ray_temp_dir() -> str:
+    """A new, private folder for the session files (sockets, logs) of one local Ray, so a run
+    never writes into /tmp/ray beside another Ray of the user: `pfr*` under
+    $PATCHFLOW_RAY_TMPDIR, else /tmp. The caller removes it after ray.shutdown().
+
+    Raises PatchflowInputError naming PATCHFLOW_RAY_TMPDIR when that folder is not an absolute
+    path of at most 32 characters (Ray's socket paths would exceed the AF_UNIX limit).
+    """
+    parent = os.environ.get(RAY_TMPDIR_ENV) or "/tmp"
+    if not os.path.isabs(parent) or len(parent.rstrip("/")) > _MAX_RAY_TMP_PARENT:
+        raise PatchflowInputError(
+            f"must be an absolute folder of at most {_MAX_RAY_TMP_PARENT} characters (Ray's "
+            f"socket paths inside it are limited to 107 bytes): {parent!r}", field=RAY_TMPDIR_ENV)
+    try:
+        os.makedirs(parent, exist_ok=True)
+        return tempfile.mkdtemp(prefix="pfr", dir=parent)
+    except OSError as err:
+        raise PatchflowInputError(f"cannot create a Ray temp folder here: {err}", path=parent,
+                                  field=RAY_TMPDIR_ENV) from None
 
 
 # ----------------------------------------------------------------------------- Jobs API

@@ -3,8 +3,10 @@
 `run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/api.py) call; it
 returns a `RunResult` whether the job finished or was cancelled (`to_summary()` is the dict
 `patchflow run --json` prints and the REST API stores).
-Local mode starts an in-process Ray instance (no dashboard); cluster mode connects to an
-address. The driver alone sets the store's state attribute (running / done / failed /
+Local mode starts an in-process Ray instance (no dashboard) whose session files (sockets,
+logs) live in a private temp dir (`service.cluster.local_ray_temp_dir`: /tmp/pfr*, or under
+$PATCHFLOW_RAY_TMPDIR), never Ray's shared /tmp/ray, removed when the run ends (a driver that
+dies leaves it for its logs); cluster mode connects to an address. The driver alone sets the store's state attribute (running / done / failed /
 cancelled); tasks only write their own arrays. A job stopped from outside ends 'cancelled'
 like one whose cancel_event is set: SIGTERM (what `patchflow cancel`, i.e. Ray's job stop,
 sends; Ray's driver turns it into SystemExit) and Ctrl-C. Progress is one tqdm bar per stage,
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import sys
 import threading
 import time
@@ -50,13 +53,16 @@ def open_or_create_store(spec: JobSpec):
     return JobStore.create(spec.output.store, spec.model_dump_json(), spec_hash=spec_hash(spec))
 
 
-def _ray_init(spec: JobSpec, address: str | None) -> bool:
-    """Connect to Ray; returns True when this call started the connection (and must stop it)."""
+def _ray_init(spec: JobSpec, address: str | None) -> tuple[bool, str | None]:
+    """Connect to Ray. Returns (whether this call started the connection and must stop it,
+    the private temp dir of a local Ray it started, to remove after shutdown, or None)."""
     import ray
+
+    from service.cluster import local_ray_temp_dir
 
     with _INIT_LOCK:
         if ray.is_initialized():
-            return False
+            return False, None
         kwargs: dict[str, Any] = dict(
             include_dashboard=False,
             logging_level=logging.WARNING,
@@ -66,11 +72,17 @@ def _ray_init(spec: JobSpec, address: str | None) -> bool:
             address = spec.compute.address
         if address is None or address == "local":
             num_cpus = getattr(spec.compute, "num_cpus", None) or os.cpu_count() or 1
-            ray.init(address="local", num_cpus=int(num_cpus), **kwargs)
-        else:
-            kwargs.pop("include_dashboard")
-            ray.init(address=address, **kwargs)
-        return True
+            temp_dir = local_ray_temp_dir()  # not /tmp/ray, where another Ray may live
+            try:
+                ray.init(address="local", num_cpus=int(num_cpus), _temp_dir=temp_dir, **kwargs)
+            except BaseException:
+                shutil.rmtree(temp_dir, ignore_errors=True)
+                raise
+            log.info("local Ray session files in %s (removed at the end of the run)", temp_dir)
+            return True, temp_dir
+        kwargs.pop("include_dashboard")
+        ray.init(address=address, **kwargs)
+        return True, None
 
 
 class _Progress:
@@ -162,15 +174,22 @@ class _RayLifetime:
         self.spec = spec
         self.address = address
         self.started = False
+        self.temp_dir: str | None = None  # a local Ray's own session folder
 
     def connect(self) -> None:
-        self.started = _ray_init(self.spec, self.address) or self.started
+        started, temp_dir = _ray_init(self.spec, self.address)
+        self.started = started or self.started
+        self.temp_dir = temp_dir or self.temp_dir
 
     def close(self) -> None:
         if self.started:
             import ray
 
             ray.shutdown()
+            self.started = False
+        if self.temp_dir:
+            shutil.rmtree(self.temp_dir, ignore_errors=True)
+            self.temp_dir = None
 
 
 class _Tally:
