@@ -1,7 +1,8 @@
 """REST trigger of patchflow (FastAPI): submit job specs, follow them, cancel them, download
 their artifacts. `patchflow serve` runs it under uvicorn.
 
-Owns HTTP concerns (bearer-token auth, path confinement, request size limit, error bodies)
+Owns HTTP concerns (bearer-token auth, path confinement, request size limit, error bodies;
+S3 scene and store URLs only under the prefixes of `--allow-s3`, service/s3_prefixes.py)
 and the job queue: jobs live in a SQLite file (`service/jobs_db.py`), so a restart loses
 none, and a bounded pool of long-lived worker processes (`service/job_worker.py`, each with a
 warm Ray connection) runs them one job per worker through `service.runner.run_job`. Two jobs
@@ -37,7 +38,7 @@ from fastapi import FastAPI, HTTPException
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.api_routes import ServerContext, router
 from service.executor import Executor
@@ -66,6 +67,17 @@ class ServerSettings(BaseModel):
         5, ge=1, le=100, description="Runs of a job cut short by its worker dying or its Ray "
         "failing (not by the job's own error) before it is failed; server restarts do not count.")
     worker_start_timeout_s: float = Field(600.0, gt=0, description="Time a worker gets to start Ray.")
+    allow_s3: tuple[str, ...] = Field(
+        (), description="S3 prefixes ('s3://bucket' or 's3://bucket/prefix') under which "
+        "scene.path and output.store may lie, matched on whole path segments; other URLs are "
+        "refused. Stored normalised (no trailing '/').")
+
+    @field_validator("allow_s3")
+    @classmethod
+    def _s3_prefixes(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        from service.s3_prefixes import normalise_s3_url
+
+        return tuple(dict.fromkeys(normalise_s3_url(p) for p in v))
 
 
 def create_app(settings: ServerSettings) -> FastAPI:

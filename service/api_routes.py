@@ -55,8 +55,9 @@ _AUTH = {401: {"model": ErrorMessage, "description": "Missing or invalid bearer 
 _NOT_FOUND = {404: {"model": ErrorMessage, "description": "No such job."}}
 _SUBMIT_RESPONSES = {
     **_AUTH,
-    400: {"model": ErrorMessage, "description": "A path outside the server's scene/store roots, "
-          "a scene folder that does not exist, a store that is not a job store, or "
+    400: {"model": ErrorMessage, "description": "A path outside the server's scene/store roots "
+          "(or an s3:// URL outside its --allow-s3 prefixes), a scene folder or S3 prefix that "
+          "does not exist, a store that is not a job store, or "
           "compute.mode 'ray' on a server without --ray-address."},
     409: {"model": ErrorMessage, "description": "output.store already holds a different job."},
     413: {"model": ErrorMessage, "description": "Request body over the server's --max-request-kb."},
@@ -250,10 +251,12 @@ def public(job: dict, full: bool = True) -> dict:
 
 def _confine_body(body: dict, ctx: ServerContext, job_id: str) -> dict:
     """The submitted body with scene.path, masks.path and output.store made absolute inside
-    the server's roots (a store per job when output is left out); 400/422 when they escape."""
+    the server's roots, or scene.path / output.store normalised under an allowed S3 prefix (a
+    store per job when output is left out); 400/422 when they escape."""
     scene = body.get("scene")
     if isinstance(scene, dict) and "path" in scene:
-        body["scene"] = {**scene, "path": _confine(scene["path"], ctx.scene_root, "scene.path")}
+        body["scene"] = {**scene, "path": _confine(scene["path"], ctx.scene_root, "scene.path",
+                                                   ctx.settings.allow_s3)}
     masks = body.get("masks")
     if isinstance(masks, dict) and "path" in masks:  # mask folders live with the scenes
         body["masks"] = {**masks, "path": _confine(masks["path"], ctx.scene_root, "masks.path")}
@@ -262,7 +265,8 @@ def _confine_body(body: dict, ctx: ServerContext, job_id: str) -> dict:
         name = body.get("name") if isinstance(body.get("name"), str) else "job"
         body["output"] = {"store": str(ctx.store_root / f"{name}-{job_id}.zarr")}
     elif isinstance(output, dict) and "store" in output:
-        body["output"] = {**output, "store": _confine(output["store"], ctx.store_root, "output.store")}
+        body["output"] = {**output, "store": _confine(output["store"], ctx.store_root, "output.store",
+                                                      ctx.settings.allow_s3)}
     store_path = body.get("output", {}).get("store") if isinstance(body.get("output"), dict) else None
     if isinstance(store_path, str) and Path(store_path).is_relative_to(ctx.state_dir):
         raise HTTPException(400, detail="output.store: the server's state folder cannot hold a store")
@@ -271,18 +275,40 @@ def _confine_body(body: dict, ctx: ServerContext, job_id: str) -> dict:
 
 async def _check_spec(spec: JobSpec, ctx: ServerContext) -> None:
     """400 for what a valid spec may still get wrong on this server: compute.mode 'ray'
-    without a cluster, scene sub-folders or image names outside the scene root, a missing
-    scene folder, a store that is not a job store; 409 for a store of another job."""
+    without a cluster, scene sub-folders or image names outside the scene root (or the S3
+    scene prefix), a missing scene folder or prefix, a store that is not a job store; 409 for
+    a store of another job."""
     from starlette.concurrency import run_in_threadpool
 
-    from service.errors import PatchflowInputError
-    from service.scene_paths import check_image_paths
+    from storage.store import is_url
 
     if spec.compute.mode == "ray" and not ctx.settings.ray_address:
         raise HTTPException(400, detail="compute.mode 'ray': this server runs jobs on its own "
                             "workers (start it with --ray-address to use a cluster); use "
                             "compute.mode 'local' or `patchflow submit`")
-    for sub in ("images_dir", "sparse_dir", "cams_dir", "pair_file"):
+    if is_url(spec.scene.path):
+        await _check_s3_scene(spec)
+    else:
+        await _check_local_scene(spec, ctx)
+    if is_url(spec.output.store):
+        if await run_in_threadpool(_s3_exists, spec.output.store, "output.store"):
+            await run_in_threadpool(_check_existing_store, spec, ctx.db)
+    elif Path(spec.output.store).exists():
+        _check_existing_store(spec, ctx.db)
+
+
+_SCENE_SUBS = ("images_dir", "sparse_dir", "cams_dir", "pair_file")
+
+
+async def _check_local_scene(spec: JobSpec, ctx: ServerContext) -> None:
+    """400 for scene sub-folders or image names (absolute, '..', symlinks) outside the scene
+    root, or a scene folder that does not exist."""
+    from starlette.concurrency import run_in_threadpool
+
+    from service.errors import PatchflowInputError
+    from service.scene_paths import check_image_paths
+
+    for sub in _SCENE_SUBS:
         rel = getattr(spec.scene, sub, None)
         if isinstance(rel, str):
             inner = (Path(spec.scene.path) / rel).resolve()
@@ -291,12 +317,41 @@ async def _check_spec(spec: JobSpec, ctx: ServerContext) -> None:
                                     f"{ctx.scene_root}")
     if not Path(spec.scene.path).is_dir():
         raise HTTPException(400, detail=f"scene.path: {spec.scene.path} is not a folder")
-    try:  # image names inside the scene files (absolute, '..', symlinks) stay in the root
+    try:
         await run_in_threadpool(check_image_paths, spec, [ctx.scene_root])
     except PatchflowInputError as err:
         raise HTTPException(400, detail=str(err)) from None
-    if Path(spec.output.store).exists():
-        _check_existing_store(spec, ctx.db)
+
+
+async def _check_s3_scene(spec: JobSpec) -> None:
+    """400 for scene sub-folders that leave the S3 scene prefix (absolute, '..') or a prefix
+    with no object under it. Image names are confined to the scene's local mirror when the
+    job reads it (service.scenes.remote, service.scene_paths)."""
+    from pathlib import PurePosixPath
+
+    from starlette.concurrency import run_in_threadpool
+
+    for sub in _SCENE_SUBS:
+        rel = getattr(spec.scene, sub, None)
+        if isinstance(rel, str):
+            p = PurePosixPath(rel)
+            if p.is_absolute() or ".." in p.parts or "://" in rel or "\\" in rel:
+                raise HTTPException(400, detail=f"scene.{sub}: {rel!r} must be a relative path "
+                                    f"inside the scene prefix {spec.scene.path} (no '..')")
+    if not await run_in_threadpool(_s3_exists, spec.scene.path, "scene.path"):
+        raise HTTPException(400, detail=f"scene.path: no object under {spec.scene.path} (bucket "
+                            "or prefix missing)")
+
+
+def _s3_exists(url: str, what: str) -> bool:
+    """Whether anything lies under the s3:// `url`; 400 naming `what` when S3 cannot be asked."""
+    from service.s3_prefixes import s3_prefix_exists
+
+    try:
+        return s3_prefix_exists(url)
+    except (OSError, ValueError) as err:  # PermissionError, no such bucket, bad endpoint...
+        raise HTTPException(400, detail=f"{what}: cannot read {url}: {type(err).__name__}: "
+                            f"{err}") from None
 
 
 def _check_existing_store(spec: JobSpec, db: JobsDB) -> None:
@@ -389,8 +444,9 @@ def _field_errors(err: ValidationError) -> list[dict]:
     return items
 
 
-def _confine(raw: Any, root: Path, what: str) -> str:
-    """Absolute path of `raw` (relative to `root`) that must stay inside `root`; 400 if not."""
+def _confine(raw: Any, root: Path, what: str, allow_s3: tuple[str, ...] = ()) -> str:
+    """Absolute path of `raw` (relative to `root`) that must stay inside `root`, or `raw`
+    normalised when it is an s3:// URL under one of `allow_s3`; 400 if neither."""
     from service.spec import path_problem
 
     if not isinstance(raw, str) or not raw.strip():
@@ -399,7 +455,7 @@ def _confine(raw: Any, root: Path, what: str) -> str:
     if problem is not None:
         raise HTTPException(422, detail=[{"field": what, "msg": f"path {problem}", "type": "value_error"}])
     if "://" in raw:
-        raise HTTPException(400, detail=f"{what}: URLs are not accepted by this server; give a path under {root}")
+        return _confine_url(raw, root, what, allow_s3)
     p = Path(raw).expanduser()
     if not p.is_absolute():
         p = root / p
@@ -407,3 +463,25 @@ def _confine(raw: Any, root: Path, what: str) -> str:
     if not resolved.is_relative_to(root):
         raise HTTPException(400, detail=f"{what}: {raw!r} is outside the allowed root {root}")
     return str(resolved)
+
+
+def _confine_url(raw: str, root: Path, what: str, allow_s3: tuple[str, ...]) -> str:
+    """`raw` normalised when it is an s3:// URL under one of `allow_s3` (whole segments);
+    400 naming `what` and the allowed prefixes otherwise."""
+    from service.s3_prefixes import allowed_prefix, normalise_s3_url
+
+    if not allow_s3:
+        raise HTTPException(400, detail=f"{what}: URLs are not accepted by this server (it "
+                            f"allows no S3 prefix: see `patchflow serve --allow-s3`); give a "
+                            f"path under {root}")
+    allowed = ", ".join(allow_s3)
+    try:
+        prefix = allowed_prefix(raw, allow_s3)
+    except ValueError as err:
+        raise HTTPException(400, detail=f"{what}: {err}; this server accepts s3:// URLs under "
+                            f"{allowed} only") from None
+    if prefix is None:
+        raise HTTPException(400, detail=f"{what}: URL {raw!r} is outside the S3 prefixes this "
+                            f"server allows ({allowed}); give a URL under one of them or a "
+                            f"path under {root}")
+    return normalise_s3_url(raw)

@@ -35,9 +35,10 @@ def _free_port() -> int:
 class Server:
     """`patchflow serve` in its own session; restartable on the same state folder."""
 
-    def __init__(self, root: Path, workers: int = 2):
+    def __init__(self, root: Path, workers: int = 2, extra_args: tuple[str, ...] = ()):
         self.root = root
         self.workers = workers
+        self.extra_args = tuple(extra_args)  # more `patchflow serve` options
         self.proc: subprocess.Popen | None = None
         self.url = ""
         self.logs: list[Path] = []
@@ -51,7 +52,7 @@ class Server:
             sys.executable, "-m", "service.cli", "serve", "--port", str(port),
             "--scene-root", str(self.root / "scenes"), "--store-root", str(self.root / "stores"),
             "--workers", str(self.workers), "--job-cpus", "1", "--max-request-kb", "64",
-            "--cancel-grace-s", "20", "--log-level", "warning",
+            "--cancel-grace-s", "20", "--log-level", "warning", *self.extra_args,
         ]
         env = {**os.environ, "PATCHFLOW_API_TOKEN": TOKEN}
         with open(log, "wb") as f:

@@ -1,8 +1,9 @@
 """`patchflow serve`: run the REST trigger (FastAPI under uvicorn).
 
 Reads the API token from $PATCHFLOW_API_TOKEN or --token-file (required: the server never runs
-without auth), confines scenes and stores to --scene-root / --store-root, and keeps its job
-table in --state-dir (default <store-root>/.patchflow-server) so a restart loses no job.
+without auth), confines scenes and stores to --scene-root / --store-root (and s3:// scenes and
+stores to the prefixes of --allow-s3 / $PATCHFLOW_ALLOW_S3), and keeps its job table in
+--state-dir (default <store-root>/.patchflow-server) so a restart loses no job.
 """
 from __future__ import annotations
 
@@ -44,7 +45,30 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-interruptions", type=int, default=5, help="times a job may be cut "
                         "short by its worker dying or its Ray failing before it is failed (its "
                         "own errors fail it at once; server restarts never count; default 5)")
+    parser.add_argument("--allow-s3", action="append", default=[], metavar="S3_PREFIX",
+                        help="accept scene.path and output.store URLs under this prefix "
+                        "(s3://bucket or s3://bucket/prefix, whole path segments: s3://b/pre "
+                        "does not allow s3://b/prefix2); repeatable, added to the "
+                        "whitespace-separated $PATCHFLOW_ALLOW_S3. Default: no URL is accepted. "
+                        "Credentials and endpoint: the AWS_* variables, as for s3:// stores")
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+
+
+def read_allow_s3(flags: list[str]) -> tuple[str, ...]:
+    """The normalised S3 prefixes of $PATCHFLOW_ALLOW_S3 (whitespace-separated) and the
+    --allow-s3 flags; PatchflowInputError naming the bad one."""
+    from service.s3_prefixes import normalise_s3_url
+
+    out: list[str] = []
+    for where, values in (("PATCHFLOW_ALLOW_S3", os.environ.get("PATCHFLOW_ALLOW_S3", "").split()),
+                          ("--allow-s3", flags)):
+        for value in values:
+            try:
+                out.append(normalise_s3_url(value.strip()))
+            except ValueError as err:
+                raise PatchflowInputError(f"{err} (give s3://bucket or s3://bucket/prefix)",
+                                          field=where) from None
+    return tuple(dict.fromkeys(out))
 
 
 def read_token(token_file: str | None) -> str:
@@ -85,8 +109,10 @@ def main(args: argparse.Namespace) -> int:
         raise PatchflowInputError("must be >= 1", field="--workers")
     if not 1 <= args.max_interruptions <= 100:
         raise PatchflowInputError("must be in [1, 100]", field="--max-interruptions")
+    allow_s3 = read_allow_s3(args.allow_s3)
     settings = ServerSettings(
         token=token,
+        allow_s3=allow_s3,
         scene_root=scene_root,
         store_root=store_root,
         state_dir=state_dir,
@@ -99,6 +125,9 @@ def main(args: argparse.Namespace) -> int:
     )
     logging.basicConfig(level=getattr(logging, args.log_level.upper()),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if allow_s3:
+        logging.getLogger("patchflow.api").info("s3:// scenes and stores allowed under: %s",
+                                                ", ".join(allow_s3))
     app = create_app(settings)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
     return 0
