@@ -68,7 +68,8 @@ _SPEC_BODY = {
         "required": True,
         "description": "A JobSpec (as `patchflow spec --schema`, also GET /schema). Relative "
         "scene.path resolves under the server's scene root, relative output.store under its "
-        "store root; output may be left out (a store per job is chosen).",
+        "store root; s3:// URLs only under the server's --allow-s3 prefixes; output may be left "
+        "out (a store per job is chosen).",
         "content": {"application/json": {"schema": {"$ref": "#/components/schemas/JobSpec"}}},
     }
 }
