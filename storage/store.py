@@ -36,6 +36,8 @@ Layout (view index `v` as `v%05d`, scale index `s<i>`, stage `stage<k>`, part `p
         keep                           uint8   (H, W) 1 = kept by fusion (both masks)
       _done/<node key>                 empty file per complete node (the done index), e.g.
                                        _done/stage2/v00017, _done/fused/part00003
+      _lease/gen-000000001.json        the writer lease of the job writing the store (see
+                                       storage/lease.py); no store content
 
 Where: a local folder (zarr LocalStore) or an object-store URL `s3://bucket/prefix` (zarr
 FsspecStore over s3fs; credentials and endpoint from the AWS environment, see
@@ -219,8 +221,9 @@ def s3_storage_options() -> dict:
     return opts
 
 
-def _fsspec_for(url: str, *, asynchronous: bool = False):
-    """(filesystem, root path without protocol) of an object-store URL."""
+def fsspec_for(url: str, *, asynchronous: bool = False):
+    """(fsspec filesystem, root path without protocol) of an object-store URL such as
+    's3://bucket/prefix'; StoreError naming the URL when its protocol cannot be served."""
     try:
         import fsspec  # noqa: PLC0415 - object-store URLs only (local stores never load it)
     except ImportError:  # pragma: no cover - fsspec comes with zarr
@@ -235,6 +238,14 @@ def _fsspec_for(url: str, *, asynchronous: bool = False):
     except ValueError as err:
         raise StoreError(f"unsupported store URL ({err})", path=url) from None
     return fs, url.split("://", 1)[1].rstrip("/")
+
+
+_fsspec_for = fsspec_for  # the name service/dag.py imports
+
+# Root entries that are no store content: `adapt/` (written by `patchflow adapt` before the
+# job's first run) and the writer lease (storage/lease.py, taken before the store exists).
+LEASE_DIR = "_lease"
+NON_CONTENT = frozenset({"adapt", LEASE_DIR})
 
 
 class _LocalFiles:
@@ -276,8 +287,8 @@ class _LocalFiles:
             target.unlink(missing_ok=True)
 
     def is_empty_or_missing(self) -> bool:
-        """No store content: missing, empty, or only an `adapt/` folder (`patchflow adapt`)."""
-        return not self.root.exists() or (self.root.is_dir() and not any(x.name != "adapt" for x in self.root.iterdir()))
+        """No store content: missing, empty, or only NON_CONTENT entries (adapt/, _lease/)."""
+        return not self.root.exists() or (self.root.is_dir() and not any(x.name not in NON_CONTENT for x in self.root.iterdir()))
 
 
 class _FsspecFiles:
@@ -285,7 +296,7 @@ class _FsspecFiles:
     fsspec's cache, since other processes write the store."""
 
     def __init__(self, url: str):
-        self.fs, self.root = _fsspec_for(url)
+        self.fs, self.root = fsspec_for(url)
 
     def _p(self, key: str) -> str:
         return f"{self.root}/{key}" if key else self.root
@@ -320,7 +331,7 @@ class _FsspecFiles:
         self.fs.invalidate_cache(path)
 
     def is_empty_or_missing(self) -> bool:
-        return not self.listdir("")
+        return not [n for n in self.listdir("") if n not in NON_CONTENT]
 
 
 class JobStore:
@@ -366,7 +377,7 @@ class JobStore:
             if self.remote:
                 from zarr.storage import FsspecStore  # noqa: PLC0415 - loads fsspec; URLs only
 
-                fs, root = _fsspec_for(self.url, asynchronous=True)
+                fs, root = fsspec_for(self.url, asynchronous=True)
                 self._zstore = FsspecStore(fs, path=root, read_only=self.read_only)
             else:
                 self._zstore = LocalStore(str(self.path), read_only=self.read_only)
@@ -398,7 +409,7 @@ class JobStore:
         if not is_url(p) and p.exists() and not p.is_dir():
             raise StoreError("exists and is not a folder", path=p)
         probe = cls(p)
-        # `adapt/` (written by `patchflow adapt` before the job's first run) is no store content
+        # `adapt/` and the writer lease `_lease/` are no store content (NON_CONTENT)
         if not probe._files.is_empty_or_missing():
             store = cls.open(p)
             root = store._root_attrs()
@@ -427,7 +438,7 @@ class JobStore:
         if not is_url(p):
             p.mkdir(parents=True, exist_ok=True)
         store = cls(p)
-        keep = not is_url(p) and any(p.iterdir())  # an adapt/ folder: mode "w" would delete it
+        keep = bool(store._files.listdir(""))  # adapt/ or _lease/: mode "w" would delete them
         zarr.open_group(
             store.zstore,
             mode="a" if keep else "w",
