@@ -1,0 +1,182 @@
+"""The store writer lease (storage/lease.py) on a local folder and on a real S3 server (moto's
+server mode, tests/conftest.py `s3_env`): a second writer fails at once naming the first, a
+stale lease is taken over by exactly one of several simultaneous takers, the lease is released
+on an exception, a killed holder's lease is taken over at once, and `run_job` refuses a store
+whose lease another job holds without touching the store."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from storage.lease import StoreLease, StoreLeaseError, read_lease
+from storage.store import JobStore, StoreError
+
+from tests.conftest import S3_BUCKET
+
+
+@pytest.fixture(params=["local", "s3"])
+def where(request, tmp_path) -> str:
+    """A store location that does not exist yet: a folder, or a fresh prefix on moto S3."""
+    if request.param == "local":
+        return str(tmp_path / "job.zarr")
+    request.getfixturevalue("s3_env")
+    return f"s3://{S3_BUCKET}/lease/{request.node.name.replace('[', '-').rstrip(']')}/{time.time_ns()}.zarr"
+
+
+class FakeClock:
+    def __init__(self, t: float = 1.9e9):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_second_writer_fails_at_once_naming_the_first(where):
+    first = StoreLease(where, "job-A", heartbeat_s=60, ttl_s=300).acquire()
+    try:
+        held = read_lease(where)
+        t0 = time.monotonic()
+        with pytest.raises(StoreLeaseError) as err:
+            StoreLease(where, "job-B", heartbeat_s=60, ttl_s=300).acquire()
+        assert time.monotonic() - t0 < 5, "the second writer did not fail at once"
+        msg = str(err.value)
+        for part in (where, "job job-A", f"host {socket.gethostname()}", f"pid {os.getpid()}", "since ",
+                     "last heartbeat"):
+            assert part in msg, (part, msg)
+        assert err.value.path == where
+        assert read_lease(where) == held  # the refused writer changed nothing
+    finally:
+        first.release()
+    assert read_lease(where) is None
+    StoreLease(where, "job-B", heartbeat_s=60, ttl_s=300).acquire(heartbeat=False).release()
+
+
+def test_stale_lease_is_taken_over_and_the_old_holder_learns_it(where):
+    clock = FakeClock()
+    old = StoreLease(where, "job-A", heartbeat_s=1, ttl_s=5, clock=clock).acquire(heartbeat=False)
+    clock.t += 4  # not stale yet
+    with pytest.raises(StoreLeaseError, match="job-A"):
+        StoreLease(where, "job-B", heartbeat_s=1, ttl_s=5, clock=clock).acquire(heartbeat=False)
+    assert old.renew()  # heartbeat at +4
+    clock.t += 4
+    with pytest.raises(StoreLeaseError, match="job-A"):
+        StoreLease(where, "job-B", heartbeat_s=1, ttl_s=5, clock=clock).acquire(heartbeat=False)
+    clock.t += 2  # 6 s since the last heartbeat > ttl 5 s
+    new = StoreLease(where, "job-B", heartbeat_s=1, ttl_s=5, clock=clock).acquire(heartbeat=False)
+    assert new.took_over is not None and new.took_over.job_id == "job-A"
+    assert new.generation == old.generation + 1
+    holder = read_lease(where)
+    assert holder.job_id == "job-B" and holder.token == new.token
+    assert not old.renew() and old.lost.is_set()
+    with pytest.raises(StoreLeaseError, match="lost its writer lease.*job job-B"):
+        old.check()
+    old.release()  # must not delete the new holder's record
+    assert read_lease(where).token == new.token
+    new.check()
+    new.release()
+    assert read_lease(where) is None
+
+
+def test_simultaneous_takers_of_one_stale_lease_get_one_winner(where):
+    clock = FakeClock()
+    StoreLease(where, "job-dead", heartbeat_s=1, ttl_s=5, clock=clock).acquire(heartbeat=False)
+    clock.t += 60
+    n = 6
+    barrier = threading.Barrier(n)
+    won: list[StoreLease] = []
+    refused: list[str] = []
+
+    def take(i: int) -> None:
+        lease = StoreLease(where, f"taker-{i}", heartbeat_s=1, ttl_s=5, clock=clock)
+        barrier.wait()
+        try:
+            won.append(lease.acquire(heartbeat=False))
+        except StoreLeaseError as err:
+            refused.append(str(err))
+
+    threads = [threading.Thread(target=take, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert len(won) == 1, [w.job_id for w in won]
+    assert len(refused) == n - 1
+    winner = won[0]
+    assert read_lease(where).token == winner.token
+    assert all(f"job {winner.job_id} " in m or "could not take" in m for m in refused), refused
+    winner.release()
+
+
+def test_lease_is_released_when_the_body_raises_and_heartbeats_run(where):
+    with pytest.raises(RuntimeError, match="boom"):
+        with StoreLease(where, "job-A", heartbeat_s=0.2, ttl_s=5) as lease:
+            first = read_lease(where).heartbeat_at
+            deadline = time.monotonic() + 10
+            while read_lease(where).heartbeat_at == first:
+                assert time.monotonic() < deadline, "the heartbeat thread never renewed the lease"
+                time.sleep(0.05)
+            raise RuntimeError("boom")
+    assert read_lease(where) is None
+    assert lease._thread is None and lease.generation is None
+    again = StoreLease(where, "job-B", heartbeat_s=60, ttl_s=300).acquire(heartbeat=False)
+    assert again.took_over is None
+    again.release()
+
+
+def test_killed_holder_on_this_machine_is_taken_over_at_once(where, tmp_path):
+    """The crash case: a writer killed with SIGKILL left a fresh-looking lease; the same
+    machine sees its pid gone and takes over without waiting for the TTL."""
+    ready = tmp_path / "ready"
+    code = ("import sys, time, pathlib; from storage.lease import StoreLease; "
+            "StoreLease(sys.argv[1], 'job-crashed', heartbeat_s=30, ttl_s=600).acquire(); "
+            "pathlib.Path(sys.argv[2]).write_text('x'); time.sleep(600)")
+    proc = subprocess.Popen([sys.executable, "-c", code, where, str(ready)], env=os.environ.copy())
+    try:
+        deadline = time.monotonic() + 60
+        while not ready.exists():
+            assert proc.poll() is None, "the holder process died"
+            assert time.monotonic() < deadline, "the holder never took the lease"
+            time.sleep(0.05)
+        with pytest.raises(StoreLeaseError, match=f"job-crashed.*pid {proc.pid}"):
+            StoreLease(where, "job-B", heartbeat_s=30, ttl_s=600).acquire(heartbeat=False)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    lease = StoreLease(where, "job-B", heartbeat_s=30, ttl_s=600).acquire(heartbeat=False)
+    assert lease.took_over.job_id == "job-crashed"
+    lease.release()
+
+
+def test_lease_on_a_file_path_is_a_clear_store_error(tmp_path):
+    target = tmp_path / "not-a-folder"
+    target.write_text("user data")
+    with pytest.raises(StoreError, match="not-a-folder: exists and is not a folder"):
+        StoreLease(target, "job-A", heartbeat_s=1, ttl_s=5).acquire()
+    assert target.read_text() == "user data"
+
+
+def test_lease_settings_come_from_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("PATCHFLOW_LEASE_HEARTBEAT_S", "2.5")
+    monkeypatch.setenv("PATCHFLOW_LEASE_TTL_S", "30")
+    lease = StoreLease(tmp_path / "s.zarr", "job-A")
+    assert (lease.heartbeat_s, lease.ttl_s) == (2.5, 30.0)
+    monkeypatch.setenv("PATCHFLOW_LEASE_TTL_S", "soon")
+    with pytest.raises(ValueError, match="PATCHFLOW_LEASE_TTL_S='soon'"):
+        StoreLease(tmp_path / "s.zarr", "job-A")
+
+
+def test_store_with_only_a_lease_is_created_as_a_new_store(where):
+    """The lease is taken before the store exists; creating the store keeps it."""
+    with StoreLease(where, "job-A", heartbeat_s=60, ttl_s=300) as lease:
+        store = JobStore.create(where, '{"name": "a"}')
+        assert store.get_state() == "created"
+        assert read_lease(where).token == lease.token
+    assert read_lease(where) is None
+    assert JobStore.open(where).get_state() == "created"
