@@ -16,6 +16,7 @@ processes (and their descendants) by PID: SIGTERM, then SIGKILL after a grace pe
 from __future__ import annotations
 
 import ctypes
+import json
 import logging
 import os
 import re
@@ -34,7 +35,7 @@ from typing import Any
 from service.errors import PatchflowClusterError, PatchflowInputError
 
 __all__ = ["jobs_client", "resolve_address", "LocalCluster", "PrivateRay", "free_port",
-           "RAY_DEFAULT_PORTS"]
+           "RAY_DEFAULT_PORTS", "ray_submission_id"]
 
 # Ports a Ray node binds by default (`ray start` / `ray.init()`): GCS, dashboard, Ray client
 # server, dashboard agent. Two Ray instances on one host collide on them unless told otherwise.
@@ -42,6 +43,18 @@ RAY_DEFAULT_PORTS = (6379, 8265, 10001, 52365)
 
 
 # ----------------------------------------------------------------------------- Jobs API
+def ray_submission_id() -> str | None:
+    """The Ray Jobs submission id when this process is the driver of a submitted job (what
+    `patchflow submit` printed; Ray's job supervisor passes it in the job config of the
+    driver's environment), else None."""
+    try:
+        config = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR") or "{}")
+        job_id = (config.get("metadata") or {}).get("job_submission_id")
+    except (ValueError, AttributeError):
+        return None
+    return str(job_id) if job_id else None
+
+
 def resolve_address(address: str | None) -> str:
     """The dashboard (Jobs API) address: the argument, else $RAY_API_SERVER_ADDRESS/$RAY_ADDRESS."""
     addr = address or os.environ.get("RAY_API_SERVER_ADDRESS") or os.environ.get("RAY_ADDRESS")

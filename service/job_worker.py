@@ -159,7 +159,7 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
                         skipped=plan.get("skipped"))
 
         result = run_job(spec, progress=False, cancel_event=cancel, on_event=on_event,
-                         on_plan=on_plan)
+                         on_plan=on_plan, job_id=job_id)  # job_id: the store lease's holder
         events.send(event="result", job_id=job_id, state=result.state, summary=result.to_summary())
     except user_errors as err:
         events.send(event="error", job_id=job_id, kind="input", message=str(err), traceback="")

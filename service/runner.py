@@ -8,7 +8,8 @@ address. The driver alone sets the store's state attribute (running / done / fai
 cancelled); tasks only write their own arrays. A job stopped from outside ends 'cancelled'
 like one whose cancel_event is set: SIGTERM (what `patchflow cancel`, i.e. Ray's job stop,
 sends; Ray's driver turns it into SystemExit) and Ctrl-C. Progress is one tqdm bar per stage,
-updated as tasks finish.
+updated as tasks finish. One job at a time writes a store: the driver holds the store's writer
+lease (storage/lease.py) from before the store is touched until the end of the run.
 """
 from __future__ import annotations
 
@@ -24,11 +25,12 @@ from typing import Any, Callable
 from tqdm import tqdm
 
 from pipeline import networks
-from service import dag, steps
+from service import cluster, dag, steps
 from service.errors import PatchflowInputError
 from service.fusion_step import cloud_warnings, write_ply
 from service.mesh_step import mesh_step
 from service.spec import JobSpec, spec_hash
+from storage.lease import StoreLease
 from storage.store import JobStore
 
 # Ray is imported inside the functions that use it: planning and the steps work without Ray,
@@ -217,6 +219,7 @@ def run_job(
     overwrite: bool = False,
     on_event: Callable[[dict], None] | None = None,
     on_plan: Callable[[dict], None] | None = None,
+    job_id: str | None = None,
 ) -> RunResult:
     """Run `spec` to completion (or until cancelled) and return its RunResult.
 
@@ -231,14 +234,24 @@ def run_job(
     on_plan: called once the scene is imported and the task graph planned, before Ray starts
         any task, with {'counts': tasks per group, 'skipped': complete ones per group} (the
         REST API shows them while the job is 'starting').
+    job_id: who holds the store's writer lease (storage/lease.py) while the job runs: the
+        REST job id; default the Ray submission id of a submitted job, else 'run-<run_id>'.
 
+    The writer lease is taken before the store is created or touched and released at the
+    end, whatever the outcome; StoreLeaseError (a StoreError) when another job holds it, and
+    when this job loses it while running (the job then stops, its state 'failed').
     Raises PatchflowInputError for bad input; task failures re-raise the task's exception
     after setting the store state to 'failed'.
     """
     t_start = time.perf_counter()
     run_id = uuid.uuid4().hex[:12]
-    store = open_or_create_store(spec)
-    store.set_state("running")
+    lease = _take_lease(spec, job_id or cluster.ray_submission_id() or f"run-{run_id}")
+    try:
+        store = open_or_create_store(spec)
+        store.set_state("running")
+    except BaseException:
+        lease.release()
+        raise
     ray_life = _RayLifetime(spec, address)
     state = "failed"
     try:
@@ -250,8 +263,9 @@ def run_job(
         if on_plan is not None:
             on_plan({"counts": dict(tally.totals), "skipped": dict(tally.skipped)})
         _run_graph(spec, store, meta, plan, tally, ray_life, run_id=run_id, progress=progress,
-                   cancel_event=cancel_event, overwrite=overwrite)
+                   cancel_event=cancel_event, overwrite=overwrite, lease=lease)
         mesh = _mesh(spec, store, tally, overwrite)
+        lease.check()
         state = "done"
         return _done_result(spec, store, run_id, imported, plan, tally, mesh, t_import, t_start)
     except JobCancelled:
@@ -264,6 +278,12 @@ def run_job(
     finally:
         _set_state(store, state)
         ray_life.close()
+        lease.release()
+
+
+def _take_lease(spec: JobSpec, job_id: str) -> StoreLease:
+    """The store's writer lease for this job, held (heartbeat running) until released."""
+    return StoreLease(spec.output.store, job_id).acquire()
 
 
 def _plan(spec: JobSpec, store, overwrite: bool):
@@ -277,7 +297,8 @@ def _plan(spec: JobSpec, store, overwrite: bool):
 
 
 def _run_graph(spec: JobSpec, store, meta, plan: dag.JobPlan, tally: _Tally, ray_life: _RayLifetime, *,
-               run_id: str, progress: bool, cancel_event: threading.Event | None, overwrite: bool) -> None:
+               run_id: str, progress: bool, cancel_event: threading.Event | None, overwrite: bool,
+               lease: StoreLease) -> None:
     """Run every task of `plan` not yet complete in Ray (windowed submission), or, when all
     are complete, only (re)write a stale PLY in the driver."""
     import ray
@@ -305,7 +326,7 @@ def _run_graph(spec: JobSpec, store, meta, plan: dag.JobPlan, tally: _Tally, ray
     bars = _Progress(tally.totals, tally.skipped, progress)
     drained = True
     try:
-        _follow(sub, tally, bars, cancel_event)
+        _follow(sub, tally, bars, cancel_event, lease)
         tally.units.update(units=sub.num_units, window=sub.window, max_in_flight=sub.max_in_flight)
     except BaseException as exc:
         drained = _stop_tasks(exc, store, sub, run_id, interrupted=isinstance(exc, KeyboardInterrupt) and ray_life.started)
@@ -317,14 +338,15 @@ def _run_graph(spec: JobSpec, store, meta, plan: dag.JobPlan, tally: _Tally, ray
 
 
 def _follow(sub: dag.WindowedSubmitter, tally: _Tally, bars: _Progress,
-            cancel_event: threading.Event | None) -> None:
+            cancel_event: threading.Event | None, lease: StoreLease) -> None:
     """Keep the submission window full and collect results until every unit has ended;
-    JobCancelled as soon as the cancel event is set."""
+    JobCancelled as soon as the cancel event is set, StoreLeaseError once the lease is lost."""
     import ray
 
     while not sub.done():
         if cancel_event is not None and cancel_event.is_set():
             raise JobCancelled()
+        lease.check()
         sub.fill()
         pending = sub.pending()
         ready, _ = ray.wait(pending, num_returns=1, timeout=0.25)

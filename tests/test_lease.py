@@ -180,3 +180,44 @@ def test_store_with_only_a_lease_is_created_as_a_new_store(where):
         assert read_lease(where).token == lease.token
     assert read_lease(where) is None
     assert JobStore.open(where).get_state() == "created"
+
+
+def test_jobs_hold_the_lease_and_a_second_writer_is_refused_without_touching_the_store(tmp_path):
+    """Through the entry points: `patchflow run` refuses a store another job is writing
+    (exit 2, the holder named, nothing created); run_job holds the lease under its job id while
+    it runs, releases it at the end, and a refused writer leaves a finished store as it was."""
+    from service.runner import run_job
+    from tests.test_dag_local import tiny_spec, write_tiny_scene
+    from tests.test_faults import _start, _write
+
+    spec = tiny_spec(write_tiny_scene(tmp_path, num_views=3, height=32, width=48), tmp_path / "job.zarr")
+    job = _write(spec, tmp_path / "job.yaml")
+    other = StoreLease(spec.output.store, "rest-job-7", heartbeat_s=60, ttl_s=300).acquire()
+    try:
+        proc = _start(job)
+        out, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 2, out
+        assert "is being written by job rest-job-7" in out and str(spec.output.store) in out, out
+        assert not (tmp_path / "job.zarr" / "zarr.json").exists()
+    finally:
+        other.release()
+    seen = []
+    result = run_job(spec, progress=False, job_id="job-42",
+                     on_plan=lambda plan: seen.append(read_lease(spec.output.store)))
+    assert result.state == "done"
+    assert seen[0].job_id == "job-42" and seen[0].pid == os.getpid()
+    assert read_lease(spec.output.store) is None
+    with StoreLease(spec.output.store, "rest-job-8", heartbeat_s=60, ttl_s=300):
+        with pytest.raises(StoreLeaseError, match="rest-job-8"):
+            run_job(spec, progress=False)
+    assert JobStore.open(spec.output.store).get_state() == "done"
+
+
+def test_a_submitted_jobs_driver_names_its_ray_submission_id(monkeypatch):
+    from service.cluster import ray_submission_id
+
+    monkeypatch.delenv("RAY_JOB_CONFIG_JSON_ENV_VAR", raising=False)
+    assert ray_submission_id() is None
+    monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR",
+                       '{"runtime_env": {}, "metadata": {"job_submission_id": "raysubmit_abc"}}')
+    assert ray_submission_id() == "raysubmit_abc"
