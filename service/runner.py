@@ -265,7 +265,7 @@ def run_job(
         _run_graph(spec, store, meta, plan, tally, ray_life, run_id=run_id, progress=progress,
                    cancel_event=cancel_event, overwrite=overwrite, lease=lease)
         mesh = _mesh(spec, store, tally, overwrite)
-        lease.check()
+        lease.check(verify=True)  # a job that lost its store must not report it done
         state = "done"
         return _done_result(spec, store, run_id, imported, plan, tally, mesh, t_import, t_start)
     except JobCancelled:
@@ -276,7 +276,8 @@ def run_job(
         state = "cancelled"  # stopped from outside (SIGTERM, Ctrl-C): not a failure of the job
         raise
     finally:
-        _set_state(store, state)
+        if not lease.lost.is_set():  # a lost store belongs to its new writer
+            _set_state(store, state)
         ray_life.close()
         lease.release()
 

@@ -220,6 +220,7 @@ class _S3Records:
         return [e.rstrip("/").rsplit("/", 1)[-1] for e in entries]
 
     def read(self, name: str) -> bytes | None:
+        self.fs.invalidate_cache(f"{self.prefix}/{name}")  # s3fs checks a cached listing first
         try:
             return self.fs.cat_file(f"{self.prefix}/{name}")
         except FileNotFoundError:
@@ -383,8 +384,11 @@ class StoreLease:
         self._records.replace(_gen_name(self.generation), self._record(self.generation, self.clock()).to_json(self.store))
         return True
 
-    def check(self) -> None:
-        """Raise StoreLeaseError when the lease was lost (the job must stop writing)."""
+    def check(self, verify: bool = False) -> None:
+        """Raise StoreLeaseError when the lease was lost (the job must stop writing); with
+        `verify`, look at the records now (a renewal) instead of trusting the last heartbeat."""
+        if verify and self.generation is not None:
+            self.renew()
         if self.lost.is_set():
             holder = read_lease(self.store)
             who = holder.describe(self.clock()) if holder is not None else "nobody"

@@ -302,6 +302,7 @@ class _FsspecFiles:
         return f"{self.root}/{key}" if key else self.root
 
     def read_text(self, key: str) -> str | None:
+        self.fs.invalidate_cache(self._p(key))  # s3fs checks a cached parent listing first
         try:
             return self.fs.cat_file(self._p(key)).decode()
         except FileNotFoundError:
@@ -1140,6 +1141,11 @@ def inspect_store(path: str | os.PathLike, max_views: int = 50) -> str:
     state_at = root.get("state_at")
     when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(state_at)) + " UTC" if state_at else "?"
     lines.append(f"state     {done['state']}   (set {when})")
+    from storage.lease import read_lease  # noqa: PLC0415 - storage.lease imports this module
+
+    holder = read_lease(path)
+    if holder is not None:
+        lines.append(f"writer    {holder.describe(time.time())}")
     if not done["scene"]:
         lines.append("scene     not imported yet")
         return "\n".join(lines) + "\n"

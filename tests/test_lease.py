@@ -16,7 +16,7 @@ import time
 import pytest
 
 from storage.lease import StoreLease, StoreLeaseError, read_lease
-from storage.store import JobStore, StoreError
+from storage.store import JobStore, StoreError, inspect_store
 
 from tests.conftest import S3_BUCKET
 
@@ -52,9 +52,11 @@ def test_second_writer_fails_at_once_naming_the_first(where):
             assert part in msg, (part, msg)
         assert err.value.path == where
         assert read_lease(where) == held  # the refused writer changed nothing
+        JobStore.create(where, '{"name": "a"}')
+        assert f"writer    job job-A (host {socket.gethostname()}" in inspect_store(where)
     finally:
         first.release()
-    assert read_lease(where) is None
+    assert read_lease(where) is None and "writer " not in inspect_store(where)
     StoreLease(where, "job-B", heartbeat_s=60, ttl_s=300).acquire(heartbeat=False).release()
 
 
@@ -221,3 +223,28 @@ def test_a_submitted_jobs_driver_names_its_ray_submission_id(monkeypatch):
     monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR",
                        '{"runtime_env": {}, "metadata": {"job_submission_id": "raysubmit_abc"}}')
     assert ray_submission_id() == "raysubmit_abc"
+
+
+def test_a_job_that_loses_its_lease_fails_and_leaves_the_store_to_the_new_writer(tmp_path):
+    """Another job takes the lease over while this one runs (as after a stall longer than
+    the TTL): the run fails naming the new holder and does not write the store's state."""
+    from service.runner import run_job
+    from tests.test_dag_local import tiny_spec, write_tiny_scene
+
+    spec = tiny_spec(write_tiny_scene(tmp_path, num_views=3, height=32, width=48), tmp_path / "job.zarr")
+    taker: list[StoreLease] = []
+
+    def take_over(plan: dict) -> None:
+        future = FakeClock(time.time() + 3600)  # the job's heartbeat looks an hour old
+        taker.append(StoreLease(spec.output.store, "job-new", heartbeat_s=60, ttl_s=300,
+                                clock=future).acquire(heartbeat=False))
+        JobStore.open(spec.output.store).set_state("taken")
+
+    try:
+        with pytest.raises(StoreLeaseError, match="job job-old lost its writer lease.*job job-new"):
+            run_job(spec, progress=False, job_id="job-old", on_plan=take_over)
+        assert read_lease(spec.output.store).job_id == "job-new"
+        assert JobStore.open(spec.output.store).get_state() == "taken"
+    finally:
+        for lease in taker:
+            lease.release()
