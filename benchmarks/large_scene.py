@@ -23,6 +23,7 @@ Sections (each prints a table; none is a test; timings depend on the machine's l
     .venv/bin/python benchmarks/large_scene.py nodes --views 64 --size 64x48
     .venv/bin/python benchmarks/large_scene.py select --views 2000 --views-per-tile 500
     .venv/bin/python benchmarks/large_scene.py all --json out.json
+    .venv/bin/python benchmarks/large_scene.py model --from-json out.json   (model from earlier runs)
 """
 from __future__ import annotations
 
@@ -612,6 +613,8 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="40x30", help="WxH of the rendered views")
     ap.add_argument("--partition-views", type=int, default=0, help="partition.max_views of the job")
     ap.add_argument("--views-per-tile", type=int, default=500, help="site length of the select scene")
+    ap.add_argument("--overhead-tasks", type=int, default=300,
+                    help="no-op Ray tasks of the overhead measurement (job section)")
     args = ap.parse_args(argv)
     w, h = (int(x) for x in args.size.split("x"))
     work = args.workdir or Path(tempfile.mkdtemp(prefix="pf_large_"))
@@ -621,7 +624,7 @@ def main(argv=None) -> int:
         results["store"] = bench_store(args.views or 10000, work)
         print_store(results["store"])
     if args.section in ("job", "all"):
-        results["overhead"] = ray_overhead()
+        results["overhead"] = ray_overhead(max(1, args.overhead_tasks))
         results["job"] = bench_job(args.views or 2000, w, h, work, args.partition_views)
         print_job(results["job"], results["overhead"])
     if args.section == "whole" or (args.section == "job" and args.partition_views):

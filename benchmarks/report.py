@@ -10,7 +10,13 @@ the real scenes of the shared data folder (--scene-root, else $PATCHFLOW_SHARED_
    fusion upsampling + median; quality, peak memory and seconds per view for each.
 3. Speed and memory vs image size and vs number of source views.
 4. Scaling: one job on 1 and 2 Ray nodes, and job time vs number of views.
-5. Method: protocol, every raw run, ratios.
+5. Large scenes: benchmarks/large_scene.py (store of thousands of views, a synthetic job end to
+   end with Ray's per-task overhead, the driver's import and plan, view selection with long
+   tracks, a model for 10-100 nodes) at the profile's sizes (small ones under --quick).
+6. Method: protocol, every raw run, ratios.
+
+Paths in the report (scene root, stores, tracebacks) are printed relative to the checkout
+(../shared/data/...), temporary folders as $TMPDIR/..., never as this machine's absolute paths.
 
 Every timed figure is the median of `repeats` (>= 3 unless --tiny) runs after a warm-up, with
 min and max; a configuration is measured in its own Python process (peak memory = VmHWM of
@@ -18,7 +24,7 @@ that process, or the CUDA allocator peak on a GPU). Each section is a function t
 on its own: its error is printed into the report and the other sections still run.
 
 Usage: .venv/bin/python benchmarks/report.py [--quick | --tiny] [--scene-root DIR] [--out DIR]
-       [--sections 1,2,3,4,5] [--repeats N]
+       [--sections 1,2,3,4,5,6] [--repeats N]
 `--quick` finishes in well under 10 minutes on 2 cores (reduced sizes, frames and iterations).
 """
 from __future__ import annotations
@@ -59,8 +65,10 @@ SECTION_TITLES = {
     2: "2. Inference ablations",
     3: "3. Speed and memory vs size",
     4: "4. Scaling",
-    5: "5. Method and raw runs",
+    5: "5. Large scenes",
+    6: "6. Method and raw runs",
 }
+METHOD_SECTION = 6  # runs last: it lists every run of the other sections
 
 
 # ============================================================================ profiles
@@ -96,6 +104,16 @@ class Profile:
     child_timeout_s: float = 7200.0
     # say whether the quality frames are held out from the shipped weights' training (real scene)
     exclusion_note: bool = True
+    # section 5 (benchmarks/large_scene.py on synthetic tiled scenes): store views, end-to-end job
+    # views and image size (W, H), driver-only (import + plan) views, read_scene views (two sites),
+    # no-op Ray tasks of the per-task overhead; large_job_views 0: the job (and the model built
+    # from it) is not run, as in the tiny mode of the tests (a Ray start costs a minute there)
+    large_store_views: int = 10_000
+    large_job_views: int = 200
+    large_job_wh: tuple[int, int] = (40, 30)
+    large_plan_views: int = 2_000
+    large_select_views: int = 1_000
+    large_overhead_tasks: int = 300
 
 
 PROFILES: dict[str, Profile] = {
@@ -113,7 +131,8 @@ PROFILES: dict[str, Profile] = {
         num_sources=3, size_scale=0.125, sources_counts=(2, 4, 8), sources_size_px=200,
         scaling_job_views=6, scaling_views=(10, 20, 40), scaling_size_px=96,
         options={"scales": (0.125, 0.25, 0.5), "iterations_per_scale": (4, 2, 1)}, gt_stride=4, max_cloud_points=100_000,
-        child_timeout_s=900.0,
+        child_timeout_s=900.0, large_store_views=2_000, large_job_views=24, large_plan_views=200,
+        large_select_views=200, large_overhead_tasks=100,
     ),
     # for tests/test_report.py on tiny synthetic scenes: single runs, tiny images
     "tiny": Profile(
@@ -123,7 +142,8 @@ PROFILES: dict[str, Profile] = {
         num_sources=2, size_scale=0.5, sources_counts=(1, 2), sources_size_px=48,
         scaling_job_views=3, scaling_views=(2, 3), scaling_size_px=48,
         options={"scales": (0.125, 0.25, 0.5), "iterations_per_scale": (2, 1, 1)}, gt_stride=2, max_cloud_points=20_000,
-        child_timeout_s=300.0, exclusion_note=False,
+        child_timeout_s=300.0, exclusion_note=False, large_store_views=30, large_job_views=0,
+        large_job_wh=(32, 24), large_plan_views=8, large_select_views=8, large_overhead_tasks=10,
     ),
 }
 
@@ -134,6 +154,32 @@ def shared_data_root(arg: str | None = None) -> Path:
         return Path(arg).expanduser().resolve()
     env = os.environ.get("PATCHFLOW_SHARED_DATA")
     return Path(env) if env else REPO.parent / "shared" / "data"
+
+
+def portable_path(path: str | Path) -> str:
+    """`path` as the report prints it: relative to the checkout when it lies beside it (the
+    scene root ../shared/data), else with the temporary folder as $TMPDIR; never this machine's
+    absolute prefix."""
+    return portable_paths(str(Path(path).resolve()))
+
+
+def _path_prefixes() -> list[tuple[str, str]]:
+    """(absolute prefix, printed form), longest prefix first."""
+    pairs = [(str(REPO), "."), (str(REPO.parent), ".."),
+             (str(Path(tempfile.gettempdir()).resolve()), "$TMPDIR"), (str(Path.home()), "~")]
+    pairs = [(a, b) for a, b in pairs if a not in ("/", "")]
+    return sorted(pairs, key=lambda ab: -len(ab[0]))
+
+
+def portable_paths(text: str) -> str:
+    """Every absolute path in `text` under the checkout, its parent, the temporary folder or the
+    home folder rewritten relative to the checkout ('/work/shared/data' -> '../shared/data')."""
+    import re
+
+    for prefix, short in _path_prefixes():
+        # a whole path component only: '/work/x' matches '/work', '/workspace' does not
+        text = re.sub(r"(?<![\w.-])" + re.escape(prefix) + r"(?![\w.-])", lambda _m, s=short: s, text)
+    return text
 
 
 def _spec(scene_dir: str | Path, size_px: int, num_sources: int, store: str | Path, pm: dict | None = None,
@@ -1057,6 +1103,201 @@ def section_scaling(ctx: Context) -> str:
     return "\n".join(out)
 
 
+LARGE_SCRIPT = REPO / "benchmarks" / "large_scene.py"
+MIB = 2 ** 20
+
+
+def large_scene_commands(p: Profile) -> list[tuple[str, list[str]]]:
+    """(result key, benchmarks/large_scene.py arguments) of section 5 at the profile's sizes."""
+    size = "x".join(str(x) for x in p.large_job_wh)
+    tile = max(2, p.large_select_views // 2)
+    job = [("job", ["job", "--views", str(p.large_job_views), "--size", size,
+                    "--overhead-tasks", str(p.large_overhead_tasks)])] if p.large_job_views else []
+    return [
+        ("store", ["store", "--views", str(p.large_store_views)]),
+        *job,
+        ("plan", ["plan", "--plan-views", str(p.large_plan_views), "--size", size]),
+        ("select", ["select", "--views", str(p.large_select_views), "--views-per-tile", str(tile),
+                    "--size", size]),
+    ]
+
+
+def run_large_scene(args: list[str], work: Path, timeout_s: float) -> tuple[dict, float]:
+    """`benchmarks/large_scene.py ARGS --workdir work --json work/result.json` in a fresh
+    process; returns (its results, wall seconds). Raises with the tail of its stderr."""
+    import subprocess
+
+    work.mkdir(parents=True, exist_ok=True)
+    out = work / "result.json"
+    cmd = [sys.executable, str(LARGE_SCRIPT), *args, "--workdir", str(work), "--json", str(out)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, cwd=REPO)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0 or not out.is_file():
+        raise RuntimeError(f"large_scene.py {' '.join(args)} exited {proc.returncode}: "
+                           f"{proc.stderr.strip()[-1500:]}")
+    return json.loads(out.read_text()), wall
+
+
+def section_large(ctx: Context) -> str:
+    """benchmarks/large_scene.py store, job (+ Ray overhead), plan, select and the node model."""
+    import large_scene  # benchmarks/large_scene.py
+
+    p = ctx.profile
+    tmp = Path(tempfile.mkdtemp(prefix="patchflow-bench-large-"))
+    res: dict[str, dict] = {}
+    failed: dict[str, str] = {}
+    load0 = os.getloadavg()
+    try:
+        for key, args in large_scene_commands(p):
+            ctx.log(f"  [5] large_scene.py {' '.join(args)} ...")
+            label = f"large_scene.py {' '.join(args)}"
+            try:
+                r, wall = run_large_scene(args, tmp / key, p.child_timeout_s)
+            except Exception as e:  # noqa: BLE001 - one command failing leaves the others
+                failed[key] = f"{type(e).__name__}: {e}"
+                ctx.log(f"    failed: {failed[key].splitlines()[0][:200]}")
+                ctx.runner.runs.append({"section": 5, "label": label, "ok": False,
+                                        "error": failed[key], "timing": {}, "result": {}})
+                continue
+            res.update(r)
+            peak = {"job": r.get("job", {}).get("driver_peak_rss"),
+                    "plan": r.get("plan", {}).get("driver_peak_rss"),
+                    "select": r.get("select", {}).get("peak_rss")}.get(key)
+            ctx.log(f"    {wall:.1f} s")
+            ctx.runner.runs.append({"section": 5, "label": label, "ok": True, "error": "",
+                                    "timing": common.Timing([wall]).as_dict(),
+                                    "peak_rss_mb": None if peak is None else peak / MIB,
+                                    "result": common._jsonable(r)})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    load1 = os.getloadavg()
+    if {"job", "overhead", "plan"} <= set(res):
+        ov = res["overhead"]
+        res["model"] = large_scene.model(res["job"], ov, res["plan"],
+                                         driver_s_per_unit=ov["wall_s"] / ov["tasks"])
+    w, h = p.large_job_wh
+    out = [f"`benchmarks/large_scene.py` on synthetic tiled scenes "
+           f"(`pipeline.synthetic.make_tiled_scene`: sites of 20 views 25 m apart, {w}x{h} px, "
+           f"300 sparse points per site), preset `fast`, local mode with 2 CPUs; each command in "
+           f"a fresh process, one run each (load average {load0[0]:.1f} before, {load1[0]:.1f} "
+           f"after), so the seconds follow the machine's load; memory and counts do not. The "
+           f"multi-node speed-up is measured in section 4 (`large_scene.py nodes` is not run here).\n"]
+    for key, args in large_scene_commands(p):
+        cmd = f"`large_scene.py {' '.join(args)}`"
+        if key in failed:
+            out.append(f"{cmd}: **failed**: `{failed[key].splitlines()[0][:300]}`\n")
+        else:
+            out.append(LARGE_FORMATTERS[key](cmd, res, ctx))
+    if not p.large_job_views:
+        out.append(f"The end-to-end job and the node model built from it are not run in mode "
+                   f"`{p.name}`.\n")
+    if "model" in res:
+        out.append(_large_model(res["model"], ctx))
+    if len(failed) == len(large_scene_commands(p)):
+        raise RuntimeError("every large_scene.py command failed; see above")
+    return "\n".join(out)
+
+
+def _large_store(cmd: str, res: dict, ctx: Context) -> str:
+    r = res["store"]
+    rows = [["`JobStore.open`", _num(r["open_s"]), ""],
+            [f"`read_scene` ({r['views']} cameras)", _num(r["read_scene_s"]), ""],
+            ["`completed()` (done views per stage)", _num(r["completed_s"]), _num(r["completed_no_index_s"])],
+            ["`inspect_store`", _num(r["inspect_s"]), ""],
+            ["`plan_job` (complete tasks marked)", _num(r["plan_s"]), ""]]
+    ratio = r["completed_no_index_s"] / max(r["completed_s"], 1e-9)
+    ctx.ratios.append((f"large scenes: completed() of {r['views']} views, node by node / done index",
+                       f"{ratio:.1f}x"))
+    return (f"Store of {r['views']} views ({cmd}; {r['map_hw'][1]}x{r['map_hw'][0]} maps, "
+            f"{r['sources']} sources, one stage; best of 3 calls, seconds):\n\n"
+            + table(["query", "done index [s]", "node by node [s]"], rows)
+            + f"\n\nPer view and stage: {r['files_per_view_stage']} files, "
+            f"{r['logical_bytes_per_view_stage'] / 1024:.0f} KiB of data, "
+            f"{r['bytes_per_view_stage'] / 1024:.0f} KiB on disk; `write_maps` "
+            f"{r['write_maps_ms_per_view']:.1f} ms per view; the store {r['store_files']} files, "
+            f"{r['store_bytes'] / MIB:.1f} MiB on disk.\n")
+
+
+def _large_job(cmd: str, res: dict, ctx: Context) -> str:
+    r, ov = res["job"], res["overhead"]
+    st, fu = r["costs"]["stages"], r["costs"]["fusion"]
+    units = r["ray_units"] or r["tasks"]
+    work = sum(c["sum_s"] for c in st.values()) + fu["sum_s"]
+    share = units * ov["cpu_s_per_task"] / max(units * ov["cpu_s_per_task"] + work, 1e-9)
+    ctx.ratios.append(("large scenes: Ray's per-unit cost / (that + task work) of the job",
+                       f"{100 * share:.1f} %"))
+    rows = [["wall", f"{r['wall_s']:.1f} s ({1e3 * r['s_per_view']:.0f} ms/view), import "
+             f"{r['timings'].get('import', 0):.1f} s"],
+            ["driver peak RSS", _mb(r["driver_peak_rss"] / MIB)],
+            ["largest Ray worker RSS", _mb(r["worker_peak_rss"] / MIB)],
+            ["store", f"{r['store_bytes'] / MIB:.1f} MiB on disk, {r['bytes_per_view'] / 1024:.0f} "
+             f"KiB/view, {r['store_files']} files"],
+            ["tasks", f"{r['tasks']} in {units} Ray units, window {r['window']}"],
+            ["work per task", ", ".join(f"stage{k} {1e3 * c['mean_s']:.1f} ms" for k, c in sorted(st.items()))
+             + f", fusion part {1e3 * fu['mean_s']:.1f} ms ({fu['n']} parts)"],
+            ["fused points", r["fused_points"]],
+            ["Ray overhead", f"{1e3 * ov['cpu_s_per_task']:.1f} ms CPU per task ({ov['tasks']} no-op "
+             f"tasks with a stage task's arguments); {100 * share:.1f} % of the job's CPU time"]]
+    return (f"Job of {r['views']} views end to end ({cmd}: `patchflow run` in a subprocess, "
+            f"{r['size'][0]}x{r['size'][1]} px):\n\n" + table(["", ""], rows) + "\n")
+
+
+def _large_plan(cmd: str, res: dict, ctx: Context) -> str:
+    r = res["plan"]
+    return (f"Driver of a {r['views']}-view job ({cmd}: import and plan, no task run): import "
+            f"{r['import_s']:.1f} s ({1e3 * r['import_s_per_view']:.1f} ms/view, serial in the "
+            f"driver), plan + units {r['plan_s']:.2f} s; {r['tasks']} tasks in {r['units']} Ray "
+            f"units with batching ({r['units_unbatched']} without), critical path "
+            f"{r['critical_path_tasks']} tasks; driver peak RSS {_mb(r['driver_peak_rss'] / MIB)} "
+            f"(imports and scene included).\n")
+
+
+def _large_select(cmd: str, res: dict, ctx: Context) -> str:
+    r = res["select"]
+    return (f"View selection with long tracks ({cmd}: `read_scene` in a fresh process, "
+            f"{r['views']} views in sites of {r['views_per_tile']}, {r['points']} sparse points, "
+            f"tracks of {r['track_mean']:.0f} views on average and {r['track_max']} at most, "
+            f"{r['observation_pairs'] / 1e6:.2f} M observation pairs): {r['read_scene_s']:.2f} s, "
+            f"peak RSS {_mb(r['peak_rss'] / MIB)} ({_mb(r['rss_after_imports'] / MIB)} after the "
+            f"imports).\n")
+
+
+LARGE_FORMATTERS: dict[str, Callable[[str, dict, Context], str]] = {
+    "store": _large_store, "job": _large_job, "plan": _large_plan, "select": _large_select,
+}
+
+
+def _large_model(m: dict, ctx: Context) -> str:
+    """The node model's table and plot (large_scene.model: measured per-task costs, the plan)."""
+    rows = [[r["nodes"], _num(r["wall_s"], 1), f"{100 * r['efficiency']:.0f} %", _num(r["graph_s"], 1),
+             f"{100 * r['graph_efficiency']:.0f} %"] for r in m["rows"]]
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    nodes = [r["nodes"] for r in m["rows"]]
+    ax.plot(nodes, [100 * r["efficiency"] for r in m["rows"]], "o-", label="whole job")
+    ax.plot(nodes, [100 * r["graph_efficiency"] for r in m["rows"]], "s--", label="task graph")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"nodes ({m['cpus_per_node']} CPUs each)")
+    ax.set_ylabel("predicted efficiency [%]")
+    ax.set_title(f"Model: {m['views']}-view job")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = ctx.fig("large_scene_model.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return (f"Model for more nodes (`large_scene.model`, from the job's per-task costs, Ray's "
+            f"per-unit cost and the {m['views']}-view plan; {m['cpus_per_node']} CPUs per node): "
+            f"T(N) = import + max(W / (N c), ceil(U / (N c)) W / U, L, U d) + PLY with W = "
+            f"{m['work_cpu_s']:.0f} CPU s of task work and Ray cost, U = {m['units']} units, "
+            f"L = {m['critical_path_s']:.2f} s critical path, d = {1e3 * m['driver_s_per_unit']:.1f} "
+            f"ms driver time per unit, import {m['import_s']:.1f} s serial; store bandwidth and "
+            f"scheduler latency assumed not to saturate.\n\n"
+            + table(["nodes", "predicted s", "efficiency (job)", "task graph s", "efficiency (graph)"], rows)
+            + f"\n\n![large-scene model]({ctx.rel(path)})\n")
+
+
 def _stage_times(summary: dict) -> str:
     t = summary.get("timings", {}) if isinstance(summary, dict) else {}
     keys = [k for k in t if k not in ("total",)]
@@ -1110,7 +1351,8 @@ SECTIONS: dict[int, Callable[[Context], str]] = {
     2: section_ablations,
     3: section_size,
     4: section_scaling,
-    5: section_method,
+    5: section_large,
+    METHOD_SECTION: section_method,
 }
 
 
@@ -1139,7 +1381,7 @@ def build_report(profile: Profile, root: Path, out: Path, sections: list[int] | 
     times: dict[int, float] = {}
     t_all = time.perf_counter()
     for k in chosen:
-        if k == 5:
+        if k == METHOD_SECTION:
             continue
         log(f"section {SECTION_TITLES[k]}")
         t0 = time.perf_counter()
@@ -1151,20 +1393,20 @@ def build_report(profile: Profile, root: Path, out: Path, sections: list[int] | 
             bodies[k] = (f"**This section failed:** `{type(e).__name__}: {str(e)[:300]}`\n\n"
                          f"```\n{tb[-2500:]}\n```")
         times[k] = time.perf_counter() - t0
-    if 5 in chosen:
+    if METHOD_SECTION in chosen:
         t0 = time.perf_counter()
         try:
-            bodies[5] = section_method(ctx)
+            bodies[METHOD_SECTION] = section_method(ctx)
         except Exception as e:  # noqa: BLE001
-            bodies[5] = f"**This section failed:** `{type(e).__name__}: {e}`"
-        times[5] = time.perf_counter() - t0
+            bodies[METHOD_SECTION] = f"**This section failed:** `{type(e).__name__}: {e}`"
+        times[METHOD_SECTION] = time.perf_counter() - t0
     total = time.perf_counter() - t_all
     now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [
         "# patchflow benchmark report",
         "",
         f"Generated {now} by `benchmarks/report.py{'' if profile.name == 'full' else ' --' + profile.name}` "
-        f"in {total:.0f} s (device `{device}`), scenes from `{root}`.",
+        f"in {total:.0f} s (device `{device}`), scenes from `{portable_path(root)}`.",
         "",
         "## Machine",
         "",
@@ -1180,12 +1422,13 @@ def build_report(profile: Profile, root: Path, out: Path, sections: list[int] | 
         body += [f"## {SECTION_TITLES[k]}", "", bodies[k], "",
                  f"_Section time: {times.get(k, 0):.0f} s._", ""]
     path = out / "REPORT.md"
-    path.write_text("\n".join(head + body))
-    (out / "report.json").write_text(json.dumps(common._jsonable({
+    path.write_text(portable_paths("\n".join(head + body)))
+    # paths inside the raw runs (stores of section 4, tracebacks) are made relative the same way
+    (out / "report.json").write_text(portable_paths(json.dumps(common._jsonable({
         "profile": dataclasses.asdict(profile), "machine": info, "device": device,
         "base_options": base_pm, "runs": runner.runs, "ratios": ctx.ratios,
         "section_seconds": times, "total_seconds": total,
-    }), indent=1))
+    }), indent=1)))
     log(f"wrote {path} ({total:.0f} s)")
     return path
 
@@ -1204,7 +1447,8 @@ def main(argv: list[str] | None = None) -> int:
                     "(default: $PATCHFLOW_SHARED_DATA or ../shared/data)")
     ap.add_argument("--out", default=str(REPO / "benchmarks"),
                     help="output folder for REPORT.md, report.json and figures/ (default: benchmarks/)")
-    ap.add_argument("--sections", default="1,2,3,4,5", help="comma-separated section numbers")
+    ap.add_argument("--sections", default=",".join(map(str, SECTIONS)),
+                    help="comma-separated section numbers (default: all, 1-6)")
     ap.add_argument("--repeats", type=int, default=None, help="timed runs per configuration")
     ap.add_argument("--device", default=None, help="torch device (default: cuda if available)")
     args = ap.parse_args(argv)
@@ -1219,10 +1463,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sections = [int(s) for s in args.sections.split(",") if s.strip()]
     except ValueError:
-        print(f"error: --sections must be numbers 1-5, got {args.sections!r}", file=sys.stderr)
+        print(f"error: --sections must be numbers 1-{max(SECTIONS)}, got {args.sections!r}",
+              file=sys.stderr)
         return 2
     if not sections or any(s not in SECTIONS for s in sections):
-        print(f"error: --sections must be numbers 1-5, got {args.sections!r}", file=sys.stderr)
+        print(f"error: --sections must be numbers 1-{max(SECTIONS)}, got {args.sections!r}",
+              file=sys.stderr)
         return 2
     build_report(profile, root, Path(args.out).resolve(), sections, args.device,
                  log=lambda s: print(s, flush=True))
