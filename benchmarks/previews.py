@@ -27,6 +27,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from depth_quality import best_sources, depth_range, read_colmap  # noqa: E402
+from labels import label_panel  # noqa: E402
 
 from pipeline.camera import scale_intrinsics  # noqa: E402
 from pipeline.options import PatchMatchOptions  # noqa: E402
@@ -86,6 +87,7 @@ def scene_preview(name: str, out: Path, num_views: int, num_sources: int, max_si
         h, w = d.shape
         img = cv2.resize(cv2.cvtColor(images[r], cv2.COLOR_RGB2BGR), (w, h), interpolation=cv2.INTER_AREA)
         panel = np.concatenate([img, colorize_depth(d, *ranges[r]), colorize_normal(m.normal.cpu().numpy())], axis=1)
+        panel, _ = label_panel(panel, [names[r], "depth (turbo, view's range)", "normal"])  # BGR: black on white
         path = out / f"{name}_{Path(names[r]).stem}.png"
         cv2.imwrite(str(path), panel)
         print(f"  wrote {path}")

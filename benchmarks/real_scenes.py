@@ -3,7 +3,9 @@
 Per scene: job spec (the `patchflow spec` template, defaults or a preset, plus a working size
 and reference views) -> `run_job` (embedded Ray, ncc or learned scorer, geometric consistency) -> fused PLY ->
 orbit snapshot PNG (benchmarks/render_clouds.py) and, for a few views, colour-mapped depth
-(raw final stage | after fusion filtering) and normal previews (storage/export.py). Prints
+(raw final stage | after fusion filtering) and normal previews (storage/export.py), each with
+its column titles drawn into the picture (benchmarks/labels.py; `labels.py compare` stacks an
+ncc and a learned run's pictures into one labelled comparison). Prints
 point counts, timings, machine load and where every file went. Stores stay outside the repo.
 
     .venv/bin/python benchmarks/real_scenes.py [--scenes temple,dtu24] [--work /tmp/patchflow_real]
@@ -35,6 +37,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
+
+from labels import DEPTH_COLUMNS, NORMAL_COLUMNS, ORBIT_COLUMNS, label_panel  # noqa: E402
 
 DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data"))
 MAX_PNG_BYTES = 300_000
@@ -100,12 +104,18 @@ def make_spec(key: str, cfg: dict, work: Path, preset: str, scorer: str = "ncc",
     return spec, path
 
 
-def save_png(path: Path, rgb: np.ndarray, max_bytes: int = MAX_PNG_BYTES) -> tuple[int, int]:
-    """Write RGB uint8 as PNG, halving the size until the file is under max_bytes; (W, H)."""
+def save_png(path: Path, rgb: np.ndarray, max_bytes: int = MAX_PNG_BYTES,
+             labels: dict | None = None) -> tuple[int, int]:
+    """Write RGB uint8 as PNG, shrinking it until the file is under max_bytes; (W, H).
+    labels: the record of labels.label_panel, stored in the PNG (so it is never labelled twice)."""
+    from labels import write_labelled
     from storage.export import write_png
 
     while True:
-        write_png(path, rgb)
+        if labels is None:
+            write_png(path, rgb)
+        else:
+            write_labelled(path, rgb, labels)
         if path.stat().st_size <= max_bytes or max(rgb.shape[:2]) < 200:
             return rgb.shape[1], rgb.shape[0]
         rgb = cv2.resize(rgb, (rgb.shape[1] * 3 // 4, rgb.shape[0] * 3 // 4), interpolation=cv2.INTER_AREA)
@@ -148,8 +158,9 @@ def snapshot(ply: Path, store, out: Path, size=(480, 360), azimuths=(0.0, 60.0, 
     Kv = scale_intrinsics(meta.K[v], s, s)
     cam = rc.render(cloud["points"], rc.shade(cloud, "color", meta.cam_T_world[v]), Kv, meta.cam_T_world[v],
                     (H, int(round(Wv * s))), point_px=1)
-    img = np.concatenate(tiles + [cam], axis=1)
-    wh = save_png(out, img)
+    img, record = label_panel(np.concatenate(tiles + [cam], axis=1), list(ORBIT_COLUMNS),
+                              [t.shape[1] for t in tiles + [cam]])
+    wh = save_png(out, img, labels=record)
     return {"points": n, "png": str(out), "png_wh": wh, "png_kb": round(out.stat().st_size / 1024)}
 
 
@@ -238,12 +249,14 @@ def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str
         f_n = ex.resize_nearest(np.where(keep[..., None], f_n.transpose(1, 2, 0), 0).astype(np.float32), (h, w))
         rng = sparse_depth_range(meta, v, (h, w))
         photo = cv2.resize(store.read_image(v), (w, h), interpolation=cv2.INTER_AREA)
-        depth_panel = np.concatenate([photo, ex.depth_preview(raw_d, rng, colorbar=False),
-                                      ex.depth_preview(f_d, rng)], axis=1)
-        normal_panel = np.concatenate([ex.normal_preview(raw_n), ex.normal_preview(f_n)], axis=1)
-        for kind, panel in (("depth", depth_panel), ("normal", normal_panel)):
+        tiles = [photo, ex.depth_preview(raw_d, rng, colorbar=False), ex.depth_preview(f_d, rng)]
+        depth_panel = label_panel(np.concatenate(tiles, axis=1), list(DEPTH_COLUMNS),
+                                  [t.shape[1] for t in tiles])
+        normal_panel = label_panel(np.concatenate([ex.normal_preview(raw_n), ex.normal_preview(f_n)], axis=1),
+                                   list(NORMAL_COLUMNS))
+        for kind, (panel, record) in (("depth", depth_panel), ("normal", normal_panel)):
             path = out_dir / f"{key}_{kind}_{v:02d}.png"
-            save_png(path, panel)
+            save_png(path, panel, labels=record)
             files.append(str(path))
         print(f"  view {v} ({meta.names[v]}): map {w}x{h}, raw valid {np.mean(raw_d > 0):.0%}, "
               f"kept by fusion {keep.mean():.1%}, colour range (sparse points) {rng}", flush=True)

@@ -112,6 +112,7 @@ def mesh_picture(mesh_path: Path, store, out: Path, size=(480, 360), azimuths=(0
     import render_clouds as rc
 
     from pipeline.camera import scale_intrinsics
+    from labels import ORBIT_COLUMNS, label_panel
     from real_scenes import save_png, view_up
 
     m = o3d.io.read_triangle_mesh(str(mesh_path))
@@ -127,7 +128,8 @@ def mesh_picture(mesh_path: Path, store, out: Path, size=(480, 360), azimuths=(0
     Kv = scale_intrinsics(meta.K[0], s, s)
     tiles.append(rc.render(cloud["points"], rc.shade(cloud, "normal", meta.cam_T_world[0]), Kv, meta.cam_T_world[0],
                            (H, int(round(Wv * s))), point_px=1))
-    save_png(out, np.concatenate(tiles, axis=1))
+    img, record = label_panel(np.concatenate(tiles, axis=1), list(ORBIT_COLUMNS), [t.shape[1] for t in tiles])
+    save_png(out, img, labels=record)
     return str(out)
 
 
