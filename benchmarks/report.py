@@ -1193,13 +1193,13 @@ def section_large(ctx: Context) -> str:
         out.append(f"The end-to-end job and the node model built from it are not run in mode "
                    f"`{p.name}`.\n")
     if "model" in res:
-        out.append(_large_model(res["model"], ctx))
+        out.append(large_model_text(res["model"], ctx))
     if len(failed) == len(large_scene_commands(p)):
         raise RuntimeError("every large_scene.py command failed; see above")
     return "\n".join(out)
 
 
-def _large_store(cmd: str, res: dict, ctx: Context) -> str:
+def large_store_text(cmd: str, res: dict, ctx: Context) -> str:
     r = res["store"]
     rows = [["`JobStore.open`", _num(r["open_s"]), ""],
             [f"`read_scene` ({r['views']} cameras)", _num(r["read_scene_s"]), ""],
@@ -1219,7 +1219,7 @@ def _large_store(cmd: str, res: dict, ctx: Context) -> str:
             f"{r['store_bytes'] / MIB:.1f} MiB on disk.\n")
 
 
-def _large_job(cmd: str, res: dict, ctx: Context) -> str:
+def large_job_text(cmd: str, res: dict, ctx: Context) -> str:
     r, ov = res["job"], res["overhead"]
     st, fu = r["costs"]["stages"], r["costs"]["fusion"]
     units = r["ray_units"] or r["tasks"]
@@ -1243,7 +1243,7 @@ def _large_job(cmd: str, res: dict, ctx: Context) -> str:
             f"{r['size'][0]}x{r['size'][1]} px):\n\n" + table(["", ""], rows) + "\n")
 
 
-def _large_plan(cmd: str, res: dict, ctx: Context) -> str:
+def large_plan_text(cmd: str, res: dict, ctx: Context) -> str:
     r = res["plan"]
     return (f"Driver of a {r['views']}-view job ({cmd}: import and plan, no task run): import "
             f"{r['import_s']:.1f} s ({1e3 * r['import_s_per_view']:.1f} ms/view, serial in the "
@@ -1253,7 +1253,7 @@ def _large_plan(cmd: str, res: dict, ctx: Context) -> str:
             f"(imports and scene included).\n")
 
 
-def _large_select(cmd: str, res: dict, ctx: Context) -> str:
+def large_select_text(cmd: str, res: dict, ctx: Context) -> str:
     r = res["select"]
     return (f"View selection with long tracks ({cmd}: `read_scene` in a fresh process, "
             f"{r['views']} views in sites of {r['views_per_tile']}, {r['points']} sparse points, "
@@ -1264,11 +1264,11 @@ def _large_select(cmd: str, res: dict, ctx: Context) -> str:
 
 
 LARGE_FORMATTERS: dict[str, Callable[[str, dict, Context], str]] = {
-    "store": _large_store, "job": _large_job, "plan": _large_plan, "select": _large_select,
+    "store": large_store_text, "job": large_job_text, "plan": large_plan_text, "select": large_select_text,
 }
 
 
-def _large_model(m: dict, ctx: Context) -> str:
+def large_model_text(m: dict, ctx: Context) -> str:
     """The node model's table and plot (large_scene.model: measured per-task costs, the plan)."""
     rows = [[r["nodes"], _num(r["wall_s"], 1), f"{100 * r['efficiency']:.0f} %", _num(r["graph_s"], 1),
              f"{100 * r['graph_efficiency']:.0f} %"] for r in m["rows"]]
