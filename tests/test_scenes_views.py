@@ -173,3 +173,157 @@ def test_options_defaults_are_the_reader_rules(tmp_path: Path):
     # which applies the same limit: no view keeps a source.
     with pytest.raises(PatchflowInputError, match="no view has a usable source view"):
         read_scene(spec, ViewSelectionOptions(min_triangulation_angle_deg=60.0))
+
+
+# ------------------------------------------------------------------ sequence-aware selection
+_K_SEQ = np.array([[100.0, 0.0, 64.0], [0.0, 100.0, 48.0], [0.0, 0.0, 1.0]])
+_HW_SEQ = (96, 128)
+
+
+def _video(step: float, n: int, rng, wall_points: int = 0, clustered: bool = False):
+    """A camera sliding along +x by `step` per frame, looking at +z, capture order shuffled
+    against the view index; sparse points on a wall at z = 5 (every point observed by every
+    view that sees it in its image; `clustered`: all inside a 0.2-wide patch). Returns
+    (cam_T_world (n,4,4), depth_ranges (n,2), frame numbers (n,), points, obs_view, obs_point,
+    K (n,3,3), sizes (n,2), perm: view index -> frame number)."""
+    perm = rng.permutation(n)  # view v is frame perm[v]
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = -step * perm  # centre x = step * frame
+    K = np.tile(_K_SEQ, (n, 1, 1))
+    sizes = np.tile(_HW_SEQ, (n, 1))
+    span = step * n + 8.0
+    if clustered:
+        P = np.c_[rng.uniform(-0.1, 0.1, (wall_points, 2)) + [step * n / 2, 0], np.full(wall_points, 5.0)]
+    else:
+        P = np.c_[rng.uniform(-4, span - 4, wall_points), rng.uniform(-2.4, 2.4, wall_points), np.full(wall_points, 5.0)]
+    X = P[None] + T[:, None, :3, 3]  # n x P x 3 camera frame (no rotation)
+    u = 100 * X[..., 0] / X[..., 2] + 64
+    v = 100 * X[..., 1] / X[..., 2] + 48
+    ov, op = np.nonzero((u >= 0) & (u < 128) & (v >= 0) & (v < 96))
+    return T, np.tile([4.0, 6.0], (n, 1)), perm.astype(np.int64), P, ov, op, K, sizes, perm
+
+
+def _angle(step: float, frames: int) -> float:
+    """Triangulation angle (degrees) at depth 5 for cameras `frames` x `step` apart."""
+    return float(np.degrees(np.arctan2(step * frames, 5.0)))
+
+
+def test_sequence_takes_temporal_neighbours_on_a_video():
+    """Few sparse points (noise tracks spread over random views): covisibility picks views far
+    away in time; the sequence rule picks frames near in time that pass the baseline check."""
+    from service.scenes import select_source_views
+
+    rng = np.random.default_rng(3)
+    n, step, S = 40, 0.2, 4  # 2.3 degrees per frame at depth 5
+    T, ranges, frame, _, _, _, K, sizes, perm = _video(step, n, rng)
+    P = 60
+    pts = np.c_[rng.uniform(-2, 10, P), rng.uniform(-2, 2, P), np.full(P, 5.0)]
+    ov = rng.integers(0, n, 4 * P)
+    op = np.repeat(np.arange(P), 4)
+    kw = dict(points3d=pts, obs_view=ov, obs_point=op, order=frame, K=K, sizes=sizes)
+    covis, _ = select_source_views(T, ranges, S, **{**kw, "mode": "covisibility"})
+    seq, scores = select_source_views(T, ranges, S, **{**kw, "mode": "sequence"})
+    gap_seq = np.abs(perm[seq] - perm[:, None])
+    gap_cov = np.abs(perm[np.maximum(covis, 0)] - perm[:, None])[covis >= 0]
+    assert np.all(seq >= 0) and np.all(scores > 0)
+    mid = np.flatnonzero((perm >= 5) & (perm < n - 5))  # frames with 4 neighbours each side
+    assert np.all(gap_seq <= 8) and np.all(gap_seq[mid] <= 4), gap_seq  # target 6 deg: 2-3 frames
+    assert np.median(gap_cov) > 4  # what covisibility does on the same points
+    # both directions in time where the video allows it, best angle (3 frames, 6.8 deg) first
+    assert np.all((perm[seq[mid]] > perm[mid, None]).any(1) & (perm[seq[mid]] < perm[mid, None]).any(1))
+    assert np.all(np.isin(gap_seq[mid, 0], [2, 3]))
+    # "auto" is the sequence rule for an ordered capture with points, covisibility without order
+    auto, _ = select_source_views(T, ranges, S, **{**kw, "mode": "auto"})
+    np.testing.assert_array_equal(auto, seq)
+    plain, _ = select_source_views(T, ranges, S, **{**kw, "mode": "auto", "order": None})
+    np.testing.assert_array_equal(plain, covis)
+
+
+def test_sequence_rejects_tiny_baselines():
+    """A slow camera (0.57 degrees per frame): the nearest frames are never sources, every
+    source's angle is within [sequence_min_angle_deg, sequence_max_angle_deg]."""
+    from service.scenes import ViewSelectionOptions, select_source_views
+
+    rng = np.random.default_rng(5)
+    n, step = 60, 0.05
+    T, ranges, frame, *_ = _video(step, n, rng)
+    perm = frame
+    opts = ViewSelectionOptions()
+    pairs, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence", options=opts)
+    gap = np.abs(perm[pairs] - perm[:, None])
+    assert np.all(pairs >= 0)
+    angles = np.degrees(np.arctan2(step * gap, 5.0))
+    assert np.all(angles >= opts.sequence_min_angle_deg) and np.all(gap >= 4), gap
+    assert np.all(gap <= opts.sequence_window)
+    # a larger minimum angle pushes the sources out further; a tiny one lets near frames in
+    far, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence",
+                                 options=ViewSelectionOptions(sequence_min_angle_deg=_angle(step, 6.5)))
+    assert np.all(np.abs(perm[far] - perm[:, None])[far >= 0] >= 7)
+    near, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence",
+                                  options=ViewSelectionOptions(sequence_min_angle_deg=0.1,
+                                                               sequence_target_angle_deg=0.6))
+    assert np.median(np.abs(perm[near] - perm[:, None])[:, 0]) == 1
+
+
+def test_sequence_uses_covisibility_where_points_are_dense():
+    """Dense, well spread points: the sequence rule keeps exactly the covisibility choice;
+    the same number of points clustered in one patch of the image counts as sparse."""
+    from service.scenes import covisible_sources, select_source_views
+
+    rng = np.random.default_rng(7)
+    n, step, S = 30, 0.3, 4
+    T, ranges, frame, P, ov, op, K, sizes, perm = _video(step, n, rng, wall_points=3000)
+    assert np.bincount(ov, minlength=n).min() >= 100
+    kw = dict(points3d=P, obs_view=ov, obs_point=op, order=frame, K=K, sizes=sizes, mode="sequence")
+    seq, seq_scores = select_source_views(T, ranges, S, **kw)
+    centers = np.stack([camera_center(t) for t in T])
+    want, want_scores = covisible_sources(ov, op, P, centers, S)
+    np.testing.assert_array_equal(seq, want)
+    np.testing.assert_array_equal(seq_scores, want_scores)  # shared-point counts, not angle priors
+    # clustered: enough points, but all in one cell of the 4 x 4 grid -> the temporal rule
+    Tc, rc, fc, Pc, ovc, opc, Kc, szc, pc = _video(step, n, rng, wall_points=3000, clustered=True)
+    counts = np.bincount(ovc, minlength=n)
+    seen = counts >= 100
+    assert seen.sum() >= 5
+    seq_c, sc = select_source_views(Tc, rc, S, points3d=Pc, obs_view=ovc, obs_point=opc, order=fc, K=Kc,
+                                    sizes=szc, mode="sequence")
+    assert np.all(sc[seen] <= 1.0)  # angle-prior scores, not shared-point counts
+    assert np.all(np.abs(pc[seq_c[seen]] - pc[seen, None]) <= 8)
+    # without intrinsics the spread is not checked: dense by count, covisibility again
+    seq_nok, s_nok = select_source_views(Tc, rc, S, points3d=Pc, obs_view=ovc, obs_point=opc, order=fc,
+                                         mode="sequence")
+    assert np.all(s_nok[seen] >= 1.0)
+
+
+def test_capture_order_and_spec_option(tmp_path: Path):
+    """Frame numbers from names; `scene.view_selection: sequence` on unnumbered names is an
+    error naming the field; 'covisibility' gives today's pairs."""
+    from service.scenes import capture_order
+
+    np.testing.assert_array_equal(capture_order(["00012.png", "frame_3.jpg", "templeSR0001.png"]), [12, 3, 1])
+    assert capture_order(["a.png", "b1.png"]) is None
+    assert capture_order(["x1.png", "y1.png"]) is None  # repeated frame number: not a sequence
+    from service.scenes import select_source_views
+    from service.spec import spec_from_dict
+
+    root = make_colmap_scene(tmp_path / "s", n=5)
+    d = colmap_spec(root, num_source_views=2).model_dump(mode="json")
+    raw = read_colmap(colmap_spec(root).scene, root)
+    for mode in ("covisibility", "sequence"):
+        d["scene"]["view_selection"] = mode
+        meta = read_scene(spec_from_dict(d)).meta
+        want, _ = select_source_views(raw.cam_T_world, meta.depth_ranges, 2, points3d=raw.points3d,
+                                      obs_view=raw.obs_view, obs_point=raw.obs_point,
+                                      order=capture_order(raw.names), mode=mode, K=raw.K,
+                                      sizes=raw.original_sizes)
+        np.testing.assert_array_equal(meta.pairs, want)
+    for i in range(5):
+        (root / "images" / f"im{i:02d}.png").rename(root / "images" / f"im{chr(97 + i)}.png")
+    txt = (root / "sparse" / "images.txt").read_text()
+    for i in range(5):
+        txt = txt.replace(f"im{i:02d}.png", f"im{chr(97 + i)}.png")
+    (root / "sparse" / "images.txt").write_text(txt)
+    with pytest.raises(PatchflowInputError, match="view_selection"):
+        read_scene(spec_from_dict(d))
+    with pytest.raises(PatchflowInputError, match="scene.view_selection"):
+        spec_from_dict({**d, "scene": {**d["scene"], "view_selection": "time"}})

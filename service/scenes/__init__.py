@@ -29,11 +29,14 @@ from service.scenes.mvsnet import read_mvsnet, read_mvsnet_cam, read_pair_file
 from service.scenes.reader import read_scene
 from service.scenes.types import LoadedScene, RawScene
 from service.scenes.views import (
+    SelectionMode,
     ViewSelectionOptions,
+    capture_order,
     clamp_depth_ranges,
     covisible_sources,
     geometric_scores,
     select_source_views,
+    sequence_sources,
     sparse_depth_ranges,
 )
 
@@ -41,7 +44,9 @@ __all__ = [
     "IMAGE_EXTS",
     "LoadedScene",
     "RawScene",
+    "SelectionMode",
     "ViewSelectionOptions",
+    "capture_order",
     "check_image_paths",
     "clamp_depth_ranges",
     "covisible_sources",
@@ -56,6 +61,7 @@ __all__ = [
     "read_points3d_bin",
     "read_scene",
     "select_source_views",
+    "sequence_sources",
     "sparse_depth_ranges",
     "validate_colmap_text",
     "verify_image_decodes",

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from typing import Literal
+
 from pydantic import Field, model_validator
 
 from pipeline.camera import camera_center
@@ -17,12 +19,20 @@ from pipeline.options import FrozenModel
 
 __all__ = [
     "ViewSelectionOptions",
+    "SelectionMode",
+    "capture_order",
     "clamp_depth_ranges",
     "covisible_sources",
     "geometric_scores",
     "select_source_views",
+    "sequence_sources",
     "sparse_depth_ranges",
 ]
+
+#: how source views are chosen: "covisibility" (shared sparse points, patchflow's rule for
+#: unordered photo sets), "sequence" (capture order first, `sequence_sources`), "auto"
+#: (sequence when the image names carry frame numbers, `capture_order`, else covisibility)
+SelectionMode = Literal["auto", "covisibility", "sequence"]
 
 # Work budgets (memory, not results): shared observations per angle chunk, co-visibility
 # entries per block of views, fallback scores per block of views.
@@ -86,6 +96,53 @@ class ViewSelectionOptions(FrozenModel):
         "(max/min at most 1/fraction).",
     )
 
+    sequence_window: int = Field(
+        8,
+        ge=1,
+        description="Sequence selection: the candidates of a view whose sparse points are few or "
+        "clustered are the views up to this many places before or after it in capture order.",
+    )
+    sequence_min_angle_deg: float = Field(
+        2.0,
+        ge=0.0,
+        lt=90.0,
+        description="Sequence selection: a source is dropped when the triangulation angle at the "
+        "reference's axis point (at its mean depth) is under this, degrees (too small a baseline).",
+    )
+    sequence_max_angle_deg: float = Field(
+        30.0,
+        gt=0.0,
+        le=90.0,
+        description="Sequence selection: a source is dropped when that angle is over this, degrees.",
+    )
+    sequence_target_angle_deg: float = Field(
+        6.0,
+        gt=0.0,
+        lt=90.0,
+        description="Sequence selection without dense points: the triangulation angle that scores "
+        "best, degrees (Gaussian widths prior_sigma_below_deg / prior_sigma_above_deg).",
+    )
+    sequence_max_axis_angle_deg: float = Field(
+        45.0,
+        gt=0.0,
+        le=90.0,
+        description="Sequence selection: a source whose optical axis turns more than this from the "
+        "reference's is dropped, degrees.",
+    )
+    dense_min_points: int = Field(
+        100,
+        ge=1,
+        description="Sequence selection: a view observing at least this many sparse points, spread "
+        "over dense_min_coverage of its image, ranks its sources by shared points.",
+    )
+    dense_min_coverage: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="Fraction of a 4 x 4 grid over the image that a view's observations must "
+        "reach to count as well spread (without intrinsics the spread is not checked).",
+    )
+
     @model_validator(mode="after")
     def _check(self) -> ViewSelectionOptions:
         lo, hi = self.depth_percentiles
@@ -93,6 +150,9 @@ class ViewSelectionOptions(FrozenModel):
             raise ValueError(f"depth_percentiles must satisfy 0 <= low < high <= 100, got {self.depth_percentiles}")
         if not 0.0 < self.depth_widen[0] <= self.depth_widen[1]:
             raise ValueError(f"depth_widen must satisfy 0 < low <= high, got {self.depth_widen}")
+        if self.sequence_min_angle_deg >= self.sequence_max_angle_deg:
+            raise ValueError("sequence_min_angle_deg must be under sequence_max_angle_deg, got "
+                             f"{self.sequence_min_angle_deg} and {self.sequence_max_angle_deg}")
         return self
 
 
@@ -305,6 +365,125 @@ def _top_per_row(rows, cols, vals, N: int, S: int):
     return pairs, scores
 
 
+def capture_order(names: list[str]) -> np.ndarray | None:
+    """(N,) int64 frame numbers of image names whose stems end in digits ('00012.png',
+    'templeSR0003.png', 'frame_7.jpg'), or None when some name has none or two share one (not
+    an ordered capture)."""
+    nums = []
+    for name in names:
+        stem = name.rsplit("/", 1)[-1].rsplit(".", 1)[0]
+        digits = len(stem) - len(stem.rstrip("0123456789"))
+        if digits == 0:
+            return None
+        nums.append(int(stem[-digits:]))
+    out = np.asarray(nums, dtype=np.int64)
+    return out if np.unique(out).size == out.size else None
+
+
+def _pair_geometry(cam_T_world: np.ndarray, depth: np.ndarray, r: np.ndarray, c: np.ndarray):
+    """(theta (M,) degrees, axis_cos (M,)) of view pairs (r[m], c[m]): the triangulation angle
+    at the point on r's optical axis at depth[r] (scene units) and the cosine between the
+    two optical axes. cam_T_world: (N, 4, 4)."""
+    R = cam_T_world[:, :3, :3]
+    C = -np.einsum("nji,nj->ni", R, cam_T_world[:, :3, 3])  # camera centres (N,3), world
+    z = cam_T_world[:, 2, :3]  # optical axes (N,3), world
+    target = C[r] + z[r] * depth[r, None]
+    ra, rb = target - C[r], target - C[c]
+    cosang = (ra * rb).sum(-1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-30)
+    return np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))), (z[r] * z[c]).sum(-1)
+
+
+def _dense_views(cam_T_world, K, sizes, points3d, obs_view, obs_point, options) -> np.ndarray:
+    """(N,) bool: views observing at least `dense_min_points` sparse points that cover at least
+    `dense_min_coverage` of a 4 x 4 grid over the image (coverage unchecked when K is None).
+    K: (N, 3, 3) at the resolution of sizes (N, 2) (H, W)."""
+    N = cam_T_world.shape[0]
+    counts = np.bincount(obs_view, minlength=N)
+    dense = counts >= options.dense_min_points
+    if K is None or sizes is None or obs_view.size == 0:
+        return dense
+    T = cam_T_world[obs_view]
+    X = np.einsum("oij,oj->oi", T[:, :3, :3], points3d[obs_point]) + T[:, :3, 3]
+    uv = np.einsum("oij,oj->oi", K[obs_view], X)
+    z = np.maximum(uv[:, 2], 1e-12)
+    h, w = sizes[obs_view, 0], sizes[obs_view, 1]
+    gx = np.clip((uv[:, 0] / z / w * 4).astype(np.int64), 0, 3)
+    gy = np.clip((uv[:, 1] / z / h * 4).astype(np.int64), 0, 3)
+    cells = np.unique(obs_view * 16 + gy * 4 + gx)
+    coverage = np.bincount(cells // 16, minlength=N) / 16.0
+    return dense & (coverage >= options.dense_min_coverage)
+
+
+def _passes_baseline(cam_T_world, depth, r, c, options) -> tuple[np.ndarray, np.ndarray]:
+    """(ok (M,) bool, theta (M,) degrees): pairs whose axis-point triangulation angle lies in
+    [sequence_min_angle_deg, sequence_max_angle_deg] and whose axes differ by at most
+    sequence_max_axis_angle_deg."""
+    theta, axis_cos = _pair_geometry(cam_T_world, depth, r, c)
+    ok = (theta >= options.sequence_min_angle_deg) & (theta <= options.sequence_max_angle_deg)
+    ok &= axis_cos >= np.cos(np.radians(options.sequence_max_axis_angle_deg)) - 1e-12
+    return ok & (r != c), theta
+
+
+def sequence_sources(
+    cam_T_world: np.ndarray,
+    depth_ranges: np.ndarray,
+    order: np.ndarray,
+    S: int,
+    *,
+    points3d: np.ndarray | None = None,
+    obs_view: np.ndarray | None = None,
+    obs_point: np.ndarray | None = None,
+    K: np.ndarray | None = None,
+    sizes: np.ndarray | None = None,
+    options: ViewSelectionOptions = DEFAULT_OPTIONS,
+):
+    """(pairs (N,S) int64 -1 padded, scores (N,S) float64) for an ordered capture (video).
+
+    cam_T_world: (N, 4, 4); depth_ranges: (N, 2) scene units (their mean is the depth of the
+    baseline check); order: (N,) frame numbers or timestamps (capture order); points3d: (P, 3)
+    world or None; obs_view, obs_point: (O,) int64 observations; K: (N, 3, 3) at the
+    resolution of sizes (N, 2) (H, W), or None (then the spread of the points is not checked).
+
+    A view with dense, well spread sparse points (`_dense_views`) keeps its `covisible_sources`
+    (score = shared points). The others, and dense views left without a source, take among
+    the views within `sequence_window` places of them in capture order the ones that pass
+    the baseline check (`_passes_baseline`: axis-point triangulation angle in
+    [sequence_min_angle_deg, sequence_max_angle_deg], optical axes within
+    sequence_max_axis_angle_deg) with the angle closest to sequence_target_angle_deg
+    (score = Gaussian of the angle in (0, 1], ties by nearer in time).
+    """
+    N = cam_T_world.shape[0]
+    depth = depth_ranges.mean(axis=1)
+    pairs = np.full((N, S), -1, dtype=np.int64)
+    scores = np.zeros((N, S))
+    have_points = points3d is not None and obs_view is not None and obs_view.size > 0
+    dense = (_dense_views(cam_T_world, K, sizes, points3d, obs_view, obs_point, options)
+             if have_points else np.zeros(N, bool))
+    if dense.any():  # today's covisibility rule where the points can carry it
+        centers = np.stack([camera_center(T) for T in cam_T_world])
+        p2, s2 = covisible_sources(obs_view, obs_point, points3d, centers, S, options)
+        pairs[dense], scores[dense] = p2[dense], s2[dense]
+    rest = np.flatnonzero(pairs[:, 0] < 0)
+    if rest.size:
+        rank = np.empty(N, np.int64)
+        by_time = np.argsort(order, kind="stable")
+        rank[by_time] = np.arange(N)
+        W = options.sequence_window
+        offsets = np.r_[np.arange(-W, 0), np.arange(1, W + 1)]
+        cand_rank = rank[rest, None] + offsets[None, :]  # R x 2W
+        inside = (cand_rank >= 0) & (cand_rank < N)
+        r = np.broadcast_to(rest[:, None], cand_rank.shape)[inside]
+        c = by_time[cand_rank[inside]]
+        ok, theta = _passes_baseline(cam_T_world, depth, r, c, options)
+        prior = options.sequence_target_angle_deg
+        sigma = np.where(theta < prior, options.prior_sigma_below_deg, options.prior_sigma_above_deg)
+        gap = np.abs(offsets[None, :].repeat(rest.size, 0)[inside])
+        score = np.exp(-((theta - prior) ** 2) / (2 * sigma**2)) + 1e-6 / gap  # ties: nearer in time
+        p2, s2 = _top_per_row(r[ok], c[ok], score[ok], N, S)
+        pairs[rest], scores[rest] = p2[rest], s2[rest]
+    return pairs, scores
+
+
 def select_source_views(
     cam_T_world: np.ndarray,
     depth_ranges: np.ndarray,
@@ -314,6 +493,10 @@ def select_source_views(
     obs_view: np.ndarray | None = None,
     obs_point: np.ndarray | None = None,
     listed_pairs: list[list[tuple[int, float]]] | None = None,
+    order: np.ndarray | None = None,
+    mode: SelectionMode = "covisibility",
+    K: np.ndarray | None = None,
+    sizes: np.ndarray | None = None,
     options: ViewSelectionOptions = DEFAULT_OPTIONS,
 ):
     """(pairs (N,S) int64 -1 padded, pair_scores (N,S) float64) best first, S = num_sources.
@@ -322,8 +505,11 @@ def select_source_views(
     points3d: (P, 3) world or None; obs_view, obs_point: (O,) int64 observations;
     listed_pairs: per view (source, score) pairs of an MVSNet pair.txt, used as given (zero
     scores only when a view has no positive one) instead of the rules below.
-    With sparse points: `covisible_sources`. Views left with no source (or a model with no
-    points) fall back to `geometric_scores`.
+    order: (N,) capture order (frame numbers, `capture_order`) or None; mode: "sequence"
+    (`sequence_sources`; needs order), "covisibility", or "auto" (sequence when order is
+    given and the model has sparse points); K (N, 3, 3), sizes (N, 2) (H, W): intrinsics for the sequence rule's spread check.
+    Covisibility: `covisible_sources` with sparse points. Views left with no source (or a
+    model with no points) fall back to `geometric_scores`.
     """
     N = cam_T_world.shape[0]
     S = num_sources
@@ -337,8 +523,15 @@ def select_source_views(
                 pairs[v, k] = j
                 scores[v, k] = s
         return pairs, scores
+    if mode == "sequence" and order is None:
+        raise ValueError("view selection 'sequence' needs the capture order of the views")
     centers = np.stack([camera_center(T) for T in cam_T_world])
-    if points3d is not None and obs_view is not None and obs_view.size:
+    has_points = points3d is not None and obs_view is not None and obs_view.size > 0
+    if order is not None and (mode == "sequence" or (mode == "auto" and has_points)):
+        pairs, scores = sequence_sources(cam_T_world, depth_ranges, order, S, points3d=points3d,
+                                         obs_view=obs_view, obs_point=obs_point, K=K, sizes=sizes,
+                                         options=options)
+    elif has_points:
         pairs, scores = covisible_sources(obs_view, obs_point, points3d, centers, S, options)
     else:
         pairs, scores = _top_per_row(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), N, S)
