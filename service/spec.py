@@ -126,6 +126,14 @@ class ColmapSource(FrozenModel):
         description="Sparse model folder relative to `path`: cameras/images/points3D as .bin or "
         ".txt; a model in `<sparse_dir>/0` is found too.",
     )
+    view_selection: Literal["auto", "covisibility", "sequence"] = Field(
+        "auto",
+        description="How source views are chosen: 'covisibility' (the views sharing the most "
+        "sparse points), 'sequence' (a video: views with dense, well spread points keep the "
+        "covisibility choice, the others take the neighbours in frame order that pass a baseline "
+        "and angle check), 'auto' (sequence when every image name ends in a distinct frame "
+        "number, else covisibility).",
+    )
 
     @field_validator("path", "images_dir", "sparse_dir")
     @classmethod

@@ -22,6 +22,7 @@ from service.scenes.remote import is_remote_scene, mirror_scene
 from service.scenes.types import LoadedScene, RawScene
 from service.scenes.views import (
     ViewSelectionOptions,
+    capture_order,
     clamp_depth_ranges,
     select_source_views,
     sparse_depth_ranges,
@@ -55,9 +56,17 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
         where = _resolve_dir(root, src.cams_dir)
     ranges = _depth_ranges(spec, raw, where, options)
     ranges = clamp_depth_ranges(ranges, options)
+    mode = src.view_selection if isinstance(src, ColmapSource) else "covisibility"
+    order = capture_order(raw.names)
+    if mode == "sequence" and order is None:
+        raise _err("view_selection 'sequence' needs image names that end in distinct frame numbers "
+                   f"(e.g. '00012.png'), got {raw.names[0]!r}, ...", root / src.images_dir,
+                   "scene.view_selection")
+    log.info("view selection: %s", mode if mode != "auto" else ("sequence" if order is not None else "covisibility"))
     pairs, pair_scores = select_source_views(
         raw.cam_T_world, ranges, spec.num_source_views, points3d=raw.points3d, obs_view=raw.obs_view,
-        obs_point=raw.obs_point, listed_pairs=raw.pairs, options=options,
+        obs_point=raw.obs_point, listed_pairs=raw.pairs, order=order, mode=mode, K=raw.K,
+        sizes=raw.original_sizes, options=options,
     )
 
     ref_views = _ref_views_by_name(spec, raw, root)
