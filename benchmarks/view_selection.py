@@ -208,6 +208,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             pairs = chosen[method]
             hits = total = 0
+            per_ref = {}
             for r in refs:
                 src = [int(j) for j in pairs[r] if j >= 0]
                 ck = (key, r, tuple(src))
@@ -217,8 +218,9 @@ def main(argv=None) -> int:
                     cache[ck] = ((0, 1) if d is None else score(key, raw, root, seq, r, d), time.perf_counter() - t1)
                 (h, n), _ = cache[ck]
                 hits, total = hits + h, total + n
+                per_ref[seq["names"][r]] = round(h / max(n, 1), 4)
             row[method] = {"score": hits / max(total, 1), "seconds": time.perf_counter() - t0,
-                           "refs": len(refs), "differ": int(differ.size),
+                           "refs": len(refs), "differ": int(differ.size), "per_ref": per_ref,
                            "sources": {seq["names"][r]: [seq["names"][j] for j in pairs[r] if j >= 0] for r in refs}}
             print(f"[{key}] {method}: {row[method]['score']:.3f} ({row[method]['seconds']:.0f} s) "
                   f"{row[method]['sources']}", flush=True)

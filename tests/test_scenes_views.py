@@ -211,7 +211,7 @@ def _angle(step: float, frames: int) -> float:
 def test_sequence_takes_temporal_neighbours_on_a_video():
     """Few sparse points (noise tracks spread over random views): covisibility picks views far
     away in time; the sequence rule picks frames near in time that pass the baseline check."""
-    from service.scenes import select_source_views
+    from service.scenes import ViewSelectionOptions, select_source_views
 
     rng = np.random.default_rng(3)
     n, step, S = 40, 0.2, 4  # 2.3 degrees per frame at depth 5
@@ -226,12 +226,14 @@ def test_sequence_takes_temporal_neighbours_on_a_video():
     gap_seq = np.abs(perm[seq] - perm[:, None])
     gap_cov = np.abs(perm[np.maximum(covis, 0)] - perm[:, None])[covis >= 0]
     assert np.all(seq >= 0) and np.all(scores > 0)
-    mid = np.flatnonzero((perm >= 5) & (perm < n - 5))  # frames with 4 neighbours each side
-    assert np.all(gap_seq <= 8) and np.all(gap_seq[mid] <= 4), gap_seq  # target 6 deg: 2-3 frames
-    assert np.median(gap_cov) > 4  # what covisibility does on the same points
-    # both directions in time where the video allows it, best angle (3 frames, 6.8 deg) first
-    assert np.all((perm[seq[mid]] > perm[mid, None]).any(1) & (perm[seq[mid]] < perm[mid, None]).any(1))
-    assert np.all(np.isin(gap_seq[mid, 0], [2, 3]))
+    assert np.all(gap_seq <= ViewSelectionOptions().sequence_window), gap_seq
+    assert np.median(gap_cov) > 8  # what covisibility does on the same points
+    # without shared points, neighbours in both directions, the best angle (2 frames, 4.6 deg) first
+    T2, r2, f2, *_ = _video(step, n, rng)
+    p2, _ = select_source_views(T2, r2, S, order=f2, mode="sequence")
+    mid = np.flatnonzero((f2 >= 5) & (f2 < n - 5))
+    assert np.all((f2[p2[mid]] > f2[mid, None]).any(1) & (f2[p2[mid]] < f2[mid, None]).any(1))
+    assert np.all(np.abs(f2[p2[mid, 0]] - f2[mid]) == 2)
     # "auto" is the sequence rule for an ordered capture with points, covisibility without order
     auto, _ = select_source_views(T, ranges, S, **{**kw, "mode": "auto"})
     np.testing.assert_array_equal(auto, seq)
@@ -240,8 +242,8 @@ def test_sequence_takes_temporal_neighbours_on_a_video():
 
 
 def test_sequence_rejects_tiny_baselines():
-    """A slow camera (0.57 degrees per frame): the nearest frames are never sources, every
-    source's angle is within [sequence_min_angle_deg, sequence_max_angle_deg]."""
+    """A slow camera (0.57 degrees per frame): the nearest frame is never a source, every
+    source's angle is at least min_triangulation_angle_deg."""
     from service.scenes import ViewSelectionOptions, select_source_views
 
     rng = np.random.default_rng(5)
@@ -253,14 +255,15 @@ def test_sequence_rejects_tiny_baselines():
     gap = np.abs(perm[pairs] - perm[:, None])
     assert np.all(pairs >= 0)
     angles = np.degrees(np.arctan2(step * gap, 5.0))
-    assert np.all(angles >= opts.sequence_min_angle_deg) and np.all(gap >= 4), gap
+    assert np.all(angles >= opts.min_triangulation_angle_deg) and np.all(gap >= 2), gap
     assert np.all(gap <= opts.sequence_window)
     # a larger minimum angle pushes the sources out further; a tiny one lets near frames in
     far, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence",
-                                 options=ViewSelectionOptions(sequence_min_angle_deg=_angle(step, 6.5)))
+                                 options=ViewSelectionOptions(min_triangulation_angle_deg=_angle(step, 6.5),
+                                                              sequence_target_angle_deg=_angle(step, 7)))
     assert np.all(np.abs(perm[far] - perm[:, None])[far >= 0] >= 7)
     near, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence",
-                                  options=ViewSelectionOptions(sequence_min_angle_deg=0.1,
+                                  options=ViewSelectionOptions(min_triangulation_angle_deg=0.1,
                                                                sequence_target_angle_deg=0.6))
     assert np.median(np.abs(perm[near] - perm[:, None])[:, 0]) == 1
 
@@ -285,14 +288,15 @@ def test_sequence_uses_covisibility_where_points_are_dense():
     counts = np.bincount(ovc, minlength=n)
     seen = counts >= 100
     assert seen.sum() >= 5
-    seq_c, sc = select_source_views(Tc, rc, S, points3d=Pc, obs_view=ovc, obs_point=opc, order=fc, K=Kc,
-                                    sizes=szc, mode="sequence")
-    assert np.all(sc[seen] <= 1.0)  # angle-prior scores, not shared-point counts
-    assert np.all(np.abs(pc[seq_c[seen]] - pc[seen, None]) <= 8)
+    kw_c = dict(points3d=Pc, obs_view=ovc, obs_point=opc, order=fc, mode="sequence")
+    seq_c, _ = select_source_views(Tc, rc, S, K=Kc, sizes=szc, **kw_c)
+    cov_c, _ = covisible_sources(ovc, opc, Pc, np.stack([camera_center(t) for t in Tc]), S)
+    gap = lambda p: np.abs(pc[p[seen]] - pc[seen, None])[p[seen] >= 0]  # noqa: E731
+    assert gap(cov_c).max() > 8  # every view sees every point: covisibility ties go by index
+    assert np.all(gap(seq_c) <= 8)  # the sequence rule stays in the temporal window
     # without intrinsics the spread is not checked: dense by count, covisibility again
-    seq_nok, s_nok = select_source_views(Tc, rc, S, points3d=Pc, obs_view=ovc, obs_point=opc, order=fc,
-                                         mode="sequence")
-    assert np.all(s_nok[seen] >= 1.0)
+    seq_nok, _ = select_source_views(Tc, rc, S, **kw_c)
+    np.testing.assert_array_equal(seq_nok[seen], cov_c[seen])
 
 
 def test_capture_order_and_spec_option(tmp_path: Path):

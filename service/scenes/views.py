@@ -50,8 +50,8 @@ class ViewSelectionOptions(FrozenModel):
         ge=0.0,
         lt=90.0,
         description="A source is dropped when the triangulation angle at the shared sparse "
-        "points (the percentile below), or without points at the reference's axis point, is "
-        "under this, degrees.",
+        "points (the percentile below), or without points (and in sequence selection's baseline "
+        "check) at the reference's axis point, is under this, degrees.",
     )
     triangulation_angle_percentile: float = Field(
         75.0,
@@ -102,28 +102,22 @@ class ViewSelectionOptions(FrozenModel):
         description="Sequence selection: the candidates of a view whose sparse points are few or "
         "clustered are the views up to this many places before or after it in capture order.",
     )
-    sequence_min_angle_deg: float = Field(
-        2.0,
-        ge=0.0,
-        lt=90.0,
-        description="Sequence selection: a source is dropped when the triangulation angle at the "
-        "reference's axis point (at its mean depth) is under this, degrees (too small a baseline).",
-    )
     sequence_max_angle_deg: float = Field(
-        30.0,
+        45.0,
         gt=0.0,
         le=90.0,
         description="Sequence selection: a source is dropped when that angle is over this, degrees.",
     )
     sequence_target_angle_deg: float = Field(
-        6.0,
+        5.0,
         gt=0.0,
         lt=90.0,
-        description="Sequence selection without dense points: the triangulation angle that scores "
-        "best, degrees (Gaussian widths prior_sigma_below_deg / prior_sigma_above_deg).",
+        description="Sequence selection without dense points: among neighbours sharing as many "
+        "points, the triangulation angle that scores best, degrees (Gaussian widths "
+        "prior_sigma_below_deg / prior_sigma_above_deg).",
     )
     sequence_max_axis_angle_deg: float = Field(
-        45.0,
+        60.0,
         gt=0.0,
         le=90.0,
         description="Sequence selection: a source whose optical axis turns more than this from the "
@@ -150,9 +144,6 @@ class ViewSelectionOptions(FrozenModel):
             raise ValueError(f"depth_percentiles must satisfy 0 <= low < high <= 100, got {self.depth_percentiles}")
         if not 0.0 < self.depth_widen[0] <= self.depth_widen[1]:
             raise ValueError(f"depth_widen must satisfy 0 < low <= high, got {self.depth_widen}")
-        if self.sequence_min_angle_deg >= self.sequence_max_angle_deg:
-            raise ValueError("sequence_min_angle_deg must be under sequence_max_angle_deg, got "
-                             f"{self.sequence_min_angle_deg} and {self.sequence_max_angle_deg}")
         return self
 
 
@@ -414,12 +405,18 @@ def _dense_views(cam_T_world, K, sizes, points3d, obs_view, obs_point, options) 
     return dense & (coverage >= options.dense_min_coverage)
 
 
+def _shared_counts(obs_view, obs_point, P: int, N: int, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(M,) float64 sparse points shared by the view pairs (r[m], c[m]) (repeats count once)."""
+    A = _incidence(obs_view, obs_point, N, P)
+    return np.asarray(A[r].multiply(A[c]).sum(axis=1), dtype=np.float64).ravel()
+
+
 def _passes_baseline(cam_T_world, depth, r, c, options) -> tuple[np.ndarray, np.ndarray]:
     """(ok (M,) bool, theta (M,) degrees): pairs whose axis-point triangulation angle lies in
-    [sequence_min_angle_deg, sequence_max_angle_deg] and whose axes differ by at most
+    [min_triangulation_angle_deg, sequence_max_angle_deg] and whose axes differ by at most
     sequence_max_axis_angle_deg."""
     theta, axis_cos = _pair_geometry(cam_T_world, depth, r, c)
-    ok = (theta >= options.sequence_min_angle_deg) & (theta <= options.sequence_max_angle_deg)
+    ok = (theta >= options.min_triangulation_angle_deg) & (theta <= options.sequence_max_angle_deg)
     ok &= axis_cos >= np.cos(np.radians(options.sequence_max_axis_angle_deg)) - 1e-12
     return ok & (r != c), theta
 
@@ -448,9 +445,10 @@ def sequence_sources(
     (score = shared points). The others, and dense views left without a source, take among
     the views within `sequence_window` places of them in capture order the ones that pass
     the baseline check (`_passes_baseline`: axis-point triangulation angle in
-    [sequence_min_angle_deg, sequence_max_angle_deg], optical axes within
-    sequence_max_axis_angle_deg) with the angle closest to sequence_target_angle_deg
-    (score = Gaussian of the angle in (0, 1], ties by nearer in time).
+    [min_triangulation_angle_deg, sequence_max_angle_deg], optical axes within
+    sequence_max_axis_angle_deg), most shared points first, then the angle closest to
+    sequence_target_angle_deg (score = shared points + a Gaussian of the angle in (0, 1)),
+    then nearer in time.
     """
     N = cam_T_world.shape[0]
     depth = depth_ranges.mean(axis=1)
@@ -477,8 +475,10 @@ def sequence_sources(
         ok, theta = _passes_baseline(cam_T_world, depth, r, c, options)
         prior = options.sequence_target_angle_deg
         sigma = np.where(theta < prior, options.prior_sigma_below_deg, options.prior_sigma_above_deg)
-        gap = np.abs(offsets[None, :].repeat(rest.size, 0)[inside])
-        score = np.exp(-((theta - prior) ** 2) / (2 * sigma**2)) + 1e-6 / gap  # ties: nearer in time
+        gap = np.abs(cand_rank - rank[rest, None])[inside]
+        score = np.exp(-((theta - prior) ** 2) / (2 * sigma**2)) * 0.999 + 1e-3 / (1 + gap)  # ties: nearer in time
+        if have_points:  # shared points first, the angle prior (< 1) orders the rest
+            score = score + _shared_counts(obs_view, obs_point, points3d.shape[0], N, r, c)
         p2, s2 = _top_per_row(r[ok], c[ok], score[ok], N, S)
         pairs[rest], scores[rest] = p2[rest], s2[rest]
     return pairs, scores
