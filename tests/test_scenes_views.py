@@ -331,3 +331,65 @@ def test_capture_order_and_spec_option(tmp_path: Path):
         read_scene(spec_from_dict(d))
     with pytest.raises(PatchflowInputError, match="scene.view_selection"):
         spec_from_dict({**d, "scene": {**d["scene"], "view_selection": "time"}})
+
+
+def _write_video_model(root: Path, n: int, step: float, rng, tracks: int = 60, track_len: int = 4) -> np.ndarray:
+    """A COLMAP text model of a video: frame f (image '{f:05d}.png') centred at x = step * f
+    looking along +z (tiny textured images, the `_video` camera), image ids in shuffled order;
+    `tracks` sparse points on a wall at z = 5, each observed by `track_len` random frames that
+    see it (poor tracking: long gaps in time). Returns the frame number of each image id - 1."""
+    from tests.scene_builders import texture
+
+    frames = rng.permutation(n)
+    (root / "images").mkdir(parents=True)
+    (root / "sparse").mkdir()
+    (fx, _, cx), (_, fy, cy) = _K_SEQ[:2]
+    h, w = _HW_SEQ
+    (root / "sparse" / "cameras.txt").write_text(f"1 PINHOLE {w} {h} {fx} {fy} {cx + 0.5} {cy + 0.5}\n")
+    span = step * n
+    P = np.c_[rng.uniform(0, span, tracks), rng.uniform(-2, 2, tracks), np.full(tracks, 5.0)]
+    obs: list[list[str]] = [[] for _ in range(n)]
+    pt_lines = []
+    for p, X in enumerate(P):
+        u = fx * (X[0] - step * frames) / X[2] + cx  # per image id
+        v = fy * X[1] / X[2] + cy
+        seen = np.flatnonzero((u >= 0) & (u < w - 1))
+        track = []
+        for i in rng.choice(seen, min(track_len, seen.size), replace=False):
+            track.append(f"{i + 1} {len(obs[i])}")
+            obs[i].append(f"{u[i] + 0.5} {v + 0.5} {p + 1}")
+        pt_lines.append(f"{p + 1} {X[0]} {X[1]} {X[2]} 128 128 128 0.5 " + " ".join(track))
+    img_lines = []
+    for i, f in enumerate(frames):
+        name = f"{f:05d}.png"
+        cv2.imwrite(str(root / "images" / name), texture(h, w, int(f)))
+        img_lines += [f"{i + 1} 1 0 0 0 {-step * f} 0 0 1 {name}", " ".join(obs[i])]
+    (root / "sparse" / "images.txt").write_text("\n".join(img_lines) + "\n")
+    (root / "sparse" / "points3D.txt").write_text("\n".join(pt_lines) + "\n")
+    return frames
+
+
+def test_default_selection_on_a_video_takes_temporal_neighbours(tmp_path: Path):
+    """Issue 24: a video (frame-numbered names) whose few sparse points were tracked with long
+    gaps. Covisibility (what every COLMAP scene got before `scene.view_selection`) picks
+    sources far away in time; the default ('auto': sequence for frame-numbered names) picks
+    frames within the temporal window that pass the baseline check."""
+    from service.scenes import ViewSelectionOptions
+    from service.spec import spec_from_dict
+
+    n, step = 40, 0.2  # 2.3 degrees per frame at depth 5
+    _write_video_model(tmp_path / "v", n, step, np.random.default_rng(11))
+    spec = colmap_spec(tmp_path / "v", num_source_views=4, depth_range=[4.0, 6.0])
+    meta = read_scene(spec).meta
+    frame = np.array([int(Path(nm).stem) for nm in meta.names])
+    gap = np.abs(frame[meta.pairs] - frame[:, None])
+    assert np.all(meta.pairs >= 0)
+    opts = ViewSelectionOptions()
+    assert np.all(gap <= opts.sequence_window), gap
+    assert np.all(np.degrees(np.arctan2(step * gap, 5.0)) >= opts.min_triangulation_angle_deg)
+    # the same model with the old rule: sources far away in time
+    d = spec.model_dump(mode="json")
+    d["scene"]["view_selection"] = "covisibility"
+    old = read_scene(spec_from_dict(d)).meta
+    gap_old = np.abs(frame[old.pairs] - frame[:, None])[old.pairs >= 0]
+    assert np.mean(gap_old > opts.sequence_window) > 0.25 and gap_old.max() > 2 * opts.sequence_window, gap_old
