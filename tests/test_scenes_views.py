@@ -393,3 +393,26 @@ def test_default_selection_on_a_video_takes_temporal_neighbours(tmp_path: Path):
     old = read_scene(spec_from_dict(d)).meta
     gap_old = np.abs(frame[old.pairs] - frame[:, None])[old.pairs >= 0]
     assert np.mean(gap_old > opts.sequence_window) > 0.25 and gap_old.max() > 2 * opts.sequence_window, gap_old
+
+
+def test_sequence_fills_a_wide_baseline_window_from_covisibility():
+    """A fast camera (21.8 degrees per frame) with a 25-degree cap: only the next frame on each
+    side passes the baseline check. They come first; the other slots take covisible views, so
+    no view gets fewer sources than covisibility gives it."""
+    from service.scenes import ViewSelectionOptions, covisible_sources, select_source_views
+
+    rng = np.random.default_rng(13)
+    n, step, S = 12, 2.0, 4
+    T, ranges, frame, P, ov, op, K, sizes, perm = _video(step, n, rng, wall_points=200)
+    assert np.bincount(ov, minlength=n).max() < ViewSelectionOptions().dense_min_points  # sparse
+    opts = ViewSelectionOptions(sequence_max_angle_deg=25.0)
+    seq, _ = select_source_views(T, ranges, S, points3d=P, obs_view=ov, obs_point=op, order=frame, K=K,
+                                 sizes=sizes, mode="sequence", options=opts)
+    cov, _ = covisible_sources(ov, op, P, np.stack([camera_center(t) for t in T]), S, opts)
+    assert np.all((seq >= 0).sum(1) >= (cov >= 0).sum(1))
+    assert np.any((seq >= 0).sum(1) > 2)  # more than the two neighbours the cap lets in
+    for v in range(n):
+        near = {u for u in range(n) if abs(int(perm[u]) - int(perm[v])) == 1}
+        got = [int(j) for j in seq[v] if j >= 0]
+        assert set(got[: len(near)]) == near, (v, got, near)
+        assert set(got[len(near):]) <= set(cov[v].tolist())

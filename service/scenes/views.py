@@ -448,7 +448,9 @@ def sequence_sources(
     [min_triangulation_angle_deg, sequence_max_angle_deg], optical axes within
     sequence_max_axis_angle_deg), most shared points first, then the angle closest to
     sequence_target_angle_deg (score = shared points + a Gaussian of the angle in (0, 1)),
-    then nearer in time.
+    then nearer in time. Slots the window leaves empty (a wide-baseline capture: a ring of
+    few photos, a strided video) take the view's next covisible sources (score = shared
+    points).
     """
     N = cam_T_world.shape[0]
     depth = depth_ranges.mean(axis=1)
@@ -457,10 +459,12 @@ def sequence_sources(
     have_points = points3d is not None and obs_view is not None and obs_view.size > 0
     dense = (_dense_views(cam_T_world, K, sizes, points3d, obs_view, obs_point, options)
              if have_points else np.zeros(N, bool))
-    if dense.any():  # today's covisibility rule where the points can carry it
+    covis = None
+    if have_points:
         centers = np.stack([camera_center(T) for T in cam_T_world])
-        p2, s2 = covisible_sources(obs_view, obs_point, points3d, centers, S, options)
-        pairs[dense], scores[dense] = p2[dense], s2[dense]
+        covis = covisible_sources(obs_view, obs_point, points3d, centers, S, options)
+    if dense.any():  # today's covisibility rule where the points can carry it
+        pairs[dense], scores[dense] = covis[0][dense], covis[1][dense]
     rest = np.flatnonzero(pairs[:, 0] < 0)
     if rest.size:
         rank = np.empty(N, np.int64)
@@ -481,7 +485,23 @@ def sequence_sources(
             score = score + _shared_counts(obs_view, obs_point, points3d.shape[0], N, r, c)
         p2, s2 = _top_per_row(r[ok], c[ok], score[ok], N, S)
         pairs[rest], scores[rest] = p2[rest], s2[rest]
+        if covis is not None:  # slots the window leaves empty: covisible views, best first
+            _fill_free_slots(pairs, scores, covis[0], covis[1], rest)
     return pairs, scores
+
+
+def _fill_free_slots(pairs, scores, extra, extra_scores, rows) -> None:
+    """In place: the -1 slots of pairs[rows] (N, S) take, in order, the entries of extra[rows]
+    (N, S) not already in the row, with their extra_scores."""
+    S = pairs.shape[1]
+    for v in rows:
+        free = int((pairs[v] < 0).sum())
+        if free == 0:
+            continue
+        have = S - free
+        new = [(j, sc) for j, sc in zip(extra[v], extra_scores[v]) if j >= 0 and j not in pairs[v, :have]]
+        for k, (j, sc) in enumerate(new[:free]):
+            pairs[v, have + k], scores[v, have + k] = j, sc
 
 
 def select_source_views(
