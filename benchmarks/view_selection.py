@@ -20,7 +20,8 @@ reference views are computed), at `--scale` of each scene's benchmark size. The 
 
 References: the --refs standard ones (hololens: nearest the evaluation frames of
 benchmarks/depth_quality.py; others: evenly spread) plus --diff-refs of the views whose seq and
-covis sources differ (all methods are scored on the same references; `differ` in the table
+covis sources differ (all methods are scored on the same references and pixels: a reference a
+method leaves without sources scores 0 on all of them; `differ` in the table
 counts such views in the sequence).
 
 Usage: PYTHONPATH=. .venv/bin/python benchmarks/view_selection.py [--sequences holo1,holo3,...]
@@ -156,6 +157,14 @@ def run_one(seq, root: Path, ref: int, sources: list[int], max_px: int, opts) ->
     return reconstruct_views(opts, meta, images, views=[ref])[ref].depth.cpu().numpy()
 
 
+def no_depth(seq, ref: int, max_px: int) -> np.ndarray:
+    """An empty depth map (h, w) of view `ref` at longest side max_px: a reference left without
+    sources scores no hits on all of its pixels (every method is scored on the same pixels)."""
+    H0, W0 = (int(x) for x in seq["sizes"][ref])
+    s = max_px / max(H0, W0)
+    return np.zeros((int(round(H0 * s)), int(round(W0 * s))), np.float32)
+
+
 def score(key: str, raw, root: Path, seq: dict, ref: int, depth: np.ndarray) -> tuple[int, int]:
     """(hits, total): sensor-depth pixels within 5 cm (hololens) or full-model sparse
     observations of the reference within 1 % relative depth (others)."""
@@ -214,8 +223,8 @@ def main(argv=None) -> int:
                 ck = (key, r, tuple(src))
                 if ck not in cache:
                     t1 = time.perf_counter()
-                    d = run_one(seq, root, r, src, int(max_px * args.scale), opts) if src else None
-                    cache[ck] = ((0, 1) if d is None else score(key, raw, root, seq, r, d), time.perf_counter() - t1)
+                    d = run_one(seq, root, r, src, int(max_px * args.scale), opts) if src else no_depth(seq, r, int(max_px * args.scale))
+                    cache[ck] = (score(key, raw, root, seq, r, d), time.perf_counter() - t1)
                 (h, n), _ = cache[ck]
                 hits, total = hits + h, total + n
                 per_ref[seq["names"][r]] = round(h / max(n, 1), 4)
