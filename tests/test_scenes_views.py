@@ -406,8 +406,9 @@ def test_sequence_fills_a_wide_baseline_window_from_covisibility():
     T, ranges, frame, P, ov, op, K, sizes, perm = _video(step, n, rng, wall_points=200)
     assert np.bincount(ov, minlength=n).max() < ViewSelectionOptions().dense_min_points  # sparse
     opts = ViewSelectionOptions(sequence_max_angle_deg=25.0)
-    seq, _ = select_source_views(T, ranges, S, points3d=P, obs_view=ov, obs_point=op, order=frame, K=K,
-                                 sizes=sizes, mode="sequence", options=opts)
+    seq, sc = select_source_views(T, ranges, S, points3d=P, obs_view=ov, obs_point=op, order=frame, K=K,
+                                  sizes=sizes, mode="sequence", options=opts)
+    assert np.all(sc[seq >= 0] > 0) and np.all(np.diff(sc, axis=1)[seq[:, 1:] >= 0] <= 0)  # best first
     cov, _ = covisible_sources(ov, op, P, np.stack([camera_center(t) for t in T]), S, opts)
     assert np.all((seq >= 0).sum(1) >= (cov >= 0).sum(1))
     assert np.any((seq >= 0).sum(1) > 2)  # more than the two neighbours the cap lets in

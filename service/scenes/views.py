@@ -450,7 +450,7 @@ def sequence_sources(
     sequence_target_angle_deg (score = shared points + a Gaussian of the angle in (0, 1)),
     then nearer in time. Slots the window leaves empty (a wide-baseline capture: a ring of
     few photos, a strided video) take the view's next covisible sources (score = shared
-    points).
+    points, capped at half the slot before's).
     """
     N = cam_T_world.shape[0]
     depth = depth_ranges.mean(axis=1)
@@ -492,7 +492,8 @@ def sequence_sources(
 
 def _fill_free_slots(pairs, scores, extra, extra_scores, rows) -> None:
     """In place: the -1 slots of pairs[rows] (N, S) take, in order, the entries of extra[rows]
-    (N, S) not already in the row, with their extra_scores."""
+    (N, S) not already in the row; score: their extra_scores capped at half the slot before's
+    (scores stay best first)."""
     S = pairs.shape[1]
     for v in rows:
         free = int((pairs[v] < 0).sum())
@@ -501,7 +502,8 @@ def _fill_free_slots(pairs, scores, extra, extra_scores, rows) -> None:
         have = S - free
         new = [(j, sc) for j, sc in zip(extra[v], extra_scores[v]) if j >= 0 and j not in pairs[v, :have]]
         for k, (j, sc) in enumerate(new[:free]):
-            pairs[v, have + k], scores[v, have + k] = j, sc
+            prev = scores[v, have + k - 1] if have + k else np.inf
+            pairs[v, have + k], scores[v, have + k] = j, min(sc, prev / 2)
 
 
 def select_source_views(
