@@ -131,7 +131,7 @@ class ColmapSource(FrozenModel):
         description="How source views are chosen: 'covisibility' (the views sharing the most "
         "sparse points), 'sequence' (a video: views with dense, well spread points keep the "
         "covisibility choice, the others take the neighbours in frame order that pass a baseline "
-        "and angle check), 'auto' (sequence when every image name ends in a distinct frame "
+        "and angle check, most shared points first, free slots from covisibility), 'auto' (sequence when every image name ends in a distinct frame "
         "number, else covisibility).",
     )
 
