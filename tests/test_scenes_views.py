@@ -173,3 +173,247 @@ def test_options_defaults_are_the_reader_rules(tmp_path: Path):
     # which applies the same limit: no view keeps a source.
     with pytest.raises(PatchflowInputError, match="no view has a usable source view"):
         read_scene(spec, ViewSelectionOptions(min_triangulation_angle_deg=60.0))
+
+
+# ------------------------------------------------------------------ sequence-aware selection
+_K_SEQ = np.array([[100.0, 0.0, 64.0], [0.0, 100.0, 48.0], [0.0, 0.0, 1.0]])
+_HW_SEQ = (96, 128)
+
+
+def _video(step: float, n: int, rng, wall_points: int = 0, clustered: bool = False):
+    """A camera sliding along +x by `step` per frame, looking at +z, capture order shuffled
+    against the view index; sparse points on a wall at z = 5 (every point observed by every
+    view that sees it in its image; `clustered`: all inside a 0.2-wide patch). Returns
+    (cam_T_world (n,4,4), depth_ranges (n,2), frame numbers (n,), points, obs_view, obs_point,
+    K (n,3,3), sizes (n,2), perm: view index -> frame number)."""
+    perm = rng.permutation(n)  # view v is frame perm[v]
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = -step * perm  # centre x = step * frame
+    K = np.tile(_K_SEQ, (n, 1, 1))
+    sizes = np.tile(_HW_SEQ, (n, 1))
+    span = step * n + 8.0
+    if clustered:
+        P = np.c_[rng.uniform(-0.1, 0.1, (wall_points, 2)) + [step * n / 2, 0], np.full(wall_points, 5.0)]
+    else:
+        P = np.c_[rng.uniform(-4, span - 4, wall_points), rng.uniform(-2.4, 2.4, wall_points), np.full(wall_points, 5.0)]
+    X = P[None] + T[:, None, :3, 3]  # n x P x 3 camera frame (no rotation)
+    u = 100 * X[..., 0] / X[..., 2] + 64
+    v = 100 * X[..., 1] / X[..., 2] + 48
+    ov, op = np.nonzero((u >= 0) & (u < 128) & (v >= 0) & (v < 96))
+    return T, np.tile([4.0, 6.0], (n, 1)), perm.astype(np.int64), P, ov, op, K, sizes, perm
+
+
+def _angle(step: float, frames: int) -> float:
+    """Triangulation angle (degrees) at depth 5 for cameras `frames` x `step` apart."""
+    return float(np.degrees(np.arctan2(step * frames, 5.0)))
+
+
+def test_sequence_takes_temporal_neighbours_on_a_video():
+    """Few sparse points (noise tracks spread over random views): covisibility picks views far
+    away in time; the sequence rule picks frames near in time that pass the baseline check."""
+    from service.scenes import ViewSelectionOptions, select_source_views
+
+    rng = np.random.default_rng(3)
+    n, step, S = 40, 0.2, 4  # 2.3 degrees per frame at depth 5
+    T, ranges, frame, _, _, _, K, sizes, perm = _video(step, n, rng)
+    P = 60
+    pts = np.c_[rng.uniform(-2, 10, P), rng.uniform(-2, 2, P), np.full(P, 5.0)]
+    ov = rng.integers(0, n, 4 * P)
+    op = np.repeat(np.arange(P), 4)
+    kw = dict(points3d=pts, obs_view=ov, obs_point=op, order=frame, K=K, sizes=sizes)
+    covis, _ = select_source_views(T, ranges, S, **{**kw, "mode": "covisibility"})
+    seq, scores = select_source_views(T, ranges, S, **{**kw, "mode": "sequence"})
+    gap_seq = np.abs(perm[seq] - perm[:, None])
+    gap_cov = np.abs(perm[np.maximum(covis, 0)] - perm[:, None])[covis >= 0]
+    assert np.all(seq >= 0) and np.all(scores > 0)
+    assert np.all(gap_seq <= ViewSelectionOptions().sequence_window), gap_seq
+    assert np.median(gap_cov) > 8  # what covisibility does on the same points
+    # without shared points, neighbours in both directions, the best angle (2 frames, 4.6 deg) first
+    T2, r2, f2, *_ = _video(step, n, rng)
+    p2, _ = select_source_views(T2, r2, S, order=f2, mode="sequence")
+    mid = np.flatnonzero((f2 >= 5) & (f2 < n - 5))
+    assert np.all((f2[p2[mid]] > f2[mid, None]).any(1) & (f2[p2[mid]] < f2[mid, None]).any(1))
+    assert np.all(np.abs(f2[p2[mid, 0]] - f2[mid]) == 2)
+    # "auto" is the sequence rule for an ordered capture with points, covisibility without order
+    auto, _ = select_source_views(T, ranges, S, **{**kw, "mode": "auto"})
+    np.testing.assert_array_equal(auto, seq)
+    plain, _ = select_source_views(T, ranges, S, **{**kw, "mode": "auto", "order": None})
+    np.testing.assert_array_equal(plain, covis)
+
+
+def test_sequence_rejects_tiny_baselines():
+    """A slow camera (0.57 degrees per frame): the nearest frame is never a source, every
+    source's angle is at least min_triangulation_angle_deg."""
+    from service.scenes import ViewSelectionOptions, select_source_views
+
+    rng = np.random.default_rng(5)
+    n, step = 60, 0.05
+    T, ranges, frame, *_ = _video(step, n, rng)
+    perm = frame
+    opts = ViewSelectionOptions()
+    pairs, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence", options=opts)
+    gap = np.abs(perm[pairs] - perm[:, None])
+    assert np.all(pairs >= 0)
+    angles = np.degrees(np.arctan2(step * gap, 5.0))
+    assert np.all(angles >= opts.min_triangulation_angle_deg) and np.all(gap >= 2), gap
+    assert np.all(gap <= opts.sequence_window)
+    # a larger minimum angle pushes the sources out further; a tiny one lets near frames in
+    far, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence",
+                                 options=ViewSelectionOptions(min_triangulation_angle_deg=_angle(step, 6.5),
+                                                              sequence_target_angle_deg=_angle(step, 7)))
+    assert np.all(np.abs(perm[far] - perm[:, None])[far >= 0] >= 7)
+    near, _ = select_source_views(T, ranges, 4, order=frame, mode="sequence",
+                                  options=ViewSelectionOptions(min_triangulation_angle_deg=0.1,
+                                                               sequence_target_angle_deg=0.6))
+    assert np.median(np.abs(perm[near] - perm[:, None])[:, 0]) == 1
+
+
+def test_sequence_uses_covisibility_where_points_are_dense():
+    """Dense, well spread points: the sequence rule keeps exactly the covisibility choice;
+    the same number of points clustered in one patch of the image counts as sparse."""
+    from service.scenes import covisible_sources, select_source_views
+
+    rng = np.random.default_rng(7)
+    n, step, S = 30, 0.3, 4
+    T, ranges, frame, P, ov, op, K, sizes, perm = _video(step, n, rng, wall_points=3000)
+    assert np.bincount(ov, minlength=n).min() >= 100
+    kw = dict(points3d=P, obs_view=ov, obs_point=op, order=frame, K=K, sizes=sizes, mode="sequence")
+    seq, seq_scores = select_source_views(T, ranges, S, **kw)
+    centers = np.stack([camera_center(t) for t in T])
+    want, want_scores = covisible_sources(ov, op, P, centers, S)
+    np.testing.assert_array_equal(seq, want)
+    np.testing.assert_array_equal(seq_scores, want_scores)  # shared-point counts, not angle priors
+    # clustered: enough points, but all in one cell of the 4 x 4 grid -> the temporal rule
+    Tc, rc, fc, Pc, ovc, opc, Kc, szc, pc = _video(step, n, rng, wall_points=3000, clustered=True)
+    counts = np.bincount(ovc, minlength=n)
+    seen = counts >= 100
+    assert seen.sum() >= 5
+    kw_c = dict(points3d=Pc, obs_view=ovc, obs_point=opc, order=fc, mode="sequence")
+    seq_c, _ = select_source_views(Tc, rc, S, K=Kc, sizes=szc, **kw_c)
+    cov_c, _ = covisible_sources(ovc, opc, Pc, np.stack([camera_center(t) for t in Tc]), S)
+    gap = lambda p: np.abs(pc[p[seen]] - pc[seen, None])[p[seen] >= 0]  # noqa: E731
+    assert gap(cov_c).max() > 8  # every view sees every point: covisibility ties go by index
+    assert np.all(gap(seq_c) <= 8)  # the sequence rule stays in the temporal window
+    # without intrinsics the spread is not checked: dense by count, covisibility again
+    seq_nok, _ = select_source_views(Tc, rc, S, **kw_c)
+    np.testing.assert_array_equal(seq_nok[seen], cov_c[seen])
+
+
+def test_capture_order_and_spec_option(tmp_path: Path):
+    """Frame numbers from names; `scene.view_selection: sequence` on unnumbered names is an
+    error naming the field; 'covisibility' gives today's pairs."""
+    from service.scenes import capture_order
+
+    np.testing.assert_array_equal(capture_order(["00012.png", "frame_3.jpg", "templeSR0001.png"]), [12, 3, 1])
+    assert capture_order(["a.png", "b1.png"]) is None
+    assert capture_order(["x1.png", "y1.png"]) is None  # repeated frame number: not a sequence
+    from service.scenes import select_source_views
+    from service.spec import spec_from_dict
+
+    root = make_colmap_scene(tmp_path / "s", n=5)
+    d = colmap_spec(root, num_source_views=2).model_dump(mode="json")
+    raw = read_colmap(colmap_spec(root).scene, root)
+    for mode in ("covisibility", "sequence"):
+        d["scene"]["view_selection"] = mode
+        meta = read_scene(spec_from_dict(d)).meta
+        want, _ = select_source_views(raw.cam_T_world, meta.depth_ranges, 2, points3d=raw.points3d,
+                                      obs_view=raw.obs_view, obs_point=raw.obs_point,
+                                      order=capture_order(raw.names), mode=mode, K=raw.K,
+                                      sizes=raw.original_sizes)
+        np.testing.assert_array_equal(meta.pairs, want)
+    for i in range(5):
+        (root / "images" / f"im{i:02d}.png").rename(root / "images" / f"im{chr(97 + i)}.png")
+    txt = (root / "sparse" / "images.txt").read_text()
+    for i in range(5):
+        txt = txt.replace(f"im{i:02d}.png", f"im{chr(97 + i)}.png")
+    (root / "sparse" / "images.txt").write_text(txt)
+    with pytest.raises(PatchflowInputError, match="view_selection"):
+        read_scene(spec_from_dict(d))
+    with pytest.raises(PatchflowInputError, match="scene.view_selection"):
+        spec_from_dict({**d, "scene": {**d["scene"], "view_selection": "time"}})
+
+
+def _write_video_model(root: Path, n: int, step: float, rng, tracks: int = 60, track_len: int = 4) -> np.ndarray:
+    """A COLMAP text model of a video: frame f (image '{f:05d}.png') centred at x = step * f
+    looking along +z (tiny textured images, the `_video` camera), image ids in shuffled order;
+    `tracks` sparse points on a wall at z = 5, each observed by `track_len` random frames that
+    see it (poor tracking: long gaps in time). Returns the frame number of each image id - 1."""
+    from tests.scene_builders import texture
+
+    frames = rng.permutation(n)
+    (root / "images").mkdir(parents=True)
+    (root / "sparse").mkdir()
+    (fx, _, cx), (_, fy, cy) = _K_SEQ[:2]
+    h, w = _HW_SEQ
+    (root / "sparse" / "cameras.txt").write_text(f"1 PINHOLE {w} {h} {fx} {fy} {cx + 0.5} {cy + 0.5}\n")
+    span = step * n
+    P = np.c_[rng.uniform(0, span, tracks), rng.uniform(-2, 2, tracks), np.full(tracks, 5.0)]
+    obs: list[list[str]] = [[] for _ in range(n)]
+    pt_lines = []
+    for p, X in enumerate(P):
+        u = fx * (X[0] - step * frames) / X[2] + cx  # per image id
+        v = fy * X[1] / X[2] + cy
+        seen = np.flatnonzero((u >= 0) & (u < w - 1))
+        track = []
+        for i in rng.choice(seen, min(track_len, seen.size), replace=False):
+            track.append(f"{i + 1} {len(obs[i])}")
+            obs[i].append(f"{u[i] + 0.5} {v + 0.5} {p + 1}")
+        pt_lines.append(f"{p + 1} {X[0]} {X[1]} {X[2]} 128 128 128 0.5 " + " ".join(track))
+    img_lines = []
+    for i, f in enumerate(frames):
+        name = f"{f:05d}.png"
+        cv2.imwrite(str(root / "images" / name), texture(h, w, int(f)))
+        img_lines += [f"{i + 1} 1 0 0 0 {-step * f} 0 0 1 {name}", " ".join(obs[i])]
+    (root / "sparse" / "images.txt").write_text("\n".join(img_lines) + "\n")
+    (root / "sparse" / "points3D.txt").write_text("\n".join(pt_lines) + "\n")
+    return frames
+
+
+def test_default_selection_on_a_video_takes_temporal_neighbours(tmp_path: Path):
+    """Issue 24: a video (frame-numbered names) whose few sparse points were tracked with long
+    gaps. Covisibility (what every COLMAP scene got before `scene.view_selection`) picks
+    sources far away in time; the default ('auto': sequence for frame-numbered names) picks
+    frames within the temporal window that pass the baseline check."""
+    from service.scenes import ViewSelectionOptions
+    from service.spec import spec_from_dict
+
+    n, step = 40, 0.2  # 2.3 degrees per frame at depth 5
+    _write_video_model(tmp_path / "v", n, step, np.random.default_rng(11))
+    spec = colmap_spec(tmp_path / "v", num_source_views=4, depth_range=[4.0, 6.0])
+    meta = read_scene(spec).meta
+    frame = np.array([int(Path(nm).stem) for nm in meta.names])
+    gap = np.abs(frame[meta.pairs] - frame[:, None])
+    assert np.all(meta.pairs >= 0)
+    opts = ViewSelectionOptions()
+    assert np.all(gap <= opts.sequence_window), gap
+    assert np.all(np.degrees(np.arctan2(step * gap, 5.0)) >= opts.min_triangulation_angle_deg)
+    # the same model with the old rule: sources far away in time
+    d = spec.model_dump(mode="json")
+    d["scene"]["view_selection"] = "covisibility"
+    old = read_scene(spec_from_dict(d)).meta
+    gap_old = np.abs(frame[old.pairs] - frame[:, None])[old.pairs >= 0]
+    assert np.mean(gap_old > opts.sequence_window) > 0.25 and gap_old.max() > 2 * opts.sequence_window, gap_old
+
+
+def test_sequence_fills_a_wide_baseline_window_from_covisibility():
+    """A fast camera (21.8 degrees per frame) with a 25-degree cap: only the next frame on each
+    side passes the baseline check. They come first; the other slots take covisible views, so
+    no view gets fewer sources than covisibility gives it."""
+    from service.scenes import ViewSelectionOptions, covisible_sources, select_source_views
+
+    rng = np.random.default_rng(13)
+    n, step, S = 12, 2.0, 4
+    T, ranges, frame, P, ov, op, K, sizes, perm = _video(step, n, rng, wall_points=200)
+    assert np.bincount(ov, minlength=n).max() < ViewSelectionOptions().dense_min_points  # sparse
+    opts = ViewSelectionOptions(sequence_max_angle_deg=25.0)
+    seq, sc = select_source_views(T, ranges, S, points3d=P, obs_view=ov, obs_point=op, order=frame, K=K,
+                                  sizes=sizes, mode="sequence", options=opts)
+    assert np.all(sc[seq >= 0] > 0) and np.all(np.diff(sc, axis=1)[seq[:, 1:] >= 0] <= 0)  # best first
+    cov, _ = covisible_sources(ov, op, P, np.stack([camera_center(t) for t in T]), S, opts)
+    assert np.all((seq >= 0).sum(1) >= (cov >= 0).sum(1))
+    assert np.any((seq >= 0).sum(1) > 2)  # more than the two neighbours the cap lets in
+    for v in range(n):
+        near = {u for u in range(n) if abs(int(perm[u]) - int(perm[v])) == 1}
+        got = [int(j) for j in seq[v] if j >= 0]
+        assert set(got[: len(near)]) == near, (v, got, near)
+        assert set(got[len(near):]) <= set(cov[v].tolist())

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from typing import Literal
+
 from pydantic import Field, model_validator
 
 from pipeline.camera import camera_center
@@ -17,12 +19,20 @@ from pipeline.options import FrozenModel
 
 __all__ = [
     "ViewSelectionOptions",
+    "SelectionMode",
+    "capture_order",
     "clamp_depth_ranges",
     "covisible_sources",
     "geometric_scores",
     "select_source_views",
+    "sequence_sources",
     "sparse_depth_ranges",
 ]
+
+#: how source views are chosen: "covisibility" (shared sparse points, patchflow's rule for
+#: unordered photo sets), "sequence" (capture order first, `sequence_sources`), "auto"
+#: (sequence when the image names carry frame numbers, `capture_order`, else covisibility)
+SelectionMode = Literal["auto", "covisibility", "sequence"]
 
 # Work budgets (memory, not results): shared observations per angle chunk, co-visibility
 # entries per block of views, fallback scores per block of views.
@@ -40,8 +50,8 @@ class ViewSelectionOptions(FrozenModel):
         ge=0.0,
         lt=90.0,
         description="A source is dropped when the triangulation angle at the shared sparse "
-        "points (the percentile below), or without points at the reference's axis point, is "
-        "under this, degrees.",
+        "points (the percentile below), or without points (and in sequence selection's baseline "
+        "check) at the reference's axis point, is under this, degrees.",
     )
     triangulation_angle_percentile: float = Field(
         75.0,
@@ -84,6 +94,47 @@ class ViewSelectionOptions(FrozenModel):
         lt=1.0,
         description="A view's depth min is raised to at least this fraction of its max "
         "(max/min at most 1/fraction).",
+    )
+
+    sequence_window: int = Field(
+        8,
+        ge=1,
+        description="Sequence selection: the candidates of a view whose sparse points are few or "
+        "clustered are the views up to this many places before or after it in capture order.",
+    )
+    sequence_max_angle_deg: float = Field(
+        45.0,
+        gt=0.0,
+        le=90.0,
+        description="Sequence selection: a source is dropped when that angle is over this, degrees.",
+    )
+    sequence_target_angle_deg: float = Field(
+        5.0,
+        gt=0.0,
+        lt=90.0,
+        description="Sequence selection without dense points: among neighbours sharing as many "
+        "points, the triangulation angle that scores best, degrees (Gaussian widths "
+        "prior_sigma_below_deg / prior_sigma_above_deg).",
+    )
+    sequence_max_axis_angle_deg: float = Field(
+        60.0,
+        gt=0.0,
+        le=90.0,
+        description="Sequence selection: a source whose optical axis turns more than this from the "
+        "reference's is dropped, degrees.",
+    )
+    dense_min_points: int = Field(
+        100,
+        ge=1,
+        description="Sequence selection: a view observing at least this many sparse points, spread "
+        "over dense_min_coverage of its image, ranks its sources by shared points.",
+    )
+    dense_min_coverage: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="Fraction of a 4 x 4 grid over the image that a view's observations must "
+        "reach to count as well spread (without intrinsics the spread is not checked).",
     )
 
     @model_validator(mode="after")
@@ -305,6 +356,156 @@ def _top_per_row(rows, cols, vals, N: int, S: int):
     return pairs, scores
 
 
+def capture_order(names: list[str]) -> np.ndarray | None:
+    """(N,) int64 frame numbers of image names whose stems end in digits ('00012.png',
+    'templeSR0003.png', 'frame_7.jpg'), or None when some name has none or two share one (not
+    an ordered capture)."""
+    nums = []
+    for name in names:
+        stem = name.rsplit("/", 1)[-1].rsplit(".", 1)[0]
+        digits = len(stem) - len(stem.rstrip("0123456789"))
+        if digits == 0:
+            return None
+        nums.append(int(stem[-digits:]))
+    out = np.asarray(nums, dtype=np.int64)
+    return out if np.unique(out).size == out.size else None
+
+
+def _pair_geometry(cam_T_world: np.ndarray, depth: np.ndarray, r: np.ndarray, c: np.ndarray):
+    """(theta (M,) degrees, axis_cos (M,)) of view pairs (r[m], c[m]): the triangulation angle
+    at the point on r's optical axis at depth[r] (scene units) and the cosine between the
+    two optical axes. cam_T_world: (N, 4, 4)."""
+    R = cam_T_world[:, :3, :3]
+    C = -np.einsum("nji,nj->ni", R, cam_T_world[:, :3, 3])  # camera centres (N,3), world
+    z = cam_T_world[:, 2, :3]  # optical axes (N,3), world
+    target = C[r] + z[r] * depth[r, None]
+    ra, rb = target - C[r], target - C[c]
+    cosang = (ra * rb).sum(-1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-30)
+    return np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))), (z[r] * z[c]).sum(-1)
+
+
+def _dense_views(cam_T_world, K, sizes, points3d, obs_view, obs_point, options) -> np.ndarray:
+    """(N,) bool: views observing at least `dense_min_points` sparse points that cover at least
+    `dense_min_coverage` of a 4 x 4 grid over the image (coverage unchecked when K is None).
+    K: (N, 3, 3) at the resolution of sizes (N, 2) (H, W)."""
+    N = cam_T_world.shape[0]
+    counts = np.bincount(obs_view, minlength=N)
+    dense = counts >= options.dense_min_points
+    if K is None or sizes is None or obs_view.size == 0:
+        return dense
+    T = cam_T_world[obs_view]
+    X = np.einsum("oij,oj->oi", T[:, :3, :3], points3d[obs_point]) + T[:, :3, 3]
+    uv = np.einsum("oij,oj->oi", K[obs_view], X)
+    z = np.maximum(uv[:, 2], 1e-12)
+    h, w = sizes[obs_view, 0], sizes[obs_view, 1]
+    gx = np.clip((uv[:, 0] / z / w * 4).astype(np.int64), 0, 3)
+    gy = np.clip((uv[:, 1] / z / h * 4).astype(np.int64), 0, 3)
+    cells = np.unique(obs_view * 16 + gy * 4 + gx)
+    coverage = np.bincount(cells // 16, minlength=N) / 16.0
+    return dense & (coverage >= options.dense_min_coverage)
+
+
+def _shared_counts(obs_view, obs_point, P: int, N: int, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(M,) float64 sparse points shared by the view pairs (r[m], c[m]) (repeats count once)."""
+    A = _incidence(obs_view, obs_point, N, P)
+    return np.asarray(A[r].multiply(A[c]).sum(axis=1), dtype=np.float64).ravel()
+
+
+def _passes_baseline(cam_T_world, depth, r, c, options) -> tuple[np.ndarray, np.ndarray]:
+    """(ok (M,) bool, theta (M,) degrees): pairs whose axis-point triangulation angle lies in
+    [min_triangulation_angle_deg, sequence_max_angle_deg] and whose axes differ by at most
+    sequence_max_axis_angle_deg."""
+    theta, axis_cos = _pair_geometry(cam_T_world, depth, r, c)
+    ok = (theta >= options.min_triangulation_angle_deg) & (theta <= options.sequence_max_angle_deg)
+    ok &= axis_cos >= np.cos(np.radians(options.sequence_max_axis_angle_deg)) - 1e-12
+    return ok & (r != c), theta
+
+
+def sequence_sources(
+    cam_T_world: np.ndarray,
+    depth_ranges: np.ndarray,
+    order: np.ndarray,
+    S: int,
+    *,
+    points3d: np.ndarray | None = None,
+    obs_view: np.ndarray | None = None,
+    obs_point: np.ndarray | None = None,
+    K: np.ndarray | None = None,
+    sizes: np.ndarray | None = None,
+    options: ViewSelectionOptions = DEFAULT_OPTIONS,
+):
+    """(pairs (N,S) int64 -1 padded, scores (N,S) float64) for an ordered capture (video).
+
+    cam_T_world: (N, 4, 4); depth_ranges: (N, 2) scene units (their mean is the depth of the
+    baseline check); order: (N,) frame numbers or timestamps (capture order); points3d: (P, 3)
+    world or None; obs_view, obs_point: (O,) int64 observations; K: (N, 3, 3) at the
+    resolution of sizes (N, 2) (H, W), or None (then the spread of the points is not checked).
+
+    A view with dense, well spread sparse points (`_dense_views`) keeps its `covisible_sources`
+    (score = shared points). The others, and dense views left without a source, take among
+    the views within `sequence_window` places of them in capture order the ones that pass
+    the baseline check (`_passes_baseline`: axis-point triangulation angle in
+    [min_triangulation_angle_deg, sequence_max_angle_deg], optical axes within
+    sequence_max_axis_angle_deg), most shared points first, then the angle closest to
+    sequence_target_angle_deg (score = shared points + a Gaussian of the angle in (0, 1)),
+    then nearer in time. Slots the window leaves empty (a wide-baseline capture: a ring of
+    few photos, a strided video) take the view's next covisible sources (score = shared
+    points, capped at half the slot before's).
+    """
+    N = cam_T_world.shape[0]
+    depth = depth_ranges.mean(axis=1)
+    pairs = np.full((N, S), -1, dtype=np.int64)
+    scores = np.zeros((N, S))
+    have_points = points3d is not None and obs_view is not None and obs_view.size > 0
+    dense = (_dense_views(cam_T_world, K, sizes, points3d, obs_view, obs_point, options)
+             if have_points else np.zeros(N, bool))
+    covis = None
+    if have_points:
+        centers = np.stack([camera_center(T) for T in cam_T_world])
+        covis = covisible_sources(obs_view, obs_point, points3d, centers, S, options)
+    if dense.any():  # today's covisibility rule where the points can carry it
+        pairs[dense], scores[dense] = covis[0][dense], covis[1][dense]
+    rest = np.flatnonzero(pairs[:, 0] < 0)
+    if rest.size:
+        rank = np.empty(N, np.int64)
+        by_time = np.argsort(order, kind="stable")
+        rank[by_time] = np.arange(N)
+        W = options.sequence_window
+        offsets = np.r_[np.arange(-W, 0), np.arange(1, W + 1)]
+        cand_rank = rank[rest, None] + offsets[None, :]  # R x 2W
+        inside = (cand_rank >= 0) & (cand_rank < N)
+        r = np.broadcast_to(rest[:, None], cand_rank.shape)[inside]
+        c = by_time[cand_rank[inside]]
+        ok, theta = _passes_baseline(cam_T_world, depth, r, c, options)
+        prior = options.sequence_target_angle_deg
+        sigma = np.where(theta < prior, options.prior_sigma_below_deg, options.prior_sigma_above_deg)
+        gap = np.abs(cand_rank - rank[rest, None])[inside]
+        score = np.exp(-((theta - prior) ** 2) / (2 * sigma**2)) * 0.999 + 1e-3 / (1 + gap)  # ties: nearer in time
+        if have_points:  # shared points first, the angle prior (< 1) orders the rest
+            score = score + _shared_counts(obs_view, obs_point, points3d.shape[0], N, r, c)
+        p2, s2 = _top_per_row(r[ok], c[ok], score[ok], N, S)
+        pairs[rest], scores[rest] = p2[rest], s2[rest]
+        if covis is not None:  # slots the window leaves empty: covisible views, best first
+            _fill_free_slots(pairs, scores, covis[0], covis[1], rest)
+    return pairs, scores
+
+
+def _fill_free_slots(pairs, scores, extra, extra_scores, rows) -> None:
+    """In place: the -1 slots of pairs[rows] (N, S) take, in order, the entries of extra[rows]
+    (N, S) not already in the row; score: their extra_scores capped at half the slot before's
+    (scores stay best first)."""
+    S = pairs.shape[1]
+    for v in rows:
+        free = int((pairs[v] < 0).sum())
+        if free == 0:
+            continue
+        have = S - free
+        new = [(j, sc) for j, sc in zip(extra[v], extra_scores[v]) if j >= 0 and j not in pairs[v, :have]]
+        for k, (j, sc) in enumerate(new[:free]):
+            prev = scores[v, have + k - 1] if have + k else np.inf
+            pairs[v, have + k], scores[v, have + k] = j, min(sc, prev / 2)
+
+
 def select_source_views(
     cam_T_world: np.ndarray,
     depth_ranges: np.ndarray,
@@ -314,6 +515,10 @@ def select_source_views(
     obs_view: np.ndarray | None = None,
     obs_point: np.ndarray | None = None,
     listed_pairs: list[list[tuple[int, float]]] | None = None,
+    order: np.ndarray | None = None,
+    mode: SelectionMode = "covisibility",
+    K: np.ndarray | None = None,
+    sizes: np.ndarray | None = None,
     options: ViewSelectionOptions = DEFAULT_OPTIONS,
 ):
     """(pairs (N,S) int64 -1 padded, pair_scores (N,S) float64) best first, S = num_sources.
@@ -322,8 +527,11 @@ def select_source_views(
     points3d: (P, 3) world or None; obs_view, obs_point: (O,) int64 observations;
     listed_pairs: per view (source, score) pairs of an MVSNet pair.txt, used as given (zero
     scores only when a view has no positive one) instead of the rules below.
-    With sparse points: `covisible_sources`. Views left with no source (or a model with no
-    points) fall back to `geometric_scores`.
+    order: (N,) capture order (frame numbers, `capture_order`) or None; mode: "sequence"
+    (`sequence_sources`; needs order), "covisibility", or "auto" (sequence when order is
+    given and the model has sparse points); K (N, 3, 3), sizes (N, 2) (H, W): intrinsics for the sequence rule's spread check.
+    Covisibility: `covisible_sources` with sparse points. Views left with no source (or a
+    model with no points) fall back to `geometric_scores`.
     """
     N = cam_T_world.shape[0]
     S = num_sources
@@ -337,8 +545,15 @@ def select_source_views(
                 pairs[v, k] = j
                 scores[v, k] = s
         return pairs, scores
+    if mode == "sequence" and order is None:
+        raise ValueError("view selection 'sequence' needs the capture order of the views")
     centers = np.stack([camera_center(T) for T in cam_T_world])
-    if points3d is not None and obs_view is not None and obs_view.size:
+    has_points = points3d is not None and obs_view is not None and obs_view.size > 0
+    if order is not None and (mode == "sequence" or (mode == "auto" and has_points)):
+        pairs, scores = sequence_sources(cam_T_world, depth_ranges, order, S, points3d=points3d,
+                                         obs_view=obs_view, obs_point=obs_point, K=K, sizes=sizes,
+                                         options=options)
+    elif has_points:
         pairs, scores = covisible_sources(obs_view, obs_point, points3d, centers, S, options)
     else:
         pairs, scores = _top_per_row(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), N, S)
