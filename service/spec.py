@@ -777,5 +777,7 @@ def spec_hash(spec: JobSpec) -> str:
             data.pop(optional, None)
     if data["scene"].get("depth_line") in ("auto", "interval"):  # what every spec before
         data["scene"].pop("depth_line")  # the field meant: stores made then keep their hash
+    if data["scene"].get("view_selection") == "covisibility":  # the selection of every COLMAP
+        data["scene"].pop("view_selection")  # spec before the field: those stores keep their hash
     canon = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canon.encode("utf-8")).hexdigest()

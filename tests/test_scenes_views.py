@@ -417,3 +417,19 @@ def test_sequence_fills_a_wide_baseline_window_from_covisibility():
         got = [int(j) for j in seq[v] if j >= 0]
         assert set(got[: len(near)]) == near, (v, got, near)
         assert set(got[len(near):]) <= set(cov[v].tolist())
+
+
+def test_view_selection_store_hashes():
+    """Stores made before scene.view_selection existed (covisibility for every COLMAP scene)
+    keep their hash under `covisibility`; auto and sequence, which can choose other sources,
+    hash differently so such a store is not resumed with other sources."""
+    from service.spec import spec_from_dict, spec_hash
+
+    def h(**scene):
+        return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "colmap", "path": "/data/scene", **scene},
+                                         "output": {"store": "/data/o.zarr"}}))
+
+    # spec_hash of this spec computed by patchflow at ec8df0d, before the field existed.
+    before = "249f7f384d5960520d7c72e4fa3d2cd75ff137642a13f901bf478b9d0103610d"
+    assert h(view_selection="covisibility") == before
+    assert len({h(), h(view_selection="sequence"), before}) == 3
