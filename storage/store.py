@@ -187,16 +187,29 @@ def _check_attrs(attrs: dict | None) -> dict:
 
 
 def _json_diff(a: str, b: str) -> str:
-    """Names of the top-level keys in which two JSON documents differ (for messages)."""
+    """Dotted paths of the fields in which two JSON documents differ, e.g. 'name,
+    scene.view_selection' (at most 8 named; for messages)."""
     try:
         da, db = json.loads(a), json.loads(b)
     except ValueError:
         return "job_json"
     if not (isinstance(da, dict) and isinstance(db, dict)):
         return "job_json"
-    keys = sorted(k for k in set(da) | set(db) if da.get(k) != db.get(k))
-    return ", ".join(keys) if keys else "formatting only"
+    paths: list[str] = []
+    _diff_paths(da, db, "", paths)
+    if not paths:
+        return "formatting only"
+    return ", ".join(paths[:8]) + (f" and {len(paths) - 8} more" if len(paths) > 8 else "")
 
+
+def _diff_paths(a: Any, b: Any, prefix: str, out: list[str]) -> None:
+    """Append to `out` the dotted paths below `prefix` where a and b differ (dicts recursed)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                _diff_paths(a.get(k), b.get(k), f"{prefix}{k}.", out)
+    elif a != b:
+        out.append(prefix[:-1] or "job_json")
 
 
 # --------------------------------------------------------------------------- where the bytes live

@@ -348,7 +348,7 @@ def test_store_mismatch_names_the_differing_fields(tmp_path: Path):
     with pytest.raises(StoreMismatchError) as info:
         JobStore.create(store, b.model_dump_json(), spec_hash=spec_hash(b))
     msg = str(info.value)
-    assert "max_image_size_px" in msg and "patchmatch" in msg and "spec hash" in msg
+    assert "max_image_size_px" in msg and "patchmatch.seed" in msg and "spec hash" in msg
     assert "fusion" not in msg and "name" not in msg.split("job differs in:")[1].split(";")[0]
     # The same job reopens.
     JobStore.create(store, a.model_dump_json(), spec_hash=spec_hash(a))
