@@ -33,7 +33,7 @@ def subset_scene(work: Path) -> Path:
     """hololens_000_dev without the excluded frames, as a COLMAP scene in work/scene."""
     import pycolmap
 
-    from service.datasets import frame_exclusion
+    from patchflow.service.datasets import frame_exclusion
 
     scene = work / "scene"
     if (scene / "sparse" / "images.txt").is_file():
@@ -66,8 +66,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import torch
 
-    from service.adaptation import AdaptConfig, adapt
-    from service.spec import JobSpec
+    from patchflow.service.adaptation import AdaptConfig, adapt
+    from patchflow.service.spec import JobSpec
 
     torch.set_num_threads(args.threads)
     work = Path(args.work).resolve()

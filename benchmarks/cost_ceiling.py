@@ -39,11 +39,11 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import depth_quality as dq  # noqa: E402
-from pipeline.geometry import perturb_normals  # noqa: E402
-from pipeline.options import PatchMatchOptions  # noqa: E402
-from pipeline.patchmatch import build_context, make_view_tensors, photometric_scores, reconstruct_views, run_stage  # noqa: E402
-from pipeline.scorers import Planes, Support  # noqa: E402
-from pipeline.types import StageMaps, StageProblem  # noqa: E402
+from patchflow.pipeline.geometry import perturb_normals  # noqa: E402
+from patchflow.pipeline.options import PatchMatchOptions  # noqa: E402
+from patchflow.pipeline.patchmatch import build_context, make_view_tensors, photometric_scores, reconstruct_views, run_stage  # noqa: E402
+from patchflow.pipeline.scorers import Planes, Support  # noqa: E402
+from patchflow.pipeline.types import StageMaps, StageProblem  # noqa: E402
 
 #: normals tried through the sensor depth in the cost order: sensor, engine, and this many random
 NUM_RANDOM_NORMALS = 12
@@ -56,7 +56,7 @@ def sensor_planes(gt: np.ndarray, fallback_depth: np.ndarray, fallback_normal: n
     RGB-D training labels have them (`service.datasets.smooth_normals`: 5x5 smoothing that
     stops at discontinuities, facing the camera). Pixels without a sensor depth or normal keep
     `fallback_depth` / `fallback_normal` (the engine's plane)."""
-    from service.datasets import smooth_normals
+    from patchflow.service.datasets import smooth_normals
 
     g = torch.from_numpy(np.ascontiguousarray(gt, dtype=np.float32))
     n = smooth_normals(g, torch.from_numpy(np.asarray(K, dtype=np.float32))).numpy()

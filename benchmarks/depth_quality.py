@@ -43,11 +43,11 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.fusion import median_filter  # noqa: E402
-from pipeline.options import PatchMatchOptions  # noqa: E402
-from pipeline.patchmatch import reconstruct_views  # noqa: E402
-from pipeline.types import SceneMeta  # noqa: E402
-from service.spec import PRESETS  # noqa: E402
+from patchflow.pipeline.fusion import median_filter  # noqa: E402
+from patchflow.pipeline.options import PatchMatchOptions  # noqa: E402
+from patchflow.pipeline.patchmatch import reconstruct_views  # noqa: E402
+from patchflow.pipeline.types import SceneMeta  # noqa: E402
+from patchflow.service.spec import PRESETS  # noqa: E402
 
 SCENE = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data")) / "hololens_000_dev"
 FRAMES = (19, 34, 49, 68, 84, 109, 132, 159, 174)
@@ -126,8 +126,8 @@ def job_sources(scene: Path, names, num_src: int = 4) -> dict[int, list[int]]:
     """Per view (index into `names`) the sources `patchflow run` picks for this scene: the job
     reader's view selection (`service.scenes.read_scene`, shared sparse points with the
     triangulation-angle check) with `num_source_views: num_src`."""
-    from service.scenes import read_scene
-    from service.spec import spec_from_dict
+    from patchflow.service.scenes import read_scene
+    from patchflow.service.spec import spec_from_dict
 
     spec = spec_from_dict({"name": "depth-quality", "scene": {"type": "colmap", "path": str(scene)},
                            "num_source_views": num_src, "output": {"store": "unused.zarr"}})
@@ -251,7 +251,7 @@ def main(argv=None) -> int:
         model = None
         if opts.scorer == "learned":
             try:
-                from pipeline.networks import load_pretrained, model_from_file
+                from patchflow.pipeline.networks import load_pretrained, model_from_file
 
                 model = model_from_file(args.weights) if args.weights else load_pretrained("cpu")
             except Exception as e:  # noqa: BLE001

@@ -39,7 +39,7 @@ def _child(cfg: dict) -> dict:
     sys.path.insert(0, str(REPO))
     from depth_quality import best_sources, read_colmap
 
-    from pipeline.options import PatchMatchOptions
+    from patchflow.pipeline.options import PatchMatchOptions
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
@@ -59,11 +59,11 @@ def _child(cfg: dict) -> dict:
     )
     model = None
     if opts.fused_kernel != "off":  # build / load the fused kernel outside the timed region
-        from pipeline.kernels import unavailable_reason
+        from patchflow.pipeline.kernels import unavailable_reason
 
         unavailable_reason("cpu")
     if opts.scorer == "learned":  # the weights are read before the timed region
-        from pipeline.networks import load_pretrained
+        from patchflow.pipeline.networks import load_pretrained
 
         model = load_pretrained("cpu")
     runs = [_time_view(opts, model, imgs, K, T, sparse, ref, srcs) for _ in range(max(1, int(cfg.get("repeats", 1))))]
@@ -82,9 +82,9 @@ def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
 
     from depth_quality import depth_range
 
-    from pipeline.camera import nearest_network_scale
-    from pipeline.patchmatch import make_view_tensors, run_stage
-    from pipeline.types import StageProblem
+    from patchflow.pipeline.camera import nearest_network_scale
+    from patchflow.pipeline.patchmatch import make_view_tensors, run_stage
+    from patchflow.pipeline.types import StageProblem
 
     feats = {}
     cpu0 = time.process_time()

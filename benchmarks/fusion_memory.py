@@ -26,7 +26,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.camera import look_at  # noqa: E402 - after the path insert
+from patchflow.pipeline.camera import look_at  # noqa: E402 - after the path insert
 
 SPACING = 0.5  # camera spacing along x
 WALL_Y = 6.0
@@ -98,12 +98,12 @@ def texture(X: np.ndarray) -> np.ndarray:
 
 
 def worker(n: int, H: int, W: int, root: Path) -> dict:
-    from pipeline.types import SceneMeta, StageMaps
-    from service.fusion_step import fusion_step, write_ply
-    from service.spec import spec_from_dict
-    from storage.store import JobStore
+    from patchflow.pipeline.types import SceneMeta, StageMaps
+    from patchflow.service.fusion_step import fusion_step, write_ply
+    from patchflow.service.spec import spec_from_dict
+    from patchflow.storage.store import JobStore
 
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
 
     h, w = H // 2, W // 2
     K = intrinsics(H, W)

@@ -33,10 +33,10 @@ def main(argv=None) -> int:
                     "--set min_cost_confidence=0.5; repeatable")
     args = ap.parse_args(argv)
 
-    from service import dag
-    from service.fusion_step import fusion_step
-    from service.spec import spec_from_dict
-    from storage.store import JobStore
+    from patchflow.service import dag
+    from patchflow.service.fusion_step import fusion_step
+    from patchflow.service.spec import spec_from_dict
+    from patchflow.storage.store import JobStore
 
     path = args.store
     tmp = None
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
         store = JobStore.open(path)
         d = json.loads(store.job_json)
         # an older checkout does not know newer fusion fields: measure it with its own defaults
-        from pipeline.options import FusionOptions
+        from patchflow.pipeline.options import FusionOptions
 
         d["fusion"] = {k: v for k, v in (d.get("fusion") or {}).items() if k in FusionOptions.model_fields}
         for item in args.set:
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         res = {"store": str(args.store), "ref_views": len(refs), "parts": len(groups), "points": points,
                "reconstructed_pixels": pixels or None, "seconds": round(seconds, 2)}
         if args.export:
-            from service.export import export_store
+            from patchflow.service.export import export_store
 
             export_store(store, args.export, ["npy"], progress=False)
         print(json.dumps(res))

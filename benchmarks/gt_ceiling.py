@@ -89,8 +89,8 @@ def sparse_samples(rec, name: str, gt: np.ndarray):
 def run_config(name: str, frames: list[int], colmap: tuple) -> dict[int, np.ndarray]:
     """Depth (H, W) per evaluation frame of depth_quality config `name`, nearest-resized to the
     image size; colmap: `depth_quality.read_colmap`'s result."""
-    from pipeline.options import PatchMatchOptions
-    from pipeline.patchmatch import reconstruct_views
+    from patchflow.pipeline.options import PatchMatchOptions
+    from patchflow.pipeline.patchmatch import reconstruct_views
 
     meta, refs, needed = dq.build_meta(frames, *colmap)
     images = dq.load_images(meta, needed)

@@ -17,10 +17,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from service.importer import import_scene  # noqa: E402
-from service.scenes import read_scene  # noqa: E402
-from service.spec import spec_from_dict, spec_hash  # noqa: E402
-from storage.store import JobStore  # noqa: E402
+from patchflow.service.importer import import_scene  # noqa: E402
+from patchflow.service.scenes import read_scene  # noqa: E402
+from patchflow.service.spec import spec_from_dict, spec_hash  # noqa: E402
+from patchflow.storage.store import JobStore  # noqa: E402
 
 
 def _dir_bytes(path: Path) -> int:

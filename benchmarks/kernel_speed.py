@@ -46,7 +46,7 @@ def make_inputs(H: int, W: int, S: int, N: int, C: int, G: int, dilation: int, d
     """Random plane-sweep problem around a slanted plane seen by S sources with ~10% baseline."""
     import torch
 
-    from pipeline.scoring import support_offsets
+    from patchflow.pipeline.scoring import support_offsets
 
     g = torch.Generator().manual_seed(seed)
     f = 0.9 * W
@@ -68,7 +68,7 @@ def make_inputs(H: int, W: int, S: int, N: int, C: int, G: int, dilation: int, d
     src_feat = torch.randn(S, C, H, W, generator=g)
     ref_img = torch.rand(1, H, W, generator=g)
     src_img = torch.rand(S, 1, H, W, generator=g)
-    from pipeline.scorers import PhotometricInputs, Planes, Support, WarpGeometry
+    from patchflow.pipeline.scorers import PhotometricInputs, Planes, Support, WarpGeometry
 
     dev = torch.device(device)
     geometry = WarpGeometry(K.to(dev), K_src.to(dev), T.to(dev))
@@ -83,9 +83,9 @@ def child(cfg: dict) -> dict:
     import torch
 
     sys.path.insert(0, str(REPO))
-    from pipeline.kernels import unavailable_reason
-    from pipeline.options import PatchMatchOptions
-    from pipeline.scorers import make_scorer
+    from patchflow.pipeline.kernels import unavailable_reason
+    from patchflow.pipeline.options import PatchMatchOptions
+    from patchflow.pipeline.scorers import make_scorer
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
@@ -95,8 +95,8 @@ def child(cfg: dict) -> dict:
     )
     kind, inputs = ("correlation", corr_in) if cfg["kind"] == "corr" else ("ncc", ncc_in)
     if int(cfg.get("k", 8)) < 8:
-        from pipeline.scorers import Support
-        from pipeline.scoring import adaptive_support_slots
+        from patchflow.pipeline.scorers import Support
+        from patchflow.pipeline.scoring import adaptive_support_slots
 
         slots, kept = adaptive_support_slots(support.weights, int(cfg["k"]), torch.Generator().manual_seed(1))
         support = Support(support.offsets, kept, slots=slots)

@@ -66,10 +66,10 @@ def bench_store(views: int, workdir: Path, real_views: int = 100) -> dict:
     """
     import torch
 
-    from pipeline.types import SceneMeta, StageMaps
-    from service import dag
-    from service.spec import spec_from_dict
-    from storage.store import DONE_INDEX, JobStore, inspect_store
+    from patchflow.pipeline.types import SceneMeta, StageMaps
+    from patchflow.service import dag
+    from patchflow.service.spec import spec_from_dict
+    from patchflow.storage.store import DONE_INDEX, JobStore, inspect_store
 
     path = workdir / "big.zarr"
     shutil.rmtree(path, ignore_errors=True)
@@ -156,9 +156,9 @@ def write_job(root: Path, views: int, width: int, height: int, *, views_per_tile
               num_cpus: int = 2) -> Path:
     """A tiled synthetic COLMAP scene (sites of `views_per_tile` views, 25 m apart) and a job
     with preset `fast` on it; returns the job file."""
-    from pipeline.synthetic import make_tiled_scene
-    from service.demo_scene import write_colmap_scene
-    from service.spec import apply_preset, spec_from_dict, spec_to_yaml
+    from patchflow.pipeline.synthetic import make_tiled_scene
+    from patchflow.service.demo_scene import write_colmap_scene
+    from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
     root.mkdir(parents=True, exist_ok=True)
     scene_dir = root / f"scene{views}_{width}x{height}"
@@ -207,7 +207,7 @@ def run_cli(job: Path, env: dict | None = None, address: str | None = None,
     Ray workers below it (or below `sample_pids`, the raylets of a cluster), its summary."""
     import psutil
 
-    cmd = [sys.executable, "-m", "service.cli", "run", str(job), "--no-progress", "--json"]
+    cmd = [sys.executable, "-m", "patchflow", "run", str(job), "--no-progress", "--json"]
     if address:
         cmd += ["--address", address]
     env = {**os.environ, **(env or {}), "PYTHONPATH": str(REPO)}
@@ -241,7 +241,7 @@ def run_cli(job: Path, env: dict | None = None, address: str | None = None,
 
 def task_costs(store_path: Path) -> dict:
     """Seconds of work per (stage, view) task and per fusion part, from the done-markers."""
-    from storage.store import JobStore
+    from patchflow.storage.store import JobStore
 
     st = JobStore.open(store_path)
     c = st.completed()
@@ -263,7 +263,7 @@ def ray_overhead(num_tasks: int = 300, num_cpus: int = 2) -> dict:
     per task = wall x CPUs / tasks."""
     import ray
 
-    from service.spec import spec_from_dict
+    from patchflow.service.spec import spec_from_dict
 
     spec = spec_from_dict({"name": "o", "scene": {"type": "colmap", "path": "/x"},
                            "output": {"store": "/tmp/x.zarr"}}, source="<benchmark>")
@@ -342,9 +342,9 @@ def print_job(r: dict, ov: dict | None) -> None:
 def _fuse_groups(args) -> float:
     """Worker of bench_whole: fuse some parts of the whole-scene layout into a store copy."""
     job, store_path, items = args
-    from service.fusion_step import fusion_step
-    from service.spec import load_spec
-    from storage.store import JobStore
+    from patchflow.service.fusion_step import fusion_step
+    from patchflow.service.spec import load_spec
+    from patchflow.storage.store import JobStore
 
     spec = load_spec(job)
     spec = spec.model_copy(update={"partition": spec.partition.model_copy(update={"max_views": 0})})
@@ -368,9 +368,9 @@ def bench_whole(work: Path, processes: int = 2) -> dict:
     partition, so the clouds must be equal as sets)."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from service.partition import fusion_layout, scene_partitions
-    from service.spec import load_spec
-    from storage.store import JobStore
+    from patchflow.service.partition import fusion_layout, scene_partitions
+    from patchflow.service.spec import load_spec
+    from patchflow.storage.store import JobStore
 
     job = work / "job.yaml"
     spec = load_spec(job)
@@ -416,9 +416,9 @@ def bench_plan(views: int, width: int, height: int, work: Path, window_cpus: int
     window of refs and one small result per finished task)."""
     import resource
 
-    from service import dag, steps
-    from service.runner import open_or_create_store
-    from service.spec import load_spec
+    from patchflow.service import dag, steps
+    from patchflow.service.runner import open_or_create_store
+    from patchflow.service.spec import load_spec
 
     job = write_job(work, views, width, height)
     shutil.rmtree(work / "job.zarr", ignore_errors=True)
@@ -463,9 +463,9 @@ def print_plan(r: dict) -> None:
 _SELECT_CHILD = """
 import json, resource, sys, time
 sys.path.insert(0, sys.argv[2])
-from service.spec import load_spec
+from patchflow.service.spec import load_spec
 t0 = time.perf_counter()
-from service.scenes import read_scene
+from patchflow.service.scenes import read_scene
 spec = load_spec(sys.argv[1])
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 t1 = time.perf_counter()
@@ -483,7 +483,7 @@ def bench_select(views: int, views_per_tile: int, width: int, height: int, work:
     """`read_scene` of a tiled synthetic scene whose sites have `views_per_tile` views (every
     sparse point of a site is seen by most of its views: tracks of up to that many views) in
     a fresh Python process; wall time, peak RSS (ru_maxrss) and the track statistics."""
-    from service.spec import load_spec
+    from patchflow.service.spec import load_spec
 
     job = write_job(work, views, width, height, views_per_tile=views_per_tile,
                     sparse_per_tile=sparse_per_tile)
@@ -516,7 +516,7 @@ def print_select(r: dict) -> None:
 # ----------------------------------------------------------------------------- nodes
 def bench_nodes(views: int, width: int, height: int, work: Path, nodes=(1, 2)) -> dict:
     """The same job on `ray start` clusters of 1 and 2 nodes (1 CPU each) on 127.0.0.1."""
-    from service.cluster import LocalCluster
+    from patchflow.service.cluster import LocalCluster
 
     job = write_job(work, views, width, height, mode="ray")
     rows = []

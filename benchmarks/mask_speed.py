@@ -27,9 +27,9 @@ DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "da
 
 
 def problem_for(images, Ks, Ts, ref, sources, depth_range, scale, masks):
-    from pipeline.masking import stage_mask
-    from pipeline.patchmatch import make_view_tensors
-    from pipeline.types import StageProblem
+    from patchflow.pipeline.masking import stage_mask
+    from patchflow.pipeline.patchmatch import make_view_tensors
+    from patchflow.pipeline.types import StageProblem
 
     views = {}
     for j in [ref] + sources:
@@ -41,7 +41,7 @@ def problem_for(images, Ks, Ts, ref, sources, depth_range, scale, masks):
 
 
 def demo_case():
-    from pipeline.synthetic import make_scene, view_pairs
+    from patchflow.pipeline.synthetic import make_scene, view_pairs
 
     sc = make_scene("demo", num_views=8, height=240, width=320, seed=0)
     masks = []
@@ -56,9 +56,9 @@ def demo_case():
 
 
 def dtu_case(max_size: int):
-    from service.masks import prepare_view_masks
-    from service.scenes import load_working_image, read_scene
-    from service.spec import spec_from_dict
+    from patchflow.service.masks import prepare_view_masks
+    from patchflow.service.scenes import load_working_image, read_scene
+    from patchflow.service.spec import spec_from_dict
 
     spec = spec_from_dict({"name": "d", "scene": {"type": "colmap", "path": str(DATA / "dtu_scan24")},
                            "max_image_size_px": max_size, "num_source_views": 4,
@@ -78,9 +78,9 @@ def dtu_case(max_size: int):
 
 
 def time_case(case, scale: float, iterations: int, repeats: int) -> dict:
-    from pipeline.masking import computed_pixels, run_stage_masked
-    from pipeline.options import PatchMatchOptions
-    from pipeline.patchmatch import run_stage
+    from patchflow.pipeline.masking import computed_pixels, run_stage_masked
+    from patchflow.pipeline.options import PatchMatchOptions
+    from patchflow.pipeline.patchmatch import run_stage
 
     label, images, Ks, Ts, ref, srcs, dr, masks = case
     opts = PatchMatchOptions(scales=(scale,), iterations_per_scale=(iterations,), scorer="ncc")

@@ -20,9 +20,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.networks import PatchflowModel  # noqa: E402
-from pipeline.pretrain import PretrainOptions, from_train_sample, pretrain_step  # noqa: E402
-from pipeline.train import SyntheticTrainingData, TrainOptions, make_optimizer, train_step  # noqa: E402
+from patchflow.pipeline.networks import PatchflowModel  # noqa: E402
+from patchflow.pipeline.pretrain import PretrainOptions, from_train_sample, pretrain_step  # noqa: E402
+from patchflow.pipeline.train import SyntheticTrainingData, TrainOptions, make_optimizer, train_step  # noqa: E402
 
 
 def main(argv=None) -> int:

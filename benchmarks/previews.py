@@ -29,10 +29,10 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from depth_quality import best_sources, depth_range, read_colmap  # noqa: E402
 from labels import label_panel  # noqa: E402
 
-from pipeline.camera import scale_intrinsics  # noqa: E402
-from pipeline.options import PatchMatchOptions  # noqa: E402
-from pipeline.patchmatch import reconstruct_views  # noqa: E402
-from pipeline.types import SceneMeta  # noqa: E402
+from patchflow.pipeline.camera import scale_intrinsics  # noqa: E402
+from patchflow.pipeline.options import PatchMatchOptions  # noqa: E402
+from patchflow.pipeline.patchmatch import reconstruct_views  # noqa: E402
+from patchflow.pipeline.types import SceneMeta  # noqa: E402
 
 DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data"))
 SCENES = ("middlebury_temple_sparse", "dtu_scan24")

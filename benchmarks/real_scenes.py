@@ -62,7 +62,7 @@ def cluster_refs(spec, count: int, seed_view: int) -> list[str]:
     """`count` image names grown breadth-first from `seed_view` through the scene's source
     lists, so most reference views have their best sources among the references too (fusion
     checks each depth against the other references' maps: scattered references fuse little)."""
-    from service.scenes import read_scene
+    from patchflow.service.scenes import read_scene
 
     meta = read_scene(spec).meta
     order, queue = [], [seed_view]
@@ -80,7 +80,7 @@ def make_spec(key: str, cfg: dict, work: Path, preset: str, scorer: str = "ncc",
     """The `patchflow spec --preset` template for the scene, with size, reference views and, for
     scorer 'learned', the learned scorer with the shipped weights or `weights` (files and store
     then carry the suffix `_learned` or `_learned_<tag>`, so the runs of a scene sit side by side)."""
-    from service.spec import apply_preset, spec_from_dict, spec_to_yaml
+    from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
     if scorer != "ncc":
         key = f"{key}_{scorer}" + (f"_{tag}" if tag else "")
@@ -109,7 +109,7 @@ def save_png(path: Path, rgb: np.ndarray, max_bytes: int = MAX_PNG_BYTES,
     """Write RGB uint8 as PNG, shrinking it until the file is under max_bytes; (W, H).
     labels: the record of labels.label_panel, stored in the PNG (so it is never labelled twice)."""
     from labels import write_labelled
-    from storage.export import write_png
+    from patchflow.storage.export import write_png
 
     while True:
         if labels is None:
@@ -152,7 +152,7 @@ def snapshot(ply: Path, store, out: Path, size=(480, 360), azimuths=(0.0, 60.0, 
     meta = store.read_scene()
     v = 0
     Hv, Wv = (int(x) for x in meta.sizes[v])
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
 
     s = H / Hv
     Kv = scale_intrinsics(meta.K[v], s, s)
@@ -193,8 +193,8 @@ def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
     at the observation's pixel (map nearest-resized to the original image), pooled over views.
     The sparse points sit at the most distinctive pixels, so this scores matching where it is
     best determined, not completeness; it compares scorers on the same pixels."""
-    from service.scenes.colmap import read_colmap
-    from storage import export as ex
+    from patchflow.service.scenes.colmap import read_colmap
+    from patchflow.storage import export as ex
 
     if spec.scene.type != "colmap":  # MVSNet folders carry no sparse observations
         return {}
@@ -230,9 +230,9 @@ def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
 
 def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str]:
     """[photo | raw depth | depth kept by fusion] and [raw normal | fused normal] per view."""
-    from service.export import filtered_maps
-    from service.fusion_step import final_stage, fusion_options
-    from storage import export as ex
+    from patchflow.service.export import filtered_maps
+    from patchflow.service.fusion_step import final_stage, fusion_options
+    from patchflow.storage import export as ex
 
     meta = store.read_scene()
     stage = final_stage(spec)
@@ -264,8 +264,8 @@ def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str
 
 
 def run_scene(key: str, args) -> dict:
-    from service.runner import run_job
-    from storage.store import JobStore
+    from patchflow.service.runner import run_job
+    from patchflow.storage.store import JobStore
 
     cfg = scene_config(key, args.dtu_refs, args.dtu_max_size)
     spec, spec_path = make_spec(key, cfg, args.work, args.preset, args.scorer, args.weights, args.tag)
@@ -341,7 +341,7 @@ def main(argv=None) -> int:
     if REPO in args.work.parents or args.work == REPO:
         raise SystemExit(f"--work {args.work} is inside the repository; use a folder outside it")
     args.work.mkdir(parents=True, exist_ok=True)
-    from pipeline import networks
+    from patchflow.pipeline import networks
 
     weights = args.weights or networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS
     print(f"learned weights {weights}: {'present' if weights.is_file() else 'missing (no ncc vs learned comparison)'}")

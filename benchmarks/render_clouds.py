@@ -20,11 +20,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.camera import look_at  # noqa: E402 - after the path insert
+from patchflow.pipeline.camera import look_at  # noqa: E402 - after the path insert
 
 
 def load_cloud(path: Path) -> dict:
-    from storage.export import read_ply
+    from patchflow.storage.export import read_ply
 
     try:
         return read_ply(path)
@@ -156,7 +156,7 @@ def main() -> int:
     W, H = (int(x) for x in args.size.lower().split("x"))
     store = None
     if args.store:
-        from storage.store import JobStore
+        from patchflow.storage.store import JobStore
 
         store = JobStore.open(args.store, read_only=True)
     out = Path(args.out)
@@ -173,7 +173,7 @@ def main() -> int:
             meta = store.read_scene()
             Hv, Wv = (int(x) for x in meta.sizes[args.view])
             s = W / Wv
-            from pipeline.camera import scale_intrinsics
+            from patchflow.pipeline.camera import scale_intrinsics
 
             views = [(scale_intrinsics(meta.K[args.view], s, s), meta.cam_T_world[args.view])]
             hw = (int(round(Hv * s)), W)

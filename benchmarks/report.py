@@ -184,7 +184,7 @@ def portable_paths(text: str) -> str:
 
 def _spec(scene_dir: str | Path, size_px: int, num_sources: int, store: str | Path, pm: dict | None = None,
           ref_views: list[str] | None = None, compute: dict | None = None, fusion: dict | None = None):
-    from service.spec import spec_from_dict
+    from patchflow.service.spec import spec_from_dict
 
     d: dict[str, Any] = {
         "name": "bench",
@@ -204,7 +204,7 @@ def _spec(scene_dir: str | Path, size_px: int, num_sources: int, store: str | Pa
 
 def _read(scene_dir: str | Path, size_px: int):
     """The loaded scene of a scene folder at a working size (its spec's store is never written)."""
-    from service.scenes import read_scene
+    from patchflow.service.scenes import read_scene
 
     return read_scene(_spec(scene_dir, size_px, 32, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr"))
 
@@ -218,8 +218,8 @@ def load_subset(scene_dir: str | Path, size_px: int, views: list[int] | None = N
     ref_only: the first view is the only reference (sources chosen from the whole scene).
     Returns (meta, images (list of (H, W, 3) uint8), loaded scene, subset indices in the scene).
     """
-    from pipeline.types import SceneMeta
-    from service.scenes import load_working_image
+    from patchflow.pipeline.types import SceneMeta
+    from patchflow.service.scenes import load_working_image
 
     scene = _read(scene_dir, size_px)
     meta = scene.meta
@@ -273,7 +273,7 @@ def load_gt_depth(scene_dir: Path, name: str) -> np.ndarray | None:
 
 def gt_cloud(meta, gts: list[np.ndarray | None], stride: int, max_points: int, seed: int = 0) -> np.ndarray:
     """World points (P, 3) back-projected from the sensor depth of each view (every stride-th pixel)."""
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
 
     pts = []
     for v, gt in enumerate(gts):
@@ -306,7 +306,7 @@ def _maps_np(maps) -> dict:
 def _model_for(pm: dict, device: str):
     if pm.get("scorer", "ncc") != "learned":
         return None
-    from pipeline.networks import load_pretrained
+    from patchflow.pipeline.networks import load_pretrained
 
     return load_pretrained(device=device)
 
@@ -314,7 +314,7 @@ def _model_for(pm: dict, device: str):
 def learned_available() -> tuple[bool, str]:
     """Whether the shipped weights load (the learned scorer can run)."""
     try:
-        from pipeline.networks import load_pretrained
+        from patchflow.pipeline.networks import load_pretrained
 
         load_pretrained("cpu")
         return True, ""
@@ -331,10 +331,10 @@ def prepare_pipeline(scene_dir: str, views: list[int], size_px: int, num_sources
     import cv2
     import torch
 
-    from pipeline.evaluation import DepthMetrics, cloud_metrics, depth_metrics
-    from pipeline.fusion import fuse_view
-    from pipeline.options import FusionOptions, PatchMatchOptions
-    from pipeline.patchmatch import reconstruct_views
+    from patchflow.pipeline.evaluation import DepthMetrics, cloud_metrics, depth_metrics
+    from patchflow.pipeline.fusion import fuse_view
+    from patchflow.pipeline.options import FusionOptions, PatchMatchOptions
+    from patchflow.pipeline.patchmatch import reconstruct_views
 
     torch.manual_seed(0)
     meta, images, _, _ = load_subset(scene_dir, size_px, views=views, num_sources=num_sources)
@@ -397,9 +397,9 @@ def prepare_single_view(scene_dir: str, size_px: int, num_sources: int, pm: dict
     """One reference view (at `ref_position` of the sorted names) with its best sources."""
     import torch
 
-    from pipeline.options import PatchMatchOptions
-    from pipeline.patchmatch import reconstruct_views
-    from service.scenes import read_scene
+    from patchflow.pipeline.options import PatchMatchOptions
+    from patchflow.pipeline.patchmatch import reconstruct_views
+    from patchflow.service.scenes import read_scene
 
     spec = _spec(scene_dir, size_px, num_sources, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr")
     names = sorted(read_scene(spec).meta.names)
@@ -688,7 +688,7 @@ def _image_names(scene: Path, views: list[int]) -> list[str]:
 def unseen_note(names: list[str]) -> str:
     """Whether the frames are ones the shipped learned weights never trained on: all of them lie in
     the training exclusion list of hololens_000_dev (service.datasets.frame_exclusion)."""
-    from service.datasets import _frame_number, frame_exclusion
+    from patchflow.service.datasets import _frame_number, frame_exclusion
 
     excluded = frame_exclusion()
     nums = [k for k in map(_frame_number, names) if k is not None]
@@ -976,8 +976,8 @@ def section_scaling(ctx: Context) -> str:
     import ray
     from ray.cluster_utils import Cluster
 
-    from service.runner import run_job
-    from service.scenes import read_scene
+    from patchflow.service.runner import run_job
+    from patchflow.service.scenes import read_scene
 
     p = ctx.profile
     scene = ctx.scene(SCALING_SCENE)

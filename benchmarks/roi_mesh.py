@@ -39,7 +39,7 @@ PRESET = "none"
 
 
 def _spec(d: dict):
-    from service.spec import apply_preset, spec_from_dict
+    from patchflow.service.spec import apply_preset, spec_from_dict
 
     spec = spec_from_dict(d, source="<roi_mesh>")
     return spec if PRESET == "none" else apply_preset(spec, PRESET)
@@ -47,7 +47,7 @@ def _spec(d: dict):
 
 def pixels(store, spec) -> tuple[int, int]:
     """(pixels PatchMatch computed, pixels of the stage maps) over every stage task."""
-    from service import steps
+    from patchflow.service import steps
 
     meta = store.read_scene()
     done = total = 0
@@ -61,8 +61,8 @@ def pixels(store, spec) -> tuple[int, int]:
 
 
 def run(spec, label: str) -> dict:
-    from service.runner import run_job
-    from storage.store import JobStore
+    from patchflow.service.runner import run_job
+    from patchflow.storage.store import JobStore
 
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
@@ -88,7 +88,7 @@ def mesh(store_path: Path, depth: int) -> dict:
     out = store_path.with_name(store_path.name.replace(".zarr", ".mesh.ply"))
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "service.cli", "mesh", str(store_path), "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "patchflow", "mesh", str(store_path), "--out", str(out),
                         "--depth", str(depth), "--overwrite", "--json"], capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     wall = time.perf_counter() - t0
@@ -97,7 +97,7 @@ def mesh(store_path: Path, depth: int) -> dict:
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     res = json.loads(r.stdout)
     res.update(wall_s=round(wall, 1), child_peak_rss_mb=round(max(peak, before) / 1024, 1))
-    from storage.mesh_io import read_mesh_meta
+    from patchflow.storage.mesh_io import read_mesh_meta
 
     meta = read_mesh_meta(out)
     res["steps_s"] = meta.get("seconds")
@@ -111,7 +111,7 @@ def mesh_picture(mesh_path: Path, store, out: Path, size=(480, 360), azimuths=(0
     import open3d as o3d
     import render_clouds as rc
 
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
     from labels import ORBIT_COLUMNS, label_panel
     from real_scenes import save_png, view_up
 
@@ -135,7 +135,7 @@ def mesh_picture(mesh_path: Path, store, out: Path, size=(480, 360), azimuths=(0
 
 def temple(args) -> dict:
     from real_scenes import snapshot
-    from storage.store import JobStore
+    from patchflow.storage.store import JobStore
 
     base = {"name": "temple", "scene": {"type": "colmap", "path": str(DATA / "middlebury_temple_sparse")},
             "max_image_size_px": 640}
@@ -162,7 +162,7 @@ def temple(args) -> dict:
 
 def dtu(args) -> dict:
     from real_scenes import cluster_refs, snapshot
-    from storage.store import JobStore
+    from patchflow.storage.store import JobStore
 
     d = {"name": "dtu24_masks", "scene": {"type": "colmap", "path": str(DATA / "dtu_scan24")},
          "max_image_size_px": args.dtu_max_size,

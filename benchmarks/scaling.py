@@ -23,13 +23,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from service.cluster import LocalCluster  # noqa: E402
+from patchflow.service.cluster import LocalCluster  # noqa: E402
 
 
 def write_job(root: Path, views: int, width: int, height: int, preset: str, scorer: str) -> Path:
-    from pipeline.synthetic import make_scene
-    from service.demo_scene import write_colmap_scene
-    from service.spec import apply_preset, spec_from_dict, spec_to_yaml
+    from patchflow.pipeline.synthetic import make_scene
+    from patchflow.service.demo_scene import write_colmap_scene
+    from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
     scene = make_scene("demo", num_views=views, height=height, width=width, seed=0)
     write_colmap_scene(scene, root / "scene")
@@ -54,7 +54,7 @@ def run_once(job: Path, cluster: LocalCluster) -> dict:
     store = job.parent / "job.zarr"
     shutil.rmtree(store, ignore_errors=True)
     (job.parent / "job.ply").unlink(missing_ok=True)
-    cmd = [sys.executable, "-m", "service.cli", "run", str(job), "--address",
+    cmd = [sys.executable, "-m", "patchflow", "run", str(job), "--address",
            cluster.gcs_address, "--no-progress", "--json"]
     t0 = time.perf_counter()
     res = subprocess.run(cmd, env=cluster.env, capture_output=True, text=True, cwd=REPO)

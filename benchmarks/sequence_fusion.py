@@ -49,7 +49,7 @@ def sensor_cloud(scene_dir: Path, stride: int) -> np.ndarray:
 
     from report import _spec, gt_cloud, load_gt_depth
 
-    from service.scenes import read_scene
+    from patchflow.service.scenes import read_scene
 
     spec = _spec(scene_dir, 16384, 1, Path(tempfile.gettempdir()) / "patchflow-bench-unused.zarr")
     meta = read_scene(spec).meta  # original size: the sensor grid is the image grid
@@ -61,7 +61,7 @@ def run_job(scene: Path, work: Path, preset: str, stride: int, extra: list[str])
     """Write a job spec and run it with `patchflow run`; the summary JSON plus the wall time."""
     import yaml
 
-    from service.spec import spec_from_dict
+    from patchflow.service.spec import spec_from_dict
 
     work.mkdir(parents=True, exist_ok=True)
     if stride > 1:
@@ -87,7 +87,7 @@ def run_job(scene: Path, work: Path, preset: str, stride: int, extra: list[str])
     spec_from_dict(doc, source="<sequence_fusion>")  # fail here, not in the subprocess
     spec_path = work / "job.yaml"
     spec_path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    cmd = [sys.executable, "-m", "service.cli", "run", str(spec_path), "--no-progress", "--json"]
+    cmd = [sys.executable, "-m", "patchflow", "run", str(spec_path), "--no-progress", "--json"]
     if preset != "default":
         cmd += ["--preset", preset]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
@@ -103,8 +103,8 @@ def run_job(scene: Path, work: Path, preset: str, stride: int, extra: list[str])
 
 
 def score(ply: Path, gt: np.ndarray, voxel: float, thresholds: tuple[float, ...]) -> dict:
-    from pipeline.evaluation import cloud_metrics
-    from storage.export import read_ply
+    from patchflow.pipeline.evaluation import cloud_metrics
+    from patchflow.storage.export import read_ply
 
     pred = read_ply(ply)["points"].astype(np.float64)
     res = cloud_metrics(voxel_thin(pred, voxel), voxel_thin(gt, voxel), thresholds, workers=-1)

@@ -22,12 +22,12 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from pipeline.types import SceneMeta, StageMaps  # noqa: E402
-from storage.store import JobStore  # noqa: E402
+from patchflow.pipeline.types import SceneMeta, StageMaps  # noqa: E402
+from patchflow.storage.store import JobStore  # noqa: E402
 
 WRITER = """
 import pickle, sys, time, numpy as np
-from pipeline.types import StageMaps
+from patchflow.pipeline.types import StageMaps
 store = pickle.loads(bytes.fromhex(sys.argv[1]))
 h, w, s = (int(x) for x in sys.argv[3].split(","))
 rng = np.random.default_rng(0)

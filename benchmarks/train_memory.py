@@ -24,8 +24,8 @@ import time
 def worker(args) -> dict:
     import torch
 
-    from pipeline.networks import PatchflowModel
-    from pipeline.train import SyntheticTrainingData, TrainOptions, make_optimizer, run_episode, step_generator, train_step
+    from patchflow.pipeline.networks import PatchflowModel
+    from patchflow.pipeline.train import SyntheticTrainingData, TrainOptions, make_optimizer, run_episode, step_generator, train_step
 
     if args.threads:
         torch.set_num_threads(args.threads)

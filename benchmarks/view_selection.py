@@ -43,18 +43,18 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.camera import scale_intrinsics  # noqa: E402
-from pipeline.options import PatchMatchOptions  # noqa: E402
-from pipeline.patchmatch import reconstruct_views  # noqa: E402
-from pipeline.types import SceneMeta  # noqa: E402
-from service.scenes import read_colmap  # noqa: E402
-from service.scenes.views import (  # noqa: E402
+from patchflow.pipeline.camera import scale_intrinsics  # noqa: E402
+from patchflow.pipeline.options import PatchMatchOptions  # noqa: E402
+from patchflow.pipeline.patchmatch import reconstruct_views  # noqa: E402
+from patchflow.pipeline.types import SceneMeta  # noqa: E402
+from patchflow.service.scenes import read_colmap  # noqa: E402
+from patchflow.service.scenes.views import (  # noqa: E402
     capture_order,
     clamp_depth_ranges,
     select_source_views,
     sparse_depth_ranges,
 )
-from service.spec import spec_from_dict  # noqa: E402
+from patchflow.service.spec import spec_from_dict  # noqa: E402
 
 DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data"))
 HOLO_FRAMES = (19, 34, 49, 68, 84, 109, 132, 159, 174)  # benchmarks/depth_quality.py

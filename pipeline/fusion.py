@@ -36,9 +36,9 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.camera import scale_intrinsics
-from pipeline.options import FusionOptions
-from pipeline.types import SceneMeta
+from patchflow.pipeline.camera import scale_intrinsics
+from patchflow.pipeline.options import FusionOptions
+from patchflow.pipeline.types import SceneMeta
 
 log = logging.getLogger(__name__)
 

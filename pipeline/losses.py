@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pipeline.geometry import backproject, pixel_rays, support_depths
+from patchflow.pipeline.geometry import backproject, pixel_rays, support_depths
 
 SUPPORT_OFFSETS: tuple[tuple[int, int], ...] = tuple((dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1))
 """(row, column) unit offsets of the 3x3 supporting pattern, row-major, centre at index 4."""

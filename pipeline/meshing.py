@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import Field
 
-from pipeline.options import FrozenModel
+from patchflow.pipeline.options import FrozenModel
 
 log = logging.getLogger(__name__)
 

@@ -25,7 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pipeline.camera import NETWORK_SCALES, scaled_size  # noqa: F401 - NETWORK_SCALES re-exported
+from patchflow.pipeline.camera import NETWORK_SCALES, scaled_size  # noqa: F401 - NETWORK_SCALES re-exported
 
 FEATURE_CHANNELS: tuple[int, ...] = (64, 32, 16)
 """Feature channels at 1/8, 1/4, 1/2 (PatchMatch-RL's pyramid)."""

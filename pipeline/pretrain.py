@@ -34,8 +34,8 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import Tensor
 
-from pipeline.camera import relative_pose, scale_intrinsics, scaled_size
-from pipeline.geometry import (
+from patchflow.pipeline.camera import relative_pose, scale_intrinsics, scaled_size
+from patchflow.pipeline.geometry import (
     MIN_Z,
     face_camera,
     perturb_normals,
@@ -44,8 +44,8 @@ from pipeline.geometry import (
     random_normals,
     support_depths,
 )
-from pipeline.losses import coplanarity_loss, coplanarity_targets, plane_likelihood
-from pipeline.networks import (
+from patchflow.pipeline.losses import coplanarity_loss, coplanarity_targets, plane_likelihood
+from patchflow.pipeline.networks import (
     NETWORK_SCALES,
     PatchflowModel,
     _centre,
@@ -53,9 +53,9 @@ from pipeline.networks import (
     attention_support_weights,
     normalize_groups,
 )
-from pipeline.options import FrozenModel
-from pipeline.patchmatch import CANDIDATE_TEMPERATURE, PROPAGATION_OFFSETS
-from pipeline.train import downsample_ground_truth as ground_truth_at
+from patchflow.pipeline.options import FrozenModel
+from patchflow.pipeline.patchmatch import CANDIDATE_TEMPERATURE, PROPAGATION_OFFSETS
+from patchflow.pipeline.train import downsample_ground_truth as ground_truth_at
 
 
 class PretrainOptions(FrozenModel):

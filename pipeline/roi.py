@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from pipeline.options import FrozenModel
+from patchflow.pipeline.options import FrozenModel
 
 __all__ = ["RoiOptions", "RoiBox", "resolve_roi", "box_from_points", "clip_depth_ranges", "ray_box_mask"]
 

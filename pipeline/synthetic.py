@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.camera import look_at
+from patchflow.pipeline.camera import look_at
 
 __all__ = [
     "SyntheticScene",

@@ -22,10 +22,10 @@ from pydantic import Field
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from pipeline.camera import scale_intrinsics, scaled_size
-from pipeline.evaluation import DepthMetrics
-from pipeline.geometry import MIN_Z, pixel_rays, support_depths
-from pipeline.losses import (
+from patchflow.pipeline.camera import scale_intrinsics, scaled_size
+from patchflow.pipeline.evaluation import DepthMetrics
+from patchflow.pipeline.geometry import MIN_Z, pixel_rays, support_depths
+from patchflow.pipeline.losses import (
     candidate_cross_entropy,
     coplanarity_loss,
     coplanarity_targets,
@@ -33,9 +33,9 @@ from pipeline.losses import (
     plane_likelihood,
     reinforce_loss,
 )
-from pipeline.networks import NETWORK_SCALES, PatchflowModel
-from pipeline.options import FrozenModel, PatchMatchOptions
-from pipeline.patchmatch import (
+from patchflow.pipeline.networks import NETWORK_SCALES, PatchflowModel
+from patchflow.pipeline.options import FrozenModel, PatchMatchOptions
+from patchflow.pipeline.patchmatch import (
     CANDIDATE_TEMPERATURE,
     build_context,
     init_planes,
@@ -43,9 +43,9 @@ from pipeline.patchmatch import (
     reconstruct_views,
     select_views,
 )
-from pipeline.scoring import learned_score
-from pipeline.synthetic import make_scene, view_pairs
-from pipeline.types import SceneMeta, StageProblem, ViewTensors
+from patchflow.pipeline.scoring import learned_score
+from patchflow.pipeline.synthetic import make_scene, view_pairs
+from patchflow.pipeline.types import SceneMeta, StageProblem, ViewTensors
 
 
 class TrainOptions(FrozenModel):

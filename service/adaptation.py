@@ -17,9 +17,9 @@ from pathlib import Path
 
 from pydantic import Field
 
-from pipeline.options import FrozenModel
+from patchflow.pipeline.options import FrozenModel
 
-from service.errors import PatchflowInputError
+from patchflow.service.errors import PatchflowInputError
 
 __all__ = ["AdaptConfig", "AdaptOutcome", "MIN_LABELLED_PIXELS", "MIN_VIEWS", "adapt", "pseudo_spec"]
 
@@ -63,8 +63,8 @@ class AdaptOutcome:
 def pseudo_spec(spec):
     """The spec of the pseudo-label run: the job's scene, sources and image size with the `quality`
     preset (ncc), 3 agreeing views in fusion, stored in <store>/adapt/pseudo.zarr, local."""
-    from service.spec import JobSpec, apply_preset
-    from service.steps import adapt_dir
+    from patchflow.service.spec import JobSpec, apply_preset
+    from patchflow.service.steps import adapt_dir
 
     d = spec.model_dump(mode="json", include={"name", "scene", "num_source_views", "max_image_size_px",
                                                "depth_range"})  # every view: more labels
@@ -79,8 +79,8 @@ def adapt(spec, cfg: AdaptConfig) -> AdaptOutcome | None:
     """Pseudo-label the job's scene, fine-tune on it for cfg.minutes and write the weights
     atomically; None when the pseudo-label run did not finish. PatchflowInputError for a
     scene with under MIN_VIEWS views or under MIN_LABELLED_PIXELS labelled pixels."""
-    from service.scenes import read_scene
-    from service.steps import adapt_dir
+    from patchflow.service.scenes import read_scene
+    from patchflow.service.steps import adapt_dir
 
     scene = read_scene(spec)  # validates the scene (clear errors for bad files)
     n_views = scene.meta.num_views
@@ -109,8 +109,8 @@ def _pseudo_labels(spec, work: Path, n_views: int, progress: bool):
     import numpy as np
     from tqdm import tqdm
 
-    from service.datasets import PseudoLabelSet
-    from service.runner import run_job
+    from patchflow.service.datasets import PseudoLabelSet
+    from patchflow.service.runner import run_job
 
     t0 = time.time()
     print(f"adapt: pseudo-labels from a `quality` ncc run of {n_views} views into {work / 'pseudo.zarr'}",
@@ -143,9 +143,9 @@ def _pseudo_labels(spec, work: Path, n_views: int, progress: bool):
 
 def _start(ckpt: Path, cfg: AdaptConfig):
     """The resumed adaptation run, else a fresh one from cfg.init or the shipped weights."""
-    from pipeline.networks import load_pretrained, model_from_file
-    from pipeline.pretrain import PretrainOptions
-    from service.training import start_supervised
+    from patchflow.pipeline.networks import load_pretrained, model_from_file
+    from patchflow.pipeline.pretrain import PretrainOptions
+    from patchflow.service.training import start_supervised
 
     def fresh():
         extra = {}
@@ -171,9 +171,9 @@ def _fine_tune(run, labels, work: Path, cfg: AdaptConfig) -> dict:
     import numpy as np
     from tqdm import tqdm
 
-    from pipeline.pretrain import pretrain_validate, random_crop
-    from service.datasets import augment_photometric
-    from service.training import supervised_loop
+    from patchflow.pipeline.pretrain import pretrain_validate, random_crop
+    from patchflow.service.datasets import augment_photometric
+    from patchflow.service.training import supervised_loop
 
     po = run.options
     val = []
@@ -219,7 +219,7 @@ def _fine_tune(run, labels, work: Path, cfg: AdaptConfig) -> dict:
 
 
 def _write_weights(model, out_path: Path, meta: dict) -> None:
-    from pipeline.networks import save_weights
+    from patchflow.pipeline.networks import save_weights
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + ".tmp")

@@ -40,9 +40,9 @@ from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from service.api_routes import ServerContext, router
-from service.executor import Executor
-from service.jobs_db import JobsDB
+from patchflow.service.api_routes import ServerContext, router
+from patchflow.service.executor import Executor
+from patchflow.service.jobs_db import JobsDB
 
 log = logging.getLogger("patchflow.api")
 
@@ -75,7 +75,7 @@ class ServerSettings(BaseModel):
     @field_validator("allow_s3")
     @classmethod
     def _s3_prefixes(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        from service.s3_prefixes import normalise_s3_url
+        from patchflow.service.s3_prefixes import normalise_s3_url
 
         return tuple(dict.fromkeys(normalise_s3_url(p) for p in v))
 
@@ -125,7 +125,7 @@ def _openapi(app: FastAPI) -> dict:
     since POST /jobs reads its body itself (path confinement comes before validation)."""
     if app.openapi_schema:
         return app.openapi_schema
-    from service.spec import JobSpec
+    from patchflow.service.spec import JobSpec
 
     doc = get_openapi(title=app.title, version=app.version, description=app.description,
                       routes=app.routes)

@@ -19,13 +19,13 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, ValidationError
 
-from service.executor import Executor
-from service.jobs_db import FINAL_STATES, PUBLIC_STATES, JobsDB, new_job_id, shown_state
-from service.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
+from patchflow.service.executor import Executor
+from patchflow.service.jobs_db import FINAL_STATES, PUBLIC_STATES, JobsDB, new_job_id, shown_state
+from patchflow.service.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
 
 if TYPE_CHECKING:
-    from service.api import ServerSettings
-    from service.spec import JobSpec
+    from patchflow.service.api import ServerSettings
+    from patchflow.service.spec import JobSpec
 
 log = logging.getLogger("patchflow.api")
 
@@ -118,7 +118,7 @@ def healthz(ctx: ServerContext = Depends(context)) -> dict:
             responses=_AUTH)
 def schema() -> dict:
     """JSON schema of the JobSpec body of POST /jobs."""
-    from service.spec import json_schema
+    from patchflow.service.spec import json_schema
 
     return json_schema()
 
@@ -128,7 +128,7 @@ def schema() -> dict:
 async def submit(request: Request) -> JSONResponse:
     """Queue a job. 202 with its id; 422 lists each bad field; 400 for paths outside the
     roots; 409 for a store that holds another job; 413 for an oversized body."""
-    from service.spec import JobSpec
+    from patchflow.service.spec import JobSpec
 
     ctx = context(request)
     raw = await request.body()
@@ -281,7 +281,7 @@ async def _check_spec(spec: JobSpec, ctx: ServerContext) -> None:
     a store of another job."""
     from starlette.concurrency import run_in_threadpool
 
-    from storage.store import is_url
+    from patchflow.storage.store import is_url
 
     if spec.compute.mode == "ray" and not ctx.settings.ray_address:
         raise HTTPException(400, detail="compute.mode 'ray': this server runs jobs on its own "
@@ -306,8 +306,8 @@ async def _check_local_scene(spec: JobSpec, ctx: ServerContext) -> None:
     root, or a scene folder that does not exist."""
     from starlette.concurrency import run_in_threadpool
 
-    from service.errors import PatchflowInputError
-    from service.scene_paths import check_image_paths
+    from patchflow.service.errors import PatchflowInputError
+    from patchflow.service.scene_paths import check_image_paths
 
     for sub in _SCENE_SUBS:
         rel = getattr(spec.scene, sub, None)
@@ -346,7 +346,7 @@ async def _check_s3_scene(spec: JobSpec) -> None:
 
 def _s3_exists(url: str, what: str) -> bool:
     """Whether anything lies under the s3:// `url`; 400 naming `what` when S3 cannot be asked."""
-    from service.s3_prefixes import s3_prefix_exists
+    from patchflow.service.s3_prefixes import s3_prefix_exists
 
     try:
         return s3_prefix_exists(url)
@@ -356,8 +356,8 @@ def _s3_exists(url: str, what: str) -> bool:
 
 
 def _check_existing_store(spec: JobSpec, db: JobsDB) -> None:
-    from service.spec import spec_hash
-    from storage.store import JobStore, StoreError
+    from patchflow.service.spec import spec_hash
+    from patchflow.storage.store import JobStore, StoreError
 
     try:
         existing = JobStore.open(spec.output.store, read_only=True)
@@ -394,7 +394,7 @@ def artifacts_of(job: dict, store_root: Path) -> dict[str, dict]:
     store_path = Path(job["store"])
     if (store_path / "zarr.json").is_file():
         try:
-            from storage.store import JobStore
+            from patchflow.storage.store import JobStore
 
             store = JobStore.open(store_path, read_only=True)
             if store.scene_done():
@@ -412,8 +412,8 @@ def artifacts_of(job: dict, store_root: Path) -> dict[str, dict]:
 def _preview(job: dict, stage: int, view: int, cache: Path) -> Response:
     """The depth preview PNG of (stage, view) over the view's depth range, cached in `cache`
     until the maps are rewritten (their done-marker's time stamp)."""
-    from storage.export import depth_preview_png
-    from storage.store import JobStore
+    from patchflow.storage.export import depth_preview_png
+    from patchflow.storage.store import JobStore
 
     marker = JobStore.open(job["store"], read_only=True).marker("maps", stage, view) or {}
     stamp = str(marker.get("done_at"))
@@ -448,7 +448,7 @@ def _field_errors(err: ValidationError) -> list[dict]:
 def _confine(raw: Any, root: Path, what: str, allow_s3: tuple[str, ...] = ()) -> str:
     """Absolute path of `raw` (relative to `root`) that must stay inside `root`, or `raw`
     normalised when it is an s3:// URL under one of `allow_s3`; 400 if neither."""
-    from service.spec import path_problem
+    from patchflow.service.spec import path_problem
 
     if not isinstance(raw, str) or not raw.strip():
         raise HTTPException(422, detail=[{"field": what, "msg": "must be a non-empty path", "type": "value_error"}])
@@ -469,7 +469,7 @@ def _confine(raw: Any, root: Path, what: str, allow_s3: tuple[str, ...] = ()) ->
 def _confine_url(raw: str, root: Path, what: str, allow_s3: tuple[str, ...]) -> str:
     """`raw` normalised when it is an s3:// URL under one of `allow_s3` (whole segments);
     400 naming `what` and the allowed prefixes otherwise."""
-    from service.s3_prefixes import allowed_prefix, normalise_s3_url
+    from patchflow.service.s3_prefixes import allowed_prefix, normalise_s3_url
 
     if not allow_s3:
         raise HTTPException(400, detail=f"{what}: URLs are not accepted by this server (it "

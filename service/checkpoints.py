@@ -9,8 +9,8 @@ from typing import Any
 
 import torch
 
-from pipeline.networks import PatchflowModel
-from pipeline.pretrain import PretrainOptions
+from patchflow.pipeline.networks import PatchflowModel
+from patchflow.pipeline.pretrain import PretrainOptions
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:

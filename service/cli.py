@@ -50,10 +50,10 @@ be reached or refused a request), 2 bad input; `patchflow status` adds 3 FAILED,
 def _user_error_types() -> tuple[type[BaseException], ...]:
     """PatchflowInputError plus the store's StoreError when the store module is loaded (a
     StoreError can only come from it, and importing it here would cost a torch import)."""
-    from service.errors import PatchflowInputError
+    from patchflow.service.errors import PatchflowInputError
 
     types: list[type[BaseException]] = [PatchflowInputError]
-    store_mod = sys.modules.get("storage.store")
+    store_mod = sys.modules.get("patchflow.storage.store")
     if store_mod is not None and hasattr(store_mod, "StoreError"):
         types.append(store_mod.StoreError)
     return tuple(types)
@@ -62,7 +62,7 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
 def _load_command(name: str):
     """The command module, or None with the reason when it cannot be imported."""
     try:
-        return importlib.import_module(f"service.commands.{name}"), None
+        return importlib.import_module(f"patchflow.service.commands.{name}"), None
     except ModuleNotFoundError as err:
         return None, f"module {err.name} is not available"
     except Exception as err:  # noqa: BLE001 - a broken module must not break the whole CLI
@@ -135,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         code = args._main(args)
     except Exception as err:
-        from service.errors import PatchflowClusterError
+        from patchflow.service.errors import PatchflowClusterError
 
         if isinstance(err, _user_error_types()):
             print(f"error: {err}", file=sys.stderr)

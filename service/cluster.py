@@ -32,7 +32,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from service.errors import PatchflowClusterError, PatchflowInputError
+from patchflow.service.errors import PatchflowClusterError, PatchflowInputError
 
 __all__ = ["jobs_client", "resolve_address", "LocalCluster", "PrivateRay", "free_port",
            "local_ray_temp_dir", "RAY_DEFAULT_PORTS", "RAY_TMPDIR_ENV", "ray_submission_id"]

@@ -22,19 +22,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.camera import NETWORK_SCALES, scaled_size
-from service import steps
-from service.errors import PatchflowInputError
-from service.fusion_step import fusion_plan, write_ply
-from service.partition import (  # noqa: F401 - FUSION_GROUP_SIZE re-exported
+from patchflow.pipeline.camera import NETWORK_SCALES, scaled_size
+from patchflow.service import steps
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.fusion_step import fusion_plan, write_ply
+from patchflow.service.partition import (  # noqa: F401 - FUSION_GROUP_SIZE re-exported
     FUSION_GROUP_SIZE,
     fusion_layout,
     partition_stage_views,
     scene_partitions,
     selected_partitions,
 )
-from service.spec import JobSpec
-from storage.store import JobStore, _fsspec_for, is_url
+from patchflow.service.spec import JobSpec
+from patchflow.storage.store import JobStore, _fsspec_for, is_url
 
 # Ray is imported inside the functions that use it: planning and the steps work without Ray,
 # and importing this module loads no Ray.

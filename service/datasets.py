@@ -24,18 +24,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.camera import scale_intrinsics
-from pipeline.fusion import consistency_mask
-from pipeline.losses import normals_from_depth
-from pipeline.options import FusionOptions
-from pipeline.pretrain import PretrainSample, from_train_sample, random_crop
-from pipeline.train import SyntheticTrainingData, TrainOptions, TrainSample, choose_sources, sample_from_arrays
-from service.errors import PatchflowInputError
-from service.fusion_step import map_getter
-from service.scenes import read_colmap, read_mvsnet_cam, read_pair_file, read_scene
-from service.spec import ColmapSource, JobSpec, OutputSpec
-from storage.export import read_pfm
-from storage.store import JobStore
+from patchflow.pipeline.camera import scale_intrinsics
+from patchflow.pipeline.fusion import consistency_mask
+from patchflow.pipeline.losses import normals_from_depth
+from patchflow.pipeline.options import FusionOptions
+from patchflow.pipeline.pretrain import PretrainSample, from_train_sample, random_crop
+from patchflow.pipeline.train import SyntheticTrainingData, TrainOptions, TrainSample, choose_sources, sample_from_arrays
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.fusion_step import map_getter
+from patchflow.service.scenes import read_colmap, read_mvsnet_cam, read_pair_file, read_scene
+from patchflow.service.spec import ColmapSource, JobSpec, OutputSpec
+from patchflow.storage.export import read_pfm
+from patchflow.storage.store import JobStore
 
 IMAGE_DIRS = ("blended_images", "images")
 DEPTH_DIRS = ("rendered_depth_maps", "depths")

@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.synthetic import SyntheticScene, make_scene, view_pairs
-from service.spec import apply_preset, spec_from_dict, spec_to_yaml
+from patchflow.pipeline.synthetic import SyntheticScene, make_scene, view_pairs
+from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
 
 __all__ = [
     "rotmat_to_qvec",

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import PatchflowInputError
+from patchflow.service.errors import PatchflowInputError
 
 __all__ = ["DEPTH_EXTS", "MESH_SUFFIXES", "depth_dirs", "eval_cloud", "eval_depth", "mesh_faces",
            "parse_thresholds", "read_cloud", "read_depth", "read_points"]
@@ -49,7 +49,7 @@ def mesh_faces(path: Path) -> int:
                     except (IndexError, ValueError):
                         return 0
         return 0
-    from storage.mesh_io import read_mesh
+    from patchflow.storage.mesh_io import read_mesh
 
     try:
         return len(read_mesh(path)[1])
@@ -64,8 +64,8 @@ def read_points(path: str | Path, field: str, mesh_samples: int) -> tuple[np.nda
     if not path.is_file():
         raise PatchflowInputError("file not found", path=str(path), field=field)
     if mesh_faces(path) > 0:
-        from pipeline.meshing import sample_mesh
-        from storage.mesh_io import read_mesh
+        from patchflow.pipeline.meshing import sample_mesh
+        from patchflow.storage.mesh_io import read_mesh
 
         try:
             v, f = read_mesh(path)
@@ -86,7 +86,7 @@ def read_cloud(path: str | Path, field: str) -> np.ndarray:
             raise PatchflowInputError(f"expected an (M, 3) array, got {pts.shape}", path=str(path), field=field)
         return np.asarray(pts[:, :3], dtype=np.float64)
     if path.suffix.lower() == ".ply":
-        from storage.export import read_ply
+        from patchflow.storage.export import read_ply
 
         try:
             return read_ply(path)["points"].astype(np.float64)
@@ -103,7 +103,7 @@ def read_cloud(path: str | Path, field: str) -> np.ndarray:
 
 def read_depth(path: Path) -> np.ndarray:
     """(H, W) float64 depth map of one file (values unscaled)."""
-    from storage.export import read_colmap_bin, read_pfm
+    from patchflow.storage.export import read_colmap_bin, read_pfm
 
     suf = path.suffix.lower()
     if suf == ".npy":
@@ -157,8 +157,8 @@ def eval_depth(depth_dir: str | Path, gt_depth_dir: str | Path, *, gt_scale: flo
     those in `gt_depth_dir` with the same file stem (values times pred_scale / gt_scale,
     predictions resized nearest to the gt grid), plus missing_predictions (gt stems without a
     prediction). Thresholds: comma-separated, scene units after scaling / relative."""
-    from pipeline.evaluation import DepthMetrics
-    from storage.export import resize_nearest
+    from patchflow.pipeline.evaluation import DepthMetrics
+    from patchflow.storage.export import resize_nearest
 
     pred_files = _depth_files(Path(depth_dir), "--depth-dir")
     gt_files = _depth_files(Path(gt_depth_dir), "--gt-depth-dir")
@@ -185,7 +185,7 @@ def eval_cloud(cloud: str | Path, gt_cloud: str | Path, *, thresholds: str = "0.
     `gt_cloud` at each comma-separated threshold (scene units). Either side may be a mesh,
     sampled uniformly (mesh_samples points; 0: as many as the other side has, at least
     100 000); max_points > 0 keeps a random subset of each side (seed 0)."""
-    from pipeline.evaluation import cloud_metrics
+    from patchflow.pipeline.evaluation import cloud_metrics
 
     n_samples = int(mesh_samples or 0)
     pred_is_mesh = mesh_faces(Path(cloud)) > 0 if Path(cloud).is_file() else False

@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from service.jobs_db import FINAL_STATES, JobsDB
+from patchflow.service.jobs_db import FINAL_STATES, JobsDB
 
 if TYPE_CHECKING:
-    from service.api import ServerSettings
+    from patchflow.service.api import ServerSettings
 
 log = logging.getLogger("patchflow.api")
 
@@ -40,7 +40,7 @@ class _Worker:
         log_dir = settings.state_dir / "logs"
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = log_dir / f"worker-{slot}.log"
-        cmd = [sys.executable, "-m", "service.job_worker", "--event-fd", str(w)]
+        cmd = [sys.executable, "-m", "patchflow.service.job_worker", "--event-fd", str(w)]
         if settings.ray_address:
             cmd += ["--address", settings.ray_address]
         cpus = settings.job_cpus or max(1, (os.cpu_count() or 1) // settings.workers)

@@ -25,8 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from service.errors import PatchflowInputError
-from storage import export as ex
+from patchflow.service.errors import PatchflowInputError
+from patchflow.storage import export as ex
 
 FORMATS = ("ply", "npy", "pfm", "bin", "png")
 
@@ -45,14 +45,14 @@ def parse_formats(text: str) -> list[str]:
 
 def job_settings(store):
     """(number of stages, FusionOptions) from the store's job JSON."""
-    from pipeline.options import FusionOptions, PatchMatchOptions
+    from patchflow.pipeline.options import FusionOptions, PatchMatchOptions
 
     try:
         d = json.loads(store.job_json or "{}")
     except ValueError:
         d = {}
     try:
-        from service.spec import spec_from_dict
+        from patchflow.service.spec import spec_from_dict
 
         spec = spec_from_dict(d, source=f"{store.path} (job_json)")
         return len(spec.patchmatch.scales), spec.fusion
@@ -135,7 +135,7 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
 
 
 def _export_ply(store, out: Path, summary: dict) -> None:
-    from service.fusion_step import write_ply
+    from patchflow.service.fusion_step import write_ply
 
     if store.fused_parts():
         res = write_ply(store, out / "fused.ply")
@@ -198,7 +198,7 @@ def _write_previews(prev: Path, stem: Path, maps: dict, depth_range, count: dict
 
 
 def _colmap_setup(store, meta, root: Path) -> _Colmap:
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
 
     sizes = np.asarray(meta.original_sizes)
     K_orig = np.stack([scale_intrinsics(meta.K[i], sizes[i][1] / meta.sizes[i][1], sizes[i][0] / meta.sizes[i][0])
@@ -236,8 +236,8 @@ def filtered_maps(store, meta, view: int, stage: int, num_stages: int, fusion_op
     at the fusion resolution. The final stage's keep mask and confidence are the ones the job's
     fusion stored; other stages (or a store fused by an older version) are checked against
     their pair sources' maps of that stage, as fusion would."""
-    from pipeline.fusion import consistency_mask, fusion_input_maps
-    from service.fusion_step import map_getter
+    from patchflow.pipeline.fusion import consistency_mask, fusion_input_maps
+    from patchflow.service.fusion_step import map_getter
 
     get_maps = map_getter(store, stage)
     if stage == num_stages - 1 and store.confidence_done(view):

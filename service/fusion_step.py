@@ -21,12 +21,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from pipeline.fusion import fuse_view_full, fusion_views
-from pipeline.options import FusionOptions
-from service.masks import filter_fused, roi_of_store
-from service.steps import needed_views
-from storage.export import PlyWriter, ply_vertex_count
-from storage.store import _fsspec_for, is_url
+from patchflow.pipeline.fusion import fuse_view_full, fusion_views
+from patchflow.pipeline.options import FusionOptions
+from patchflow.service.masks import filter_fused, roi_of_store
+from patchflow.service.steps import needed_views
+from patchflow.storage.export import PlyWriter, ply_vertex_count
+from patchflow.storage.store import _fsspec_for, is_url
 
 log = logging.getLogger(__name__)
 

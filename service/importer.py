@@ -15,11 +15,11 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.types import SceneMeta
-from service.errors import PatchflowInputError
-from service.masks import apply_roi_to_meta, prepare_view_masks, resolve_scene_roi, scene_extent_attrs
-from service.scenes import LoadedScene, load_working_image, read_scene, verify_image_decodes
-from service.spec import JobSpec
+from patchflow.pipeline.types import SceneMeta
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.masks import apply_roi_to_meta, prepare_view_masks, resolve_scene_roi, scene_extent_attrs
+from patchflow.service.scenes import LoadedScene, load_working_image, read_scene, verify_image_decodes
+from patchflow.service.spec import JobSpec
 
 log = logging.getLogger(__name__)
 

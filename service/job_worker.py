@@ -71,7 +71,7 @@ def _ray_connect(address: str | None, num_cpus: int | None):
     if address:
         ray.init(address=address, **kwargs)
         return None
-    from service.cluster import PrivateRay
+    from patchflow.service.cluster import PrivateRay
 
     own = PrivateRay(num_cpus=num_cpus or os.cpu_count() or 1).start()
     os.environ.update(own.env)  # the driver's token for this Ray; tasks inherit it from the node
@@ -109,8 +109,8 @@ def _ray_healthy(timeout_s: float = 60.0) -> bool:
 
 
 # what a task imports on first use (torch, the pipeline, zarr): the warm-up pays for it once
-_TASK_MODULES = ("service.steps", "storage.store", "service.importer", "pipeline.patchmatch",
-                 "service.fusion_step")
+_TASK_MODULES = ("patchflow.service.steps", "patchflow.storage.store", "patchflow.service.importer", "patchflow.pipeline.patchmatch",
+                 "patchflow.service.fusion_step")
 
 
 def _import_steps() -> bool:
@@ -130,19 +130,19 @@ def _warm_up(timeout_s: float = 300.0) -> None:
     a task: such a worker must not be reported ready, or every job it gets would fail."""
     import ray
 
-    import service.runner  # noqa: F401 - torch, the DAG and the store, in the driver
+    import patchflow.service.runner  # noqa: F401 - torch, the DAG and the store, in the driver
 
     ray.get(ray.remote(num_cpus=0)(_import_steps).remote(), timeout=timeout_s)
 
 
 def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event) -> None:
-    from service.errors import PatchflowInputError
-    from service.runner import run_job
-    from service.spec import spec_from_dict
+    from patchflow.service.errors import PatchflowInputError
+    from patchflow.service.runner import run_job
+    from patchflow.service.spec import spec_from_dict
 
     user_errors: tuple[type[BaseException], ...] = (PatchflowInputError,)
     try:
-        from storage.store import StoreError
+        from patchflow.storage.store import StoreError
 
         user_errors += (StoreError,)
     except Exception:  # noqa: BLE001
@@ -173,7 +173,7 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m service.job_worker")
+    ap = argparse.ArgumentParser(prog="python -m patchflow.service.job_worker")
     ap.add_argument("--event-fd", type=int, required=True)
     ap.add_argument("--address", default=None, help="Ray address (default: embedded local Ray)")
     ap.add_argument("--num-cpus", type=int, default=None)

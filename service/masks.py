@@ -19,9 +19,9 @@ import cv2
 import numpy as np
 from pydantic import Field, field_validator
 
-from pipeline.options import FrozenModel
-from pipeline.roi import RoiBox, clip_depth_ranges, ray_box_mask, resolve_roi
-from service.errors import PatchflowInputError
+from patchflow.pipeline.options import FrozenModel
+from patchflow.pipeline.roi import RoiBox, clip_depth_ranges, ray_box_mask, resolve_roi
+from patchflow.service.errors import PatchflowInputError
 
 log = logging.getLogger(__name__)
 

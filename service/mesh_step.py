@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.meshing import MeshOptions, poisson_mesh
-from service.errors import PatchflowInputError
-from storage.mesh_io import mesh_sidecar, write_mesh
+from patchflow.pipeline.meshing import MeshOptions, poisson_mesh
+from patchflow.service.errors import PatchflowInputError
+from patchflow.storage.mesh_io import mesh_sidecar, write_mesh
 
 log = logging.getLogger(__name__)
 

@@ -11,9 +11,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from pipeline.partition import Partition, partition_views
-from service.errors import PatchflowInputError
-from service.spec import JobSpec
+from patchflow.pipeline.partition import Partition, partition_views
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.spec import JobSpec
 
 __all__ = ["FUSION_GROUP_SIZE", "scene_partitions", "fusion_layout", "selected_partitions", "partition_stage_views"]
 

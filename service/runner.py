@@ -27,14 +27,14 @@ from typing import Any, Callable
 
 from tqdm import tqdm
 
-from pipeline import networks
-from service import cluster, dag, steps
-from service.errors import PatchflowInputError
-from service.fusion_step import cloud_warnings, write_ply
-from service.mesh_step import mesh_step
-from service.spec import JobSpec, spec_hash
-from storage.lease import StoreLease
-from storage.store import JobStore
+from patchflow.pipeline import networks
+from patchflow.service import cluster, dag, steps
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.fusion_step import cloud_warnings, write_ply
+from patchflow.service.mesh_step import mesh_step
+from patchflow.service.spec import JobSpec, spec_hash
+from patchflow.storage.lease import StoreLease
+from patchflow.storage.store import JobStore
 
 # Ray is imported inside the functions that use it: planning and the steps work without Ray,
 # and importing this module loads no Ray.
@@ -60,7 +60,7 @@ def _ray_init(spec: JobSpec, address: str | None) -> tuple[bool, str | None]:
     the private temp dir of a local Ray it started, to remove after shutdown, or None)."""
     import ray
 
-    from service.cluster import local_ray_temp_dir
+    from patchflow.service.cluster import local_ray_temp_dir
 
     with _INIT_LOCK:
         if ray.is_initialized():
@@ -486,7 +486,7 @@ def _get(ref):
 def _user_errors() -> tuple[type[BaseException], ...]:
     types: list[type[BaseException]] = [PatchflowInputError]
     try:
-        from storage.store import StoreError
+        from patchflow.storage.store import StoreError
 
         types.append(StoreError)
     except Exception:  # noqa: BLE001

@@ -61,7 +61,7 @@ def s3_prefix_exists(url: str) -> bool:
     PermissionError) when the object store cannot be asked."""
     import fsspec  # noqa: PLC0415 - only servers that allow S3 load it
 
-    from storage.store import s3_storage_options  # noqa: PLC0415 - zarr and numpy
+    from patchflow.storage.store import s3_storage_options  # noqa: PLC0415 - zarr and numpy
 
     fs = fsspec.filesystem("s3", **s3_storage_options())
     path = url[len("s3://"):]

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.errors import PatchflowInputError
-from service.spec import ColmapSource, JobSpec
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.spec import ColmapSource, JobSpec
 
 __all__ = ["IMAGE_EXTS", "check_image_paths", "imgs_file_of"]
 

@@ -16,11 +16,11 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, BeforeValidator, Field, ValidationError, field_validator
 
-from pipeline.meshing import MeshOptions
-from pipeline.options import FrozenModel, FusionOptions, PatchMatchOptions
-from pipeline.roi import RoiOptions
-from service.errors import PatchflowInputError
-from service.masks import MaskOptions
+from patchflow.pipeline.meshing import MeshOptions
+from patchflow.pipeline.options import FrozenModel, FusionOptions, PatchMatchOptions
+from patchflow.pipeline.roi import RoiOptions
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.masks import MaskOptions
 
 __all__ = [
     "ColmapSource",

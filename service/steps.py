@@ -21,14 +21,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.masking import computed_pixels, run_stage_masked, stage_mask
-from pipeline.camera import nearest_network_scale
-from pipeline.networks import load_pretrained, model_from_file
-from pipeline.patchmatch import make_view_tensors, stage_generator, stage_seed
-from pipeline.types import StageMaps, StageProblem
-from service.errors import PatchflowInputError
-from service.importer import import_scene
-from service.spec import JobSpec
+from patchflow.pipeline.masking import computed_pixels, run_stage_masked, stage_mask
+from patchflow.pipeline.camera import nearest_network_scale
+from patchflow.pipeline.networks import load_pretrained, model_from_file
+from patchflow.pipeline.patchmatch import make_view_tensors, stage_generator, stage_seed
+from patchflow.pipeline.types import StageMaps, StageProblem
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.importer import import_scene
+from patchflow.service.spec import JobSpec
 
 log = logging.getLogger(__name__)
 
@@ -192,7 +192,7 @@ def _kernel_record(opts, device: str) -> dict:
         return {"kernel": "plain"}
     if device != "cpu":
         return {}
-    mod = sys.modules.get("pipeline.kernels.cpu")
+    mod = sys.modules.get("patchflow.pipeline.kernels.cpu")
     if mod is None:
         return {"kernel": "plain"}
     err = mod.load_error()
@@ -370,6 +370,6 @@ def stage_step(
 
 def fusion_step(*args, **kwargs):
     """Fusion of a group of reference views into one fused part (service/fusion_step.py)."""
-    from service import fusion_step as _fusion  # noqa: PLC0415 - cycle: fusion_step imports steps
+    from patchflow.service import fusion_step as _fusion  # noqa: PLC0415 - cycle: fusion_step imports steps
 
     return _fusion.fusion_step(*args, **kwargs)

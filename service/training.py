@@ -18,9 +18,9 @@ from typing import Any, Callable, Literal
 import numpy as np
 from pydantic import Field
 
-from pipeline.options import FrozenModel
+from patchflow.pipeline.options import FrozenModel
 
-from service.errors import PatchflowInputError
+from patchflow.service.errors import PatchflowInputError
 
 __all__ = ["TrainConfig", "TrainOutcome", "SupervisedRun", "compare_ncc", "int_list", "pretrain",
            "start_supervised", "supervised_loop", "train"]
@@ -104,7 +104,7 @@ def int_list(text: str, field: str) -> list[int]:
 def exclusion(text: str) -> set[int]:
     """Frames rgbd sources never use: 'eval' (the depth-quality benchmark's frames and their
     neighbours), 'none', or a list like 10-20,57."""
-    from service.datasets import frame_exclusion
+    from patchflow.service.datasets import frame_exclusion
 
     if text == "eval":
         return frame_exclusion()
@@ -119,7 +119,7 @@ def train(cfg: TrainConfig) -> TrainOutcome:
     from cfg.out/checkpoint.pt. Writes log.jsonl, validation.json and weights.pt."""
     import torch
 
-    from pipeline.networks import save_weights
+    from patchflow.pipeline.networks import save_weights
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     if cfg.steps < 0 or (cfg.steps < 1 and cfg.pretrain_steps < 1):
@@ -164,8 +164,8 @@ class _ReinforceRun:
         """Resume from the checkpoint (its options win) unless cfg.restart, else a fresh run."""
         import torch
 
-        from pipeline.networks import PatchflowModel, model_from_file
-        from pipeline.train import TrainOptions, make_optimizer, restore_state
+        from patchflow.pipeline.networks import PatchflowModel, model_from_file
+        from patchflow.pipeline.train import TrainOptions, make_optimizer, restore_state
 
         ckpt = cfg.out / "checkpoint.pt"
         extra = {"wall_s": 0.0, "history": []}
@@ -190,14 +190,14 @@ class _ReinforceRun:
         return cls(model, make_optimizer(model, options), options, 0, extra, ckpt, device)
 
     def save(self) -> None:
-        from pipeline.train import checkpoint_state
-        from service.checkpoints import atomic_torch_save
+        from patchflow.pipeline.train import checkpoint_state
+        from patchflow.service.checkpoints import atomic_torch_save
 
         atomic_torch_save(checkpoint_state(self.model, self.opt, self.step, self.options, self.extra), self.ckpt)
 
 
 def _synthetic_val(cfg: TrainConfig, options, device) -> list:
-    from pipeline.train import SyntheticTrainingData
+    from patchflow.pipeline.train import SyntheticTrainingData
 
     val_seeds = int_list(cfg.val_seeds, "--val-seeds")
     val_data = SyntheticTrainingData(options.model_copy(update={"seed": options.seed + 7777}), val_seeds)
@@ -208,7 +208,7 @@ def _synthetic_val(cfg: TrainConfig, options, device) -> list:
 def _reinforce_data(cfg: TrainConfig, options, device, extra: dict) -> tuple[Any, list]:
     """(training data with .sample(step), validation samples on `device`) for cfg.data;
     records the data and seeds in `extra`."""
-    from pipeline.train import SyntheticTrainingData
+    from patchflow.pipeline.train import SyntheticTrainingData
 
     extra.setdefault("data", cfg.data)
     if cfg.data == "synthetic":
@@ -222,14 +222,14 @@ def _reinforce_data(cfg: TrainConfig, options, device, extra: dict) -> tuple[Any
         extra["val_seeds"] = cfg.val_seeds
         return data, val_samples
     if cfg.data.startswith("rgbd:"):
-        from service.datasets import RgbdSequenceSet, RgbdTrainingData
+        from patchflow.service.datasets import RgbdSequenceSet, RgbdTrainingData
 
         seq = RgbdSequenceSet(cfg.data[len("rgbd:"):], exclude=exclusion(cfg.exclude), num_sources=options.num_sources)
         data = RgbdTrainingData(seq, options)
         val_samples = _synthetic_val(cfg, options, device)
         extra["val_seeds"] = cfg.val_seeds
         return data, val_samples
-    from service.datasets import MvsnetTrainingSet
+    from patchflow.service.datasets import MvsnetTrainingSet
 
     data = MvsnetTrainingSet(cfg.data, options)
     val_samples = []
@@ -246,7 +246,7 @@ def _fmt_val(m: dict) -> str:
 
 
 def _reinforce_validation(cfg: TrainConfig, run: _ReinforceRun, val_samples: list, tag: str) -> None:
-    from pipeline.train import validate
+    from patchflow.pipeline.train import validate
 
     if not val_samples:
         return
@@ -262,7 +262,7 @@ def _reinforce_loop(cfg: TrainConfig, run: _ReinforceRun, data, val_samples: lis
     checkpoints periodically and at the end."""
     from tqdm import tqdm
 
-    from pipeline.train import train_step
+    from patchflow.pipeline.train import train_step
 
     t_start = time.time()
     wall0 = float(run.extra.get("wall_s", 0.0))
@@ -316,7 +316,7 @@ class SupervisedRun:
     resumed: bool = False
 
     def save(self) -> None:
-        from service.checkpoints import save_pretrain_checkpoint
+        from patchflow.service.checkpoints import save_pretrain_checkpoint
 
         save_pretrain_checkpoint(self.ckpt, self.model, self.opt, self.step, self.options, self.extra)
 
@@ -327,7 +327,7 @@ def start_supervised(ckpt: Path, fresh: Callable[[], tuple[Any, Any]], *, restar
     -> (PretrainOptions, model) with a new Adam at the options' learning rate."""
     import torch
 
-    from service.checkpoints import load_pretrain_checkpoint
+    from patchflow.service.checkpoints import load_pretrain_checkpoint
 
     if ckpt.is_file() and not restart:
         po, model, opt, step, extra = load_pretrain_checkpoint(ckpt, device, extra_default=extra)
@@ -349,7 +349,7 @@ def supervised_loop(run: SupervisedRun, draw: Callable[[int], tuple[Any, dict]],
     `checkpoint_every` steps and when the loop ends, however it ends. t0: the time.time()
     this invocation's clock (wall_s, stop) starts from; default now.
     """
-    from pipeline.pretrain import pretrain_step
+    from patchflow.pipeline.pretrain import pretrain_step
 
     t0 = time.time() if t0 is None else t0
     wall0 = float(run.extra.get("wall_s", 0.0))
@@ -379,8 +379,8 @@ def supervised_loop(run: SupervisedRun, draw: Callable[[int], tuple[Any, dict]],
 def pretrain(cfg: TrainConfig, device) -> Path | None:
     """The supervised stage (resumable from cfg.out/pretrain_checkpoint.pt); returns the path
     of its final weights (None when cfg.pretrain_steps is 0)."""
-    from pipeline.networks import save_weights
-    from pipeline.pretrain import PretrainOptions
+    from patchflow.pipeline.networks import save_weights
+    from patchflow.pipeline.pretrain import PretrainOptions
 
     total = int(cfg.pretrain_steps)
     if total <= 0:
@@ -393,7 +393,7 @@ def pretrain(cfg: TrainConfig, device) -> Path | None:
     def fresh():
         import torch
 
-        from pipeline.networks import PatchflowModel, model_from_file
+        from patchflow.pipeline.networks import PatchflowModel, model_from_file
 
         try:
             po = PretrainOptions(crop_height=ch, crop_width=cw, learning_rate=cfg.pretrain_lr,
@@ -428,8 +428,8 @@ def pretrain(cfg: TrainConfig, device) -> Path | None:
 
 def _pretrain_data(cfg: TrainConfig, po, device) -> tuple[Any, list]:
     """(the weighted mixture of pre-training sources, fixed validation crops on `device`)."""
-    from pipeline.pretrain import random_crop
-    from service.datasets import PretrainMixture, SyntheticPretrainSource, build_pretrain_sources
+    from patchflow.pipeline.pretrain import random_crop
+    from patchflow.service.datasets import PretrainMixture, SyntheticPretrainSource, build_pretrain_sources
 
     exclude = exclusion(cfg.exclude)
     ns = int(cfg.pretrain_sources)
@@ -456,7 +456,7 @@ def _pretrain_data(cfg: TrainConfig, po, device) -> tuple[Any, list]:
 def _pretrain_loop(cfg: TrainConfig, run: SupervisedRun, mix, val_samples: list, total: int, device) -> None:
     from tqdm import tqdm
 
-    from pipeline.pretrain import pretrain_validate
+    from patchflow.pipeline.pretrain import pretrain_validate
 
     def validate(tag: str) -> None:
         m = pretrain_validate(run.model, val_samples, run.options)
@@ -504,9 +504,9 @@ def compare_ncc(cfg: TrainConfig, weights: Path) -> dict:
     cfg.out/compare_ncc.json."""
     import torch
 
-    from pipeline.networks import model_from_file
-    from pipeline.options import PatchMatchOptions
-    from pipeline.train import SyntheticTrainingData, TrainOptions, engine_depth_metrics
+    from patchflow.pipeline.networks import model_from_file
+    from patchflow.pipeline.options import PatchMatchOptions
+    from patchflow.pipeline.train import SyntheticTrainingData, TrainOptions, engine_depth_metrics
 
     path = Path(weights)
     if not path.is_file():

@@ -3,8 +3,8 @@ exports. Imports patchflow.pipeline only, never patchflow.service (docs/architec
 if __name__ != "patchflow.storage":  # one module, one name: never also a top-level `storage`
     raise ImportError(f"patchflow's storage/ folder is the package patchflow.storage; import it "
                       f"by that name, not as {__name__!r}")
-from storage.lease import StoreLease, StoreLeaseError, read_lease
-from storage.store import JobStore, StoreError, StoreMismatchError, inspect_store
+from patchflow.storage.lease import StoreLease, StoreLeaseError, read_lease
+from patchflow.storage.store import JobStore, StoreError, StoreMismatchError, inspect_store
 
 __all__ = ["JobStore", "StoreError", "StoreMismatchError", "inspect_store", "StoreLease", "StoreLeaseError",
            "read_lease"]

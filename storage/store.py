@@ -82,8 +82,8 @@ import zarr
 from zarr.codecs import BloscCodec
 from zarr.storage import LocalStore
 
-from pipeline.camera import NETWORK_SCALES
-from pipeline.types import SceneMeta, StageMaps
+from patchflow.pipeline.camera import NETWORK_SCALES
+from patchflow.pipeline.types import SceneMeta, StageMaps
 
 FORMAT = "patchflow-job-store"
 FORMAT_VERSION = 1
@@ -1154,7 +1154,7 @@ def inspect_store(path: str | os.PathLike, max_views: int = 50) -> str:
     state_at = root.get("state_at")
     when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(state_at)) + " UTC" if state_at else "?"
     lines.append(f"state     {done['state']}   (set {when})")
-    from storage.lease import read_lease  # noqa: PLC0415 - storage.lease imports this module
+    from patchflow.storage.lease import read_lease  # noqa: PLC0415 - storage.lease imports this module
 
     holder = read_lease(path)
     if holder is not None:

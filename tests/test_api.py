@@ -18,8 +18,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from pipeline.synthetic import make_scene
-from service.demo_scene import write_colmap_scene
+from patchflow.pipeline.synthetic import make_scene
+from patchflow.service.demo_scene import write_colmap_scene
 
 TOKEN = "test-token-0123456789"
 FINAL = {"done", "failed", "cancelled"}
@@ -49,7 +49,7 @@ class Server:
         log = self.root / f"server-{len(self.logs)}.log"
         self.logs.append(log)
         cmd = [
-            sys.executable, "-m", "service.cli", "serve", "--port", str(port),
+            sys.executable, "-m", "patchflow", "serve", "--port", str(port),
             "--scene-root", str(self.root / "scenes"), "--store-root", str(self.root / "stores"),
             "--workers", str(self.workers), "--job-cpus", "1", "--max-request-kb", "64",
             "--cancel-grace-s", "20", "--log-level", "warning", *self.extra_args,
@@ -86,7 +86,7 @@ class Server:
                 cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
             except OSError:
                 continue
-            if b"service.job_worker" in cmdline:
+            if b"patchflow.service.job_worker" in cmdline:
                 out.append(pid)
         return out
 
@@ -227,8 +227,8 @@ def test_docs_render_offline(server):
 
 
 def test_store_of_another_job_is_409(server):
-    from service.spec import spec_from_dict, spec_hash
-    from storage.store import JobStore
+    from patchflow.service.spec import spec_from_dict, spec_hash
+    from patchflow.storage.store import JobStore
 
     other = tiny_spec("other", "taken.zarr")
     path = server.root / "stores" / "taken.zarr"
@@ -369,7 +369,7 @@ def test_cancel_running_and_queued(server):
         assert r.status_code == 202 and r.json()["state"] in ("cancelling", "cancelled")
         final = wait_final(c, [a, b], timeout=30)
         assert final[a]["state"] == "cancelled" and final[b]["state"] == "cancelled"
-        from storage.store import JobStore
+        from patchflow.storage.store import JobStore
 
         # the same store state as a Ray job stopped with `patchflow cancel` (test_cluster.py)
         assert JobStore.open(final[a]["store"], read_only=True).get_state() == "cancelled"
@@ -409,7 +409,7 @@ def test_worker_ray_takes_no_default_port(server):
     keeps its session out of Ray's shared /tmp/ray (session_latest, logs) of such a head."""
     import psutil
 
-    from service.cluster import RAY_DEFAULT_PORTS
+    from patchflow.service.cluster import RAY_DEFAULT_PORTS
 
     with httpx.Client(base_url=server.url, timeout=10) as c:
         deadline = time.time() + 300
@@ -465,7 +465,7 @@ def test_jobs_survive_a_server_kill_and_restart(server):
 
 
 def test_jobs_db_transitions(tmp_path):
-    from service.jobs_db import JobsDB
+    from patchflow.service.jobs_db import JobsDB
 
     db = JobsDB(tmp_path / "jobs.sqlite")
     for i, store in enumerate(["/s/a", "/s/a", "/s/b", "/s/c"]):
@@ -518,8 +518,8 @@ def test_jobs_db_transitions(tmp_path):
 def test_state_filter_matches_the_state_each_job_is_shown_in(tmp_path):
     """?state= selects by the state of the job JSON: 'starting' is a filter, and 'running'
     leaves out starting and cancelling jobs (all of them 'running' rows in the table)."""
-    from service.api_routes import public
-    from service.jobs_db import PUBLIC_STATES, JobsDB
+    from patchflow.service.api_routes import public
+    from patchflow.service.jobs_db import PUBLIC_STATES, JobsDB
 
     db = JobsDB(tmp_path / "jobs.sqlite")
     for i, name in enumerate(["done", "failed", "cancelled", "cancelling", "running", "starting",
@@ -557,7 +557,7 @@ def test_state_filter_over_http(server):
 def test_jobs_db_opens_a_table_of_an_older_server(tmp_path):
     import sqlite3
 
-    from service.jobs_db import JobsDB
+    from patchflow.service.jobs_db import JobsDB
 
     path = tmp_path / "old.sqlite"
     con = sqlite3.connect(path)
@@ -579,8 +579,8 @@ def test_jobs_db_opens_a_table_of_an_older_server(tmp_path):
 
 
 def test_serve_needs_a_token(tmp_path, monkeypatch):
-    from service.commands.serve import read_token
-    from service.errors import PatchflowInputError
+    from patchflow.service.commands.serve import read_token
+    from patchflow.service.errors import PatchflowInputError
 
     monkeypatch.delenv("PATCHFLOW_API_TOKEN", raising=False)
     with pytest.raises(PatchflowInputError, match="PATCHFLOW_API_TOKEN"):
@@ -595,7 +595,7 @@ def test_serve_needs_a_token(tmp_path, monkeypatch):
     assert read_token(str(f)) == "from-a-file-123"
     with pytest.raises(PatchflowInputError, match="cannot read"):
         read_token(str(tmp_path / "missing"))
-    r = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--port", "1"], cwd=str(REPO),
+    r = subprocess.run([sys.executable, "-m", "patchflow", "serve", "--port", "1"], cwd=str(REPO),
                        env={k: v for k, v in os.environ.items() if k != "PATCHFLOW_API_TOKEN"},
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "error:" in r.stderr and "Traceback" not in r.stderr
@@ -629,7 +629,7 @@ def test_job_resumes_after_its_worker_dies(server):
 def test_worker_tells_ray_failures_from_job_errors():
     import ray.exceptions as rx
 
-    from service.job_worker import _infra_error
+    from patchflow.service.job_worker import _infra_error
 
     assert not _infra_error(ValueError("bad pixel"))
     assert not _infra_error(rx.RayTaskError("stage_task", "tb", ValueError("bad pixel")))

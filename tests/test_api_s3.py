@@ -13,9 +13,9 @@ import boto3
 import httpx
 import pytest
 
-from pipeline.synthetic import make_scene
-from service.demo_scene import write_colmap_scene
-from service.s3_prefixes import allowed_prefix, normalise_s3_url
+from patchflow.pipeline.synthetic import make_scene
+from patchflow.service.demo_scene import write_colmap_scene
+from patchflow.service.s3_prefixes import allowed_prefix, normalise_s3_url
 from tests.conftest import S3_BUCKET as BUCKET
 from tests.test_api import Server, auth, tiny_spec, wait_final
 
@@ -86,7 +86,7 @@ def _s3_spec(name: str, scene: str, store: str) -> dict:
 
 
 def test_job_with_allowed_s3_scene_and_store_runs(s3_server):
-    from storage.store import JobStore
+    from patchflow.storage.store import JobStore
 
     store = f"{ALLOWED}/stores/tiny.zarr/"  # normalised by the server
     spec = _s3_spec("s3job", f"{ALLOWED}/scenes/tiny", store)
@@ -133,8 +133,8 @@ def test_urls_outside_the_allowed_prefixes_are_refused(s3_server):
 
 
 def test_bad_allow_s3_prefix_is_refused_at_start(tmp_path, monkeypatch):
-    from service.commands.serve import read_allow_s3
-    from service.errors import PatchflowInputError
+    from patchflow.service.commands.serve import read_allow_s3
+    from patchflow.service.errors import PatchflowInputError
 
     monkeypatch.setenv("PATCHFLOW_ALLOW_S3", f"s3://{BUCKET}/from-env/ {ALLOWED}")
     assert read_allow_s3([ALLOWED + "/", f"s3://{BUCKET}/x"]) == (

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import yaml
 
-from service.errors import PatchflowInputError
-from service.importer import import_scene
-from service.scenes import read_scene
-from service.spec import load_spec, spec_hash
-from storage.store import JobStore, StoreMismatchError
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.importer import import_scene
+from patchflow.service.scenes import read_scene
+from patchflow.service.spec import load_spec, spec_hash
+from patchflow.storage.store import JobStore, StoreMismatchError
 from tests.scene_builders import make_colmap_scene, make_mvsnet_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -336,7 +336,7 @@ def test_bad_scene(tmp_path: Path, kind, case, mutate, fname, field):
     assert not any(store.image_done(v) for v in range(3))
 
     # The CLI entry point (in process): `error: ...` on stderr, exit code 2, no traceback.
-    from service import cli
+    from patchflow.service import cli
 
     res = _run_cli_inprocess(cli, ["spec", "--check", str(tmp_path / "job.yaml")])
     assert res[0] == 2, res
@@ -368,7 +368,7 @@ def test_bad_spec(tmp_path: Path, case, extra, field):
     with pytest.raises(PatchflowInputError) as ei:
         load_spec(f)
     _assert_names(ei.value, "job.yaml", field)
-    from service import cli
+    from patchflow.service import cli
 
     code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(f)])
     assert code == 2 and err.startswith("error: ") and field in err and "Traceback" not in err
@@ -421,7 +421,7 @@ def test_cli_subprocess_reports_bad_input(tmp_path: Path):
     root = _build(tmp_path, "colmap", c_camera_id)
     f = _spec_file(tmp_path, "colmap", root)
     exe = REPO / ".venv" / "bin" / "patchflow"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "patchflow"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     res = subprocess.run(cmd + ["run", str(f)], capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
     assert res.returncode == 2, res
@@ -434,7 +434,7 @@ def test_cli_subprocess_reports_bad_input(tmp_path: Path):
         assert not done["scene"] and done["images"] == [], done
 
 def test_cli_schema_and_template(tmp_path: Path):
-    from service import cli
+    from patchflow.service import cli
 
     code, out, _ = _run_cli_inprocess(cli, ["spec", "--schema"])
     assert code == 0 and json.loads(out)["title"] == "JobSpec"
@@ -523,7 +523,7 @@ def test_image_outside_the_scene_folder_is_refused(tmp_path: Path, case: str):
     msg = str(ei.value)
     assert "outside the scene folder" in msg and f"image '{image}'" in msg, msg
     assert fname in (ei.value.path or "") and ei.value.field == field, msg
-    from service.scene_paths import check_image_paths
+    from patchflow.service.scene_paths import check_image_paths
 
     with pytest.raises(PatchflowInputError, match="outside the scene folder") as ei2:
         check_image_paths(spec)  # the cheap check the REST server runs at submission
@@ -532,7 +532,7 @@ def test_image_outside_the_scene_folder_is_refused(tmp_path: Path, case: str):
     with pytest.raises(PatchflowInputError):
         import_scene(spec, store)
     assert not store.completed()["scene"] and store.completed()["images"] == []
-    from service import cli
+    from patchflow.service import cli
 
     code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(tmp_path / "job.yaml")])
     assert code == 2 and "outside the scene folder" in err and "Traceback" not in err, err
@@ -542,7 +542,7 @@ def test_links_inside_the_scene_and_linked_image_folders_are_fine(tmp_path: Path
     """What confinement must not break: an image folder that is itself a link to elsewhere
     (images/ -> /big/disk/photos), a file linked to another file of the scene, and an MVSNet
     images_dir outside the scene folder given in the spec ('../dtu_scan24/images')."""
-    from service.scene_paths import check_image_paths
+    from patchflow.service.scene_paths import check_image_paths
 
     root = make_colmap_scene(tmp_path / "c", n=3)
     (tmp_path / "photos").mkdir()
@@ -592,7 +592,7 @@ def test_single_view_scene_says_one_view_only(tmp_path: Path):
     with pytest.raises(PatchflowInputError, match="one view only") as ei:
         read_scene(load_spec(_spec_file(tmp_path / "m", "mvsnet", root)))
     assert ei.value.field == "scene.cams_dir"
-    from service import cli
+    from patchflow.service import cli
 
     code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(tmp_path / "m" / "job.yaml")])
     assert code == 2 and "one view only" in err
@@ -606,7 +606,7 @@ def test_integer_ref_views_say_image_names_are_expected(tmp_path: Path):
         load_spec(f)
     assert ei.value.field == "ref_views[0]"
     assert "expected an image name such as '00000000.png'" in str(ei.value) and "got 3" in str(ei.value)
-    from service import cli
+    from patchflow.service import cli
 
     code, _, err = _run_cli_inprocess(cli, ["spec", "--check", str(f)])
     assert code == 2 and "field 'ref_views[0]'" in err and "got 3" in err
@@ -655,8 +655,8 @@ def _spec_with(kind: str, where: tuple, value) -> dict:
 def test_odd_strings_in_path_fields(tmp_path: Path, field, kind, where):
     """Each odd string in each path field: spec_from_dict (and load_spec of a YAML file, and
     `patchflow spec --check`) refuse it naming the field, or accept it; never another error."""
-    from service import cli
-    from service.spec import spec_from_dict
+    from patchflow.service import cli
+    from patchflow.service.spec import spec_from_dict
 
     for sid, value, refused in ODD_STRINGS:
         d = _spec_with(kind, where, value)

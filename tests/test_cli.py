@@ -12,15 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from service import cli
-from service.cluster import free_port
+from patchflow.service import cli
+from patchflow.service.cluster import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 PATCHFLOW = Path(sys.executable).with_name("patchflow")
 
 
 def run_cli(*args: str, timeout: float = 120, cwd: Path | None = None, env=None):
-    cmd = [str(PATCHFLOW)] if PATCHFLOW.exists() else [sys.executable, "-m", "service.cli"]
+    cmd = [str(PATCHFLOW)] if PATCHFLOW.exists() else [sys.executable, "-m", "patchflow"]
     return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout,
                           cwd=cwd or REPO, env=env)
 
@@ -39,7 +39,7 @@ def test_help_lists_every_command():
     for name in cli.COMMANDS:
         assert f"    {name}" in res.stdout
     assert "patchflow demo" in res.stdout  # examples in the epilog
-    res = subprocess.run([sys.executable, "-m", "service.cli", "run", "--help"],
+    res = subprocess.run([sys.executable, "-m", "patchflow", "run", "--help"],
                          capture_output=True, text=True, cwd=REPO, timeout=60)
     assert res.returncode == 0
     for flag in ("--preset", "--overwrite", "--address"):
@@ -167,7 +167,7 @@ def test_default_entrypoint_runs_without_an_activated_venv(tmp_path, monkeypatch
     """The submitted command uses the submitting interpreter by absolute path, so a node
     whose PATH has no `patchflow` runs it; where that interpreter does not exist it falls back
     to `patchflow` on PATH, else it says what is missing (exit 127)."""
-    from service.commands.submit import entrypoint
+    from patchflow.service.commands.submit import entrypoint
 
     bare = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
     res = subprocess.run(["sh", "-c", entrypoint("--version")], capture_output=True, text=True,
@@ -185,7 +185,7 @@ def test_default_entrypoint_runs_without_an_activated_venv(tmp_path, monkeypatch
     res = subprocess.run(["sh", "-c", cmd], capture_output=True, text=True, timeout=60,
                          env={**bare, "PATH": f"{bindir}:/usr/bin:/bin"})
     assert res.returncode == 0 and res.stdout.strip() == "on PATH: run job.json --address auto"
-    assert entrypoint("run x", "/opt/py -m service.cli") == "/opt/py -m service.cli run x"
+    assert entrypoint("run x", "/opt/py -m patchflow") == "/opt/py -m patchflow run x"
 
 
 def test_status_help_lists_exit_codes():
@@ -206,11 +206,11 @@ def test_demo_end_to_end(tmp_path):
     assert "point cloud:" in res.stdout and str(store) in res.stdout
     ply = Path(res.stdout.split("point cloud:")[1].split()[0])
     assert ply.is_file() and ply.stat().st_size > 100
-    from storage.store import JobStore
+    from patchflow.storage.store import JobStore
 
     s = JobStore.open(store)
     assert s.get_state() == "done"
-    from service.spec import load_spec
+    from patchflow.service.spec import load_spec
 
     last = len(load_spec(out / "job.yaml").patchmatch.scales) - 1
     meta = s.read_scene()

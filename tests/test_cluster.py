@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import yaml
 
-from service.cluster import LocalCluster
-from service.commands.submit import STATUS_EXIT
-from service.runner import run_job
-from storage.store import JobStore
+from patchflow.service.cluster import LocalCluster
+from patchflow.service.commands.submit import STATUS_EXIT
+from patchflow.service.runner import run_job
+from patchflow.storage.store import JobStore
 from tests.test_cli import assert_client_error, run_cli
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 

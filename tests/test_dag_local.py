@@ -9,19 +9,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.camera import scaled_size
-from service import dag, steps
-from service.errors import PatchflowInputError
-from service.runner import run_job
-from service.spec import JobSpec, spec_from_dict
-from storage.store import JobStore
+from patchflow.pipeline.camera import scaled_size
+from patchflow.service import dag, steps
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.runner import run_job
+from patchflow.service.spec import JobSpec, spec_from_dict
+from patchflow.storage.store import JobStore
 
 
 def write_tiny_scene(root: Path, num_views: int = 4, height: int = 48, width: int = 64,
                      seed: int = 0) -> Path:
     """A tiny synthetic COLMAP scene under root/scene (rendered once per folder)."""
-    from pipeline.synthetic import make_scene
-    from service.demo_scene import write_colmap_scene
+    from patchflow.pipeline.synthetic import make_scene
+    from patchflow.service.demo_scene import write_colmap_scene
 
     scene_dir = root / "scene"
     if not (scene_dir / "sparse").is_dir():
@@ -103,7 +103,7 @@ def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
 
 def test_ref_view_subset_computes_geometric_closure(scene_dir, tmp_path, shared_ray):
     spec0 = tiny_spec(scene_dir, tmp_path / "job.zarr")
-    from service.scenes import read_scene
+    from patchflow.service.scenes import read_scene
 
     names = read_scene(spec0).meta.names
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr", ref_views=[names[0]])
@@ -269,7 +269,7 @@ def test_units_batch_cheap_stage_tasks_in_topological_order():
 
 def test_stage_batch_sizes_follow_the_work_per_task(scene_dir, tmp_path):
     spec = tiny_spec(scene_dir, tmp_path / "job.zarr")
-    from service.scenes import read_scene
+    from patchflow.service.scenes import read_scene
 
     meta = read_scene(spec).meta
     plan = dag.plan_job(spec, meta, JobStore.create(tmp_path / "job.zarr", spec.model_dump_json()))
@@ -319,9 +319,9 @@ def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, share
     maps at its finest stage, so the cloud is not empty (fused as before, against the pair
     sources' final-stage maps only, it is: no reference has 2 reference views among its
     sources), and each reference's confidence is stored."""
-    from pipeline.fusion import fuse_view
-    from service.fusion_step import cloud_warnings, fusion_options, fusion_plan, map_getter
-    from service.scenes import read_scene
+    from patchflow.pipeline.fusion import fuse_view
+    from patchflow.service.fusion_step import cloud_warnings, fusion_options, fusion_plan, map_getter
+    from patchflow.service.scenes import read_scene
 
     names = read_scene(tiny_spec(sequence_dir, tmp_path / "job.zarr")).meta.names
     refs = [names[i] for i in range(1, 30, 3)]
@@ -368,7 +368,7 @@ def test_empty_cloud_warns_in_summary_and_inspect(sequence_dir, tmp_path):
     import subprocess
     import sys
 
-    from service.scenes import read_scene
+    from patchflow.service.scenes import read_scene
 
     spec0 = tiny_spec(sequence_dir, tmp_path / "job.zarr")
     d = json.loads(spec0.model_dump_json())
@@ -378,7 +378,7 @@ def test_empty_cloud_warns_in_summary_and_inspect(sequence_dir, tmp_path):
     job = tmp_path / "job.json"
     job.write_text(json.dumps(d))
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    cli = [sys.executable, "-m", "service.cli"]
+    cli = [sys.executable, "-m", "patchflow"]
     r = subprocess.run(cli + ["run", str(job), "--no-progress"], capture_output=True, text=True, env=env,
                        timeout=600)
     assert r.returncode == 0, r.stderr

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.options import PatchMatchOptions
-from pipeline.patchmatch import (
+from patchflow.pipeline.options import PatchMatchOptions
+from patchflow.pipeline.patchmatch import (
     CHECKERBOARD_REGIONS,
     ViewSelection,
     build_context,
@@ -19,7 +19,7 @@ from pipeline.patchmatch import (
     run_stage,
     upsample_planes,
 )
-from pipeline.types import StageMaps
+from patchflow.pipeline.types import StageMaps
 
 from .test_patchmatch import _problem, _rel_err, planar_scene
 
@@ -213,7 +213,7 @@ def _coarse_plane_maps(sc, score, device):
 
 
 def test_planar_prior_fits_the_plane_of_confident_pixels(device):
-    from pipeline.patchmatch import planar_prior, prior_penalty
+    from patchflow.pipeline.patchmatch import planar_prior, prior_penalty
 
     sc = planar_scene(h=72, w=96, seed=3)
 
@@ -251,7 +251,7 @@ def test_planar_prior_fits_the_plane_of_confident_pixels(device):
 def test_planar_prior_stage_recovers_the_plane(device):
     """A coarse pass right only at its confident pixels (garbage elsewhere): one iteration with
     the planar prior puts nearly every covered pixel on the plane, without it far fewer."""
-    from pipeline.patchmatch import planar_prior
+    from patchflow.pipeline.patchmatch import planar_prior
 
     sc = planar_scene(h=72, w=96, seed=3)
     conf = lambda d: torch.where(  # noqa: E731

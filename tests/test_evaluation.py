@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.evaluation import DepthMetrics, cloud_metrics, depth_metrics
+from patchflow.pipeline.evaluation import DepthMetrics, cloud_metrics, depth_metrics
 
 
 def test_depth_metrics_known_values():
@@ -60,8 +60,8 @@ def test_cloud_metrics_known_values():
 
 
 def test_eval_command_cloud_and_depth(tmp_path, capsys):
-    from service.commands import eval as eval_cmd
-    from storage.export import write_ply
+    from patchflow.service.commands import eval as eval_cmd
+    from patchflow.storage.export import write_ply
 
     rng = np.random.default_rng(0)
     gt = (0.2 * np.stack(np.meshgrid(*[np.arange(10)] * 3), -1).reshape(-1, 3)).astype(np.float32)  # 0.2 apart
@@ -103,7 +103,7 @@ def test_eval_cli_hololens_depth_gt(shared_data, tmp_path, capsys):
     second row missing give AbsRel 0.01 and completeness 1/2 through `patchflow eval`."""
     import shutil
 
-    from service import cli
+    from patchflow.service import cli
     from tests.conftest import require_scene
 
     scene = require_scene(shared_data, "hololens_000_dev")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from storage.export import (
+from patchflow.storage.export import (
     PlyWriter,
     depth_preview,
     depth_preview_png,
@@ -131,10 +131,10 @@ def job_store(tmp_path):
     144 x 192) with exact final-stage maps (stage 1, scale 1.0) for every view."""
     import json
 
-    from pipeline.synthetic import make_scene
-    from pipeline.types import StageMaps
-    from service.spec import spec_from_dict
-    from storage.store import JobStore
+    from patchflow.pipeline.synthetic import make_scene
+    from patchflow.pipeline.types import StageMaps
+    from patchflow.service.spec import spec_from_dict
+    from patchflow.storage.store import JobStore
     from tests.test_fusion import synthetic_meta
 
     sc = make_scene("demo", num_views=6, height=72, width=96, seed=1, num_surface_points=2000)
@@ -155,7 +155,7 @@ def job_store(tmp_path):
 
 
 def test_fusion_step_parts_and_ply(job_store, tmp_path):
-    from service.fusion_step import default_ply_path, fusion_step, write_ply as store_ply
+    from patchflow.service.fusion_step import default_ply_path, fusion_step, write_ply as store_ply
 
     spec, store, sc = job_store
     r0 = fusion_step(spec, store, [0, 1, 2], 0)
@@ -183,8 +183,8 @@ def test_export_cli(job_store, tmp_path, capsys):
     o3d = pytest.importorskip("open3d")
     import cv2
 
-    from service import cli
-    from service.fusion_step import fusion_step
+    from patchflow.service import cli
+    from patchflow.service.fusion_step import fusion_step
 
     spec, store, sc = job_store
     fusion_step(spec, store, [0, 1, 2, 3, 4, 5], 0)
@@ -234,7 +234,7 @@ def test_export_cli(job_store, tmp_path, capsys):
                            options=opts, output_type="PLY")
     theirs = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "colmap_fused.ply")).points)
     assert len(theirs) > 1000
-    from pipeline.evaluation import nearest_distances
+    from patchflow.pipeline.evaluation import nearest_distances
 
     ours = np.concatenate([p for p, _, _ in store.iter_fused()])
     assert np.median(nearest_distances(theirs, ours)) < 0.03  # pixel footprint here ~0.04
@@ -253,12 +253,12 @@ def test_confidence_export_and_eval_raw_vs_filtered(tmp_path, capsys):
     completeness and gains accuracy."""
     import json
 
-    from pipeline.synthetic import make_scene
-    from pipeline.types import StageMaps
-    from service import cli
-    from service.fusion_step import fusion_step
-    from service.spec import spec_from_dict
-    from storage.store import JobStore
+    from patchflow.pipeline.synthetic import make_scene
+    from patchflow.pipeline.types import StageMaps
+    from patchflow.service import cli
+    from patchflow.service.fusion_step import fusion_step
+    from patchflow.service.spec import spec_from_dict
+    from patchflow.storage.store import JobStore
     from tests.test_fusion import synthetic_meta
 
     sc = make_scene("demo", num_views=6, height=72, width=96, seed=1, num_surface_points=2000)

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import yaml
 
-from service.cluster import _alive, descendants
-from storage.store import JobStore
+from patchflow.service.cluster import _alive, descendants
+from patchflow.storage.store import JobStore
 from tests.test_cli import PATCHFLOW
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 
@@ -30,7 +30,7 @@ def _write(spec, path: Path) -> Path:
 
 
 def _start(job: Path, **env_over: str) -> subprocess.Popen:
-    cmd = [str(PATCHFLOW)] if PATCHFLOW.exists() else [sys.executable, "-m", "service.cli"]
+    cmd = [str(PATCHFLOW)] if PATCHFLOW.exists() else [sys.executable, "-m", "patchflow"]
     env = {**os.environ, **env_over}
     return subprocess.Popen(cmd + ["run", str(job), "--no-progress"], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.camera import camera_center, look_at, scale_intrinsics
-from pipeline.evaluation import cloud_metrics
-from pipeline.fusion import ViewMaps, consistency_mask, fuse_view, median_filter, nearest_index
-from pipeline.options import FusionOptions
-from pipeline.types import SceneMeta
+from patchflow.pipeline.camera import camera_center, look_at, scale_intrinsics
+from patchflow.pipeline.evaluation import cloud_metrics
+from patchflow.pipeline.fusion import ViewMaps, consistency_mask, fuse_view, median_filter, nearest_index
+from patchflow.pipeline.options import FusionOptions
+from patchflow.pipeline.types import SceneMeta
 
 SPHERE_C = np.array([0.0, 0.0, 0.5])
 SPHERE_R = 0.5
@@ -248,7 +248,7 @@ def test_zarr_arrays_and_colours(tmp_path):
 
 def synthetic_meta(sc, num_sources=4) -> SceneMeta:
     """SceneMeta of a pipeline.synthetic scene (working = original size)."""
-    from pipeline.synthetic import view_pairs
+    from patchflow.pipeline.synthetic import view_pairs
 
     pairs, scores = view_pairs(sc, num_sources=num_sources)
     N, (H, W) = sc.num_views, sc.hw
@@ -260,7 +260,7 @@ def synthetic_meta(sc, num_sources=4) -> SceneMeta:
 def test_synthetic_demo_scene_accuracy():
     """pipeline.synthetic 'demo' scene, exact maps + 0.1% depth noise: >= 95% of the fused points
     of every view lie within 1% of the exact depth along their own pixel ray."""
-    from pipeline.synthetic import cast_depth, make_scene
+    from patchflow.pipeline.synthetic import cast_depth, make_scene
 
     sc = make_scene("demo", num_views=8, height=72, width=96, seed=0, num_surface_points=30000)
     meta = synthetic_meta(sc)
@@ -290,7 +290,7 @@ def test_view_overlap_and_fusion_views():
     """Ring of 16 cameras around the sphere: neighbours see most of a view's frustum, overlap
     falls round the ring and is 0 from 90 degrees on (optical axes > 80 deg apart); fusion_views
     keeps the pair sources first, then the most overlapping views with maps, capped."""
-    from pipeline.fusion import fusion_views, view_overlap
+    from patchflow.pipeline.fusion import fusion_views, view_overlap
 
     meta, _, _ = ring_scene(n_views=16)
     ov = view_overlap(meta, 0, list(range(1, 16)))
@@ -311,7 +311,7 @@ def test_scattered_refs_fuse_against_coarser_source_maps():
     half-resolution maps (a coarser stage computed for geometric consistency): fused against
     their sources' final maps alone (what fusion did before) they give no point; against every
     view with maps, at its own resolution, a cloud on the surface."""
-    from pipeline.fusion import fusion_views
+    from patchflow.pipeline.fusion import fusion_views
 
     meta, full, _ = ring_scene(n_views=12)
     _, half, _ = ring_scene(n_views=12, map_scale=0.5)
@@ -336,7 +336,7 @@ def test_confidence_masks():
     """fuse_view_full: the cost confidence follows the score map, the photometric mask drops the
     pixels below min_cost_confidence, the geometric count is what keeps a pixel, and the
     confidence is 0 where there is no depth."""
-    from pipeline.fusion import cost_confidence, fuse_view_full
+    from patchflow.pipeline.fusion import cost_confidence, fuse_view_full
 
     meta, maps, _ = ring_scene(n_views=6)
     H, W = maps[0]["depth"].shape

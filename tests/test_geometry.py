@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from pipeline.geometry import (
+from patchflow.pipeline.geometry import (
     apply_homography,
     backproject,
     face_camera,
@@ -22,7 +22,7 @@ from pipeline.geometry import (
     sample_map,
     transform_points,
 )
-from pipeline.scoring import (
+from patchflow.pipeline.scoring import (
     adaptive_support_slots,
     bilateral_weights,
     dense_weights,
@@ -144,7 +144,7 @@ def test_reprojection_error_zero_for_consistent_maps(device):
 
 def test_reprojection_error_rescaled_map(device):
     # source depth map at half resolution with its own intrinsics gives the same zero error
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
 
     K = _K(device=device)
     Kh = torch.as_tensor(scale_intrinsics(K.cpu().numpy(), 0.5, 0.5), dtype=F64, device=device)

@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.errors import PatchflowInputError
-from service.scenes import load_working_image, read_scene
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.scenes import load_working_image, read_scene
 from tests.scene_builders import colmap_spec, make_colmap_scene
 
 
 def test_import_scene_writes_and_resumes(tmp_path: Path):
-    from service.importer import import_scene
-    from service.spec import spec_hash
-    from storage.store import JobStore
+    from patchflow.service.importer import import_scene
+    from patchflow.service.spec import spec_hash
+    from patchflow.storage.store import JobStore
 
     root = make_colmap_scene(tmp_path / "s", n=4, h=48, w=64)
     spec = colmap_spec(root, max_image_size_px=32)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.kernels import KERNELS, KernelUnavailable, lookup, unavailable_reason
+from patchflow.pipeline.kernels import KERNELS, KernelUnavailable, lookup, unavailable_reason
 from tests.test_scorers import corr_args, make_problem, ncc_args
 
 
@@ -36,7 +36,7 @@ def test_lookup_per_device_type():
 
 
 def test_lookup_raises_when_the_extension_is_disabled(monkeypatch):
-    from pipeline.kernels import cpu
+    from patchflow.pipeline.kernels import cpu
 
     monkeypatch.setenv("PATCHFLOW_NO_CPU_EXTENSION", "1")
     monkeypatch.setattr(cpu, "_ext", None)
@@ -108,7 +108,7 @@ def test_threads_respected(device):
     a = corr(*args)
     torch.set_num_threads(1)
     try:
-        from pipeline.kernels import cpu
+        from patchflow.pipeline.kernels import cpu
 
         assert cpu.load_extension().num_threads() == 1
         b = corr(*args)
@@ -122,7 +122,7 @@ def test_stale_build_lock_is_removed_but_a_fresh_one_kept(tmp_path):
     import os
     import time
 
-    from pipeline.kernels import cpu
+    from patchflow.pipeline.kernels import cpu
 
     lock = tmp_path / "lock"
     lock.write_text("")
@@ -138,7 +138,7 @@ def test_stale_build_lock_is_removed_but_a_fresh_one_kept(tmp_path):
 def test_build_folder_is_per_checkout(tmp_path, monkeypatch):
     """Two checkouts (same source text, other paths) get their own build folders, so neither
     rebuilds the other's extension; the same checkout always maps to the same folder."""
-    from pipeline.kernels import cpu
+    from patchflow.pipeline.kernels import cpu
 
     here = cpu.source_hash()
     assert cpu.source_hash() == here
@@ -153,7 +153,7 @@ def test_build_folder_is_per_torch_build(tmp_path, monkeypatch):
     """Under TORCH_EXTENSIONS_DIR too, the folder names the Python and torch versions: a .so of
     one torch build never loads into another, and one release's leftover build lock (torch 2.14
     leaves the file) never stalls another's load."""
-    from pipeline.kernels import cpu
+    from patchflow.pipeline.kernels import cpu
 
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     a = cpu.build_dir()

@@ -13,13 +13,13 @@ import pytest
 import torch
 import zarr
 
-from pipeline.camera import nearest_network_scale, scaled_size
-from pipeline.networks import NETWORK_SCALES, PatchflowModel, load_pretrained
-from pipeline.synthetic import make_scene
-from service import steps
-from service.runner import open_or_create_store, run_job
-from service.spec import apply_preset, spec_from_dict
-from storage.store import JobStore
+from patchflow.pipeline.camera import nearest_network_scale, scaled_size
+from patchflow.pipeline.networks import NETWORK_SCALES, PatchflowModel, load_pretrained
+from patchflow.pipeline.synthetic import make_scene
+from patchflow.service import steps
+from patchflow.service.runner import open_or_create_store, run_job
+from patchflow.service.spec import apply_preset, spec_from_dict
+from patchflow.storage.store import JobStore
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 
 H, W, N = 48, 64, 4

@@ -15,8 +15,8 @@ import time
 
 import pytest
 
-from storage.lease import StoreLease, StoreLeaseError, read_lease
-from storage.store import JobStore, StoreError, inspect_store
+from patchflow.storage.lease import StoreLease, StoreLeaseError, read_lease
+from patchflow.storage.store import JobStore, StoreError, inspect_store
 
 from tests.conftest import S3_BUCKET
 
@@ -136,7 +136,7 @@ def test_killed_holder_on_this_machine_is_taken_over_at_once(where, tmp_path):
     """The crash case: a writer killed with SIGKILL left a fresh-looking lease; the same
     machine sees its pid gone and takes over without waiting for the TTL."""
     ready = tmp_path / "ready"
-    code = ("import sys, time, pathlib; from storage.lease import StoreLease; "
+    code = ("import sys, time, pathlib; from patchflow.storage.lease import StoreLease; "
             "StoreLease(sys.argv[1], 'job-crashed', heartbeat_s=30, ttl_s=600).acquire(); "
             "pathlib.Path(sys.argv[2]).write_text('x'); time.sleep(600)")
     proc = subprocess.Popen([sys.executable, "-c", code, where, str(ready)], env=os.environ.copy())
@@ -188,7 +188,7 @@ def test_jobs_hold_the_lease_and_a_second_writer_is_refused_without_touching_the
     """Through the entry points: `patchflow run` refuses a store another job is writing
     (exit 2, the holder named, nothing created); run_job holds the lease under its job id while
     it runs, releases it at the end, and a refused writer leaves a finished store as it was."""
-    from service.runner import run_job
+    from patchflow.service.runner import run_job
     from tests.test_dag_local import tiny_spec, write_tiny_scene
     from tests.test_faults import _start, _write
 
@@ -216,7 +216,7 @@ def test_jobs_hold_the_lease_and_a_second_writer_is_refused_without_touching_the
 
 
 def test_a_submitted_jobs_driver_names_its_ray_submission_id(monkeypatch):
-    from service.cluster import ray_submission_id
+    from patchflow.service.cluster import ray_submission_id
 
     monkeypatch.delenv("RAY_JOB_CONFIG_JSON_ENV_VAR", raising=False)
     assert ray_submission_id() is None
@@ -228,7 +228,7 @@ def test_a_submitted_jobs_driver_names_its_ray_submission_id(monkeypatch):
 def test_a_job_that_loses_its_lease_fails_and_leaves_the_store_to_the_new_writer(tmp_path):
     """Another job takes the lease over while this one runs (as after a stall longer than
     the TTL): the run fails naming the new holder and does not write the store's state."""
-    from service.runner import run_job
+    from patchflow.service.runner import run_job
     from tests.test_dag_local import tiny_spec, write_tiny_scene
 
     spec = tiny_spec(write_tiny_scene(tmp_path, num_views=3, height=32, width=48), tmp_path / "job.zarr")

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from service.cluster import RAY_TMPDIR_ENV, local_ray_temp_dir
-from service.errors import PatchflowInputError
-from service.runner import run_job
+from patchflow.service.cluster import RAY_TMPDIR_ENV, local_ray_temp_dir
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.runner import run_job
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 
 

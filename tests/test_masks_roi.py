@@ -13,13 +13,13 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.masking import stage_mask
-from pipeline.roi import RoiBox, RoiOptions, box_from_points, clip_depth_ranges, ray_box_mask, resolve_roi
-from pipeline.synthetic import make_scene
-from service import steps
-from service.errors import PatchflowInputError
-from service.spec import spec_from_dict
-from storage.store import JobStore
+from patchflow.pipeline.masking import stage_mask
+from patchflow.pipeline.roi import RoiBox, RoiOptions, box_from_points, clip_depth_ranges, ray_box_mask, resolve_roi
+from patchflow.pipeline.synthetic import make_scene
+from patchflow.service import steps
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.spec import spec_from_dict
+from patchflow.storage.store import JobStore
 
 REPO = Path(__file__).resolve().parents[1]
 SPHERE = 5  # index of the sphere in the demo layout (pipeline/synthetic.py `_layout_demo`)
@@ -29,7 +29,7 @@ SPHERE_R = 0.32
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    from service.demo_scene import write_colmap_scene
+    from patchflow.service.demo_scene import write_colmap_scene
 
     root = tmp_path_factory.mktemp("masks")
     scene = make_scene("demo", num_views=6, height=96, width=128, seed=0)
@@ -86,7 +86,7 @@ def fused_points(store: JobStore) -> np.ndarray:
 def on_sphere(points: np.ndarray, scene=None, tol: float = 0.015) -> np.ndarray:
     """(P,) bool: points lying on the sphere's exact surface: within tol of it radially and, in
     some view, on the ray-cast sphere pixel at the same depth (exact ray casting)."""
-    from pipeline.synthetic import cast_rays
+    from patchflow.pipeline.synthetic import cast_rays
 
     scene = scene or make_scene("demo", num_views=6, height=96, width=128, seed=0)
     near = np.abs(np.linalg.norm(points - SPHERE_C, axis=1) - SPHERE_R) < tol
@@ -187,7 +187,7 @@ def test_roi_box_drops_outside_points_clips_ranges_and_skips_pixels(demo, baseli
     # pixels whose ray misses the box get no depth; only the crop to their bounding box saves
     # time, and the box covers most of these wide views (the temple's ROI crops far more)
     assert work["unmasked_px"] < 0.85 * work["total_px"] and work["computed_px"] <= work["total_px"], work
-    r = subprocess.run([sys.executable, "-m", "service.cli", "inspect", str(store.path)], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "patchflow", "inspect", str(store.path)], capture_output=True,
                        text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "roi       box: axis-aligned box" in r.stdout and "world bounds (-1.2, -0.8, 0.05) .. (1.4, 1.3, 1.2)" in r.stdout

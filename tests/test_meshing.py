@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.meshing import MeshOptions, poisson_mesh, sample_mesh, voxel_downsample
-from pipeline.synthetic import cast_rays, make_scene, sample_surface
-from storage.mesh_io import read_mesh, read_mesh_meta, write_mesh, write_mesh_obj, write_mesh_ply
+from patchflow.pipeline.meshing import MeshOptions, poisson_mesh, sample_mesh, voxel_downsample
+from patchflow.pipeline.synthetic import cast_rays, make_scene, sample_surface
+from patchflow.storage.mesh_io import read_mesh, read_mesh_meta, write_mesh, write_mesh_obj, write_mesh_ply
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -124,7 +124,7 @@ def test_sample_mesh_is_area_uniform():
 
 def _cli(*args, env_extra=None):
     env = {**os.environ, "PYTHONPATH": str(REPO), **(env_extra or {})}
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "patchflow", *args], capture_output=True, text=True,
                           env=env, timeout=600)
 
 
@@ -135,10 +135,10 @@ JOB_CLOUD_FACTOR = 2.0
 
 
 def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
-    from service.demo_scene import write_colmap_scene
-    from service.runner import run_job
-    from service.spec import spec_from_dict
-    from storage.store import JobStore
+    from patchflow.service.demo_scene import write_colmap_scene
+    from patchflow.service.runner import run_job
+    from patchflow.service.spec import spec_from_dict
+    from patchflow.storage.store import JobStore
 
     scene = make_scene("demo", num_views=6, height=96, width=128, seed=0)
     write_colmap_scene(scene, tmp_path / "scene")
@@ -162,7 +162,7 @@ def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
     assert meta["fused_points"] == store.fused_count() and "voxel_size_m" in meta
     v, f = read_mesh(mesh_path)
     err = ray_error(scene, sample_mesh(v, f, 20000, seed=0))
-    from service.mesh_step import read_fused_cloud
+    from patchflow.service.mesh_step import read_fused_cloud
 
     cloud_err = ray_error(scene, read_fused_cloud(store)[0])
     assert np.median(err) < min(JOB_MEDIAN_TOL, JOB_CLOUD_FACTOR * np.median(cloud_err)), (

@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.camera import nearest_network_scale, scaled_size
-from pipeline.networks import (
+from patchflow.pipeline.camera import nearest_network_scale, scaled_size
+from patchflow.pipeline.networks import (
     FEATURE_CHANNELS,
     NETWORK_SCALES,
     WEIGHTS_DIR,

@@ -11,8 +11,8 @@ import pytest
 import torch
 import torch.nn as nn
 
-from pipeline.options import PatchMatchOptions
-from pipeline.patchmatch import (
+from patchflow.pipeline.options import PatchMatchOptions
+from patchflow.pipeline.patchmatch import (
     NUM_CANDIDATES,
     build_context,
     init_planes,
@@ -22,7 +22,7 @@ from pipeline.patchmatch import (
     reconstruct_views,
     run_stage,
 )
-from pipeline.types import SceneMeta, StageMaps, StageProblem
+from patchflow.pipeline.types import SceneMeta, StageMaps, StageProblem
 
 
 def _rodrigues(r):
@@ -195,7 +195,7 @@ def test_reconstruct_views_geometric_consistency(device):
     pb = _problem(sc, stage=1, prev_ref=gt[0], prev_sources=gt[1:], device=device)
     ctx = build_context(opts, pb)
     assert ctx.use_geometric
-    from pipeline.patchmatch import geometric_errors
+    from patchflow.pipeline.patchmatch import geometric_errors
 
     e_true = geometric_errors(ctx, gt[0].depth[None].to(device))
     e_off = geometric_errors(ctx, 1.3 * gt[0].depth[None].to(device))

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.networks import PatchflowModel
-from pipeline.pretrain import (
+from patchflow.pipeline.networks import PatchflowModel
+from patchflow.pipeline.pretrain import (
     PretrainOptions,
     from_train_sample,
     pixel_support_correlation,
@@ -18,8 +18,8 @@ from pipeline.pretrain import (
     pretrain_step,
     random_crop,
 )
-from pipeline.train import SyntheticTrainingData, TrainOptions, make_optimizer, sampled_support_correlation
-from service.datasets import EVAL_FRAMES, RgbdSequenceSet, frame_exclusion
+from patchflow.pipeline.train import SyntheticTrainingData, TrainOptions, make_optimizer, sampled_support_correlation
+from patchflow.service.datasets import EVAL_FRAMES, RgbdSequenceSet, frame_exclusion
 from tests.conftest import require_scene
 
 
@@ -173,7 +173,7 @@ def test_source_gradients_option_only_changes_the_backward_pass():
 
 
 def test_train_command_pretrains_resumes_then_reinforces(tmp_path):
-    from service.cli import main
+    from patchflow.service.cli import main
 
     out = tmp_path / "run"
     common = ["train", "--out", str(out), "--crop", "32x48", "--height", "32", "--width", "48",

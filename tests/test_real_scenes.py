@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.types import StageMaps
-from service.importer import import_scene
-from service.spec import spec_hash
-from storage.store import JobStore
+from patchflow.pipeline.types import StageMaps
+from patchflow.service.importer import import_scene
+from patchflow.service.spec import spec_hash
+from patchflow.storage.store import JobStore
 from tests.benchmark_modules import load_benchmark
 from tests.scene_builders import colmap_spec, make_colmap_scene, synthetic_rig
 

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import yaml
 
-from service.errors import PatchflowInputError
-from service.scenes.remote import MANIFEST, mirror_scene
-from service.spec import spec_from_dict
-from storage.store import JobStore
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.scenes.remote import MANIFEST, mirror_scene
+from patchflow.service.spec import spec_from_dict
+from patchflow.storage.store import JobStore
 from tests.conftest import S3_BUCKET as BUCKET, require_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -26,7 +26,7 @@ TEMPLE = "middlebury_temple_sparse"
 
 
 def _read_scene(spec):
-    from service.scenes import read_scene  # noqa: PLC0415 - after the fixture set the AWS variables
+    from patchflow.service.scenes import read_scene  # noqa: PLC0415 - after the fixture set the AWS variables
 
     return read_scene(spec)
 
@@ -120,7 +120,7 @@ def test_job_with_its_scene_on_s3_runs(temple_on_s3, tmp_path):
     job = tmp_path / "job.yaml"
     job.write_text(yaml.safe_dump(doc))
     exe = REPO / ".venv" / "bin" / "patchflow"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "patchflow"]
     proc = subprocess.run(cmd + ["run", str(job), "--preset", "fast", "--no-progress"], cwd=REPO,
                           env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
                           timeout=900)

@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.synthetic import make_scene
-from service.demo_scene import write_colmap_scene, write_depth_png_mm
+from patchflow.pipeline.synthetic import make_scene
+from patchflow.service.demo_scene import write_colmap_scene, write_depth_png_mm
 from tests.benchmark_modules import load_benchmark
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from service.runner import RunResult, run_job
-from storage.store import JobStore
+from patchflow.service.runner import RunResult, run_job
+from patchflow.storage.store import JobStore
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 
 DONE_KEYS = ["state", "name", "run_id", "store", "ply", "mesh", "num_views", "ref_views", "timings",

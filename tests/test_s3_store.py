@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.types import SceneMeta, StageMaps
-from storage.store import JobStore, StoreError, StoreMismatchError, inspect_store
+from patchflow.pipeline.types import SceneMeta, StageMaps
+from patchflow.storage.store import JobStore, StoreError, StoreMismatchError, inspect_store
 
 from tests.conftest import S3_BUCKET as BUCKET
 

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.camera import scale_intrinsics
-from service.errors import PatchflowInputError
-from service.scenes import load_working_image, read_scene
+from patchflow.pipeline.camera import scale_intrinsics
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.scenes import load_working_image, read_scene
 from tests.conftest import require_scene
 from tests.scene_builders import check_meta, colmap_spec, make_colmap_scene, real_spec, synthetic_rig, texture
 

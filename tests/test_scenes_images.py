@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.errors import PatchflowInputError
-from service.scenes import load_working_image, probe_image, read_image_rgb, read_scene, working_size
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.scenes import load_working_image, probe_image, read_image_rgb, read_scene, working_size
 from tests.scene_builders import colmap_spec, make_colmap_scene, texture
 
 

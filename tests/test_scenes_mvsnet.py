@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.errors import PatchflowInputError
-from service.scenes import read_mvsnet_cam, read_scene
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.scenes import read_mvsnet_cam, read_scene
 from tests.conftest import require_scene
 from tests.scene_builders import (
     _dtu_frame_folder,
@@ -55,7 +55,7 @@ def test_mvsnet_reader(tmp_path: Path):
 def test_mvsnet_frame_ids_partial_pairs_and_zero_sources(tmp_path: Path):
     """Frame-numbered views, a pair.txt listing a subset, a zero-source row: read (before,
     the first two were refused), the zero-source and unlisted views are sources only."""
-    from service.steps import needed_views
+    from patchflow.service.steps import needed_views
 
     root = make_frame_mvsnet_scene(tmp_path / "m")
     spec = mvsnet_spec(root, num_source_views=3)
@@ -86,7 +86,7 @@ def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
     """Before: a view with a zero-source pair.txt row that another view uses as a source got
     stage tasks (geometric consistency wants its maps), which crashed in Ray with
     'StageProblem needs at least one source view'."""
-    from service import dag, steps
+    from patchflow.service import dag, steps
 
     root = make_mvsnet_scene(tmp_path / "m", n=3)
     lines = (root / "pair.txt").read_text().splitlines()
@@ -98,9 +98,9 @@ def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
     need = steps.needed_views(meta, spec)
     assert all(2 not in views for views in need) and need[-1] == [0, 1]
 
-    from service.importer import import_scene
-    from service.spec import spec_hash
-    from storage.store import JobStore
+    from patchflow.service.importer import import_scene
+    from patchflow.service.spec import spec_hash
+    from patchflow.storage.store import JobStore
 
     store = JobStore.create(spec.output.store, spec.model_dump_json(), spec_hash(spec))
     meta = import_scene(spec, store)
@@ -121,12 +121,12 @@ def test_mvsnet_frame_ids_end_to_end(shared_data, tmp_path: Path):
     import subprocess
     import sys
 
-    from storage.store import JobStore
+    from patchflow.storage.store import JobStore
 
     scene = _dtu_frame_folder(shared_data, tmp_path / "dtu_frames")
     repo = Path(__file__).resolve().parents[1]
     exe = repo / ".venv" / "bin" / "patchflow"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "patchflow"]
     env = {**os.environ, "PYTHONPATH": str(repo)}
 
     def cli(*args, timeout=600):
@@ -201,7 +201,7 @@ def _dtu_depth_line_folder(shared_data, out: Path, fmt) -> tuple[Path, str, np.n
 
 
 def _dtu_spec(root: Path, images: str, **scene):
-    from service.spec import spec_from_dict
+    from patchflow.service.spec import spec_from_dict
 
     return spec_from_dict({"name": "t", "scene": {"type": "mvsnet", "path": str(root), "images_dir": images,
                                                   **scene}, "output": {"store": str(root / "o.zarr")}})
@@ -226,7 +226,7 @@ def test_depth_line_min_max_on_dtu_cams(shared_data, tmp_path: Path):
     got = read_scene(_dtu_spec(root, images, depth_line="interval")).meta.depth_ranges
     np.testing.assert_allclose(got, np.stack([want[:, 0], want[:, 0] + want[:, 1] * 191], axis=1), rtol=1e-9)
     # The job spec's depth_range replaces the lines: they are not read, nothing is refused.
-    from service.spec import spec_from_dict
+    from patchflow.service.spec import spec_from_dict
 
     spec = _dtu_spec(root, images)
     spec = spec_from_dict({**spec.model_dump(mode="json"), "depth_range": [400.0, 1000.0]})
@@ -241,7 +241,7 @@ def _cli(argv: list[str]) -> tuple[int, str, str]:
     import contextlib
     import io
 
-    from service import cli
+    from patchflow.service import cli
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -282,7 +282,7 @@ def test_depth_line_beyond_parallax(tmp_path: Path):
     """A 'min interval' line whose interval is below the minimum but whose implied max lies
     beyond any parallax between the cameras is refused under auto (no 'min max' reading is
     offered: it would be empty); `parallax_limits` of a known rig; explicit interval obeyed."""
-    from service.scenes.mvsnet import parallax_limits
+    from patchflow.service.scenes.mvsnet import parallax_limits
 
     root = make_mvsnet_scene(tmp_path / "m", n=3)  # centres x = -0.5, 0, 0.5; f = 28.8 px
     meta = read_scene(mvsnet_spec(root)).meta
@@ -304,7 +304,7 @@ def test_depth_line_beyond_parallax(tmp_path: Path):
 def test_depth_line_keeps_store_hashes():
     """Stores made before scene.depth_line existed keep resuming: auto and interval (what every
     older spec meant) hash as before; max, which changes the ranges, hashes differently."""
-    from service.spec import spec_from_dict, spec_hash
+    from patchflow.service.spec import spec_from_dict, spec_hash
 
     def h(**scene):
         return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "mvsnet", "path": "/data/scene", **scene},

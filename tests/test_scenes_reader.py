@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.errors import PatchflowInputError
-from service.scenes import load_working_image, read_scene, working_size
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.scenes import load_working_image, read_scene, working_size
 from tests.conftest import require_scene
 from tests.scene_builders import REAL, check_meta, real_spec
 

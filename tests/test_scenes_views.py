@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.camera import camera_center
-from service.errors import PatchflowInputError
-from service.scenes import covisible_sources, geometric_scores, read_colmap, read_scene
+from patchflow.pipeline.camera import camera_center
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.scenes import covisible_sources, geometric_scores, read_colmap, read_scene
 from tests.conftest import require_scene
 from tests.scene_builders import colmap_spec, make_colmap_scene, real_spec
 
@@ -142,7 +142,7 @@ def test_covisible_sources_on_a_real_model(shared_data):
 
 def test_options_defaults_are_the_reader_rules(tmp_path: Path):
     """Defaults give what read_scene gives; each option moves the result the way it says."""
-    from service.scenes import ViewSelectionOptions, clamp_depth_ranges, sparse_depth_ranges
+    from patchflow.service.scenes import ViewSelectionOptions, clamp_depth_ranges, sparse_depth_ranges
 
     opts = ViewSelectionOptions()
     assert opts.min_triangulation_angle_deg == 1.0 and opts.triangulation_angle_percentile == 75.0
@@ -211,7 +211,7 @@ def _angle(step: float, frames: int) -> float:
 def test_sequence_takes_temporal_neighbours_on_a_video():
     """Few sparse points (noise tracks spread over random views): covisibility picks views far
     away in time; the sequence rule picks frames near in time that pass the baseline check."""
-    from service.scenes import ViewSelectionOptions, select_source_views
+    from patchflow.service.scenes import ViewSelectionOptions, select_source_views
 
     rng = np.random.default_rng(3)
     n, step, S = 40, 0.2, 4  # 2.3 degrees per frame at depth 5
@@ -244,7 +244,7 @@ def test_sequence_takes_temporal_neighbours_on_a_video():
 def test_sequence_rejects_tiny_baselines():
     """A slow camera (0.57 degrees per frame): the nearest frame is never a source, every
     source's angle is at least min_triangulation_angle_deg."""
-    from service.scenes import ViewSelectionOptions, select_source_views
+    from patchflow.service.scenes import ViewSelectionOptions, select_source_views
 
     rng = np.random.default_rng(5)
     n, step = 60, 0.05
@@ -271,7 +271,7 @@ def test_sequence_rejects_tiny_baselines():
 def test_sequence_uses_covisibility_where_points_are_dense():
     """Dense, well spread points: the sequence rule keeps exactly the covisibility choice;
     the same number of points clustered in one patch of the image counts as sparse."""
-    from service.scenes import covisible_sources, select_source_views
+    from patchflow.service.scenes import covisible_sources, select_source_views
 
     rng = np.random.default_rng(7)
     n, step, S = 30, 0.3, 4
@@ -302,13 +302,13 @@ def test_sequence_uses_covisibility_where_points_are_dense():
 def test_capture_order_and_spec_option(tmp_path: Path):
     """Frame numbers from names; `scene.view_selection: sequence` on unnumbered names is an
     error naming the field; 'covisibility' gives today's pairs."""
-    from service.scenes import capture_order
+    from patchflow.service.scenes import capture_order
 
     np.testing.assert_array_equal(capture_order(["00012.png", "frame_3.jpg", "templeSR0001.png"]), [12, 3, 1])
     assert capture_order(["a.png", "b1.png"]) is None
     assert capture_order(["x1.png", "y1.png"]) is None  # repeated frame number: not a sequence
-    from service.scenes import select_source_views
-    from service.spec import spec_from_dict
+    from patchflow.service.scenes import select_source_views
+    from patchflow.service.spec import spec_from_dict
 
     root = make_colmap_scene(tmp_path / "s", n=5)
     d = colmap_spec(root, num_source_views=2).model_dump(mode="json")
@@ -374,8 +374,8 @@ def test_default_selection_on_a_video_takes_temporal_neighbours(tmp_path: Path):
     gaps. Covisibility (what every COLMAP scene got before `scene.view_selection`) picks
     sources far away in time; the default ('auto': sequence for frame-numbered names) picks
     frames within the temporal window that pass the baseline check."""
-    from service.scenes import ViewSelectionOptions
-    from service.spec import spec_from_dict
+    from patchflow.service.scenes import ViewSelectionOptions
+    from patchflow.service.spec import spec_from_dict
 
     n, step = 40, 0.2  # 2.3 degrees per frame at depth 5
     _write_video_model(tmp_path / "v", n, step, np.random.default_rng(11))
@@ -399,7 +399,7 @@ def test_sequence_fills_a_wide_baseline_window_from_covisibility():
     """A fast camera (21.8 degrees per frame) with a 25-degree cap: only the next frame on each
     side passes the baseline check. They come first; the other slots take covisible views, so
     no view gets fewer sources than covisibility gives it."""
-    from service.scenes import ViewSelectionOptions, covisible_sources, select_source_views
+    from patchflow.service.scenes import ViewSelectionOptions, covisible_sources, select_source_views
 
     rng = np.random.default_rng(13)
     n, step, S = 12, 2.0, 4
@@ -423,7 +423,7 @@ def test_view_selection_store_hashes():
     """Stores made before scene.view_selection existed (covisibility for every COLMAP scene)
     keep their hash under `covisibility`; auto and sequence, which can choose other sources,
     hash differently so such a store is not resumed with other sources."""
-    from service.spec import spec_from_dict, spec_hash
+    from patchflow.service.spec import spec_from_dict, spec_hash
 
     def h(**scene):
         return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "colmap", "path": "/data/scene", **scene},

@@ -22,11 +22,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from pipeline import kernels, scoring
-from pipeline.checks import check_shape
-from pipeline.geometry import NCC_INVALID, reprojection_error
-from pipeline.options import PatchMatchOptions
-from pipeline.scorers import (
+from patchflow.pipeline import kernels, scoring
+from patchflow.pipeline.checks import check_shape
+from patchflow.pipeline.geometry import NCC_INVALID, reprojection_error
+from patchflow.pipeline.options import PatchMatchOptions
+from patchflow.pipeline.scorers import (
     PhotometricInputs,
     Planes,
     SourceDepths,
@@ -319,7 +319,7 @@ def test_compact_correlation_at_borders_and_masked_supports(impl, device, case, 
     border pixels (wide dilation on a small image: drawn supports outside the reference image;
     wide baseline: samples leaving the sources) and next to masked reference pixels
     (`masking.masked_support`: drawn slots of weight 0, one pixel with only its centre)."""
-    from pipeline.masking import masked_support
+    from patchflow.pipeline.masking import masked_support
 
     k, radius, dilation = case
     p = make_problem(33, S=3, N=3, C=8, G=4, H=15, W=17, baseline=0.9, rot=0.2, dtype=dtype)
@@ -530,7 +530,7 @@ def test_bad_shapes_are_refused_by_name(impl, device):
 
 def _reprojection_problem(seed: int, device, dtype=torch.float64, S: int = 3, N: int = 4, H: int = 12,
                           W: int = 16, map_hw=(7, 9), invalid_value=3.0, mode="nearest"):
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
 
     """(SourceDepths, Planes, plain reprojection_error in `dtype` on cpu) of a random problem
     (drawn in float64, then cast)."""
@@ -587,7 +587,7 @@ def test_reprojection_missing_and_odd_sized_maps(impl, device):
     impl = _reprojection_impl(impl, device)
     maps, planes, want = _reprojection_problem(8, device)
     small = torch.nn.functional.interpolate(maps.maps[2][None, None], size=(5, 6), mode="nearest")[0, 0]
-    from pipeline.camera import scale_intrinsics
+    from patchflow.pipeline.camera import scale_intrinsics
 
     K2 = torch.as_tensor(scale_intrinsics(maps.K_maps[2].cpu().numpy(), 6 / 9, 5 / 7), dtype=small.dtype).to(device)
     variants = [
@@ -639,21 +639,21 @@ def test_make_scorer_choice_and_reason(device):
 def test_auto_fallback_warns_once_and_on_raises(monkeypatch, caplog):
     """With the CPU extension disabled the way a user disables it (PATCHFLOW_NO_CPU_EXTENSION),
     'auto' logs a WARNING naming the reason and scores with the plain path; 'on' refuses."""
-    from pipeline import scorers
-    from pipeline.kernels import cpu
+    from patchflow.pipeline import scorers
+    from patchflow.pipeline.kernels import cpu
 
     monkeypatch.setenv("PATCHFLOW_NO_CPU_EXTENSION", "1")
     monkeypatch.setattr(cpu, "_ext", None)  # forget this process's loaded extension ...
     monkeypatch.setattr(cpu, "_error", None)  # ... and any earlier failure (restored afterwards)
     monkeypatch.setattr(scorers, "_warned", set())
     inputs, planes, support = _tiny_inputs("cpu")
-    with caplog.at_level(logging.DEBUG, logger="pipeline.scorers"):
+    with caplog.at_level(logging.DEBUG, logger="patchflow.pipeline.scorers"):
         s = make_scorer(PatchMatchOptions(fused_kernel="auto"), "cpu", False, inputs)
         again = make_scorer(PatchMatchOptions(fused_kernel="auto"), "cpu", False, inputs)
-    warnings = [r for r in caplog.records if r.name == "pipeline.scorers" and r.levelno == logging.WARNING]
+    warnings = [r for r in caplog.records if r.name == "patchflow.pipeline.scorers" and r.levelno == logging.WARNING]
     assert len(warnings) == 1, [r.getMessage() for r in warnings]
     assert "PATCHFLOW_NO_CPU_EXTENSION" in warnings[0].getMessage() and "plain" in warnings[0].getMessage()
-    debug = [r.getMessage() for r in caplog.records if r.name == "pipeline.scorers" and r.levelno == logging.DEBUG]
+    debug = [r.getMessage() for r in caplog.records if r.name == "patchflow.pipeline.scorers" and r.levelno == logging.DEBUG]
     assert len(debug) == 2 and all("ncc scorer on cpu: plain" in m for m in debug)
     assert s.implementation == again.implementation == "plain" and "PATCHFLOW_NO_CPU_EXTENSION" in s.reason
     g = inputs.geometry

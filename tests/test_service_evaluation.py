@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.errors import PatchflowInputError
-from service.evaluation import depth_dirs, eval_cloud, eval_depth, parse_thresholds, read_depth
-from storage.export import write_colmap_bin, write_pfm
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.evaluation import depth_dirs, eval_cloud, eval_depth, parse_thresholds, read_depth
+from patchflow.storage.export import write_colmap_bin, write_pfm
 
 
 def test_eval_depth_matches_stems_across_formats(tmp_path):

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.errors import PatchflowInputError
-from service.export import export_store, parse_formats
-from storage.export import read_colmap_bin
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.export import export_store, parse_formats
+from patchflow.storage.export import read_colmap_bin
 from tests.test_export import job_store  # noqa: F401 - the real-store fixture
 
 
 def test_export_store_writes_a_colmap_workspace(job_store, tmp_path):  # noqa: F811
-    from service.fusion_step import fusion_step
+    from patchflow.service.fusion_step import fusion_step
 
     spec, store, sc = job_store
     fusion_step(spec, store, list(range(sc.num_views)), 0)

@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
-from pipeline.networks import model_from_file
-from service.errors import PatchflowInputError
-from service.training import TrainConfig, int_list, start_supervised, supervised_loop, train
+from patchflow.pipeline.networks import model_from_file
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.training import TrainConfig, int_list, start_supervised, supervised_loop, train
 
 TINY = dict(height=32, width=48, iterations=(1, 1, 1), train_seeds="0-1", val_seeds="50", val_samples=1,
             checkpoint_every=1)
@@ -59,8 +59,8 @@ def test_pretraining_only_and_the_shared_supervised_loop(tmp_path):
     run = start_supervised(out / "pretrain_checkpoint.pt", lambda: pytest.fail("not resumed"),
                            restart=False, extra={})
     assert run.resumed and run.step == 2
-    from service.datasets import SyntheticPretrainSource
-    from pipeline.pretrain import random_crop
+    from patchflow.service.datasets import SyntheticPretrainSource
+    from patchflow.pipeline.pretrain import random_crop
     import numpy as np
 
     src = SyntheticPretrainSource([0], 32, 48, 2)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.options import FusionOptions, PatchMatchOptions
-from service.errors import PatchflowInputError
-from service.spec import (
+from patchflow.pipeline.options import FusionOptions, PatchMatchOptions
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.spec import (
     PRESETS,
     ColmapSource,
     JobSpec,
@@ -258,10 +258,10 @@ def test_presets_run_on_a_reduced_scene(name: str, tmp_path: Path):
     """
     import torch
 
-    from pipeline import networks
-    from pipeline.camera import scaled_size
-    from pipeline.patchmatch import reconstruct_views
-    from service.scenes import load_working_image, read_scene
+    from patchflow.pipeline import networks
+    from patchflow.pipeline.camera import scaled_size
+    from patchflow.pipeline.patchmatch import reconstruct_views
+    from patchflow.service.scenes import load_working_image, read_scene
     from tests.scene_builders import colmap_spec, make_colmap_scene
 
     root = make_colmap_scene(tmp_path / "s", n=3, h=24, w=32)
@@ -315,8 +315,8 @@ def test_preset_keeps_fields_the_spec_sets(tmp_path: Path):
 
 def test_check_learned_scorer_needs_weights(tmp_path: Path, monkeypatch, capsys):
     """`patchflow spec --check` with scorer 'learned' checks the weights file exists (no model load)."""
-    from pipeline import networks
-    from service import cli
+    from patchflow.pipeline import networks
+    from patchflow.service import cli
 
     f = tmp_path / "job.yaml"
     f.write_text(yaml.safe_dump(_d(patchmatch={"scorer": "learned"})))
@@ -339,7 +339,7 @@ def test_check_learned_scorer_needs_weights(tmp_path: Path, monkeypatch, capsys)
 
 def test_store_mismatch_names_the_differing_fields(tmp_path: Path):
     """A store made for one spec refuses another and names the job fields that differ."""
-    from storage.store import JobStore, StoreMismatchError
+    from patchflow.storage.store import JobStore, StoreMismatchError
 
     a = spec_from_dict(_d())
     b = spec_from_dict(_d(max_image_size_px=800, patchmatch={"seed": 3}))
@@ -363,9 +363,9 @@ def test_export_makes_only_requested_folders_and_robust_previews(job_store, tmp_
     2nd-98th percentile unless a range is given."""
     import cv2
 
-    from service.export import export_store
-    from service.fusion_step import fusion_step
-    from storage import export as ex
+    from patchflow.service.export import export_store
+    from patchflow.service.fusion_step import fusion_step
+    from patchflow.storage import export as ex
 
     spec, store, sc = job_store
     fusion_step(spec, store, list(range(sc.num_views)), 0)
@@ -400,7 +400,7 @@ def _cli(argv):
     import contextlib
     import io
 
-    from service import cli
+    from patchflow.service import cli
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -470,7 +470,7 @@ def test_preset_warns_when_the_file_overrides_it(tmp_path: Path):
     same.write_text(yaml.safe_dump(_d(num_source_views=4)))
     code, _, err = _cli(["spec", "--check", str(same), "--preset", "fast", "--no-scene"])
     assert code == 0 and "warning" not in err
-    from service.spec import preset_overrides
+    from patchflow.service.spec import preset_overrides
 
     lost, total = preset_overrides(load_spec(full), "paper")
     assert total == 18 and "patchmatch.scorer" in lost and "max_image_size_px" in lost
@@ -479,7 +479,7 @@ def test_preset_warns_when_the_file_overrides_it(tmp_path: Path):
 def test_help_example_writes_a_template_that_the_preset_can_fill():
     """`patchflow --help` shows `spec ... > job.yaml` before `run job.yaml --preset fast`
     (tests/test_scenes_mvsnet.py::test_mvsnet_frame_ids_end_to_end runs exactly that)."""
-    from service.cli import EPILOG
+    from patchflow.service.cli import EPILOG
 
     lines = [ln.strip() for ln in EPILOG.splitlines()]
     spec_line = next(i for i, ln in enumerate(lines) if ln.startswith("patchflow spec ") and "> job.yaml" in ln)

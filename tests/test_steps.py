@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.camera import scaled_size
-from pipeline.networks import NETWORK_SCALES
-from pipeline.patchmatch import make_view_tensors, reconstruct_views, run_stage, stage_seed
-from pipeline.types import StageProblem
-from service import steps
-from service.spec import JobSpec, spec_from_dict
-from storage.store import JobStore
+from patchflow.pipeline.camera import scaled_size
+from patchflow.pipeline.networks import NETWORK_SCALES
+from patchflow.pipeline.patchmatch import make_view_tensors, reconstruct_views, run_stage, stage_seed
+from patchflow.pipeline.types import StageProblem
+from patchflow.service import steps
+from patchflow.service.spec import JobSpec, spec_from_dict
+from patchflow.storage.store import JobStore
 from tests.conftest import require_scene
 
 REFS = ["templeSR0004.png", "templeSR0010.png"]

@@ -16,8 +16,8 @@ import torch
 import zarr
 from zarr.storage import LocalStore
 
-from pipeline.types import SceneMeta, StageMaps
-from storage.store import (
+from patchflow.pipeline.types import SceneMeta, StageMaps
+from patchflow.storage.store import (
     JobStore,
     StoreError,
     StoreMismatchError,
@@ -332,7 +332,7 @@ def test_chunking_stays_bounded(tmp_path):
 WRITER = textwrap.dedent(
     """
     import pickle, sys, numpy as np, torch
-    from pipeline.types import StageMaps
+    from patchflow.pipeline.types import StageMaps
     store = pickle.loads(bytes.fromhex(sys.argv[1]))
     for v in [int(x) for x in sys.argv[2].split(",")]:
         val = float(v + 1)
@@ -412,7 +412,7 @@ def test_inspect_report_and_command(store, capsys):
     assert "sub/img_001.png" in text and "0.5..4.25" in text
     assert "... 2 more views" in inspect_store(store.path, max_views=2)
 
-    from service.commands import inspect as cmd
+    from patchflow.service.commands import inspect as cmd
 
     parser = argparse.ArgumentParser()
     cmd.configure(parser)

@@ -5,8 +5,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from pipeline.camera import look_at
-from pipeline.synthetic import (
+from patchflow.pipeline.camera import look_at
+from patchflow.pipeline.synthetic import (
     KINDS,
     Primitive,
     cast_depth,
@@ -15,7 +15,7 @@ from pipeline.synthetic import (
     sample_surface,
     view_pairs,
 )
-from service.demo_scene import (
+from patchflow.service.demo_scene import (
     rotmat_to_qvec,
     write_colmap_scene,
     write_demo_job,
@@ -267,7 +267,7 @@ def test_mvsnet_layout(demo, tmp_path):
 
 
 def test_demo_job_loads_as_spec(tmp_path):
-    from service.spec import load_spec
+    from patchflow.service.spec import load_spec
 
     path = write_demo_job(tmp_path / "demo", preset="fast", num_views=3, height=H, width=W)
     spec = load_spec(path)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.losses import (
+from patchflow.pipeline.losses import (
     candidate_cross_entropy,
     coplanarity_loss,
     coplanarity_targets,
@@ -18,10 +18,10 @@ from pipeline.losses import (
     plane_likelihood,
     reinforce_loss,
 )
-from pipeline.networks import PatchflowModel, model_from_file
-from pipeline.scoring import support_correlation, support_offsets
-from pipeline.synthetic import make_scene
-from pipeline.train import (
+from patchflow.pipeline.networks import PatchflowModel, model_from_file
+from patchflow.pipeline.scoring import support_correlation, support_offsets
+from patchflow.pipeline.synthetic import make_scene
+from patchflow.pipeline.train import (
     SyntheticTrainingData,
     TrainOptions,
     checkpoint_state,
@@ -35,7 +35,7 @@ from pipeline.train import (
     step_generator,
     train_step,
 )
-from service.errors import PatchflowInputError
+from patchflow.service.errors import PatchflowInputError
 
 TINY = dict(height=32, width=48, iterations=(2, 1, 1), num_sources=3, checkpointing=False)
 
@@ -221,7 +221,7 @@ def test_checkpoint_resume_gives_identical_next_steps(tiny_data, tmp_path):
 
 
 def test_train_command_resumes_and_writes_weights(tmp_path):
-    from service.cli import main
+    from patchflow.service.cli import main
 
     out = tmp_path / "run"
     common = ["train", "--out", str(out), "--height", "32", "--width", "48", "--iterations", "1,1,1",
@@ -257,8 +257,8 @@ def _write_blendedmvs(scene_root, out):
 
 
 def test_mvsnet_training_set(tmp_path):
-    from service.datasets import MvsnetTrainingSet
-    from service.demo_scene import write_mvsnet_scene
+    from patchflow.service.datasets import MvsnetTrainingSet
+    from patchflow.service.demo_scene import write_mvsnet_scene
 
     sc = make_scene("training", num_views=5, height=48, width=64, seed=3, num_surface_points=10,
                     num_sparse_points=300)

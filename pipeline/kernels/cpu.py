@@ -23,8 +23,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from pipeline.checks import check_shape, check_support_args
-from pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
+from patchflow.pipeline.checks import check_shape, check_support_args
+from patchflow.pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
 
 log = logging.getLogger(__name__)
 

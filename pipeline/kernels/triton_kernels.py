@@ -15,9 +15,9 @@ import os
 import torch
 from torch import Tensor
 
-from pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
+from patchflow.pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN_WEIGHT_FRACTION
 
-from pipeline.checks import check_support_args
+from patchflow.pipeline.checks import check_support_args
 
 from .cpu import _check_no_grad, check_groups, check_images, source_geometry
 

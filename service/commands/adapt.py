@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from service.errors import PatchflowInputError
+from patchflow.service.errors import PatchflowInputError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -51,8 +51,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import torch
 
-    from service.adaptation import AdaptConfig, adapt
-    from service.spec import load_spec
+    from patchflow.service.adaptation import AdaptConfig, adapt
+    from patchflow.service.spec import load_spec
 
     if not args.minutes > 0:
         raise PatchflowInputError("must be > 0", field="--minutes")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import argparse
 
-from service.commands.submit import add_address
+from patchflow.service.commands.submit import add_address
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -15,7 +15,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.cluster import job_call, jobs_client
+    from patchflow.service.cluster import job_call, jobs_client
 
     client = jobs_client(args.address)
     stopped = job_call(client.stop_job, args.job_id, what="stop the job")

@@ -24,7 +24,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _size(text: str) -> tuple[int, int]:
-    from service.errors import PatchflowInputError
+    from patchflow.service.errors import PatchflowInputError
 
     try:
         w, h = (int(x) for x in text.lower().split("x"))
@@ -38,11 +38,11 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.commands.run import print_summary
-    from service.demo_scene import write_demo_job
-    from service.errors import PatchflowInputError
-    from service.runner import run_job
-    from service.spec import load_spec
+    from patchflow.service.commands.run import print_summary
+    from patchflow.service.demo_scene import write_demo_job
+    from patchflow.service.errors import PatchflowInputError
+    from patchflow.service.runner import run_job
+    from patchflow.service.spec import load_spec
 
     if not (3 <= args.views <= 64):
         raise PatchflowInputError(f"--views must be within 3..64, got {args.views}", field="--views")

@@ -23,8 +23,8 @@ import sys
 from pathlib import Path
 
 
-from service.errors import PatchflowInputError
-from service.evaluation import depth_dirs, eval_cloud, eval_depth
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.evaluation import depth_dirs, eval_cloud, eval_depth
 
 def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("point cloud")

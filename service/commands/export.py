@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import PatchflowInputError
-from service.export import FORMATS, export_store, parse_formats
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.export import FORMATS, export_store, parse_formats
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +44,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from storage.store import JobStore
+    from patchflow.storage.store import JobStore
 
     formats = parse_formats(args.formats)
     path = Path(args.store)
@@ -74,7 +74,7 @@ def main(args: argparse.Namespace) -> int:
     pts = f", {summary['points']} points" if "points" in summary else ""
     print(f"exported {summary.get('views', 0)} views (stage {summary['stage']}){pts} to {summary['out']} ({files})")
     if "points" in summary:
-        from service.fusion_step import cloud_warnings
+        from patchflow.service.fusion_step import cloud_warnings
 
         for w in cloud_warnings(store):
             print(f"warning: {w}", file=sys.stderr)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from storage.store import JobStore, inspect_store
+from patchflow.storage.store import JobStore, inspect_store
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -29,7 +29,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.fusion_step import cloud_warnings
+    from patchflow.service.fusion_step import cloud_warnings
 
     if args.json:
         store = JobStore.open(args.store, read_only=True)

@@ -5,7 +5,7 @@ import argparse
 import asyncio
 import sys
 
-from service.commands.submit import add_address
+from patchflow.service.commands.submit import add_address
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +27,7 @@ def _follow_sync(client, job_id: str) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.cluster import call, job_call, jobs_client
+    from patchflow.service.cluster import call, job_call, jobs_client
 
     client = jobs_client(args.address)
     if args.follow:

@@ -35,10 +35,10 @@ def main(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
-    from pipeline.meshing import MeshOptions
-    from service.errors import PatchflowInputError
-    from service.mesh_step import default_mesh_path, mesh_options_of, mesh_step
-    from storage.store import JobStore
+    from patchflow.pipeline.meshing import MeshOptions
+    from patchflow.service.errors import PatchflowInputError
+    from patchflow.service.mesh_step import default_mesh_path, mesh_options_of, mesh_step
+    from patchflow.storage.store import JobStore
 
     store = JobStore.open(args.store, read_only=True)
     base = mesh_options_of(store)

@@ -60,8 +60,8 @@ def _sigterm(signum, frame) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.runner import run_job
-    from service.spec import apply_preset, load_spec, preset_warning
+    from patchflow.service.runner import run_job
+    from patchflow.service.spec import apply_preset, load_spec, preset_warning
 
     spec = load_spec(args.spec)
     if args.preset:

@@ -21,8 +21,8 @@ import sys
 
 import yaml
 
-from service.errors import PatchflowInputError
-from service.spec import (
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.spec import (
     PRESETS,
     apply_preset,
     json_schema,
@@ -64,7 +64,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def learned_weights_path():
     """Path of the weights file that `pipeline.networks.load_pretrained` loads (not loaded here)."""
-    from pipeline import networks  # imports torch, builds no model
+    from patchflow.pipeline import networks  # imports torch, builds no model
 
     return networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS
 
@@ -112,7 +112,7 @@ def _check(args: argparse.Namespace) -> int:
         print(f"learned weights ok: {path}")
     if args.no_scene:
         return 0
-    from service.scenes import read_scene
+    from patchflow.service.scenes import read_scene
 
     scene = read_scene(spec)
     m = scene.meta

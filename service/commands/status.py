@@ -8,7 +8,7 @@ import argparse
 import json
 import time
 
-from service.commands.submit import STATUS_EXIT_HELP, TERMINAL, add_address, exit_code, status_str
+from patchflow.service.commands.submit import STATUS_EXIT_HELP, TERMINAL, add_address, exit_code, status_str
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -20,7 +20,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.cluster import job_call, jobs_client
+    from patchflow.service.cluster import job_call, jobs_client
 
     client = jobs_client(args.address)
     info = job_call(client.get_job_info, args.job_id, what="read the job's status")

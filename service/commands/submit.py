@@ -3,7 +3,7 @@
 The spec (with --preset applied and its paths made absolute) travels with the submission
 (Ray's runtime_env working_dir). On the cluster the entrypoint runs `patchflow run job.json
 --address auto` with this interpreter: the absolute path of the Python running this command
-(`<python> -m service.cli`, so a virtualenv need not be activated on the node), else a
+(`<python> -m patchflow`, so a virtualenv need not be activated on the node), else a
 `patchflow` on the node's PATH. A node therefore needs patchflow installed at the same path as
 the submitting virtualenv (a shared filesystem or the same image), or on its PATH. The scene
 folder and output.store must be paths that every node sees (a shared filesystem mounted at the
@@ -57,8 +57,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--job-id", metavar="ID", help="submission id to use (default: Ray picks)")
     parser.add_argument("--entrypoint-command", default=None, metavar="CMD",
                         help="how the cluster starts patchflow (default: this interpreter, "
-                        f"'{sys.executable} -m service.cli', else 'patchflow' on the node's "
-                        "PATH; e.g. '/opt/venv/bin/python -m service.cli')")
+                        f"'{sys.executable} -m patchflow', else 'patchflow' on the node's "
+                        "PATH; e.g. '/opt/venv/bin/python -m patchflow')")
     parser.add_argument("--wait", action="store_true",
                         help="wait for the job to end, then print its logs; exit 0 only on success")
 
@@ -74,7 +74,7 @@ def exit_code(status: str) -> int:
 
 def entrypoint(args: str, command: str | None = None) -> str:
     """The shell command the cluster runs: `command args` when given; otherwise this
-    interpreter's absolute path with `-m service.cli` when that file exists on the node, else
+    interpreter's absolute path with `-m patchflow` when that file exists on the node, else
     `patchflow` from the node's PATH, else a one-line explanation and exit 127."""
     if command:
         return f"{command} {args}"
@@ -83,13 +83,13 @@ def entrypoint(args: str, command: str | None = None) -> str:
         f"patchflow: neither {os.path.abspath(sys.executable)} (the submitting interpreter) nor "
         "a 'patchflow' command exists on this node; install patchflow there at the same path "
         "or on the PATH of 'ray start', or pass --entrypoint-command to patchflow submit")
-    return (f"if [ -x {py} ]; then exec {py} -m service.cli {args}; "
+    return (f"if [ -x {py} ]; then exec {py} -m patchflow {args}; "
             f"elif command -v patchflow >/dev/null 2>&1; then exec patchflow {args}; "
             f"else echo {missing} >&2; exit 127; fi")
 
 
 def wait_for(client, job_id: str, poll_s: float = 1.0, timeout_s: float | None = None) -> str:
-    from service.cluster import job_call
+    from patchflow.service.cluster import job_call
 
     t0 = time.monotonic()
     while True:
@@ -102,8 +102,8 @@ def wait_for(client, job_id: str, poll_s: float = 1.0, timeout_s: float | None =
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.cluster import call, job_call, jobs_client
-    from service.spec import apply_preset, load_spec
+    from patchflow.service.cluster import call, job_call, jobs_client
+    from patchflow.service.spec import apply_preset, load_spec
 
     spec = load_spec(args.spec)
     if args.preset:

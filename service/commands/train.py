@@ -32,8 +32,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from service.errors import PatchflowInputError
-from service.training import TrainConfig
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.training import TrainConfig
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -117,7 +117,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 def main(args: argparse.Namespace) -> int:
     import torch
 
-    from service.training import compare_ncc, train
+    from patchflow.service.training import compare_ncc, train
 
     if args.threads:
         torch.set_num_threads(int(args.threads))

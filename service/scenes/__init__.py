@@ -16,19 +16,19 @@ Image-path confinement lives in `service/scene_paths.py` (no OpenCV, for the RES
 """
 from __future__ import annotations
 
-from service.scene_paths import IMAGE_EXTS, check_image_paths
-from service.scenes.colmap import read_colmap, read_points3d_bin, validate_colmap_text
-from service.scenes.images import (
+from patchflow.service.scene_paths import IMAGE_EXTS, check_image_paths
+from patchflow.service.scenes.colmap import read_colmap, read_points3d_bin, validate_colmap_text
+from patchflow.service.scenes.images import (
     load_working_image,
     probe_image,
     read_image_rgb,
     verify_image_decodes,
     working_size,
 )
-from service.scenes.mvsnet import read_mvsnet, read_mvsnet_cam, read_pair_file
-from service.scenes.reader import read_scene
-from service.scenes.types import LoadedScene, RawScene
-from service.scenes.views import (
+from patchflow.service.scenes.mvsnet import read_mvsnet, read_mvsnet_cam, read_pair_file
+from patchflow.service.scenes.reader import read_scene
+from patchflow.service.scenes.types import LoadedScene, RawScene
+from patchflow.service.scenes.views import (
     SelectionMode,
     ViewSelectionOptions,
     capture_order,

@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from service.scene_paths import _err
+from patchflow.service.scene_paths import _err
 
 if TYPE_CHECKING:
-    from service.scenes.types import LoadedScene
+    from patchflow.service.scenes.types import LoadedScene
 
 __all__ = [
     "load_working_image",

@@ -12,22 +12,22 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import scale_intrinsics
-from pipeline.types import SceneMeta
-from service.scene_paths import _err, _resolve_dir
-from service.scenes.colmap import read_colmap
-from service.scenes.images import working_size
-from service.scenes.mvsnet import read_mvsnet
-from service.scenes.remote import is_remote_scene, mirror_scene
-from service.scenes.types import LoadedScene, RawScene
-from service.scenes.views import (
+from patchflow.pipeline.camera import scale_intrinsics
+from patchflow.pipeline.types import SceneMeta
+from patchflow.service.scene_paths import _err, _resolve_dir
+from patchflow.service.scenes.colmap import read_colmap
+from patchflow.service.scenes.images import working_size
+from patchflow.service.scenes.mvsnet import read_mvsnet
+from patchflow.service.scenes.remote import is_remote_scene, mirror_scene
+from patchflow.service.scenes.types import LoadedScene, RawScene
+from patchflow.service.scenes.views import (
     ViewSelectionOptions,
     capture_order,
     clamp_depth_ranges,
     select_source_views,
     sparse_depth_ranges,
 )
-from service.spec import ColmapSource, JobSpec
+from patchflow.service.spec import ColmapSource, JobSpec
 
 log = logging.getLogger(__name__)
 

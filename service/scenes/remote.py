@@ -18,9 +18,9 @@ import json
 import os
 from pathlib import Path, PurePosixPath
 
-from service.errors import PatchflowInputError
-from service.spec import ColmapSource, JobSpec
-from storage.store import _fsspec_for, is_url
+from patchflow.service.errors import PatchflowInputError
+from patchflow.service.spec import ColmapSource, JobSpec
+from patchflow.storage.store import _fsspec_for, is_url
 
 __all__ = ["is_remote_scene", "mirror_scene", "scene_cache_root"]
 

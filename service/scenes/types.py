@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.types import SceneMeta
-from service.spec import ColmapSource, MvsnetSource
+from patchflow.pipeline.types import SceneMeta
+from patchflow.service.spec import ColmapSource, MvsnetSource
 
 __all__ = ["LoadedScene", "RawScene"]
 

@@ -14,8 +14,8 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from pipeline.camera import camera_center
-from pipeline.options import FrozenModel
+from patchflow.pipeline.camera import camera_center
+from patchflow.pipeline.options import FrozenModel
 
 __all__ = [
     "ViewSelectionOptions",
