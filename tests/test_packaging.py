@@ -105,8 +105,8 @@ def test_side_by_side_with_generic_names(wheel, tmp_path):
     purelib = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                              capture_output=True, text=True, check=True).stdout.strip()
     # dependencies (torch, ...) from this interpreter's path (its site-packages and what .pth
-    # files add there), after the venv's own; not the checkout
-    deps = [p for p in sys.path if p and Path(p).is_dir() and not Path(p).resolve().is_relative_to(REPO)]
+    # files add there), after the venv's own; not the checkout (its .venv, as in CI, is fine)
+    deps = [p for p in sys.path if p and Path(p).is_dir() and Path(p).resolve() != REPO]
     (Path(purelib) / "_patchflow_test_deps.pth").write_text("\n".join(deps) + "\n")
     _pip("--python", str(py), "install", "--no-deps", "-q", str(wheel), str(other), cwd=tmp_path)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
