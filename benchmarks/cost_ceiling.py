@@ -39,9 +39,10 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import depth_quality as dq  # noqa: E402
+from patchflow.pipeline.context import build_context, make_view_tensors  # noqa: E402
 from patchflow.pipeline.geometry import perturb_normals  # noqa: E402
 from patchflow.pipeline.options import PatchMatchOptions  # noqa: E402
-from patchflow.pipeline.patchmatch import build_context, make_view_tensors, photometric_scores, reconstruct_views, run_stage  # noqa: E402
+from patchflow.pipeline.patchmatch import photometric_scores, reconstruct_views, run_stage  # noqa: E402
 from patchflow.pipeline.scorers import Planes, Support  # noqa: E402
 from patchflow.pipeline.types import StageMaps, StageProblem  # noqa: E402
 

@@ -83,7 +83,8 @@ def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
     from depth_quality import depth_range
 
     from patchflow.pipeline.camera import nearest_network_scale
-    from patchflow.pipeline.patchmatch import make_view_tensors, run_stage
+    from patchflow.pipeline.context import make_view_tensors
+    from patchflow.pipeline.patchmatch import run_stage
     from patchflow.pipeline.types import StageProblem
 
     feats = {}

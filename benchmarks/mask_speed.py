@@ -28,7 +28,7 @@ DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "da
 
 def problem_for(images, Ks, Ts, ref, sources, depth_range, scale, masks):
     from patchflow.pipeline.masking import stage_mask
-    from patchflow.pipeline.patchmatch import make_view_tensors
+    from patchflow.pipeline.context import make_view_tensors
     from patchflow.pipeline.types import StageProblem
 
     views = {}

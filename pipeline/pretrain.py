@@ -7,7 +7,7 @@ ground-truth depth and normals) and needs no PatchMatch episode:
 - at each network scale a random subset of ground-truth pixels is drawn and, per pixel, the
   candidate set of one PatchMatch iteration is formed around a simulated mid-run state (the
   ground-truth plane perturbed, partly replaced by random planes): the current plane, the 12
-  propagated neighbour planes (`pipeline.patchmatch.PROPAGATION_OFFSETS`, re-intersected with
+  propagated neighbour planes (`pipeline.search_space.PROPAGATION_OFFSETS`, re-intersected with
   the pixel's ray), the perturbed and random planes, plus the ground-truth plane;
 - candidate classification: cross-entropy between softmax(-score) over those candidates and
   their ground-truth likelihoods (paper Sec. 3.2), the score being the engine's
@@ -54,7 +54,8 @@ from patchflow.pipeline.networks import (
     normalize_groups,
 )
 from patchflow.pipeline.options import FrozenModel
-from patchflow.pipeline.patchmatch import CANDIDATE_TEMPERATURE, PROPAGATION_OFFSETS
+from patchflow.pipeline.patchmatch import CANDIDATE_TEMPERATURE
+from patchflow.pipeline.search_space import PROPAGATION_OFFSETS
 from patchflow.pipeline.train import downsample_ground_truth as ground_truth_at
 
 
@@ -225,7 +226,7 @@ def pixel_support_correlation(
 
 def pixel_priors(X: Tensor, normal: Tensor, src_T_ref: Tensor) -> Tensor:
     """View-selection priors (S, P, 3) of points X (3, P) with normals (3, P) in the reference
-    frame, as `pipeline.patchmatch.geometric_priors`: triangulation angle, incidence angle,
+    frame, as `pipeline.view_selection.geometric_priors`: triangulation angle, incidence angle,
     log depth ratio."""
     R = src_T_ref[:, :3, :3].to(X.dtype)
     t = src_T_ref[:, :3, 3].to(X.dtype)

@@ -33,19 +33,16 @@ from patchflow.pipeline.losses import (
     plane_likelihood,
     reinforce_loss,
 )
+from patchflow.pipeline.candidates import propose_candidates
+from patchflow.pipeline.context import build_context
 from patchflow.pipeline.networks import NETWORK_SCALES, PatchflowModel
 from patchflow.pipeline.options import FrozenModel, PatchMatchOptions
-from patchflow.pipeline.patchmatch import (
-    CANDIDATE_TEMPERATURE,
-    build_context,
-    init_planes,
-    propose_candidates,
-    reconstruct_views,
-    select_views,
-)
+from patchflow.pipeline.patchmatch import CANDIDATE_TEMPERATURE, reconstruct_views
+from patchflow.pipeline.plane_init import init_planes
 from patchflow.pipeline.scoring import learned_score
 from patchflow.pipeline.synthetic import make_scene, view_pairs
 from patchflow.pipeline.types import SceneMeta, StageProblem, ViewTensors
+from patchflow.pipeline.view_selection import select_views
 
 
 class TrainOptions(FrozenModel):

@@ -24,7 +24,8 @@ import torch
 from patchflow.pipeline.masking import computed_pixels, run_stage_masked, stage_mask
 from patchflow.pipeline.camera import nearest_network_scale
 from patchflow.pipeline.networks import load_pretrained, model_from_file
-from patchflow.pipeline.patchmatch import make_view_tensors, stage_generator, stage_seed
+from patchflow.pipeline.context import make_view_tensors
+from patchflow.pipeline.patchmatch import stage_generator, stage_seed
 from patchflow.pipeline.types import StageMaps, StageProblem
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.importer import import_scene

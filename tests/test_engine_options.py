@@ -6,20 +6,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from patchflow.pipeline.candidates import checkerboard_index, propose_candidates
+from patchflow.pipeline.context import build_context
 from patchflow.pipeline.options import PatchMatchOptions
-from patchflow.pipeline.patchmatch import (
-    CHECKERBOARD_REGIONS,
-    ViewSelection,
-    build_context,
-    checkerboard_index,
-    init_planes,
-    joint_view_selection,
-    num_candidates,
-    propose_candidates,
-    run_stage,
-    upsample_planes,
-)
+from patchflow.pipeline.patchmatch import run_stage
+from patchflow.pipeline.plane_init import init_planes, upsample_planes
+from patchflow.pipeline.search_space import CHECKERBOARD_REGIONS, num_candidates
 from patchflow.pipeline.types import StageMaps
+from patchflow.pipeline.view_selection import ViewSelection, joint_view_selection
 
 from .test_patchmatch import _problem, _rel_err, planar_scene
 
@@ -213,7 +207,7 @@ def _coarse_plane_maps(sc, score, device):
 
 
 def test_planar_prior_fits_the_plane_of_confident_pixels(device):
-    from patchflow.pipeline.patchmatch import planar_prior, prior_penalty
+    from patchflow.pipeline.planar_prior import planar_prior, prior_penalty
 
     sc = planar_scene(h=72, w=96, seed=3)
 
@@ -251,7 +245,7 @@ def test_planar_prior_fits_the_plane_of_confident_pixels(device):
 def test_planar_prior_stage_recovers_the_plane(device):
     """A coarse pass right only at its confident pixels (garbage elsewhere): one iteration with
     the planar prior puts nearly every covered pixel on the plane, without it far fewer."""
-    from patchflow.pipeline.patchmatch import planar_prior
+    from patchflow.pipeline.planar_prior import planar_prior
 
     sc = planar_scene(h=72, w=96, seed=3)
     conf = lambda d: torch.where(  # noqa: E731

@@ -36,7 +36,6 @@ FORBIDDEN = {
 # go (issue 25); this list only keeps new ones out. Remove an entry once its circle is gone
 # (test_known_circles_are_exact fails until then).
 KNOWN_CIRCLES = {
-    frozenset({"patchflow.pipeline.masking", "patchflow.pipeline.patchmatch"}),
     frozenset({"patchflow.service.fusion_step", "patchflow.service.steps"}),
     frozenset({"patchflow.storage.lease", "patchflow.storage.store"}),
 }

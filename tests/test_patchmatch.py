@@ -11,17 +11,12 @@ import pytest
 import torch
 import torch.nn as nn
 
+from patchflow.pipeline.candidates import propose_candidates
+from patchflow.pipeline.context import build_context, make_view_tensors
 from patchflow.pipeline.options import PatchMatchOptions
-from patchflow.pipeline.patchmatch import (
-    NUM_CANDIDATES,
-    build_context,
-    init_planes,
-    make_view_tensors,
-    patchmatch_iteration,
-    propose_candidates,
-    reconstruct_views,
-    run_stage,
-)
+from patchflow.pipeline.patchmatch import patchmatch_iteration, reconstruct_views, run_stage
+from patchflow.pipeline.plane_init import init_planes
+from patchflow.pipeline.search_space import NUM_CANDIDATES
 from patchflow.pipeline.types import SceneMeta, StageMaps, StageProblem
 
 

@@ -319,7 +319,7 @@ def test_compact_correlation_at_borders_and_masked_supports(impl, device, case, 
     border pixels (wide dilation on a small image: drawn supports outside the reference image;
     wide baseline: samples leaving the sources) and next to masked reference pixels
     (`masking.masked_support`: drawn slots of weight 0, one pixel with only its centre)."""
-    from patchflow.pipeline.masking import masked_support
+    from patchflow.pipeline.source_masks import masked_support
 
     k, radius, dilation = case
     p = make_problem(33, S=3, N=3, C=8, G=4, H=15, W=17, baseline=0.9, rot=0.2, dtype=dtype)

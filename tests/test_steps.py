@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from patchflow.pipeline.camera import scaled_size
+from patchflow.pipeline.context import make_view_tensors
 from patchflow.pipeline.networks import NETWORK_SCALES
-from patchflow.pipeline.patchmatch import make_view_tensors, reconstruct_views, run_stage, stage_seed
+from patchflow.pipeline.patchmatch import reconstruct_views, run_stage, stage_seed
 from patchflow.pipeline.types import StageProblem
 from patchflow.service import steps
 from patchflow.service.spec import JobSpec, spec_from_dict
