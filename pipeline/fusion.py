@@ -376,54 +376,79 @@ def iter_fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: I
         for j, maps_j, cam_j in src_views:
             if len(d) == 0:
                 break
-            uj, vj, zj = cam_j.project(cam_j.to_cam(X_world))
-            hj, wj = cam_j.hw
-            ui = np.rint(uj)
-            vi = np.rint(vj)
-            inside = (zj > 0) & (ui >= 0) & (ui < wj) & (vi >= 0) & (vi < hj)
-            idx = np.nonzero(inside)[0]
-            if len(idx) == 0:
+            hit = _source_agreement(maps_j, cam_j, ref_cam, X_world, n_world, u, v, d, options, cos_max)
+            if hit is None:
                 continue
-            ui = ui[idx].astype(np.int64)
-            vi = vi[idx].astype(np.int64)
-            a0, a1, b0, b1 = int(vi.min()), int(vi.max()) + 1, int(ui.min()), int(ui.max()) + 1
-            Dj, Nj = maps_j.region(a0, a1, b0, b1)
-            dj = Dj[vi - a0, ui - b0].astype(np.float64)
-            has = dj > 0
-            idx, ui, vi, dj = idx[has], ui[has], vi[has], dj[has]
-            if len(idx) == 0:
-                continue
-            Xj_world = cam_j.to_world(cam_j.backproject(ui.astype(np.float64), vi.astype(np.float64), dj))
-            pu, pv, pz = ref_cam.project(ref_cam.to_cam(Xj_world))
-            reproj = np.hypot(pu - u[idx], pv - v[idx])
-            rel = np.abs(pz - d[idx]) / d[idx]
-            nj_world = cam_j.dir_to_world(Nj[:, vi - a0, ui - b0].astype(np.float64))
-            cos = np.einsum("km,km->m", nj_world, n_world[:, idx])
-            agree = (pz > 0) & (reproj < options.max_reprojection_px) & (rel < options.max_relative_depth) & (
-                cos > cos_max
-            )
-            if not agree.any():
-                continue
-            a = idx[agree]
+            a, X_agree, n_agree, u_agree, v_agree = hit
             count[a] += 1
-            pts_sum[:, a] += Xj_world[:, agree]
-            nrm_sum[:, a] += nj_world[:, agree]
+            pts_sum[:, a] += X_agree
+            nrm_sum[:, a] += n_agree
             if get_image is not None:
-                col_sum[:, a] += _image_colors(get_image, cam_j, j, ui[agree], vi[agree])
-        keep_pix = count >= options.min_consistent_views
-        if conf is not None and options.min_cost_confidence > 0:
-            keep_pix &= conf[vv, uu] >= options.min_cost_confidence
-        w = (count[keep_pix] + 1).astype(np.float64)
-        points = np.ascontiguousarray((pts_sum[:, keep_pix] / w).T, dtype=np.float32)
-        nrm = nrm_sum[:, keep_pix]
-        nrm = np.ascontiguousarray((nrm / np.maximum(np.sqrt(np.einsum("km,km->m", nrm, nrm)), 1e-12)).T,
-                                   dtype=np.float32)
-        colors = np.ascontiguousarray(np.clip(np.rint(col_sum[:, keep_pix] / w), 0, 255).T, dtype=np.uint8)
-        keep = np.zeros(D.shape, dtype=bool)
-        keep[vv[keep_pix], uu[keep_pix]] = True
-        consistent = np.zeros(D.shape, dtype=np.uint8)
-        consistent[vv, uu] = np.minimum(count, 255).astype(np.uint8)
-        yield FusedChunk(r0, r1, D, N, keep, points, nrm, colors, consistent, conf)
+                col_sum[:, a] += _image_colors(get_image, cam_j, j, u_agree, v_agree)
+        yield _fused_chunk(r0, r1, D, N, vv, uu, count, pts_sum, nrm_sum, col_sum, conf, options)
+
+
+def _source_agreement(maps_j: ViewMaps, cam_j: _Camera, ref_cam: _Camera, X_world: np.ndarray,
+                      n_world: np.ndarray, u: np.ndarray, v: np.ndarray, d: np.ndarray,
+                      options: FusionOptions, cos_max: float):
+    """Which of the M reference points X_world (3, M) (pixels u, v (M,), depths d (M,), normals
+    n_world (3, M), world frame) source view j confirms: its depth at the projected pixel,
+    back-projected and projected into the reference, lands within max_reprojection_px and
+    max_relative_depth, and its normal within max_normal_deg (cos_max). Returns None when it
+    confirms none, else (indices a (K,) into M, the source's points (3, K) and normals (3, K)
+    in the world frame, its pixels u, v (K,) int64)."""
+    uj, vj, zj = cam_j.project(cam_j.to_cam(X_world))
+    hj, wj = cam_j.hw
+    ui = np.rint(uj)
+    vi = np.rint(vj)
+    inside = (zj > 0) & (ui >= 0) & (ui < wj) & (vi >= 0) & (vi < hj)
+    idx = np.nonzero(inside)[0]
+    if len(idx) == 0:
+        return None
+    ui = ui[idx].astype(np.int64)
+    vi = vi[idx].astype(np.int64)
+    a0, a1, b0, b1 = int(vi.min()), int(vi.max()) + 1, int(ui.min()), int(ui.max()) + 1
+    Dj, Nj = maps_j.region(a0, a1, b0, b1)
+    dj = Dj[vi - a0, ui - b0].astype(np.float64)
+    has = dj > 0
+    idx, ui, vi, dj = idx[has], ui[has], vi[has], dj[has]
+    if len(idx) == 0:
+        return None
+    Xj_world = cam_j.to_world(cam_j.backproject(ui.astype(np.float64), vi.astype(np.float64), dj))
+    pu, pv, pz = ref_cam.project(ref_cam.to_cam(Xj_world))
+    reproj = np.hypot(pu - u[idx], pv - v[idx])
+    rel = np.abs(pz - d[idx]) / d[idx]
+    nj_world = cam_j.dir_to_world(Nj[:, vi - a0, ui - b0].astype(np.float64))
+    cos = np.einsum("km,km->m", nj_world, n_world[:, idx])
+    agree = (pz > 0) & (reproj < options.max_reprojection_px) & (rel < options.max_relative_depth) & (
+        cos > cos_max
+    )
+    if not agree.any():
+        return None
+    return idx[agree], Xj_world[:, agree], nj_world[:, agree], ui[agree], vi[agree]
+
+
+def _fused_chunk(r0: int, r1: int, D: np.ndarray, N: np.ndarray, vv: np.ndarray, uu: np.ndarray,
+                 count: np.ndarray, pts_sum: np.ndarray, nrm_sum: np.ndarray, col_sum: np.ndarray,
+                 conf: np.ndarray | None, options: FusionOptions) -> FusedChunk:
+    """The FusedChunk of rows r0:r1 from the per-pixel sums over the reference and its
+    confirming sources (pixels vv (within the chunk), uu; count of confirming sources): pixels
+    confirmed by min_consistent_views (and of cost confidence >= min_cost_confidence) give the
+    mean point, normal and colour."""
+    keep_pix = count >= options.min_consistent_views
+    if conf is not None and options.min_cost_confidence > 0:
+        keep_pix &= conf[vv, uu] >= options.min_cost_confidence
+    w = (count[keep_pix] + 1).astype(np.float64)
+    points = np.ascontiguousarray((pts_sum[:, keep_pix] / w).T, dtype=np.float32)
+    nrm = nrm_sum[:, keep_pix]
+    nrm = np.ascontiguousarray((nrm / np.maximum(np.sqrt(np.einsum("km,km->m", nrm, nrm)), 1e-12)).T,
+                               dtype=np.float32)
+    colors = np.ascontiguousarray(np.clip(np.rint(col_sum[:, keep_pix] / w), 0, 255).T, dtype=np.uint8)
+    keep = np.zeros(D.shape, dtype=bool)
+    keep[vv[keep_pix], uu[keep_pix]] = True
+    consistent = np.zeros(D.shape, dtype=np.uint8)
+    consistent[vv, uu] = np.minimum(count, 255).astype(np.uint8)
+    return FusedChunk(r0, r1, D, N, keep, points, nrm, colors, consistent, conf)
 
 
 def fuse_view(ref: int, meta: SceneMeta, get_maps: MapsGetter, get_image: ImageGetter | FusionOptions | None = None,
