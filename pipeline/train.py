@@ -34,7 +34,7 @@ from patchflow.pipeline.losses import (
     reinforce_loss,
 )
 from patchflow.pipeline.candidates import propose_candidates
-from patchflow.pipeline.context import build_context
+from patchflow.pipeline.context import StageContext, build_context
 from patchflow.pipeline.networks import NETWORK_SCALES, PatchflowModel
 from patchflow.pipeline.options import FrozenModel, PatchMatchOptions
 from patchflow.pipeline.patchmatch import CANDIDATE_TEMPERATURE, reconstruct_views
@@ -373,7 +373,7 @@ def run_episode(
 ) -> EpisodeResult:
     """One training episode on one sample: coarse-to-fine PatchMatch with sampled choices.
 
-    Reuses the engine (`pipeline.patchmatch`: context, candidate proposal, geometric priors,
+    Reuses the engine (`pipeline.context`, `.candidates`, `.view_selection`: context, candidate proposal, geometric priors,
     view selection, learned scoring, the same candidate set and epsilon-greedy selection), with
     the correlation computed on `options.adaptive_k` sampled supports per pixel.
     sample: at the input resolution (`TrainSample`); epsilon: probability per pixel and
@@ -383,16 +383,8 @@ def run_episode(
     Returns the losses and the final 1/2-resolution depth/normal.
     """
     o = options
-    dev = sample.images.device
     V, _, H, W = sample.images.shape
-    pm = PatchMatchOptions(
-        scorer="learned", num_selected_views=min(o.num_selected_views, V - 1), geometric_consistency=False,
-        support_dilation_px=o.support_dilation_px, depth_perturbation=o.depth_perturbation,
-        normal_perturbation_deg=o.normal_perturbation_deg, perturbation_decay=o.perturbation_decay,
-        score_max=model.score_max, fused_kernel="off",
-        # the paper's PatchMatch-RL iteration, whatever the inference defaults are
-        propagation="fixed", refinement="paired", upsampling="nearest", last_stage_search="full",
-    )
+    pm = _episode_patchmatch_options(o, V, model)
     feats, cops = model.extract(sample.images)
     eps = 0.0 if greedy else epsilon
     k_sup = 8 if greedy else o.adaptive_k
@@ -409,51 +401,12 @@ def run_episode(
         tgt, val = coplanarity_targets(gt_d, gt_n, ctx.K_ref, o.support_dilation_px, o.coplanarity_rel_tol)
         l_cop = coplanarity_loss(cop, tgt, val)
         valid_gt = gt_d > 0
-        with torch.no_grad():
-            if depth is None:
-                depth, normal = init_planes(ctx, generator)
-            else:
-                depth = F.interpolate(depth[None, None], size=(h, w), mode="nearest")[0, 0]
-                normal = F.interpolate(normal[None], size=(h, w), mode="nearest")[0]
-                normal = normal / torch.linalg.vector_norm(normal, dim=0, keepdim=True).clamp_min(1e-12)
+        depth, normal = _episode_stage_planes(ctx, depth, normal, h, w, generator)
         lps, rews, ces = [], [], []
         for it in range(n_iter):
-            with torch.no_grad():
-                cand_d, cand_n = propose_candidates(ctx, depth, normal, it, generator)
-                n_sel = cand_d.shape[0]
-                if o.ce_ground_truth_candidate:
-                    gd = torch.where(valid_gt, gt_d, depth)
-                    gn = torch.where(valid_gt[None], gt_n, normal)
-                    cand_d = torch.cat([cand_d, gd[None]])
-                    cand_n = torch.cat([cand_n, gn[None]])
-                sup_idx = sample_support_indices(cop, k_sup, generator)
-            args = (ctx, sup_idx, cand_d, cand_n, o.support_dilation_px, ctx.ref, ctx.src, cop)
-            if o.checkpointing and torch.is_grad_enabled():
-                pho, corr0 = checkpoint(lambda *a: _score_candidates(model, *a), *args, use_reentrant=False)
-            else:
-                pho, corr0 = _score_candidates(model, *args)
-            # 1. pixelwise view selection (engine's policy: Gumbel top-k + Plackett-Luce log-prob)
-            sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=not greedy, generator=generator)
-            # 3. candidate scores: visibility-weighted per-view log-disbelief (paper Eq. 5, no geo)
-            score_all = (sel.visibility[:, None] * pho).sum(0)  # N x H x W
-            score = score_all[:n_sel]
-            logp = torch.log_softmax(-score / CANDIDATE_TEMPERATURE, dim=0)
-            # 4. candidate selection, decaying epsilon-greedy
-            with torch.no_grad():
-                greedy_pick = score.argmin(0)
-                gum = torch.rand(score.shape, generator=generator, device=dev).clamp(1e-12, 1 - 1e-7)
-                drawn = torch.argmax(logp - torch.log(-torch.log(gum)), dim=0)
-                u = torch.rand(greedy_pick.shape, generator=generator, device=dev)
-                pick = torch.where(u < eps, drawn, greedy_pick)
-            lp = logp.gather(0, pick[None])[0]
-            if sel.log_prob is not None:
-                lp = lp + sel.log_prob
-            with torch.no_grad():
-                depth = cand_d[:n_sel].gather(0, pick[None])[0]
-                normal = cand_n[:n_sel].gather(0, pick[None, None].expand(1, 3, h, w))[0]
-                lik_c = plane_likelihood(cand_d, cand_n, gt_d, gt_n, o.sigma_depth_rel[s], o.sigma_normal_deg[s])
-                reward = plane_likelihood(depth, normal, gt_d, gt_n, o.sigma_depth_rel[s], o.sigma_normal_deg[s])
-            ces.append(candidate_cross_entropy(score_all / CANDIDATE_TEMPERATURE, lik_c, dim=0))
+            depth, normal, lp, reward, ce = _episode_iteration(
+                model, o, ctx, s, it, depth, normal, gt_d, gt_n, k_sup, eps, greedy, generator)
+            ces.append(ce)
             lps.append(lp)
             rews.append(reward)
         if n_iter == 0:  # no PatchMatch at this stage: coplanarity supervision only
@@ -478,6 +431,81 @@ def run_episode(
         losses["within_rel_0.02"] = float((rel < 0.02).float().mean()) if rel.numel() else 0.0
     losses["loss"] = float(total.detach())
     return EpisodeResult(total, losses, depth.detach(), normal.detach(), gt_d)
+
+
+def _episode_patchmatch_options(o: TrainOptions, num_views: int, model: PatchflowModel) -> PatchMatchOptions:
+    """The engine options of a training episode: the learned scorer without geometric
+    consistency or fused kernels, and the paper's PatchMatch-RL iteration, whatever the
+    inference defaults are."""
+    return PatchMatchOptions(
+        scorer="learned", num_selected_views=min(o.num_selected_views, num_views - 1), geometric_consistency=False,
+        support_dilation_px=o.support_dilation_px, depth_perturbation=o.depth_perturbation,
+        normal_perturbation_deg=o.normal_perturbation_deg, perturbation_decay=o.perturbation_decay,
+        score_max=model.score_max, fused_kernel="off",
+        propagation="fixed", refinement="paired", upsampling="nearest", last_stage_search="full",
+    )
+
+
+def _episode_stage_planes(ctx: StageContext, depth: Tensor | None, normal: Tensor | None, h: int, w: int,
+                          generator) -> tuple[Tensor, Tensor]:
+    """Starting planes of an episode's stage at (h, w): random at the first stage, else the
+    previous stage's nearest-upsampled (normals renormalised); no gradients."""
+    with torch.no_grad():
+        if depth is None:
+            return init_planes(ctx, generator)
+        depth = F.interpolate(depth[None, None], size=(h, w), mode="nearest")[0, 0]
+        normal = F.interpolate(normal[None], size=(h, w), mode="nearest")[0]
+        normal = normal / torch.linalg.vector_norm(normal, dim=0, keepdim=True).clamp_min(1e-12)
+    return depth, normal
+
+
+def _episode_iteration(model: PatchflowModel, o: TrainOptions, ctx: StageContext, s: int, it: int, depth: Tensor,
+                       normal: Tensor, gt_d: Tensor, gt_n: Tensor, k_sup: int, eps: float, greedy: bool,
+                       generator) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One sampled PatchMatch iteration `it` of stage `s` of an episode: candidates (plus the
+    ground-truth plane with ce_ground_truth_candidate), their scores on k_sup sampled supports,
+    view selection (Gumbel top-k), epsilon-greedy candidate choice. Returns (new depth (h, w),
+    new normal (3, h, w), log-probability of the choices (h, w), reward (h, w), candidate
+    cross-entropy)."""
+    dev = depth.device
+    valid_gt = gt_d > 0
+    with torch.no_grad():
+        cand_d, cand_n = propose_candidates(ctx, depth, normal, it, generator)
+        n_sel = cand_d.shape[0]
+        if o.ce_ground_truth_candidate:
+            gd = torch.where(valid_gt, gt_d, depth)
+            gn = torch.where(valid_gt[None], gt_n, normal)
+            cand_d = torch.cat([cand_d, gd[None]])
+            cand_n = torch.cat([cand_n, gn[None]])
+        sup_idx = sample_support_indices(ctx.support, k_sup, generator)
+    args = (ctx, sup_idx, cand_d, cand_n, o.support_dilation_px, ctx.ref, ctx.src, ctx.support)
+    if o.checkpointing and torch.is_grad_enabled():
+        pho, corr0 = checkpoint(lambda *a: _score_candidates(model, *a), *args, use_reentrant=False)
+    else:
+        pho, corr0 = _score_candidates(model, *args)
+    # 1. pixelwise view selection (engine's policy: Gumbel top-k + Plackett-Luce log-prob)
+    sel = select_views(ctx, pho[:, 0], corr0, depth, normal, sample=not greedy, generator=generator)
+    # 3. candidate scores: visibility-weighted per-view log-disbelief (paper Eq. 5, no geo)
+    score_all = (sel.visibility[:, None] * pho).sum(0)  # N x H x W
+    score = score_all[:n_sel]
+    logp = torch.log_softmax(-score / CANDIDATE_TEMPERATURE, dim=0)
+    # 4. candidate selection, decaying epsilon-greedy
+    with torch.no_grad():
+        greedy_pick = score.argmin(0)
+        gum = torch.rand(score.shape, generator=generator, device=dev).clamp(1e-12, 1 - 1e-7)
+        drawn = torch.argmax(logp - torch.log(-torch.log(gum)), dim=0)
+        u = torch.rand(greedy_pick.shape, generator=generator, device=dev)
+        pick = torch.where(u < eps, drawn, greedy_pick)
+    lp = logp.gather(0, pick[None])[0]
+    if sel.log_prob is not None:
+        lp = lp + sel.log_prob
+    with torch.no_grad():
+        depth = cand_d[:n_sel].gather(0, pick[None])[0]
+        normal = cand_n[:n_sel].gather(0, pick[None, None].expand(1, 3, *pick.shape))[0]
+        lik_c = plane_likelihood(cand_d, cand_n, gt_d, gt_n, o.sigma_depth_rel[s], o.sigma_normal_deg[s])
+        reward = plane_likelihood(depth, normal, gt_d, gt_n, o.sigma_depth_rel[s], o.sigma_normal_deg[s])
+    ce = candidate_cross_entropy(score_all / CANDIDATE_TEMPERATURE, lik_c, dim=0)
+    return depth, normal, lp, reward, ce
 
 
 def make_optimizer(model: PatchflowModel, options: TrainOptions) -> torch.optim.Optimizer:
