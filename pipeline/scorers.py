@@ -315,7 +315,7 @@ def make_scorer(options, device, needs_grad: bool, inputs, kind: str | None = No
     if not isinstance(inputs, spec.inputs):
         raise TypeError(f"the {kind} scorer takes {spec.inputs.__name__}, got {type(inputs).__name__}")
     mode = options.fused_kernel
-    dt = kernels._device_type(device)
+    dt = kernels.device_type(device)
     full = selected = None
     if mode == "off":
         reason = "fused_kernel='off'"

@@ -38,7 +38,8 @@ class KernelUnavailable(RuntimeError):
     """A fused kernel exists for this device type but cannot be built or loaded here."""
 
 
-def _device_type(device) -> str:
+def device_type(device) -> str:
+    """The device type ("cpu", "cuda", ...) of `device` (str, torch.device or a tensor)."""
     if isinstance(device, torch.Tensor):
         return device.device.type
     return torch.device(device).type
@@ -46,7 +47,7 @@ def _device_type(device) -> str:
 
 def unavailable_reason(device) -> str | None:
     """Why no fused kernel can run on `device` (None when they can). Builds/loads on first call."""
-    dt = _device_type(device)
+    dt = device_type(device)
     if dt == "cpu":
         from . import cpu
 
@@ -66,7 +67,7 @@ def lookup(name: str, device) -> Callable | None:
     implementation there); raises KernelUnavailable(reason) when it has one that cannot be built
     or loaded on this machine (no compiler, no ninja, no triton, `PATCHFLOW_NO_CPU_EXTENSION=1`).
     """
-    dt = _device_type(device)
+    dt = device_type(device)
     if name not in KERNELS.get(dt, ()):
         return None
     reason = unavailable_reason(device)
@@ -79,4 +80,4 @@ def lookup(name: str, device) -> Callable | None:
     return getattr(mod, name)
 
 
-__all__ = ["KERNELS", "KernelUnavailable", "lookup", "unavailable_reason"]
+__all__ = ["KERNELS", "KernelUnavailable", "device_type", "lookup", "unavailable_reason"]

@@ -168,7 +168,7 @@ def load_seconds() -> float | None:
 # argument preparation shared with the Triton path
 
 
-def _check_no_grad(*tensors: Tensor) -> None:
+def check_no_grad(*tensors: Tensor) -> None:
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         raise RuntimeError(
             "the fused supporting-pixel kernels are forward-only; call the plain path "
@@ -234,7 +234,7 @@ def _correlation_prologue(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T
     ext = load_extension()
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
-    _check_no_grad(ref_feat, src_feat, depth, normal, weights)
+    check_no_grad(ref_feat, src_feat, depth, normal, weights)
     check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets,
                        weights if slots is None else None)
     _, h, w, groups = check_groups(ref_feat, groups)
@@ -344,7 +344,7 @@ def _ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weig
     ext = load_extension()
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
-    _check_no_grad(ref_img, src_img, depth, normal, weights)
+    check_no_grad(ref_img, src_img, depth, normal, weights)
     h, w = check_images(ref_img, src_img)
     num_src = src_img.shape[0]
     check_support_args(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets,
@@ -401,7 +401,7 @@ def _reprojection_args(depth, K_ref, K_src, src_T_ref, src_depth, K_src_map, mod
     ext = load_extension()
     if ext is None:
         raise RuntimeError(f"fused CPU kernel unavailable: {_error}")
-    _check_no_grad(depth, src_depth)
+    check_no_grad(depth, src_depth)
     d: dict[str, int] = {}
     check_shape(depth, ["N", "H", "W"], "depth", d)
     check_shape(src_depth, ["S", "Hm", "Wm"], "src_depth", d)

@@ -19,7 +19,7 @@ from patchflow.pipeline.geometry import MIN_Z, NCC_INVALID, NCC_MIN_VAR, NCC_MIN
 
 from patchflow.pipeline.checks import check_support_args
 
-from .cpu import _check_no_grad, check_groups, check_images, source_geometry
+from .cpu import check_no_grad, check_groups, check_images, source_geometry
 
 try:  # optional dependency
     import triton
@@ -300,7 +300,7 @@ def support_correlation(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_r
     """Triton `pipeline.scoring.support_correlation` for CUDA tensors (same arguments and result
     (S, N, G, H, W); computed and returned in float32). Forward only."""
     _require()
-    _check_no_grad(ref_feat, src_feat, depth, normal, weights)
+    check_no_grad(ref_feat, src_feat, depth, normal, weights)
     check_support_args(ref_feat, src_feat, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
     c, h, w, G = check_groups(ref_feat, groups)
     S, _, hs, ws = src_feat.shape
@@ -332,7 +332,7 @@ def support_ncc(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offset
     """Triton `pipeline.scoring.support_ncc` for CUDA tensors (same arguments, result (S, N, H, W)
     in float32, constants from `pipeline.geometry`). Forward only."""
     _require()
-    _check_no_grad(ref_img, src_img, depth, normal, weights)
+    check_no_grad(ref_img, src_img, depth, normal, weights)
     h, w = check_images(ref_img, src_img)
     S, _, hs, ws = src_img.shape
     check_support_args(ref_img, src_img, depth, normal, K_ref, K_src, src_T_ref, offsets, weights)
