@@ -50,7 +50,7 @@ def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequent
     )
 
 
-def _resize_to(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+def resize_to(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     """Bilinear resize of (B, C, h, w) to `hw` unless it already has that size."""
     if tuple(x.shape[-2:]) == tuple(hw):
         return x
@@ -58,7 +58,7 @@ def _resize_to(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
 
 
 def _upsample_cat(x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-    return torch.cat([_resize_to(x, tuple(skip.shape[-2:])), skip], dim=1)
+    return torch.cat([resize_to(x, tuple(skip.shape[-2:])), skip], dim=1)
 
 
 def input_planes(images: torch.Tensor) -> torch.Tensor:
@@ -70,7 +70,7 @@ def input_planes(images: torch.Tensor) -> torch.Tensor:
     return torch.cat([images * 2.0 - 1.0, (images - local) * 4.0], dim=1)
 
 
-def _centre(feat: torch.Tensor) -> torch.Tensor:
+def centre_features(feat: torch.Tensor) -> torch.Tensor:
     """Subtract each image's per-channel spatial mean: (B, C, h, w) -> same. Removes the
     feature direction shared by all pixels (biases, global colour), which would otherwise make
     every pair of pixels correlate (the feature analogue of NCC's mean removal)."""
@@ -149,8 +149,8 @@ class VGGFPNFeatures(nn.Module):
         c2 = self.c2(c1)
         c3 = self.c3(c2)
         p3 = self.lat3(c3)
-        p2 = self.lat2(c2) + _resize_to(p3, tuple(c2.shape[-2:]))
-        p1 = self.lat1(c1) + _resize_to(p2, tuple(c1.shape[-2:]))
+        p2 = self.lat2(c2) + resize_to(p3, tuple(c2.shape[-2:]))
+        p1 = self.lat1(c1) + resize_to(p2, tuple(c1.shape[-2:]))
         return [self.out3(p3), self.out2(p2), self.out1(p1)]
 
 
@@ -315,11 +315,11 @@ class PatchflowModel(nn.Module):
         H, W = int(images.shape[-2]), int(images.shape[-1])
         sizes = [scaled_size(H, W, s) for s in NETWORK_SCALES]
         feats = [
-            normalize_groups(_centre(_resize_to(f, hw)), self.num_groups)
+            normalize_groups(centre_features(resize_to(f, hw)), self.num_groups)
             for f, hw in zip(self.features(images), sizes)
         ]
         if self.coplanarity is not None:
-            cops = [_resize_to(c, hw).clamp(0.0, 1.0) for c, hw in zip(self.coplanarity(images), sizes)]
+            cops = [resize_to(c, hw).clamp(0.0, 1.0) for c, hw in zip(self.coplanarity(images), sizes)]
         else:
             cops = [attention_support_weights(f, self.support_dilation_px) for f in feats]
         return feats, cops

@@ -48,10 +48,10 @@ from patchflow.pipeline.losses import coplanarity_loss, coplanarity_targets, pla
 from patchflow.pipeline.networks import (
     NETWORK_SCALES,
     PatchflowModel,
-    _centre,
-    _resize_to,
     attention_support_weights,
+    centre_features,
     normalize_groups,
+    resize_to,
 )
 from patchflow.pipeline.options import FrozenModel
 from patchflow.pipeline.patchmatch import CANDIDATE_TEMPERATURE
@@ -280,11 +280,11 @@ def _features(model: PatchflowModel, images: Tensor, with_cop: bool):
     (B, 9, h, w)) exactly as `PatchflowModel.extract` post-processes them."""
     H, W = images.shape[-2:]
     sizes = [scaled_size(H, W, s) for s in NETWORK_SCALES]
-    feats = [normalize_groups(_centre(_resize_to(f, hw)), model.num_groups) for f, hw in zip(model.features(images), sizes)]
+    feats = [normalize_groups(centre_features(resize_to(f, hw)), model.num_groups) for f, hw in zip(model.features(images), sizes)]
     cops = None
     if with_cop:
         if model.coplanarity is not None:
-            cops = [_resize_to(c, hw).clamp(0.0, 1.0) for c, hw in zip(model.coplanarity(images), sizes)]
+            cops = [resize_to(c, hw).clamp(0.0, 1.0) for c, hw in zip(model.coplanarity(images), sizes)]
         else:
             cops = [attention_support_weights(f, model.support_dilation_px) for f in feats]
     return feats, cops
@@ -349,6 +349,32 @@ def _state(gt_d: Tensor, gt_n: Tensor, K: Tensor, depth_range, o: PretrainOption
     return d, face_camera(n, rays)
 
 
+def _current_plane_visibility(model: PatchflowModel, corr: Tensor, cand_d: Tensor, cand_n: Tensor,
+                              rays_p: Tensor, src_T_ref: Tensor, k: int) -> Tensor:
+    """View weights (S, P) at the current plane (candidate 0) of the P pixels with rays rays_p
+    (3, P), as the engine selects them: the k highest view logits, softmax over those."""
+    X_cur = cand_d[0, 0][None] * rays_p
+    pri_cur = pixel_priors(X_cur, cand_n[0, :, 0], src_T_ref)
+    logits = model.view_logits(corr[:, 0], pri_cur)  # S x P
+    sel = torch.topk(logits.detach(), k, dim=0).indices
+    mask = torch.zeros_like(logits, dtype=torch.bool).scatter(0, sel, True)
+    return torch.softmax(torch.where(mask, logits, torch.full_like(logits, -float("inf"))), dim=0)
+
+
+def _ground_truth_view_loss(model: PatchflowModel, corr: Tensor, pd: Tensor, pn: Tensor, rays_p: Tensor,
+                            K_src: Tensor, src_T_ref: Tensor, src_depth: Tensor, src_hw: tuple[int, int],
+                            rel_tol: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """View supervision at the ground-truth plane (the last candidate: depth pd (P,), normal pn
+    (3, P)): binary cross-entropy of the view logits against the visibility labels, over the
+    known labels. Returns (loss, logits (S, P), labels (S, P), known (S, P) as weights)."""
+    X_gt = pd[None] * rays_p
+    lab, known = visibility_labels(X_gt, K_src, src_T_ref, src_depth, src_hw, rel_tol)
+    logit_gt = model.view_logits(corr[:, -1], pixel_priors(X_gt, pn, src_T_ref))
+    kn = known.to(logit_gt.dtype)
+    l_view = (F.binary_cross_entropy_with_logits(logit_gt, lab, reduction="none") * kn).sum() / kn.sum().clamp_min(1)
+    return l_view, logit_gt, lab, kn
+
+
 def pretrain_loss(model: PatchflowModel, sample: PretrainSample, o: PretrainOptions,
                   gen: torch.Generator) -> tuple[Tensor, dict]:
     """Total supervised loss of one sample and its float parts (per term, summed over scales,
@@ -403,22 +429,14 @@ def pretrain_loss(model: PatchflowModel, sample: PretrainSample, o: PretrainOpti
         pho = model.photometric_score(corr)  # S N P
         # view selection at the current plane (candidate 0), as the engine does
         rays_p = _rays_at(K_s, u.to(torch.float32), v.to(torch.float32))[:, 0]
-        X_cur = cand_d[0, 0][None] * rays_p
-        pri_cur = pixel_priors(X_cur, cand_n[0, :, 0], src_T_ref)
-        logits = model.view_logits(corr[:, 0], pri_cur)  # S x P
-        sel = torch.topk(logits.detach(), k, dim=0).indices
-        mask = torch.zeros_like(logits, dtype=torch.bool).scatter(0, sel, True)
-        vis = torch.softmax(torch.where(mask, logits, torch.full_like(logits, -float("inf"))), dim=0)
+        vis = _current_plane_visibility(model, corr, cand_d, cand_n, rays_p, src_T_ref, k)
         score = (vis[:, None] * pho).sum(0)  # N x P
         logp = torch.log_softmax(-score / CANDIDATE_TEMPERATURE, dim=0)
         q = lik / lik.sum(0, keepdim=True).clamp_min(1e-12)
         l_ce = -(q * logp).sum(0).mean()
         # view supervision at the ground-truth plane (last candidate)
-        X_gt = pd[None] * rays_p
-        lab, known = visibility_labels(X_gt, K_src, src_T_ref, sample.src_depth, (hs, wsz), o.visibility_rel_tol)
-        logit_gt = model.view_logits(corr[:, -1], pixel_priors(X_gt, pn, src_T_ref))
-        kn = known.to(logit_gt.dtype)
-        l_view = (F.binary_cross_entropy_with_logits(logit_gt, lab, reduction="none") * kn).sum() / kn.sum().clamp_min(1)
+        l_view, logit_gt, lab, kn = _ground_truth_view_loss(model, corr, pd, pn, rays_p, K_src, src_T_ref,
+                                                            sample.src_depth, (hs, wsz), o.visibility_rel_tol)
         total = total + ws * (o.weight_candidate_ce * l_ce + o.weight_view * l_view + o.weight_coplanarity * l_cop)
         parts["candidate_ce"] += float(l_ce.detach())
         parts["view_bce"] += float(l_view.detach())
