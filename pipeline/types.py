@@ -29,7 +29,7 @@ class ViewTensors:
     features: (C, H, W) float32 learned features at this resolution, or None (ncc scorer).
     coplanarity: (9, H, W) float32 supporting-pixel weights (row-major 3x3, centre at 4), or None.
     mask: (H, W) bool pixels to reconstruct / that may support a match (True), or None = all
-        (see pipeline/masking.py).
+        (see pipeline/masking.py and pipeline/source_masks.py).
     """
 
     image: torch.Tensor

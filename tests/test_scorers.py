@@ -318,7 +318,7 @@ def test_compact_correlation_at_borders_and_masked_supports(impl, device, case, 
     their dense weights; all equal the plain float64 path, full and through selected views, at
     border pixels (wide dilation on a small image: drawn supports outside the reference image;
     wide baseline: samples leaving the sources) and next to masked reference pixels
-    (`masking.masked_support`: drawn slots of weight 0, one pixel with only its centre)."""
+    (`source_masks.masked_support`: drawn slots of weight 0, one pixel with only its centre)."""
     from patchflow.pipeline.source_masks import masked_support
 
     k, radius, dilation = case
