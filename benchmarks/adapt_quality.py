@@ -2,10 +2,10 @@
 
 1. Builds a COLMAP scene of hololens_000_dev without the evaluation frames of
    `benchmarks/depth_quality.py` and their 4 neighbours on each side (the training exclusion list,
-   `service.datasets.frame_exclusion`) in `--work` (outside the repository): the 106 other images
+   `service.learning.datasets.frame_exclusion`) in `--work` (outside the repository): the 106 other images
    (copied: scene folders must hold their images) and the sparse model with the excluded images
    deregistered.
-2. Runs `service.adaptation.adapt` on it (`patchflow adapt` without the command line) for
+2. Runs `service.learning.adaptation.adapt` on it (`patchflow adapt` without the command line) for
    `--minutes`, from `--init` (default: the shipped weights). The pseudo-label run and the
    checkpoint live in `--work`, so a second call continues (or use `--restart`).
 3. Scores the adapted weights on the evaluation frames with depth_quality's `--configs`, which
@@ -33,7 +33,7 @@ def subset_scene(work: Path) -> Path:
     """hololens_000_dev without the excluded frames, as a COLMAP scene in work/scene."""
     import pycolmap
 
-    from patchflow.service.datasets import frame_exclusion
+    from patchflow.service.learning.datasets import frame_exclusion
 
     scene = work / "scene"
     if (scene / "sparse" / "images.txt").is_file():
@@ -66,8 +66,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import torch
 
-    from patchflow.service.adaptation import AdaptConfig, adapt
-    from patchflow.service.spec import JobSpec
+    from patchflow.service.learning.adaptation import AdaptConfig, adapt
+    from patchflow.service.job.spec import JobSpec
 
     torch.set_num_threads(args.threads)
     work = Path(args.work).resolve()

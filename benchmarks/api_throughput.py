@@ -24,7 +24,7 @@ if str(REPO) not in sys.path:
 import httpx  # noqa: E402
 
 from patchflow.pipeline.synthetic import make_scene  # noqa: E402
-from patchflow.service.demo_scene import write_colmap_scene  # noqa: E402
+from patchflow.service.scenes.demo import write_colmap_scene  # noqa: E402
 from tests.test_api import Server, auth, tiny_spec, wait_final  # noqa: E402
 
 

@@ -8,7 +8,7 @@ the sparse points. This benchmark asks the engine's own cost, on the evaluation 
    default `default`) and scores the maps as depth_quality does.
 2. Sensor-depth start: the config's last stage runs again on each evaluation frame, but starts
    from the planes of the sensor depth instead of the upsampled previous stage (normals as the
-   RGB-D training labels have them, `service.datasets.smooth_normals`; pixels without a sensor
+   RGB-D training labels have them, `service.learning.datasets.smooth_normals`; pixels without a sensor
    depth or normal keep the engine's). It runs photometric only and with geometric consistency on the sources' maps
    of step 1, for each count of `--iterations`. A cost whose minima lie at the sensor depth keeps
    the scores near 1.0; where they end after several iterations is where the cost itself puts the
@@ -53,10 +53,10 @@ RANDOM_NORMAL_DEG = 25.0
 def sensor_planes(gt: np.ndarray, fallback_depth: np.ndarray, fallback_normal: np.ndarray,
                   K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(depth (H, W), normal (3, H, W)) of the sensor depth `gt` (0 = invalid), normals as the
-    RGB-D training labels have them (`service.datasets.smooth_normals`: 5x5 smoothing that
+    RGB-D training labels have them (`service.learning.datasets.smooth_normals`: 5x5 smoothing that
     stops at discontinuities, facing the camera). Pixels without a sensor depth or normal keep
     `fallback_depth` / `fallback_normal` (the engine's plane)."""
-    from patchflow.service.datasets import smooth_normals
+    from patchflow.service.learning.datasets import smooth_normals
 
     g = torch.from_numpy(np.ascontiguousarray(gt, dtype=np.float32))
     n = smooth_normals(g, torch.from_numpy(np.asarray(K, dtype=np.float32))).numpy()

@@ -47,7 +47,7 @@ from patchflow.pipeline.fusion import median_filter  # noqa: E402
 from patchflow.pipeline.options import PatchMatchOptions  # noqa: E402
 from patchflow.pipeline.patchmatch import reconstruct_views  # noqa: E402
 from patchflow.pipeline.types import SceneMeta  # noqa: E402
-from patchflow.service.spec import PRESETS  # noqa: E402
+from patchflow.service.job.spec import PRESETS  # noqa: E402
 
 SCENE = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data")) / "hololens_000_dev"
 FRAMES = (19, 34, 49, 68, 84, 109, 132, 159, 174)
@@ -127,7 +127,7 @@ def job_sources(scene: Path, names, num_src: int = 4) -> dict[int, list[int]]:
     reader's view selection (`service.scenes.read_scene`, shared sparse points with the
     triangulation-angle check) with `num_source_views: num_src`."""
     from patchflow.service.scenes import read_scene
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     spec = spec_from_dict({"name": "depth-quality", "scene": {"type": "colmap", "path": str(scene)},
                            "num_source_views": num_src, "output": {"store": "unused.zarr"}})

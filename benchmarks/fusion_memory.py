@@ -4,7 +4,7 @@ For each view count (default 10, 40, 160) a fresh subprocess builds a synthetic 
 scene whose extent grows with the views (cameras every 0.5 units along x, looking at a wall
 with spheres in front, over a ground plane), writes working images (640 x 480) and exact
 half-resolution final-stage maps (320 x 240, + 0.1% depth noise) view by view into a real Zarr
-job store, fuses groups of 4 views into parts with `service.fusion_step.fusion_step` (nearest
+job store, fuses groups of 4 views into parts with `service.job.fusion_step.fusion_step` (nearest
 upsampling + 5x5 median to 640 x 480), streams the parts into one PLY, and reports its peak RSS
 (VmHWM from /proc/self/status). Pass: peak(160) <= 1.5 x peak(10).
 
@@ -99,8 +99,8 @@ def texture(X: np.ndarray) -> np.ndarray:
 
 def worker(n: int, H: int, W: int, root: Path) -> dict:
     from patchflow.pipeline.types import SceneMeta, StageMaps
-    from patchflow.service.fusion_step import fusion_step, write_ply
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.fusion_step import fusion_step, write_ply
+    from patchflow.service.job.spec import spec_from_dict
     from patchflow.storage.store import JobStore
 
     from patchflow.pipeline.camera import scale_intrinsics

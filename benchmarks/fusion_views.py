@@ -33,9 +33,9 @@ def main(argv=None) -> int:
                     "--set min_cost_confidence=0.5; repeatable")
     args = ap.parse_args(argv)
 
-    from patchflow.service import dag
-    from patchflow.service.fusion_step import fusion_step
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job import dag
+    from patchflow.service.job.fusion_step import fusion_step
+    from patchflow.service.job.spec import spec_from_dict
     from patchflow.storage.store import JobStore
 
     path = args.store
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         res = {"store": str(args.store), "ref_views": len(refs), "parts": len(groups), "points": points,
                "reconstructed_pixels": pixels or None, "seconds": round(seconds, 2)}
         if args.export:
-            from patchflow.service.export import export_store
+            from patchflow.service.job.export import export_store
 
             export_store(store, args.export, ["npy"], progress=False)
         print(json.dumps(res))

@@ -17,9 +17,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from patchflow.service.importer import import_scene  # noqa: E402
+from patchflow.service.job.importer import import_scene  # noqa: E402
 from patchflow.service.scenes import read_scene  # noqa: E402
-from patchflow.service.spec import spec_from_dict, spec_hash  # noqa: E402
+from patchflow.service.job.spec import spec_from_dict, spec_hash  # noqa: E402
 from patchflow.storage.store import JobStore  # noqa: E402
 
 

@@ -67,8 +67,8 @@ def bench_store(views: int, workdir: Path, real_views: int = 100) -> dict:
     import torch
 
     from patchflow.pipeline.types import SceneMeta, StageMaps
-    from patchflow.service import dag
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job import dag
+    from patchflow.service.job.spec import spec_from_dict
     from patchflow.storage.store import DONE_INDEX, JobStore, inspect_store
 
     path = workdir / "big.zarr"
@@ -157,8 +157,8 @@ def write_job(root: Path, views: int, width: int, height: int, *, views_per_tile
     """A tiled synthetic COLMAP scene (sites of `views_per_tile` views, 25 m apart) and a job
     with preset `fast` on it; returns the job file."""
     from patchflow.pipeline.synthetic import make_tiled_scene
-    from patchflow.service.demo_scene import write_colmap_scene
-    from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
+    from patchflow.service.scenes.demo import write_colmap_scene
+    from patchflow.service.job.spec import apply_preset, spec_from_dict, spec_to_yaml
 
     root.mkdir(parents=True, exist_ok=True)
     scene_dir = root / f"scene{views}_{width}x{height}"
@@ -263,7 +263,7 @@ def ray_overhead(num_tasks: int = 300, num_cpus: int = 2) -> dict:
     per task = wall x CPUs / tasks."""
     import ray
 
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     spec = spec_from_dict({"name": "o", "scene": {"type": "colmap", "path": "/x"},
                            "output": {"store": "/tmp/x.zarr"}}, source="<benchmark>")
@@ -342,8 +342,8 @@ def print_job(r: dict, ov: dict | None) -> None:
 def _fuse_groups(args) -> float:
     """Worker of bench_whole: fuse some parts of the whole-scene layout into a store copy."""
     job, store_path, items = args
-    from patchflow.service.fusion_step import fusion_step
-    from patchflow.service.spec import load_spec
+    from patchflow.service.job.fusion_step import fusion_step
+    from patchflow.service.job.spec import load_spec
     from patchflow.storage.store import JobStore
 
     spec = load_spec(job)
@@ -368,8 +368,8 @@ def bench_whole(work: Path, processes: int = 2) -> dict:
     partition, so the clouds must be equal as sets)."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from patchflow.service.partition import fusion_layout, scene_partitions
-    from patchflow.service.spec import load_spec
+    from patchflow.service.job.partition import fusion_layout, scene_partitions
+    from patchflow.service.job.spec import load_spec
     from patchflow.storage.store import JobStore
 
     job = work / "job.yaml"
@@ -416,9 +416,9 @@ def bench_plan(views: int, width: int, height: int, work: Path, window_cpus: int
     window of refs and one small result per finished task)."""
     import resource
 
-    from patchflow.service import dag, steps
-    from patchflow.service.runner import open_or_create_store
-    from patchflow.service.spec import load_spec
+    from patchflow.service.job import dag, steps
+    from patchflow.service.job.runner import open_or_create_store
+    from patchflow.service.job.spec import load_spec
 
     job = write_job(work, views, width, height)
     shutil.rmtree(work / "job.zarr", ignore_errors=True)
@@ -463,7 +463,7 @@ def print_plan(r: dict) -> None:
 _SELECT_CHILD = """
 import json, resource, sys, time
 sys.path.insert(0, sys.argv[2])
-from patchflow.service.spec import load_spec
+from patchflow.service.job.spec import load_spec
 t0 = time.perf_counter()
 from patchflow.service.scenes import read_scene
 spec = load_spec(sys.argv[1])
@@ -483,7 +483,7 @@ def bench_select(views: int, views_per_tile: int, width: int, height: int, work:
     """`read_scene` of a tiled synthetic scene whose sites have `views_per_tile` views (every
     sparse point of a site is seen by most of its views: tracks of up to that many views) in
     a fresh Python process; wall time, peak RSS (ru_maxrss) and the track statistics."""
-    from patchflow.service.spec import load_spec
+    from patchflow.service.job.spec import load_spec
 
     job = write_job(work, views, width, height, views_per_tile=views_per_tile,
                     sparse_per_tile=sparse_per_tile)

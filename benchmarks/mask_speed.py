@@ -56,9 +56,9 @@ def demo_case():
 
 
 def dtu_case(max_size: int):
-    from patchflow.service.masks import prepare_view_masks
+    from patchflow.service.job.masks import prepare_view_masks
     from patchflow.service.scenes import load_working_image, read_scene
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     spec = spec_from_dict({"name": "d", "scene": {"type": "colmap", "path": str(DATA / "dtu_scan24")},
                            "max_image_size_px": max_size, "num_source_views": 4,

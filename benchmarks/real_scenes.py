@@ -80,7 +80,7 @@ def make_spec(key: str, cfg: dict, work: Path, preset: str, scorer: str = "ncc",
     """The `patchflow spec --preset` template for the scene, with size, reference views and, for
     scorer 'learned', the learned scorer with the shipped weights or `weights` (files and store
     then carry the suffix `_learned` or `_learned_<tag>`, so the runs of a scene sit side by side)."""
-    from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
+    from patchflow.service.job.spec import apply_preset, spec_from_dict, spec_to_yaml
 
     if scorer != "ncc":
         key = f"{key}_{scorer}" + (f"_{tag}" if tag else "")
@@ -230,8 +230,8 @@ def sparse_agreement(spec, store, views: list[int], stage: int) -> dict:
 
 def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str]:
     """[photo | raw depth | depth kept by fusion] and [raw normal | fused normal] per view."""
-    from patchflow.service.export import filtered_maps
-    from patchflow.service.fusion_step import final_stage, fusion_options
+    from patchflow.service.job.export import filtered_maps
+    from patchflow.service.job.fusion_step import final_stage, fusion_options
     from patchflow.storage import export as ex
 
     meta = store.read_scene()
@@ -264,7 +264,7 @@ def previews(store, spec, views: list[int], out_dir: Path, key: str) -> list[str
 
 
 def run_scene(key: str, args) -> dict:
-    from patchflow.service.runner import run_job
+    from patchflow.service.job.runner import run_job
     from patchflow.storage.store import JobStore
 
     cfg = scene_config(key, args.dtu_refs, args.dtu_max_size)

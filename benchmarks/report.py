@@ -83,7 +83,7 @@ class Profile:
     # peak RSS reset between configurations; 'inline': in the report process (tiny/test mode)
     isolate: str
     # index into the sorted image names of the quality scene; the full and quick windows lie inside
-    # the training exclusion list (service.datasets.frame_exclusion), so the shipped learned
+    # the training exclusion list (service.learning.datasets.frame_exclusion), so the shipped learned
     # weights never saw them
     quality_start: int
     quality_count: int
@@ -184,7 +184,7 @@ def portable_paths(text: str) -> str:
 
 def _spec(scene_dir: str | Path, size_px: int, num_sources: int, store: str | Path, pm: dict | None = None,
           ref_views: list[str] | None = None, compute: dict | None = None, fusion: dict | None = None):
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     d: dict[str, Any] = {
         "name": "bench",
@@ -687,8 +687,8 @@ def _image_names(scene: Path, views: list[int]) -> list[str]:
 
 def unseen_note(names: list[str]) -> str:
     """Whether the frames are ones the shipped learned weights never trained on: all of them lie in
-    the training exclusion list of hololens_000_dev (service.datasets.frame_exclusion)."""
-    from patchflow.service.datasets import _frame_number, frame_exclusion
+    the training exclusion list of hololens_000_dev (service.learning.datasets.frame_exclusion)."""
+    from patchflow.service.learning.datasets import _frame_number, frame_exclusion
 
     excluded = frame_exclusion()
     nums = [k for k in map(_frame_number, names) if k is not None]
@@ -699,7 +699,7 @@ def unseen_note(names: list[str]) -> str:
         return (f"All {len(names)} frames are in the training exclusion list: the shipped learned "
                 f"weights never saw them.")
     return (f"**{len(seen)} of these {len(names)} frames were training frames of the shipped learned "
-            f"weights** (not in service.datasets.frame_exclusion): their learned figures are not "
+            f"weights** (not in service.learning.datasets.frame_exclusion): their learned figures are not "
             f"held-out figures.")
 
 
@@ -976,7 +976,7 @@ def section_scaling(ctx: Context) -> str:
     import ray
     from ray.cluster_utils import Cluster
 
-    from patchflow.service.runner import run_job
+    from patchflow.service.job.runner import run_job
     from patchflow.service.scenes import read_scene
 
     p = ctx.profile
@@ -1057,7 +1057,7 @@ def section_scaling(ctx: Context) -> str:
                      _stage_times(s)])
     sp = results["1 node"][0].median / results["2 nodes"][0].median
     ctx.ratios.append(("scaling: 1 node / 2 nodes wall time (speed-up)", f"{sp:.2f}x"))
-    out = [f"`service.runner.run_job` on {SCALING_SCENE} (longest side {p.scaling_size_px} px, "
+    out = [f"`service.job.runner.run_job` on {SCALING_SCENE} (longest side {p.scaling_size_px} px, "
            f"{p.num_sources} sources, options {_opts_text(pm)}) against a Ray cluster started "
            f"with `ray.cluster_utils.Cluster` on this machine: one node, then two nodes, each "
            f"with 1 CPU (every task asks for 1 CPU). Wall time of the whole job (scene import, "

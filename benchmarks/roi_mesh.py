@@ -39,7 +39,7 @@ PRESET = "none"
 
 
 def _spec(d: dict):
-    from patchflow.service.spec import apply_preset, spec_from_dict
+    from patchflow.service.job.spec import apply_preset, spec_from_dict
 
     spec = spec_from_dict(d, source="<roi_mesh>")
     return spec if PRESET == "none" else apply_preset(spec, PRESET)
@@ -47,7 +47,7 @@ def _spec(d: dict):
 
 def pixels(store, spec) -> tuple[int, int]:
     """(pixels PatchMatch computed, pixels of the stage maps) over every stage task."""
-    from patchflow.service import steps
+    from patchflow.service.job import steps
 
     meta = store.read_scene()
     done = total = 0
@@ -61,7 +61,7 @@ def pixels(store, spec) -> tuple[int, int]:
 
 
 def run(spec, label: str) -> dict:
-    from patchflow.service.runner import run_job
+    from patchflow.service.job.runner import run_job
     from patchflow.storage.store import JobStore
 
     t0 = time.perf_counter()

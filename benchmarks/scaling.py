@@ -28,8 +28,8 @@ from patchflow.service.cluster import LocalCluster  # noqa: E402
 
 def write_job(root: Path, views: int, width: int, height: int, preset: str, scorer: str) -> Path:
     from patchflow.pipeline.synthetic import make_scene
-    from patchflow.service.demo_scene import write_colmap_scene
-    from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
+    from patchflow.service.scenes.demo import write_colmap_scene
+    from patchflow.service.job.spec import apply_preset, spec_from_dict, spec_to_yaml
 
     scene = make_scene("demo", num_views=views, height=height, width=width, seed=0)
     write_colmap_scene(scene, root / "scene")

@@ -61,7 +61,7 @@ def run_job(scene: Path, work: Path, preset: str, stride: int, extra: list[str])
     """Write a job spec and run it with `patchflow run`; the summary JSON plus the wall time."""
     import yaml
 
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     work.mkdir(parents=True, exist_ok=True)
     if stride > 1:

@@ -54,7 +54,7 @@ from patchflow.service.scenes.views import (  # noqa: E402
     select_source_views,
     sparse_depth_ranges,
 )
-from patchflow.service.spec import spec_from_dict  # noqa: E402
+from patchflow.service.job.spec import spec_from_dict  # noqa: E402
 
 DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data"))
 HOLO_FRAMES = (19, 34, 49, 68, 84, 109, 132, 159, 174)  # benchmarks/depth_quality.py

@@ -3,7 +3,7 @@
 Owns the byte layouts: binary little-endian PLY (x, y, z, nx, ny, nz float; red, green, blue
 uchar), PFM, COLMAP's dense `.bin` maps and text sparse model, NumPy `.npy`, and PNG previews
 of depth (colour-mapped, with a colour bar) and normals. It does not read the job store or
-compute anything: `service/export.py` decides what to write.
+compute anything: `service/job/export.py` decides what to write.
 """
 from __future__ import annotations
 

@@ -253,7 +253,7 @@ def fsspec_for(url: str, *, asynchronous: bool = False):
     return fs, url.split("://", 1)[1].rstrip("/")
 
 
-_fsspec_for = fsspec_for  # the name service/dag.py imports
+_fsspec_for = fsspec_for  # the name service/job/dag.py imports
 
 # Root entries that are no store content: `adapt/` (written by `patchflow adapt` before the
 # job's first run) and the writer lease (storage/lease.py, taken before the store exists).

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from patchflow.service.spec import spec_from_dict
+from patchflow.service.job.spec import spec_from_dict
 from tests.conftest import require_scene
 
 

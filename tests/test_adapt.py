@@ -15,7 +15,7 @@ import torch
 import yaml
 
 from patchflow.pipeline.networks import load_pretrained, model_from_file
-from patchflow.service.spec import load_spec
+from patchflow.service.job.spec import load_spec
 from tests.test_dag_local import write_tiny_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -84,7 +84,7 @@ def test_adapt_resumes_writes_weights_and_run_uses_them(tmp_path, scene5):
     r = _cli("run", str(spec), "--no-progress", "--json")
     assert r.returncode == 0, r.stderr[-3000:]
     assert load_spec(spec).learned_weights == "adapted"
-    from patchflow.service.steps import resolve_weights
+    from patchflow.service.job.steps import resolve_weights
 
     assert resolve_weights(load_spec(spec)) == work / "weights.pt"
     # inspect still reads the store with adapt/ inside it
@@ -96,7 +96,7 @@ def test_label_sigma_sets_the_candidate_targets(tmp_path, scene5):
     """`--label-sigma` narrows the candidate likelihood (finest scale; 2x and 4x coarser), the
     default keeps the pre-training sigmas, and an out-of-range value is a clear error."""
     from patchflow.pipeline.pretrain import PretrainOptions
-    from patchflow.service.adaptation import AdaptConfig, _start
+    from patchflow.service.learning.adaptation import AdaptConfig, _start
 
     run = _start(tmp_path / "a.pt", AdaptConfig(minutes=1, label_sigma=0.0025, progress=False))
     assert run.options.sigma_depth_rel == pytest.approx((0.01, 0.005, 0.0025))

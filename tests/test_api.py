@@ -19,7 +19,7 @@ import httpx
 import pytest
 
 from patchflow.pipeline.synthetic import make_scene
-from patchflow.service.demo_scene import write_colmap_scene
+from patchflow.service.scenes.demo import write_colmap_scene
 
 TOKEN = "test-token-0123456789"
 FINAL = {"done", "failed", "cancelled"}
@@ -86,7 +86,7 @@ class Server:
                 cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
             except OSError:
                 continue
-            if b"patchflow.service.job_worker" in cmdline:
+            if b"patchflow.service.server.job_worker" in cmdline:
                 out.append(pid)
         return out
 
@@ -227,7 +227,7 @@ def test_docs_render_offline(server):
 
 
 def test_store_of_another_job_is_409(server):
-    from patchflow.service.spec import spec_from_dict, spec_hash
+    from patchflow.service.job.spec import spec_from_dict, spec_hash
     from patchflow.storage.store import JobStore
 
     other = tiny_spec("other", "taken.zarr")
@@ -465,7 +465,7 @@ def test_jobs_survive_a_server_kill_and_restart(server):
 
 
 def test_jobs_db_transitions(tmp_path):
-    from patchflow.service.jobs_db import JobsDB
+    from patchflow.service.server.jobs_db import JobsDB
 
     db = JobsDB(tmp_path / "jobs.sqlite")
     for i, store in enumerate(["/s/a", "/s/a", "/s/b", "/s/c"]):
@@ -518,8 +518,8 @@ def test_jobs_db_transitions(tmp_path):
 def test_state_filter_matches_the_state_each_job_is_shown_in(tmp_path):
     """?state= selects by the state of the job JSON: 'starting' is a filter, and 'running'
     leaves out starting and cancelling jobs (all of them 'running' rows in the table)."""
-    from patchflow.service.api_routes import public
-    from patchflow.service.jobs_db import PUBLIC_STATES, JobsDB
+    from patchflow.service.server.routes import public
+    from patchflow.service.server.jobs_db import PUBLIC_STATES, JobsDB
 
     db = JobsDB(tmp_path / "jobs.sqlite")
     for i, name in enumerate(["done", "failed", "cancelled", "cancelling", "running", "starting",
@@ -557,7 +557,7 @@ def test_state_filter_over_http(server):
 def test_jobs_db_opens_a_table_of_an_older_server(tmp_path):
     import sqlite3
 
-    from patchflow.service.jobs_db import JobsDB
+    from patchflow.service.server.jobs_db import JobsDB
 
     path = tmp_path / "old.sqlite"
     con = sqlite3.connect(path)
@@ -629,7 +629,7 @@ def test_job_resumes_after_its_worker_dies(server):
 def test_worker_tells_ray_failures_from_job_errors():
     import ray.exceptions as rx
 
-    from patchflow.service.job_worker import _infra_error
+    from patchflow.service.server.job_worker import _infra_error
 
     assert not _infra_error(ValueError("bad pixel"))
     assert not _infra_error(rx.RayTaskError("stage_task", "tb", ValueError("bad pixel")))

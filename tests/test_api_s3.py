@@ -2,7 +2,7 @@
 `patchflow serve` on 127.0.0.1 (test_api's Server) against the moto S3 server of conftest's
 `s3_env`; a job whose scene and store lie under an allowed prefix runs to completion, every
 other URL (a sibling prefix, '..', another bucket, masks) is refused with a 400 naming the
-field and the allowed prefixes. The prefix rules themselves: service/s3_prefixes.py."""
+field and the allowed prefixes. The prefix rules themselves: service/server/s3_prefixes.py."""
 from __future__ import annotations
 
 import json
@@ -14,8 +14,8 @@ import httpx
 import pytest
 
 from patchflow.pipeline.synthetic import make_scene
-from patchflow.service.demo_scene import write_colmap_scene
-from patchflow.service.s3_prefixes import allowed_prefix, normalise_s3_url
+from patchflow.service.scenes.demo import write_colmap_scene
+from patchflow.service.server.s3_prefixes import allowed_prefix, normalise_s3_url
 from tests.conftest import S3_BUCKET as BUCKET
 from tests.test_api import Server, auth, tiny_spec, wait_final
 

@@ -18,9 +18,9 @@ import pytest
 import yaml
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.importer import import_scene
+from patchflow.service.job.importer import import_scene
 from patchflow.service.scenes import read_scene
-from patchflow.service.spec import load_spec, spec_hash
+from patchflow.service.job.spec import load_spec, spec_hash
 from patchflow.storage.store import JobStore, StoreMismatchError
 from tests.scene_builders import make_colmap_scene, make_mvsnet_scene
 
@@ -523,7 +523,7 @@ def test_image_outside_the_scene_folder_is_refused(tmp_path: Path, case: str):
     msg = str(ei.value)
     assert "outside the scene folder" in msg and f"image '{image}'" in msg, msg
     assert fname in (ei.value.path or "") and ei.value.field == field, msg
-    from patchflow.service.scene_paths import check_image_paths
+    from patchflow.service.scenes.paths import check_image_paths
 
     with pytest.raises(PatchflowInputError, match="outside the scene folder") as ei2:
         check_image_paths(spec)  # the cheap check the REST server runs at submission
@@ -542,7 +542,7 @@ def test_links_inside_the_scene_and_linked_image_folders_are_fine(tmp_path: Path
     """What confinement must not break: an image folder that is itself a link to elsewhere
     (images/ -> /big/disk/photos), a file linked to another file of the scene, and an MVSNet
     images_dir outside the scene folder given in the spec ('../dtu_scan24/images')."""
-    from patchflow.service.scene_paths import check_image_paths
+    from patchflow.service.scenes.paths import check_image_paths
 
     root = make_colmap_scene(tmp_path / "c", n=3)
     (tmp_path / "photos").mkdir()
@@ -656,7 +656,7 @@ def test_odd_strings_in_path_fields(tmp_path: Path, field, kind, where):
     """Each odd string in each path field: spec_from_dict (and load_spec of a YAML file, and
     `patchflow spec --check`) refuse it naming the field, or accept it; never another error."""
     from patchflow.service import cli
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     for sid, value, refused in ODD_STRINGS:
         d = _spec_with(kind, where, value)

@@ -210,7 +210,7 @@ def test_demo_end_to_end(tmp_path):
 
     s = JobStore.open(store)
     assert s.get_state() == "done"
-    from patchflow.service.spec import load_spec
+    from patchflow.service.job.spec import load_spec
 
     last = len(load_spec(out / "job.yaml").patchmatch.scales) - 1
     meta = s.read_scene()

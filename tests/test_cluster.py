@@ -18,7 +18,7 @@ import yaml
 
 from patchflow.service.cluster import LocalCluster
 from patchflow.service.commands.submit import STATUS_EXIT
-from patchflow.service.runner import run_job
+from patchflow.service.job.runner import run_job
 from patchflow.storage.store import JobStore
 from tests.test_cli import assert_client_error, run_cli
 from tests.test_dag_local import tiny_spec, write_tiny_scene

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from patchflow.pipeline.camera import scaled_size
-from patchflow.service import dag, steps
+from patchflow.service.job import dag, steps
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.runner import run_job
-from patchflow.service.spec import JobSpec, spec_from_dict
+from patchflow.service.job.runner import run_job
+from patchflow.service.job.spec import JobSpec, spec_from_dict
 from patchflow.storage.store import JobStore
 
 
@@ -21,7 +21,7 @@ def write_tiny_scene(root: Path, num_views: int = 4, height: int = 48, width: in
                      seed: int = 0) -> Path:
     """A tiny synthetic COLMAP scene under root/scene (rendered once per folder)."""
     from patchflow.pipeline.synthetic import make_scene
-    from patchflow.service.demo_scene import write_colmap_scene
+    from patchflow.service.scenes.demo import write_colmap_scene
 
     scene_dir = root / "scene"
     if not (scene_dir / "sparse").is_dir():
@@ -320,7 +320,7 @@ def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, share
     sources' final-stage maps only, it is: no reference has 2 reference views among its
     sources), and each reference's confidence is stored."""
     from patchflow.pipeline.fusion import fuse_view
-    from patchflow.service.fusion_step import cloud_warnings, fusion_options, fusion_plan, map_getter
+    from patchflow.service.job.fusion_step import cloud_warnings, fusion_options, fusion_plan, map_getter
     from patchflow.service.scenes import read_scene
 
     names = read_scene(tiny_spec(sequence_dir, tmp_path / "job.zarr")).meta.names

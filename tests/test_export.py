@@ -133,7 +133,7 @@ def job_store(tmp_path):
 
     from patchflow.pipeline.synthetic import make_scene
     from patchflow.pipeline.types import StageMaps
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
     from patchflow.storage.store import JobStore
     from tests.test_fusion import synthetic_meta
 
@@ -155,7 +155,7 @@ def job_store(tmp_path):
 
 
 def test_fusion_step_parts_and_ply(job_store, tmp_path):
-    from patchflow.service.fusion_step import default_ply_path, fusion_step, write_ply as store_ply
+    from patchflow.service.job.fusion_step import default_ply_path, fusion_step, write_ply as store_ply
 
     spec, store, sc = job_store
     r0 = fusion_step(spec, store, [0, 1, 2], 0)
@@ -184,7 +184,7 @@ def test_export_cli(job_store, tmp_path, capsys):
     import cv2
 
     from patchflow.service import cli
-    from patchflow.service.fusion_step import fusion_step
+    from patchflow.service.job.fusion_step import fusion_step
 
     spec, store, sc = job_store
     fusion_step(spec, store, [0, 1, 2, 3, 4, 5], 0)
@@ -256,8 +256,8 @@ def test_confidence_export_and_eval_raw_vs_filtered(tmp_path, capsys):
     from patchflow.pipeline.synthetic import make_scene
     from patchflow.pipeline.types import StageMaps
     from patchflow.service import cli
-    from patchflow.service.fusion_step import fusion_step
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.fusion_step import fusion_step
+    from patchflow.service.job.spec import spec_from_dict
     from patchflow.storage.store import JobStore
     from tests.test_fusion import synthetic_meta
 

@@ -1,4 +1,4 @@
-"""Scene import into a real job store (`service/importer.py`): working images written with
+"""Scene import into a real job store (`service/job/importer.py`): working images written with
 their done-markers, a lost image rewritten alone on resume, overwrite, changed scene refused."""
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from tests.scene_builders import colmap_spec, make_colmap_scene
 
 
 def test_import_scene_writes_and_resumes(tmp_path: Path):
-    from patchflow.service.importer import import_scene
-    from patchflow.service.spec import spec_hash
+    from patchflow.service.job.importer import import_scene
+    from patchflow.service.job.spec import spec_hash
     from patchflow.storage.store import JobStore
 
     root = make_colmap_scene(tmp_path / "s", n=4, h=48, w=64)

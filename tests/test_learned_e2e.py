@@ -16,9 +16,9 @@ import zarr
 from patchflow.pipeline.camera import nearest_network_scale, scaled_size
 from patchflow.pipeline.networks import NETWORK_SCALES, PatchflowModel, load_pretrained
 from patchflow.pipeline.synthetic import make_scene
-from patchflow.service import steps
-from patchflow.service.runner import open_or_create_store, run_job
-from patchflow.service.spec import apply_preset, spec_from_dict
+from patchflow.service.job import steps
+from patchflow.service.job.runner import open_or_create_store, run_job
+from patchflow.service.job.spec import apply_preset, spec_from_dict
 from patchflow.storage.store import JobStore
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 

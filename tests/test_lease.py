@@ -188,7 +188,7 @@ def test_jobs_hold_the_lease_and_a_second_writer_is_refused_without_touching_the
     """Through the entry points: `patchflow run` refuses a store another job is writing
     (exit 2, the holder named, nothing created); run_job holds the lease under its job id while
     it runs, releases it at the end, and a refused writer leaves a finished store as it was."""
-    from patchflow.service.runner import run_job
+    from patchflow.service.job.runner import run_job
     from tests.test_dag_local import tiny_spec, write_tiny_scene
     from tests.test_faults import _start, _write
 
@@ -228,7 +228,7 @@ def test_a_submitted_jobs_driver_names_its_ray_submission_id(monkeypatch):
 def test_a_job_that_loses_its_lease_fails_and_leaves_the_store_to_the_new_writer(tmp_path):
     """Another job takes the lease over while this one runs (as after a stall longer than
     the TTL): the run fails naming the new holder and does not write the store's state."""
-    from patchflow.service.runner import run_job
+    from patchflow.service.job.runner import run_job
     from tests.test_dag_local import tiny_spec, write_tiny_scene
 
     spec = tiny_spec(write_tiny_scene(tmp_path, num_views=3, height=32, width=48), tmp_path / "job.zarr")

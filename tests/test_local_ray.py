@@ -13,7 +13,7 @@ import pytest
 
 from patchflow.service.cluster import RAY_TMPDIR_ENV, local_ray_temp_dir
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.runner import run_job
+from patchflow.service.job.runner import run_job
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 
 

@@ -1,4 +1,4 @@
-"""Masks and regions of interest (service/masks.py, pipeline/masking.py, pipeline/roi.py) on the
+"""Masks and regions of interest (service/job/masks.py, pipeline/masking.py, pipeline/roi.py) on the
 synthetic demo scene, whose geometry is exact: masked pixels and points outside the ROI give no
 points, masked pixels get no depth, the reconstructed area (and so the time) shrinks, missing
 masks are a clear error. The steps run directly on a real Zarr store (no Ray needed)."""
@@ -16,9 +16,9 @@ import pytest
 from patchflow.pipeline.masking import stage_mask
 from patchflow.pipeline.roi import RoiBox, RoiOptions, box_from_points, clip_depth_ranges, ray_box_mask, resolve_roi
 from patchflow.pipeline.synthetic import make_scene
-from patchflow.service import steps
+from patchflow.service.job import steps
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.spec import spec_from_dict
+from patchflow.service.job.spec import spec_from_dict
 from patchflow.storage.store import JobStore
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,7 +29,7 @@ SPHERE_R = 0.32
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    from patchflow.service.demo_scene import write_colmap_scene
+    from patchflow.service.scenes.demo import write_colmap_scene
 
     root = tmp_path_factory.mktemp("masks")
     scene = make_scene("demo", num_views=6, height=96, width=128, seed=0)

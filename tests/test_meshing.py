@@ -1,4 +1,4 @@
-"""Meshing (pipeline/meshing.py, storage/mesh_io.py, service/mesh_step.py, `patchflow mesh`,
+"""Meshing (pipeline/meshing.py, storage/mesh_io.py, service/job/mesh_step.py, `patchflow mesh`,
 the spec's `mesh` section, `patchflow eval` with meshes) on the synthetic demo scene, whose
 exact surface is known: errors are measured along camera rays by exact ray casting."""
 from __future__ import annotations
@@ -135,9 +135,9 @@ JOB_CLOUD_FACTOR = 2.0
 
 
 def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
-    from patchflow.service.demo_scene import write_colmap_scene
-    from patchflow.service.runner import run_job
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.scenes.demo import write_colmap_scene
+    from patchflow.service.job.runner import run_job
+    from patchflow.service.job.spec import spec_from_dict
     from patchflow.storage.store import JobStore
 
     scene = make_scene("demo", num_views=6, height=96, width=128, seed=0)
@@ -162,7 +162,7 @@ def test_job_ends_with_mesh_and_cli_meshes_and_evaluates(tmp_path):
     assert meta["fused_points"] == store.fused_count() and "voxel_size_m" in meta
     v, f = read_mesh(mesh_path)
     err = ray_error(scene, sample_mesh(v, f, 20000, seed=0))
-    from patchflow.service.mesh_step import read_fused_cloud
+    from patchflow.service.job.mesh_step import read_fused_cloud
 
     cloud_err = ray_error(scene, read_fused_cloud(store)[0])
     assert np.median(err) < min(JOB_MEDIAN_TOL, JOB_CLOUD_FACTOR * np.median(cloud_err)), (

@@ -133,7 +133,7 @@ def test_checkout_without_install_resolves_to_the_folders(tmp_path):
     folders refuse to import under their bare names (one module, one name)."""
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
     code = ("import sys; sys.path.insert(0, sys.argv[1])\n"
-            "import patchflow.pipeline.camera as c, patchflow.storage, patchflow.service.spec\n"
+            "import patchflow.pipeline.camera as c, patchflow.storage, patchflow.service.job.spec\n"
             "print(c.__file__)\n"
             "for name in ('pipeline', 'storage', 'service'):\n"
             "    try:\n        __import__(name)\n    except ImportError as e:\n        print('refused:', e)\n")

@@ -10,9 +10,9 @@ import pytest
 
 from patchflow.pipeline.camera import look_at
 from patchflow.pipeline.partition import camera_centres, partition_views
-from patchflow.service import dag
+from patchflow.service.job import dag
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.runner import run_job
+from patchflow.service.job.runner import run_job
 from patchflow.storage.store import JobStore
 from tests.test_dag_local import tiny_spec
 
@@ -52,7 +52,7 @@ def test_partitions_are_bounded_disjoint_and_overlap_by_sources():
 @pytest.fixture(scope="module")
 def scene8(tmp_path_factory) -> Path:
     from patchflow.pipeline.synthetic import make_scene
-    from patchflow.service.demo_scene import write_colmap_scene
+    from patchflow.service.scenes.demo import write_colmap_scene
 
     d = tmp_path_factory.mktemp("part") / "scene"
     write_colmap_scene(make_scene("demo", num_views=8, height=36, width=48, seed=1), d)
@@ -78,7 +78,7 @@ def test_one_partition_then_all_equals_the_unpartitioned_job(scene8, tmp_path):
         one = tiny_spec(scene8, tmp_path / "parts.zarr", partition={**part, "only": [1]})
         meta = A.read_scene()
         plan = dag.plan_job(one, meta, A)
-        from patchflow.service.partition import fusion_layout, scene_partitions
+        from patchflow.service.job.partition import fusion_layout, scene_partitions
 
         parts = scene_partitions(one, meta)
         assert len(parts) == 2 and all(len(p.core) == 4 for p in parts)

@@ -19,7 +19,7 @@ from patchflow.pipeline.pretrain import (
     random_crop,
 )
 from patchflow.pipeline.train import SyntheticTrainingData, TrainOptions, make_optimizer, sampled_support_correlation
-from patchflow.service.datasets import EVAL_FRAMES, RgbdSequenceSet, frame_exclusion
+from patchflow.service.learning.datasets import EVAL_FRAMES, RgbdSequenceSet, frame_exclusion
 from tests.conftest import require_scene
 
 

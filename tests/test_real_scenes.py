@@ -9,8 +9,8 @@ import numpy as np
 import torch
 
 from patchflow.pipeline.types import StageMaps
-from patchflow.service.importer import import_scene
-from patchflow.service.spec import spec_hash
+from patchflow.service.job.importer import import_scene
+from patchflow.service.job.spec import spec_hash
 from patchflow.storage.store import JobStore
 from tests.benchmark_modules import load_benchmark
 from tests.scene_builders import colmap_spec, make_colmap_scene, synthetic_rig

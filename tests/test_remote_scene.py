@@ -17,7 +17,7 @@ import yaml
 
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.scenes.remote import MANIFEST, mirror_scene
-from patchflow.service.spec import spec_from_dict
+from patchflow.service.job.spec import spec_from_dict
 from patchflow.storage.store import JobStore
 from tests.conftest import S3_BUCKET as BUCKET, require_scene
 

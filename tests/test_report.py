@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from patchflow.pipeline.synthetic import make_scene
-from patchflow.service.demo_scene import write_colmap_scene, write_depth_png_mm
+from patchflow.service.scenes.demo import write_colmap_scene, write_depth_png_mm
 from tests.benchmark_modules import load_benchmark
 
 

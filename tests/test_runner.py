@@ -1,4 +1,4 @@
-"""service/runner.py: `run_job` returns a RunResult on success and on cancel, and its
+"""service/job/runner.py: `run_job` returns a RunResult on success and on cancel, and its
 summary dict keeps the keys `patchflow run --json` and the REST API have always shown."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from patchflow.service.runner import RunResult, run_job
+from patchflow.service.job.runner import RunResult, run_job
 from patchflow.storage.store import JobStore
 from tests.test_dag_local import tiny_spec, write_tiny_scene
 

@@ -55,7 +55,7 @@ def test_mvsnet_reader(tmp_path: Path):
 def test_mvsnet_frame_ids_partial_pairs_and_zero_sources(tmp_path: Path):
     """Frame-numbered views, a pair.txt listing a subset, a zero-source row: read (before,
     the first two were refused), the zero-source and unlisted views are sources only."""
-    from patchflow.service.steps import needed_views
+    from patchflow.service.job.steps import needed_views
 
     root = make_frame_mvsnet_scene(tmp_path / "m")
     spec = mvsnet_spec(root, num_source_views=3)
@@ -86,7 +86,7 @@ def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
     """Before: a view with a zero-source pair.txt row that another view uses as a source got
     stage tasks (geometric consistency wants its maps), which crashed in Ray with
     'StageProblem needs at least one source view'."""
-    from patchflow.service import dag, steps
+    from patchflow.service.job import dag, steps
 
     root = make_mvsnet_scene(tmp_path / "m", n=3)
     lines = (root / "pair.txt").read_text().splitlines()
@@ -98,8 +98,8 @@ def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
     need = steps.needed_views(meta, spec)
     assert all(2 not in views for views in need) and need[-1] == [0, 1]
 
-    from patchflow.service.importer import import_scene
-    from patchflow.service.spec import spec_hash
+    from patchflow.service.job.importer import import_scene
+    from patchflow.service.job.spec import spec_hash
     from patchflow.storage.store import JobStore
 
     store = JobStore.create(spec.output.store, spec.model_dump_json(), spec_hash(spec))
@@ -201,7 +201,7 @@ def _dtu_depth_line_folder(shared_data, out: Path, fmt) -> tuple[Path, str, np.n
 
 
 def _dtu_spec(root: Path, images: str, **scene):
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     return spec_from_dict({"name": "t", "scene": {"type": "mvsnet", "path": str(root), "images_dir": images,
                                                   **scene}, "output": {"store": str(root / "o.zarr")}})
@@ -226,7 +226,7 @@ def test_depth_line_min_max_on_dtu_cams(shared_data, tmp_path: Path):
     got = read_scene(_dtu_spec(root, images, depth_line="interval")).meta.depth_ranges
     np.testing.assert_allclose(got, np.stack([want[:, 0], want[:, 0] + want[:, 1] * 191], axis=1), rtol=1e-9)
     # The job spec's depth_range replaces the lines: they are not read, nothing is refused.
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     spec = _dtu_spec(root, images)
     spec = spec_from_dict({**spec.model_dump(mode="json"), "depth_range": [400.0, 1000.0]})
@@ -304,7 +304,7 @@ def test_depth_line_beyond_parallax(tmp_path: Path):
 def test_depth_line_keeps_store_hashes():
     """Stores made before scene.depth_line existed keep resuming: auto and interval (what every
     older spec meant) hash as before; max, which changes the ranges, hashes differently."""
-    from patchflow.service.spec import spec_from_dict, spec_hash
+    from patchflow.service.job.spec import spec_from_dict, spec_hash
 
     def h(**scene):
         return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "mvsnet", "path": "/data/scene", **scene},

@@ -308,7 +308,7 @@ def test_capture_order_and_spec_option(tmp_path: Path):
     assert capture_order(["a.png", "b1.png"]) is None
     assert capture_order(["x1.png", "y1.png"]) is None  # repeated frame number: not a sequence
     from patchflow.service.scenes import select_source_views
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     root = make_colmap_scene(tmp_path / "s", n=5)
     d = colmap_spec(root, num_source_views=2).model_dump(mode="json")
@@ -375,7 +375,7 @@ def test_default_selection_on_a_video_takes_temporal_neighbours(tmp_path: Path):
     sources far away in time; the default ('auto': sequence for frame-numbered names) picks
     frames within the temporal window that pass the baseline check."""
     from patchflow.service.scenes import ViewSelectionOptions
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.spec import spec_from_dict
 
     n, step = 40, 0.2  # 2.3 degrees per frame at depth 5
     _write_video_model(tmp_path / "v", n, step, np.random.default_rng(11))
@@ -423,7 +423,7 @@ def test_view_selection_store_hashes():
     """Stores made before scene.view_selection existed (covisibility for every COLMAP scene)
     keep their hash under `covisibility`; auto and sequence, which can choose other sources,
     hash differently so such a store is not resumed with other sources."""
-    from patchflow.service.spec import spec_from_dict, spec_hash
+    from patchflow.service.job.spec import spec_from_dict, spec_hash
 
     def h(**scene):
         return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "colmap", "path": "/data/scene", **scene},

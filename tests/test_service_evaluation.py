@@ -1,4 +1,4 @@
-"""service/evaluation.py called as a library: depth maps of several formats matched by stem,
+"""service/learning/evaluation.py called as a library: depth maps of several formats matched by stem,
 an export folder's raw and filtered maps, clouds and their input errors."""
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.evaluation import depth_dirs, eval_cloud, eval_depth, parse_thresholds, read_depth
+from patchflow.service.learning.evaluation import depth_dirs, eval_cloud, eval_depth, parse_thresholds, read_depth
 from patchflow.storage.export import write_colmap_bin, write_pfm
 
 

@@ -1,4 +1,4 @@
-"""service/export.py called as a library (no argparse): a real job store exported to a COLMAP
+"""service/job/export.py called as a library (no argparse): a real job store exported to a COLMAP
 dense workspace, the summary it returns and its input errors."""
 from __future__ import annotations
 
@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.export import export_store, parse_formats
+from patchflow.service.job.export import export_store, parse_formats
 from patchflow.storage.export import read_colmap_bin
 from tests.test_export import job_store  # noqa: F401 - the real-store fixture
 
 
 def test_export_store_writes_a_colmap_workspace(job_store, tmp_path):  # noqa: F811
-    from patchflow.service.fusion_step import fusion_step
+    from patchflow.service.job.fusion_step import fusion_step
 
     spec, store, sc = job_store
     fusion_step(spec, store, list(range(sc.num_views)), 0)

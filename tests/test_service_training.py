@@ -1,4 +1,4 @@
-"""service/training.py called as a library (no argparse): REINFORCE and pre-training for a
+"""service/learning/training.py called as a library (no argparse): REINFORCE and pre-training for a
 couple of tiny steps, resuming, and the supervised loop's stop rule and checkpoints."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 
 from patchflow.pipeline.networks import model_from_file
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.training import TrainConfig, int_list, start_supervised, supervised_loop, train
+from patchflow.service.learning.training import TrainConfig, int_list, start_supervised, supervised_loop, train
 
 TINY = dict(height=32, width=48, iterations=(1, 1, 1), train_seeds="0-1", val_seeds="50", val_samples=1,
             checkpoint_every=1)
@@ -59,7 +59,7 @@ def test_pretraining_only_and_the_shared_supervised_loop(tmp_path):
     run = start_supervised(out / "pretrain_checkpoint.pt", lambda: pytest.fail("not resumed"),
                            restart=False, extra={})
     assert run.resumed and run.step == 2
-    from patchflow.service.datasets import SyntheticPretrainSource
+    from patchflow.service.learning.datasets import SyntheticPretrainSource
     from patchflow.pipeline.pretrain import random_crop
     import numpy as np
 

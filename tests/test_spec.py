@@ -10,7 +10,7 @@ import yaml
 
 from patchflow.pipeline.options import FusionOptions, PatchMatchOptions
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.spec import (
+from patchflow.service.job.spec import (
     PRESETS,
     ColmapSource,
     JobSpec,
@@ -363,8 +363,8 @@ def test_export_makes_only_requested_folders_and_robust_previews(job_store, tmp_
     2nd-98th percentile unless a range is given."""
     import cv2
 
-    from patchflow.service.export import export_store
-    from patchflow.service.fusion_step import fusion_step
+    from patchflow.service.job.export import export_store
+    from patchflow.service.job.fusion_step import fusion_step
     from patchflow.storage import export as ex
 
     spec, store, sc = job_store
@@ -470,7 +470,7 @@ def test_preset_warns_when_the_file_overrides_it(tmp_path: Path):
     same.write_text(yaml.safe_dump(_d(num_source_views=4)))
     code, _, err = _cli(["spec", "--check", str(same), "--preset", "fast", "--no-scene"])
     assert code == 0 and "warning" not in err
-    from patchflow.service.spec import preset_overrides
+    from patchflow.service.job.spec import preset_overrides
 
     lost, total = preset_overrides(load_spec(full), "paper")
     assert total == 18 and "patchmatch.scorer" in lost and "max_image_size_px" in lost

@@ -1,4 +1,4 @@
-"""The job's steps (service/steps.py) called directly, without Ray, on a real Zarr store made
+"""The job's steps (service/job/steps.py) called directly, without Ray, on a real Zarr store made
 from a real scene (Middlebury temple at 64 px): import, features with their done-markers,
 stage tasks that skip when done, per-(stage, view) seeds, and the same maps as the library."""
 from __future__ import annotations
@@ -13,8 +13,8 @@ from patchflow.pipeline.camera import scaled_size
 from patchflow.pipeline.networks import NETWORK_SCALES
 from patchflow.pipeline.patchmatch import make_view_tensors, reconstruct_views, run_stage, stage_seed
 from patchflow.pipeline.types import StageProblem
-from patchflow.service import steps
-from patchflow.service.spec import JobSpec, spec_from_dict
+from patchflow.service.job import steps
+from patchflow.service.job.spec import JobSpec, spec_from_dict
 from patchflow.storage.store import JobStore
 from tests.conftest import require_scene
 

@@ -15,7 +15,7 @@ from patchflow.pipeline.synthetic import (
     sample_surface,
     view_pairs,
 )
-from patchflow.service.demo_scene import (
+from patchflow.service.scenes.demo import (
     rotmat_to_qvec,
     write_colmap_scene,
     write_demo_job,
@@ -267,7 +267,7 @@ def test_mvsnet_layout(demo, tmp_path):
 
 
 def test_demo_job_loads_as_spec(tmp_path):
-    from patchflow.service.spec import load_spec
+    from patchflow.service.job.spec import load_spec
 
     path = write_demo_job(tmp_path / "demo", preset="fast", num_views=3, height=H, width=W)
     spec = load_spec(path)

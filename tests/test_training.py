@@ -257,8 +257,8 @@ def _write_blendedmvs(scene_root, out):
 
 
 def test_mvsnet_training_set(tmp_path):
-    from patchflow.service.datasets import MvsnetTrainingSet
-    from patchflow.service.demo_scene import write_mvsnet_scene
+    from patchflow.service.learning.datasets import MvsnetTrainingSet
+    from patchflow.service.scenes.demo import write_mvsnet_scene
 
     sc = make_scene("training", num_views=5, height=48, width=64, seed=3, num_surface_points=10,
                     num_sparse_points=300)

@@ -13,8 +13,8 @@
    stopped (the step count and optimiser state carry over). Set `learned_weights: adapted`
    (or the `--out` path) in the spec and `patchflow run` uses them.
 
-The work is `service.adaptation.adapt` (callable without the command line); the fine-tuning
-loop is the one `patchflow train --pretrain-steps` runs (`service.training.supervised_loop`).
+The work is `service.learning.adaptation.adapt` (callable without the command line); the fine-tuning
+loop is the one `patchflow train --pretrain-steps` runs (`service.learning.training.supervised_loop`).
 
 examples:
   patchflow adapt job.yaml --minutes 20
@@ -51,8 +51,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import torch
 
-    from patchflow.service.adaptation import AdaptConfig, adapt
-    from patchflow.service.spec import load_spec
+    from patchflow.service.learning.adaptation import AdaptConfig, adapt
+    from patchflow.service.job.spec import load_spec
 
     if not args.minutes > 0:
         raise PatchflowInputError("must be > 0", field="--minutes")

@@ -39,10 +39,10 @@ def _size(text: str) -> tuple[int, int]:
 
 def main(args: argparse.Namespace) -> int:
     from patchflow.service.commands.run import print_summary
-    from patchflow.service.demo_scene import write_demo_job
+    from patchflow.service.scenes.demo import write_demo_job
     from patchflow.service.errors import PatchflowInputError
-    from patchflow.service.runner import run_job
-    from patchflow.service.spec import load_spec
+    from patchflow.service.job.runner import run_job
+    from patchflow.service.job.spec import load_spec
 
     if not (3 <= args.views <= 64):
         raise PatchflowInputError(f"--views must be within 3..64, got {args.views}", field="--views")

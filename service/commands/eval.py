@@ -13,7 +13,7 @@ Given an export folder (or its depth/ folder next to depth_raw/), both the raw m
 final PatchMatch stage) and the filtered ones (depth/, the pixels fusion kept) are scored, side
 by side: filtering gives up completeness for accuracy.
   patchflow eval --depth-dir export --gt-depth-dir scene/depth_gt --gt-scale 0.001
-The reading and scoring are `service/evaluation.py`'s (callable without the command line).
+The reading and scoring are `service/learning/evaluation.py`'s (callable without the command line).
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from pathlib import Path
 
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.evaluation import depth_dirs, eval_cloud, eval_depth
+from patchflow.service.learning.evaluation import depth_dirs, eval_cloud, eval_depth
 
 def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("point cloud")

@@ -15,7 +15,7 @@ resolution, float32, scene units, 0 where no depth; normals (H, W, 3), camera fr
   preview/<stem>_depth.png, <stem>_depth_raw.png, <stem>_normal.png   colours span the 2nd-98th
            percentile of each map's valid depths (or --depth-range LO,HI); the colour bar shows it
 Example: patchflow export out/job.zarr --out out/export --formats ply,npy,png
-The export itself is `service.export.export_store` (callable without the command line).
+The export itself is `service.job.export.export_store` (callable without the command line).
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.export import FORMATS, export_store, parse_formats
+from patchflow.service.job.export import FORMATS, export_store, parse_formats
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -74,7 +74,7 @@ def main(args: argparse.Namespace) -> int:
     pts = f", {summary['points']} points" if "points" in summary else ""
     print(f"exported {summary.get('views', 0)} views (stage {summary['stage']}){pts} to {summary['out']} ({files})")
     if "points" in summary:
-        from patchflow.service.fusion_step import cloud_warnings
+        from patchflow.service.job.fusion_step import cloud_warnings
 
         for w in cloud_warnings(store):
             print(f"warning: {w}", file=sys.stderr)

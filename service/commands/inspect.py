@@ -29,7 +29,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from patchflow.service.fusion_step import cloud_warnings
+    from patchflow.service.job.fusion_step import cloud_warnings
 
     if args.json:
         store = JobStore.open(args.store, read_only=True)

@@ -37,7 +37,7 @@ def main(args: argparse.Namespace) -> int:
 
     from patchflow.pipeline.meshing import MeshOptions
     from patchflow.service.errors import PatchflowInputError
-    from patchflow.service.mesh_step import default_mesh_path, mesh_options_of, mesh_step
+    from patchflow.service.job.mesh_step import default_mesh_path, mesh_options_of, mesh_step
     from patchflow.storage.store import JobStore
 
     store = JobStore.open(args.store, read_only=True)

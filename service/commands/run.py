@@ -60,8 +60,8 @@ def _sigterm(signum, frame) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from patchflow.service.runner import run_job
-    from patchflow.service.spec import apply_preset, load_spec, preset_warning
+    from patchflow.service.job.runner import run_job
+    from patchflow.service.job.spec import apply_preset, load_spec, preset_warning
 
     spec = load_spec(args.spec)
     if args.preset:

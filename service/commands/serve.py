@@ -57,7 +57,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def read_allow_s3(flags: list[str]) -> tuple[str, ...]:
     """The normalised S3 prefixes of $PATCHFLOW_ALLOW_S3 (whitespace-separated) and the
     --allow-s3 flags; PatchflowInputError naming the bad one."""
-    from patchflow.service.s3_prefixes import normalise_s3_url
+    from patchflow.service.server.s3_prefixes import normalise_s3_url
 
     out: list[str] = []
     for where, values in (("PATCHFLOW_ALLOW_S3", os.environ.get("PATCHFLOW_ALLOW_S3", "").split()),
@@ -96,7 +96,8 @@ def read_token(token_file: str | None) -> str:
 def main(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from patchflow.service.api import ServerSettings, create_app
+    from patchflow.service.server.api import create_app
+    from patchflow.service.server.settings import ServerSettings
 
     token = read_token(args.token_file)
     scene_root = Path(args.scene_root).expanduser().resolve()

@@ -22,7 +22,7 @@ import sys
 import yaml
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.spec import (
+from patchflow.service.job.spec import (
     PRESETS,
     apply_preset,
     json_schema,

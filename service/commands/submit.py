@@ -103,7 +103,7 @@ def wait_for(client, job_id: str, poll_s: float = 1.0, timeout_s: float | None =
 
 def main(args: argparse.Namespace) -> int:
     from patchflow.service.cluster import call, job_call, jobs_client
-    from patchflow.service.spec import apply_preset, load_spec
+    from patchflow.service.job.spec import apply_preset, load_spec
 
     spec = load_spec(args.spec)
     if args.preset:

@@ -15,7 +15,7 @@ of real RGB-D sequences (`rgbd:PATH`, hololens layout), pseudo-labelled job stor
 OUT/pretrain_log.jsonl, OUT/pretrain_validation.json and OUT/pretrain_weights.pt. The REINFORCE
 stage (`--steps`) then starts from those weights (or from `--init`).
 
-The work is `service.training.train(TrainConfig(...))` (callable without the command line);
+The work is `service.learning.training.train(TrainConfig(...))` (callable without the command line);
 the supervised loop is shared with `patchflow adapt`.
 
 examples:
@@ -33,7 +33,7 @@ import sys
 from pathlib import Path
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.training import TrainConfig
+from patchflow.service.learning.training import TrainConfig
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -117,7 +117,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 def main(args: argparse.Namespace) -> int:
     import torch
 
-    from patchflow.service.training import compare_ncc, train
+    from patchflow.service.learning.training import compare_ncc, train
 
     if args.threads:
         torch.set_num_threads(int(args.threads))

@@ -5,18 +5,18 @@ validation of every file (bad input raises PatchflowInputError naming the file a
 pixel-convention conversion (COLMAP's top-left pixel centre is (0.5, 0.5), patchflow's is
 (0, 0)), lens undistortion of COLMAP's radial/OpenCV models into pinhole, downsizing to
 `max_image_size_px`, view selection and per-view depth ranges. It writes nothing; the
-importer (`service/importer.py`) copies the result into the store.
+importer (`service/job/importer.py`) copies the result into the store.
 
 Modules: `images` (header probing, decoding, working size), `remote` (s3:// scenes through a
 local mirror), `colmap` (text validator, binary
 points reader, pycolmap reading), `mvsnet` (cam and pair files, folder layouts), `views`
 (pure numerical view selection and depth ranges, `ViewSelectionOptions`), `reader`
 (`read_scene`), `types` (`RawScene`, `LoadedScene`), `checks` (pose and intrinsics checks).
-Image-path confinement lives in `service/scene_paths.py` (no OpenCV, for the REST server).
+Image-path confinement lives in `service/scenes/paths.py` (no OpenCV, for the REST server).
 """
 from __future__ import annotations
 
-from patchflow.service.scene_paths import IMAGE_EXTS, check_image_paths
+from patchflow.service.scenes.paths import IMAGE_EXTS, check_image_paths
 from patchflow.service.scenes.colmap import read_colmap, read_points3d_bin, validate_colmap_text
 from patchflow.service.scenes.images import (
     load_working_image,

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from patchflow.service.scene_paths import _err
+from patchflow.service.scenes.paths import _err
 
 __all__ = ["ROTATION_TOL", "check_K", "check_pose"]
 

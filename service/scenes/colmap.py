@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from patchflow.service.scene_paths import _confine_image, _err, _find_model_dir, _resolve_dir, _scene_folders, imgs_file_of
+from patchflow.service.scenes.paths import _confine_image, _err, _find_model_dir, _resolve_dir, _scene_folders, imgs_file_of
 from patchflow.service.scenes.checks import check_K, check_pose
 from patchflow.service.scenes.images import probe_image
 from patchflow.service.scenes.types import RawScene
-from patchflow.service.spec import ColmapSource
+from patchflow.service.job.spec import ColmapSource
 
 log = logging.getLogger(__name__)
 

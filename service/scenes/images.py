@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from patchflow.service.scene_paths import _err
+from patchflow.service.scenes.paths import _err
 
 if TYPE_CHECKING:
     from patchflow.service.scenes.types import LoadedScene

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from patchflow.service.scene_paths import _confine_image, _err, _mvsnet_images, _resolve_dir, _scene_folders
+from patchflow.service.scenes.paths import _confine_image, _err, _mvsnet_images, _resolve_dir, _scene_folders
 from patchflow.service.scenes.checks import check_K, check_pose
 from patchflow.service.scenes.images import probe_image
 from patchflow.service.scenes.types import RawScene
-from patchflow.service.spec import MvsnetSource
+from patchflow.service.job.spec import MvsnetSource
 
 log = logging.getLogger(__name__)
 

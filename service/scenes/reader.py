@@ -3,7 +3,7 @@
 Dispatches to the format readers (`colmap.py`, `mvsnet.py`), then resolves depth ranges
 (spec, cam files or sparse points) and source views (`views.py`), reference views by name and
 working sizes. It reads camera/model files and image headers, never pixels, and writes
-nothing; the importer (`service/importer.py`) copies the result into the store.
+nothing; the importer (`service/job/importer.py`) copies the result into the store.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 
 from patchflow.pipeline.camera import scale_intrinsics
 from patchflow.pipeline.types import SceneMeta
-from patchflow.service.scene_paths import _err, _resolve_dir
+from patchflow.service.scenes.paths import _err, _resolve_dir
 from patchflow.service.scenes.colmap import read_colmap
 from patchflow.service.scenes.images import working_size
 from patchflow.service.scenes.mvsnet import read_mvsnet
@@ -27,7 +27,7 @@ from patchflow.service.scenes.views import (
     select_source_views,
     sparse_depth_ranges,
 )
-from patchflow.service.spec import ColmapSource, JobSpec
+from patchflow.service.job.spec import ColmapSource, JobSpec
 
 log = logging.getLogger(__name__)
 

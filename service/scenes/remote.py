@@ -19,7 +19,7 @@ import os
 from pathlib import Path, PurePosixPath
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.spec import ColmapSource, JobSpec
+from patchflow.service.job.spec import ColmapSource, JobSpec
 from patchflow.storage.store import _fsspec_for, is_url
 
 __all__ = ["is_remote_scene", "mirror_scene", "scene_cache_root"]

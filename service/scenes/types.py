@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from patchflow.pipeline.types import SceneMeta
-from patchflow.service.spec import ColmapSource, MvsnetSource
+from patchflow.service.job.spec import ColmapSource, MvsnetSource
 
 __all__ = ["LoadedScene", "RawScene"]
 

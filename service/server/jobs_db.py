@@ -7,7 +7,7 @@ claim until its first task finishes (scene import, Ray workers and kernels start
 cut short by a server restart goes back to the queue without cost, and one cut short by its
 worker dying (or its Ray failing) is counted in `interruptions`, bounded so that a job that
 kills every worker it gets still ends. `attempts` counts runs started (for the record). It knows nothing about HTTP or Ray; the
-executor in `service/executor.py` claims queued jobs and records what its workers report. All
+executor in `service/server/executor.py` claims queued jobs and records what its workers report. All
 access goes through one connection guarded by a lock (the server is one process); WAL mode
 keeps a crash from corrupting the file.
 """

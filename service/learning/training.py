@@ -1,6 +1,6 @@
 """Training runs of the learned scorer on disk: REINFORCE (`patchflow train`), supervised
 pre-training (`patchflow train --pretrain-steps`) and the resumable supervised loop that
-pre-training and per-scene adaptation (`service/adaptation.py`, `patchflow adapt`) share.
+pre-training and per-scene adaptation (`service/learning/adaptation.py`, `patchflow adapt`) share.
 
 Owns the choice of data, checkpoints, logs (log.jsonl), validation files, time limits and
 the final weights; the losses and single steps are `pipeline/train.py` and
@@ -104,7 +104,7 @@ def int_list(text: str, field: str) -> list[int]:
 def exclusion(text: str) -> set[int]:
     """Frames rgbd sources never use: 'eval' (the depth-quality benchmark's frames and their
     neighbours), 'none', or a list like 10-20,57."""
-    from patchflow.service.datasets import frame_exclusion
+    from patchflow.service.learning.datasets import frame_exclusion
 
     if text == "eval":
         return frame_exclusion()
@@ -191,7 +191,7 @@ class _ReinforceRun:
 
     def save(self) -> None:
         from patchflow.pipeline.train import checkpoint_state
-        from patchflow.service.checkpoints import atomic_torch_save
+        from patchflow.service.learning.checkpoints import atomic_torch_save
 
         atomic_torch_save(checkpoint_state(self.model, self.opt, self.step, self.options, self.extra), self.ckpt)
 
@@ -222,14 +222,14 @@ def _reinforce_data(cfg: TrainConfig, options, device, extra: dict) -> tuple[Any
         extra["val_seeds"] = cfg.val_seeds
         return data, val_samples
     if cfg.data.startswith("rgbd:"):
-        from patchflow.service.datasets import RgbdSequenceSet, RgbdTrainingData
+        from patchflow.service.learning.datasets import RgbdSequenceSet, RgbdTrainingData
 
         seq = RgbdSequenceSet(cfg.data[len("rgbd:"):], exclude=exclusion(cfg.exclude), num_sources=options.num_sources)
         data = RgbdTrainingData(seq, options)
         val_samples = _synthetic_val(cfg, options, device)
         extra["val_seeds"] = cfg.val_seeds
         return data, val_samples
-    from patchflow.service.datasets import MvsnetTrainingSet
+    from patchflow.service.learning.datasets import MvsnetTrainingSet
 
     data = MvsnetTrainingSet(cfg.data, options)
     val_samples = []
@@ -316,7 +316,7 @@ class SupervisedRun:
     resumed: bool = False
 
     def save(self) -> None:
-        from patchflow.service.checkpoints import save_pretrain_checkpoint
+        from patchflow.service.learning.checkpoints import save_pretrain_checkpoint
 
         save_pretrain_checkpoint(self.ckpt, self.model, self.opt, self.step, self.options, self.extra)
 
@@ -327,7 +327,7 @@ def start_supervised(ckpt: Path, fresh: Callable[[], tuple[Any, Any]], *, restar
     -> (PretrainOptions, model) with a new Adam at the options' learning rate."""
     import torch
 
-    from patchflow.service.checkpoints import load_pretrain_checkpoint
+    from patchflow.service.learning.checkpoints import load_pretrain_checkpoint
 
     if ckpt.is_file() and not restart:
         po, model, opt, step, extra = load_pretrain_checkpoint(ckpt, device, extra_default=extra)
@@ -429,7 +429,7 @@ def pretrain(cfg: TrainConfig, device) -> Path | None:
 def _pretrain_data(cfg: TrainConfig, po, device) -> tuple[Any, list]:
     """(the weighted mixture of pre-training sources, fixed validation crops on `device`)."""
     from patchflow.pipeline.pretrain import random_crop
-    from patchflow.service.datasets import PretrainMixture, SyntheticPretrainSource, build_pretrain_sources
+    from patchflow.service.learning.datasets import PretrainMixture, SyntheticPretrainSource, build_pretrain_sources
 
     exclude = exclusion(cfg.exclude)
     ns = int(cfg.pretrain_sources)

@@ -4,7 +4,7 @@ Each step is a plain function `step(spec, store, ..., overwrite=False) -> dict`:
 inputs from the job store, calls a pure `pipeline` function, writes its outputs and writes
 their done-marker last. A step whose outputs are complete returns at once (unless
 `overwrite`), so a restarted job redoes only unfinished work. Steps know nothing about Ray;
-`service/dag.py` wraps them in tasks. They return small dicts (never arrays), which travel
+`service/job/dag.py` wraps them in tasks. They return small dicts (never arrays), which travel
 as Ray results.
 """
 from __future__ import annotations
@@ -27,8 +27,8 @@ from patchflow.pipeline.networks import load_pretrained, model_from_file
 from patchflow.pipeline.patchmatch import make_view_tensors, stage_generator, stage_seed
 from patchflow.pipeline.types import StageMaps, StageProblem
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.importer import import_scene
-from patchflow.service.spec import JobSpec
+from patchflow.service.job.importer import import_scene
+from patchflow.service.job.spec import JobSpec
 
 log = logging.getLogger(__name__)
 
@@ -203,7 +203,7 @@ def _kernel_record(opts, device: str) -> dict:
 
 # ----------------------------------------------------------------------------- steps
 def import_step(spec: JobSpec, store, overwrite: bool = False) -> dict:
-    """Write cameras and working-size images to the store (resumable; see service/importer)."""
+    """Write cameras and working-size images to the store (resumable; see service/job/importer)."""
     t0 = time.perf_counter()
     meta = import_scene(spec, store, overwrite=overwrite)
     return {
@@ -328,7 +328,7 @@ def stage_step(
             coplanarity=cop,
             device=device,
         )
-        mask = store.read_mask(j)  # masks / ROI (service/masks.py); None when the job has none
+        mask = store.read_mask(j)  # masks / ROI (service/job/masks.py); None when the job has none
         if mask is not None:
             vt.mask = stage_mask(mask, vt.hw, device)
         return vt
@@ -369,7 +369,7 @@ def stage_step(
 
 
 def fusion_step(*args, **kwargs):
-    """Fusion of a group of reference views into one fused part (service/fusion_step.py)."""
-    from patchflow.service import fusion_step as _fusion  # noqa: PLC0415 - cycle: fusion_step imports steps
+    """Fusion of a group of reference views into one fused part (service/job/fusion_step.py)."""
+    from patchflow.service.job import fusion_step as _fusion  # noqa: PLC0415 - cycle: fusion_step imports steps
 
     return _fusion.fusion_step(*args, **kwargs)

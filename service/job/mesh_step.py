@@ -4,7 +4,7 @@ Reads every complete fused part of the store, calls `pipeline.meshing.poisson_me
 `<store name>.mesh.ply` (or a given path; `.obj` on request) with its metadata in the header
 comments and a `<mesh>.json` sidecar (voxel size used, counts, options, seconds, peak memory).
 Resumable like the other steps: a mesh whose sidecar names the same fused point count and
-options is kept unless `overwrite`. Runs in the driver after fusion (`service/runner.py`) or
+options is kept unless `overwrite`. Runs in the driver after fusion (`service/job/runner.py`) or
 from `patchflow mesh`.
 """
 from __future__ import annotations

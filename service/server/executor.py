@@ -1,12 +1,12 @@
 """Job execution of the REST server: a bounded pool of long-lived worker processes.
 
-Each slot is a thread driving one `service.job_worker` process (own session, a warm Ray
-connection), which runs one job at a time through `service.runner.run_job`. The executor
-claims queued jobs from the SQLite job database (`service/jobs_db.py`), never two on the same
+Each slot is a thread driving one `service.server.job_worker` process (own session, a warm Ray
+connection), which runs one job at a time through `service.job.runner.run_job`. The executor
+claims queued jobs from the SQLite job database (`service/server/jobs_db.py`), never two on the same
 store at once, records what its workers report (plan, progress, result, error), forwards
 cancellations (then kills a worker that does not stop within the grace period) and re-queues
 a job whose run was cut short by something outside it (its worker dying, its Ray failing);
-such interruptions are bounded by `max_interruptions`. HTTP is `service/api_routes.py`'s.
+such interruptions are bounded by `max_interruptions`. HTTP is `service/server/routes.py`'s.
 """
 from __future__ import annotations
 
@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from patchflow.service.jobs_db import FINAL_STATES, JobsDB
+from patchflow.service.server.jobs_db import FINAL_STATES, JobsDB
 
 if TYPE_CHECKING:
-    from patchflow.service.api import ServerSettings
+    from patchflow.service.server.settings import ServerSettings
 
 log = logging.getLogger("patchflow.api")
 
@@ -32,7 +32,7 @@ __all__ = ["Executor"]
 
 
 class _Worker:
-    """One `service.job_worker` process (own session, so its Ray dies with its group)."""
+    """One `service.server.job_worker` process (own session, so its Ray dies with its group)."""
 
     def __init__(self, slot: int, settings: ServerSettings):
         self.slot = slot
@@ -40,7 +40,7 @@ class _Worker:
         log_dir = settings.state_dir / "logs"
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = log_dir / f"worker-{slot}.log"
-        cmd = [sys.executable, "-m", "patchflow.service.job_worker", "--event-fd", str(w)]
+        cmd = [sys.executable, "-m", "patchflow.service.server.job_worker", "--event-fd", str(w)]
         if settings.ray_address:
             cmd += ["--address", settings.ray_address]
         cpus = settings.job_cpus or max(1, (os.cpu_count() or 1) // settings.workers)
@@ -53,7 +53,7 @@ class _Worker:
                 stderr=subprocess.STDOUT,
                 pass_fds=(w,),
                 start_new_session=True,
-                cwd=str(Path(__file__).resolve().parents[1]),
+                cwd=str(Path(__file__).resolve().parents[2]),
             )
         os.close(w)
         self.events = os.fdopen(r, "r")

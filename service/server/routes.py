@@ -1,6 +1,6 @@
 """Routes of the REST server (FastAPI router): request checks, path confinement, the bodies of
-the answers and their models. `service/api.py` builds the app around this router; jobs are
-run by `service/executor.py`.
+the answers and their models. `service/server/api.py` builds the app around this router; jobs are
+run by `service/server/executor.py`.
 
 A route reaches the server's job database, executor and settings through `ServerContext`
 (`app.state.ctx`); it never runs a job itself.
@@ -19,13 +19,13 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field, ValidationError
 
-from patchflow.service.executor import Executor
-from patchflow.service.jobs_db import FINAL_STATES, PUBLIC_STATES, JobsDB, new_job_id, shown_state
-from patchflow.service.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
+from patchflow.service.server.executor import Executor
+from patchflow.service.server.jobs_db import FINAL_STATES, PUBLIC_STATES, JobsDB, new_job_id, shown_state
+from patchflow.service.job.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
 
 if TYPE_CHECKING:
-    from patchflow.service.api import ServerSettings
-    from patchflow.service.spec import JobSpec
+    from patchflow.service.server.settings import ServerSettings
+    from patchflow.service.job.spec import JobSpec
 
 log = logging.getLogger("patchflow.api")
 
@@ -118,7 +118,7 @@ def healthz(ctx: ServerContext = Depends(context)) -> dict:
             responses=_AUTH)
 def schema() -> dict:
     """JSON schema of the JobSpec body of POST /jobs."""
-    from patchflow.service.spec import json_schema
+    from patchflow.service.job.spec import json_schema
 
     return json_schema()
 
@@ -128,7 +128,7 @@ def schema() -> dict:
 async def submit(request: Request) -> JSONResponse:
     """Queue a job. 202 with its id; 422 lists each bad field; 400 for paths outside the
     roots; 409 for a store that holds another job; 413 for an oversized body."""
-    from patchflow.service.spec import JobSpec
+    from patchflow.service.job.spec import JobSpec
 
     ctx = context(request)
     raw = await request.body()
@@ -307,7 +307,7 @@ async def _check_local_scene(spec: JobSpec, ctx: ServerContext) -> None:
     from starlette.concurrency import run_in_threadpool
 
     from patchflow.service.errors import PatchflowInputError
-    from patchflow.service.scene_paths import check_image_paths
+    from patchflow.service.scenes.paths import check_image_paths
 
     for sub in _SCENE_SUBS:
         rel = getattr(spec.scene, sub, None)
@@ -327,7 +327,7 @@ async def _check_local_scene(spec: JobSpec, ctx: ServerContext) -> None:
 async def _check_s3_scene(spec: JobSpec) -> None:
     """400 for scene sub-folders that leave the S3 scene prefix (absolute, '..') or a prefix
     with no object under it. Image names are confined to the scene's local mirror when the
-    job reads it (service.scenes.remote, service.scene_paths)."""
+    job reads it (service.scenes.remote, service.scenes.paths)."""
     from pathlib import PurePosixPath
 
     from starlette.concurrency import run_in_threadpool
@@ -346,7 +346,7 @@ async def _check_s3_scene(spec: JobSpec) -> None:
 
 def _s3_exists(url: str, what: str) -> bool:
     """Whether anything lies under the s3:// `url`; 400 naming `what` when S3 cannot be asked."""
-    from patchflow.service.s3_prefixes import s3_prefix_exists
+    from patchflow.service.server.s3_prefixes import s3_prefix_exists
 
     try:
         return s3_prefix_exists(url)
@@ -356,7 +356,7 @@ def _s3_exists(url: str, what: str) -> bool:
 
 
 def _check_existing_store(spec: JobSpec, db: JobsDB) -> None:
-    from patchflow.service.spec import spec_hash
+    from patchflow.service.job.spec import spec_hash
     from patchflow.storage.store import JobStore, StoreError
 
     try:
@@ -448,7 +448,7 @@ def _field_errors(err: ValidationError) -> list[dict]:
 def _confine(raw: Any, root: Path, what: str, allow_s3: tuple[str, ...] = ()) -> str:
     """Absolute path of `raw` (relative to `root`) that must stay inside `root`, or `raw`
     normalised when it is an s3:// URL under one of `allow_s3`; 400 if neither."""
-    from patchflow.service.spec import path_problem
+    from patchflow.service.job.spec import path_problem
 
     if not isinstance(raw, str) or not raw.strip():
         raise HTTPException(422, detail=[{"field": what, "msg": "must be a non-empty path", "type": "value_error"}])
@@ -469,7 +469,7 @@ def _confine(raw: Any, root: Path, what: str, allow_s3: tuple[str, ...] = ()) ->
 def _confine_url(raw: str, root: Path, what: str, allow_s3: tuple[str, ...]) -> str:
     """`raw` normalised when it is an s3:// URL under one of `allow_s3` (whole segments);
     400 naming `what` and the allowed prefixes otherwise."""
-    from patchflow.service.s3_prefixes import allowed_prefix, normalise_s3_url
+    from patchflow.service.server.s3_prefixes import allowed_prefix, normalise_s3_url
 
     if not allow_s3:
         raise HTTPException(400, detail=f"{what}: URLs are not accepted by this server (it "

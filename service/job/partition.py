@@ -13,7 +13,7 @@ import numpy as np
 
 from patchflow.pipeline.partition import Partition, partition_views
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.spec import JobSpec
+from patchflow.service.job.spec import JobSpec
 
 __all__ = ["FUSION_GROUP_SIZE", "scene_partitions", "fusion_layout", "selected_partitions", "partition_stage_views"]
 

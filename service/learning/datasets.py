@@ -31,9 +31,9 @@ from patchflow.pipeline.options import FusionOptions
 from patchflow.pipeline.pretrain import PretrainSample, from_train_sample, random_crop
 from patchflow.pipeline.train import SyntheticTrainingData, TrainOptions, TrainSample, choose_sources, sample_from_arrays
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.fusion_step import map_getter
+from patchflow.service.job.fusion_step import map_getter
 from patchflow.service.scenes import read_colmap, read_mvsnet_cam, read_pair_file, read_scene
-from patchflow.service.spec import ColmapSource, JobSpec, OutputSpec
+from patchflow.service.job.spec import ColmapSource, JobSpec, OutputSpec
 from patchflow.storage.export import read_pfm
 from patchflow.storage.store import JobStore
 

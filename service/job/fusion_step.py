@@ -23,8 +23,8 @@ import numpy as np
 
 from patchflow.pipeline.fusion import fuse_view_full, fusion_views
 from patchflow.pipeline.options import FusionOptions
-from patchflow.service.masks import filter_fused, roi_of_store
-from patchflow.service.steps import needed_views
+from patchflow.service.job.masks import filter_fused, roi_of_store
+from patchflow.service.job.steps import needed_views
 from patchflow.storage.export import PlyWriter, ply_vertex_count
 from patchflow.storage.store import _fsspec_for, is_url
 
@@ -153,7 +153,7 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
                    "min_cost_confidence": opts.min_cost_confidence, "run_id": run_id or ""},
             overwrite=True,
         )
-        # masks / ROI (service/masks.py): no point from a masked pixel or outside the box
+        # masks / ROI (service/job/masks.py): no point from a masked pixel or outside the box
         p, n, c = filter_fused(fv.points, fv.normals, fv.colors, meta, v, store.read_mask(v), box)
         pts.append(p)
         nrm.append(n)

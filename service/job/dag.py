@@ -5,7 +5,7 @@ its submission with plain `f.remote(*refs)` chaining: a stage-k task of view i r
 refs of stage k-1 of i and (geometric consistency) of i's sources as top-level arguments, so
 Ray starts it as soon as exactly those are done (no barrier between stages). Refs carry
 small dicts; arrays go through the store. Complete outputs are found from their done-markers
-before submission and get no task. It never computes anything itself (see service/steps.py).
+before submission and get no task. It never computes anything itself (see service/job/steps.py).
 
 Scale: `WindowedSubmitter` keeps only a window of Ray tasks in flight (4 per task slot), in
 topological order, so the driver holds a few dozen refs however many views the job has, and
@@ -23,17 +23,17 @@ from pathlib import Path
 from typing import Any
 
 from patchflow.pipeline.camera import NETWORK_SCALES, scaled_size
-from patchflow.service import steps
+from patchflow.service.job import steps
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.fusion_step import fusion_plan, write_ply
-from patchflow.service.partition import (  # noqa: F401 - FUSION_GROUP_SIZE re-exported
+from patchflow.service.job.fusion_step import fusion_plan, write_ply
+from patchflow.service.job.partition import (  # noqa: F401 - FUSION_GROUP_SIZE re-exported
     FUSION_GROUP_SIZE,
     fusion_layout,
     partition_stage_views,
     scene_partitions,
     selected_partitions,
 )
-from patchflow.service.spec import JobSpec
+from patchflow.service.job.spec import JobSpec
 from patchflow.storage.store import JobStore, _fsspec_for, is_url
 
 # Ray is imported inside the functions that use it: planning and the steps work without Ray,
@@ -82,7 +82,7 @@ class JobPlan:
     geometric_consistency: bool
     complete: set[TaskId] = field(default_factory=set)
     # fusion: views each reference is fused against and each view's finest stage (see
-    # service.fusion_step.fusion_plan); empty = its pair sources at the finest stage
+    # service.job.fusion_step.fusion_plan); empty = its pair sources at the finest stage
     fusion_sources: dict[int, list[int]] = field(default_factory=dict)
     finest_stage: dict[int, int] = field(default_factory=dict)
     # fused parts this run builds (some partitions only); None = every group
@@ -270,7 +270,7 @@ def _marker_fs(marker: str):
 
 def request_cancel(store_path: str, run_id: str) -> None:
     """Ask every task of the run that has not started yet to return at once (cooperative
-    cancellation; see service.runner for why Ray's own task cancel is not used)."""
+    cancellation; see service.job.runner for why Ray's own task cancel is not used)."""
     m = cancel_marker(store_path, run_id)
     fs = _marker_fs(m)
     if fs is None:

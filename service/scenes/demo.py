@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from patchflow.pipeline.synthetic import SyntheticScene, make_scene, view_pairs
-from patchflow.service.spec import apply_preset, spec_from_dict, spec_to_yaml
+from patchflow.service.job.spec import apply_preset, spec_from_dict, spec_to_yaml
 
 __all__ = [
     "rotmat_to_qvec",

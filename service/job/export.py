@@ -52,7 +52,7 @@ def job_settings(store):
     except ValueError:
         d = {}
     try:
-        from patchflow.service.spec import spec_from_dict
+        from patchflow.service.job.spec import spec_from_dict
 
         spec = spec_from_dict(d, source=f"{store.path} (job_json)")
         return len(spec.patchmatch.scales), spec.fusion
@@ -135,7 +135,7 @@ def export_store(store, out: str | Path, formats: list[str], views: list[int] | 
 
 
 def _export_ply(store, out: Path, summary: dict) -> None:
-    from patchflow.service.fusion_step import write_ply
+    from patchflow.service.job.fusion_step import write_ply
 
     if store.fused_parts():
         res = write_ply(store, out / "fused.ply")
@@ -237,7 +237,7 @@ def filtered_maps(store, meta, view: int, stage: int, num_stages: int, fusion_op
     fusion stored; other stages (or a store fused by an older version) are checked against
     their pair sources' maps of that stage, as fusion would."""
     from patchflow.pipeline.fusion import consistency_mask, fusion_input_maps
-    from patchflow.service.fusion_step import map_getter
+    from patchflow.service.job.fusion_step import map_getter
 
     get_maps = map_getter(store, stage)
     if stage == num_stages - 1 and store.confidence_done(view):

@@ -20,7 +20,7 @@ from patchflow.pipeline.meshing import MeshOptions
 from patchflow.pipeline.options import FrozenModel, FusionOptions, PatchMatchOptions
 from patchflow.pipeline.roi import RoiOptions
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.masks import MaskOptions
+from patchflow.service.job.masks import MaskOptions
 
 __all__ = [
     "ColmapSource",

@@ -17,9 +17,9 @@ from tqdm import tqdm
 
 from patchflow.pipeline.types import SceneMeta
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.masks import apply_roi_to_meta, prepare_view_masks, resolve_scene_roi, scene_extent_attrs
+from patchflow.service.job.masks import apply_roi_to_meta, prepare_view_masks, resolve_scene_roi, scene_extent_attrs
 from patchflow.service.scenes import LoadedScene, load_working_image, read_scene, verify_image_decodes
-from patchflow.service.spec import JobSpec
+from patchflow.service.job.spec import JobSpec
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def import_scene(spec: JobSpec, store, overwrite: bool = False, progress: bool =
     """
     t0 = time.perf_counter()
     scene: LoadedScene = read_scene(spec)
-    # Region of interest and masks (service/masks.py): the box is resolved and the depth
+    # Region of interest and masks (service/job/masks.py): the box is resolved and the depth
     # ranges clipped before anything is written; every mask file is read and checked here too.
     box = resolve_scene_roi(spec, scene.meta)
     meta = apply_roi_to_meta(scene.meta, box)

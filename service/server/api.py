@@ -2,17 +2,18 @@
 their artifacts. `patchflow serve` runs it under uvicorn.
 
 Owns HTTP concerns (bearer-token auth, path confinement, request size limit, error bodies;
-S3 scene and store URLs only under the prefixes of `--allow-s3`, service/s3_prefixes.py)
-and the job queue: jobs live in a SQLite file (`service/jobs_db.py`), so a restart loses
-none, and a bounded pool of long-lived worker processes (`service/job_worker.py`, each with a
-warm Ray connection) runs them one job per worker through `service.runner.run_job`. Two jobs
+S3 scene and store URLs only under the prefixes of `--allow-s3`, service/server/s3_prefixes.py)
+and the job queue: jobs live in a SQLite file (`service/server/jobs_db.py`), so a restart loses
+none, and a bounded pool of long-lived worker processes (`service/server/job_worker.py`, each with a
+warm Ray connection) runs them one job per worker through `service.job.runner.run_job`. Two jobs
 never write the same store at once. A job is failed only for its own errors (bad input, an
 exception of its code); a run cut short by a server restart, its worker dying or its Ray
 failing is re-queued and resumes from its store (worker deaths and Ray failures are bounded
 by `max_interruptions`). The algorithm and the store format are not its business.
 
-This module builds the app (settings, lifespan, OpenAPI document, body-size limit); the routes
-and their models are `service/api_routes.py`, the worker pool `service/executor.py`.
+This module builds the app (lifespan, OpenAPI document, body-size limit) from a
+`ServerSettings` (`service/server/settings.py`); the routes and their models are
+`service/server/routes.py`, the worker pool `service/server/executor.py`.
 
 Endpoints (all under bearer auth except /healthz and the OpenAPI pages /docs, /redoc,
 /openapi.json; the pages' Swagger UI / ReDoc assets are served from the `fastapi-offline`
@@ -32,52 +33,19 @@ from __future__ import annotations
 
 import logging
 from contextlib import asynccontextmanager
-from pathlib import Path
 
 from fastapi import FastAPI, HTTPException
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from patchflow.service.api_routes import ServerContext, router
-from patchflow.service.executor import Executor
-from patchflow.service.jobs_db import JobsDB
+from patchflow.service.server.routes import ServerContext, router
+from patchflow.service.server.executor import Executor
+from patchflow.service.server.jobs_db import JobsDB
+from patchflow.service.server.settings import ServerSettings
 
 log = logging.getLogger("patchflow.api")
 
-__all__ = ["ServerSettings", "create_app"]
-
-
-class ServerSettings(BaseModel):
-    """Configuration of one server (built by `patchflow serve`)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    token: str = Field(..., min_length=8, description="Bearer token clients must send.")
-    scene_root: Path = Field(..., description="Scenes must lie under this folder.")
-    store_root: Path = Field(..., description="Job stores must lie under this folder.")
-    state_dir: Path = Field(..., description="Folder of the job database, worker logs, previews.")
-    workers: int = Field(1, ge=1, le=64, description="Jobs run at the same time (one process each).")
-    job_cpus: int | None = Field(None, ge=1, le=1024, description="CPUs of each worker's local Ray.")
-    ray_address: str | None = Field(None, description="Run every job on this Ray cluster instead.")
-    max_request_bytes: int = Field(1 << 20, ge=1024, description="Largest accepted request body.")
-    cancel_grace_s: float = Field(15.0, gt=0, description="Wait for a cooperative cancel, then kill.")
-    max_interruptions: int = Field(
-        5, ge=1, le=100, description="Runs of a job cut short by its worker dying or its Ray "
-        "failing (not by the job's own error) before it is failed; server restarts do not count.")
-    worker_start_timeout_s: float = Field(600.0, gt=0, description="Time a worker gets to start Ray.")
-    allow_s3: tuple[str, ...] = Field(
-        (), description="S3 prefixes ('s3://bucket' or 's3://bucket/prefix') under which "
-        "scene.path and output.store may lie, matched on whole path segments; other URLs are "
-        "refused. Stored normalised (no trailing '/').")
-
-    @field_validator("allow_s3")
-    @classmethod
-    def _s3_prefixes(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        from patchflow.service.s3_prefixes import normalise_s3_url
-
-        return tuple(dict.fromkeys(normalise_s3_url(p) for p in v))
+__all__ = ["create_app"]
 
 
 def create_app(settings: ServerSettings) -> FastAPI:
@@ -125,7 +93,7 @@ def _openapi(app: FastAPI) -> dict:
     since POST /jobs reads its body itself (path confinement comes before validation)."""
     if app.openapi_schema:
         return app.openapi_schema
-    from patchflow.service.spec import JobSpec
+    from patchflow.service.job.spec import JobSpec
 
     doc = get_openapi(title=app.title, version=app.version, description=app.description,
                       routes=app.routes)

@@ -1,5 +1,5 @@
 """Per-scene adaptation of the learned scorer (`patchflow adapt`): pseudo-labels from a
-`quality` ncc run of the job's own scene, then the supervised loop of `service/training.py`
+`quality` ncc run of the job's own scene, then the supervised loop of `service/learning/training.py`
 on them, resumable, ending in `<store>/adapt/weights.pt` (or another path).
 
 Owns the pseudo-label job, the refusal of scenes too small to label and the adapted weights'
@@ -63,8 +63,8 @@ class AdaptOutcome:
 def pseudo_spec(spec):
     """The spec of the pseudo-label run: the job's scene, sources and image size with the `quality`
     preset (ncc), 3 agreeing views in fusion, stored in <store>/adapt/pseudo.zarr, local."""
-    from patchflow.service.spec import JobSpec, apply_preset
-    from patchflow.service.steps import adapt_dir
+    from patchflow.service.job.spec import JobSpec, apply_preset
+    from patchflow.service.job.steps import adapt_dir
 
     d = spec.model_dump(mode="json", include={"name", "scene", "num_source_views", "max_image_size_px",
                                                "depth_range"})  # every view: more labels
@@ -80,7 +80,7 @@ def adapt(spec, cfg: AdaptConfig) -> AdaptOutcome | None:
     atomically; None when the pseudo-label run did not finish. PatchflowInputError for a
     scene with under MIN_VIEWS views or under MIN_LABELLED_PIXELS labelled pixels."""
     from patchflow.service.scenes import read_scene
-    from patchflow.service.steps import adapt_dir
+    from patchflow.service.job.steps import adapt_dir
 
     scene = read_scene(spec)  # validates the scene (clear errors for bad files)
     n_views = scene.meta.num_views
@@ -109,8 +109,8 @@ def _pseudo_labels(spec, work: Path, n_views: int, progress: bool):
     import numpy as np
     from tqdm import tqdm
 
-    from patchflow.service.datasets import PseudoLabelSet
-    from patchflow.service.runner import run_job
+    from patchflow.service.learning.datasets import PseudoLabelSet
+    from patchflow.service.job.runner import run_job
 
     t0 = time.time()
     print(f"adapt: pseudo-labels from a `quality` ncc run of {n_views} views into {work / 'pseudo.zarr'}",
@@ -145,7 +145,7 @@ def _start(ckpt: Path, cfg: AdaptConfig):
     """The resumed adaptation run, else a fresh one from cfg.init or the shipped weights."""
     from patchflow.pipeline.networks import load_pretrained, model_from_file
     from patchflow.pipeline.pretrain import PretrainOptions
-    from patchflow.service.training import start_supervised
+    from patchflow.service.learning.training import start_supervised
 
     def fresh():
         extra = {}
@@ -172,8 +172,8 @@ def _fine_tune(run, labels, work: Path, cfg: AdaptConfig) -> dict:
     from tqdm import tqdm
 
     from patchflow.pipeline.pretrain import pretrain_validate, random_crop
-    from patchflow.service.datasets import augment_photometric
-    from patchflow.service.training import supervised_loop
+    from patchflow.service.learning.datasets import augment_photometric
+    from patchflow.service.learning.training import supervised_loop
 
     po = run.options
     val = []

@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.spec import ColmapSource, JobSpec
+from patchflow.service.job.spec import ColmapSource, JobSpec
 
 __all__ = ["IMAGE_EXTS", "check_image_paths", "imgs_file_of"]
 

@@ -6,7 +6,7 @@ is accepted too, as DTU ships them; pixel value <= threshold = ignore, 0 by defa
 `prepare_view_masks`: the working-size pixel mask of every view, the user's mask AND (with a
 region of interest that skips outside pixels) the pixels whose ray meets the box. It also
 resolves the ROI (`resolve_scene_roi`) and clips the depth ranges. Masks are written to the
-store by `service/importer.py`; stage steps and fusion read them from there.
+store by `service/job/importer.py`; stage steps and fusion read them from there.
 """
 from __future__ import annotations
 

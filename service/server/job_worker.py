@@ -1,5 +1,5 @@
 """Long-lived job worker process of the REST trigger: keeps one Ray connection warm and runs
-the jobs the server sends it, one at a time, through `service.runner.run_job`.
+the jobs the server sends it, one at a time, through `service.job.runner.run_job`.
 
 Protocol (JSON lines). Commands arrive on stdin: {"op": "run", "job_id", "spec": {...}},
 {"op": "cancel", "job_id"}, {"op": "stop"}. Events leave on the file descriptor given by
@@ -109,8 +109,8 @@ def _ray_healthy(timeout_s: float = 60.0) -> bool:
 
 
 # what a task imports on first use (torch, the pipeline, zarr): the warm-up pays for it once
-_TASK_MODULES = ("patchflow.service.steps", "patchflow.storage.store", "patchflow.service.importer", "patchflow.pipeline.patchmatch",
-                 "patchflow.service.fusion_step")
+_TASK_MODULES = ("patchflow.service.job.steps", "patchflow.storage.store", "patchflow.service.job.importer", "patchflow.pipeline.patchmatch",
+                 "patchflow.service.job.fusion_step")
 
 
 def _import_steps() -> bool:
@@ -130,15 +130,15 @@ def _warm_up(timeout_s: float = 300.0) -> None:
     a task: such a worker must not be reported ready, or every job it gets would fail."""
     import ray
 
-    import patchflow.service.runner  # noqa: F401 - torch, the DAG and the store, in the driver
+    import patchflow.service.job.runner  # noqa: F401 - torch, the DAG and the store, in the driver
 
     ray.get(ray.remote(num_cpus=0)(_import_steps).remote(), timeout=timeout_s)
 
 
 def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event) -> None:
     from patchflow.service.errors import PatchflowInputError
-    from patchflow.service.runner import run_job
-    from patchflow.service.spec import spec_from_dict
+    from patchflow.service.job.runner import run_job
+    from patchflow.service.job.spec import spec_from_dict
 
     user_errors: tuple[type[BaseException], ...] = (PatchflowInputError,)
     try:
@@ -173,7 +173,7 @@ def _run(events: _Events, job_id: str, spec_dict: dict, cancel: threading.Event)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m patchflow.service.job_worker")
+    ap = argparse.ArgumentParser(prog="python -m patchflow.service.server.job_worker")
     ap.add_argument("--event-fd", type=int, required=True)
     ap.add_argument("--address", default=None, help="Ray address (default: embedded local Ray)")
     ap.add_argument("--num-cpus", type=int, default=None)

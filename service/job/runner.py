@@ -1,6 +1,6 @@
 """Driver of one job: connect to Ray, import the scene, submit the task graph, follow it.
 
-`run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/api.py) call; it
+`run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/server/api.py) call; it
 returns a `RunResult` whether the job finished or was cancelled (`to_summary()` is the dict
 `patchflow run --json` prints and the REST API stores).
 Local mode starts an in-process Ray instance (no dashboard) whose session files (sockets,
@@ -28,11 +28,12 @@ from typing import Any, Callable
 from tqdm import tqdm
 
 from patchflow.pipeline import networks
-from patchflow.service import cluster, dag, steps
+from patchflow.service import cluster
+from patchflow.service.job import dag, steps
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.fusion_step import cloud_warnings, write_ply
-from patchflow.service.mesh_step import mesh_step
-from patchflow.service.spec import JobSpec, spec_hash
+from patchflow.service.job.fusion_step import cloud_warnings, write_ply
+from patchflow.service.job.mesh_step import mesh_step
+from patchflow.service.job.spec import JobSpec, spec_hash
 from patchflow.storage.lease import StoreLease
 from patchflow.storage.store import JobStore
 
@@ -400,7 +401,7 @@ def _stop_tasks(exc: BaseException, store, sub: dag.WindowedSubmitter, run_id: s
 
 
 def _mesh(spec: JobSpec, store, tally: _Tally, overwrite: bool) -> dict | None:
-    """The job's closing mesh (service/mesh_step.py, in the driver) when spec.mesh.enabled."""
+    """The job's closing mesh (service/job/mesh_step.py, in the driver) when spec.mesh.enabled."""
     if not spec.mesh.enabled:
         return None
     t_mesh = time.perf_counter()
