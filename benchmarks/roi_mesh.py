@@ -47,11 +47,11 @@ def _spec(d: dict):
 
 def pixels(store, spec) -> tuple[int, int]:
     """(pixels PatchMatch computed, pixels of the stage maps) over every stage task."""
-    from patchflow.service.job import steps
+    from patchflow.service.job.plan import job_plan
 
     meta = store.read_scene()
     done = total = 0
-    for k, views in enumerate(steps.needed_views(meta, spec)):
+    for k, views in enumerate(job_plan(spec, meta).stage_views):
         for v in views:
             rec = store.marker("maps", k, v) or {}
             h, w = store.map_array(k, v, "depth").shape

@@ -3,6 +3,7 @@ task graph's structure (closure of views, dependencies without stage barriers)."
 from __future__ import annotations
 
 import math
+import dataclasses
 import threading
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from patchflow.service.job import dag, steps
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.job.runner import run_job
 from patchflow.service.job.spec import JobSpec, spec_from_dict
+from patchflow.service.job.plan import JobPlan, job_plan
 from patchflow.storage.store import JobStore
 
 
@@ -52,7 +54,7 @@ def tiny_spec(scene_dir: Path, store: Path, **over) -> JobSpec:
 
 def stage_markers(store: JobStore, spec: JobSpec, meta) -> dict[tuple[int, int], dict]:
     out = {}
-    for k, views in enumerate(steps.needed_views(meta, spec)):
+    for k, views in enumerate(job_plan(spec, meta).stage_views):
         for v in views:
             out[(k, v)] = store.marker("maps", k, v)
     return out
@@ -114,7 +116,7 @@ def test_ref_view_subset_computes_geometric_closure(scene_dir, tmp_path, shared_
     src = meta.sources(0)
     assert len(src) == 2
     # finest stage: only the reference view; below it the view and its sources (closure)
-    need = steps.needed_views(meta, spec)
+    need = job_plan(spec, meta).stage_views
     assert need[2] == [0]
     assert set(need[1]) == {0, *src}
     for k, views in enumerate(need):
@@ -206,11 +208,11 @@ def test_refinement_stage_at_the_same_scale(scene_dir, tmp_path, shared_ray):
     assert Path(summary.ply).is_file()
 
 
-def six_view_plan() -> dag.JobPlan:
+def six_view_plan() -> JobPlan:
     """Three stages over views 0-3 (a chain of sources) and 4-5 (each other's source), fused in
     two groups, with geometric consistency."""
     pairs = np.array([[1, -1], [0, 2], [1, 3], [2, -1], [5, -1], [4, -1]])
-    return dag.JobPlan(
+    return JobPlan(
         feature_views=[],
         stage_views=[[0, 1, 2, 3, 4, 5]] * 3,
         fusion_groups=[[0, 1, 2, 3], [4, 5]],
@@ -232,7 +234,7 @@ def test_task_graph_has_no_stage_barrier():
     # keys come in submission order: every dependency before its dependent
     order = {t: i for i, t in enumerate(deps)}
     assert all(order[d] < order[t] for t, ds in deps.items() for d in ds)
-    plan.geometric_consistency = False
+    plan = dataclasses.replace(plan, geometric_consistency=False)  # the plan is frozen
     assert dag.task_deps(plan)[T("stage", 1, 2)] == [T("stage", 0, 2)]
 
 
@@ -248,9 +250,8 @@ def test_check_resources_refuses_impossible_tasks():
 def test_units_batch_cheap_stage_tasks_in_topological_order():
     """Batches hold tasks of one stage only, in view order; complete tasks get no unit; every
     dependency of a unit's task lies in an earlier unit (or in the same batch: never)."""
-    plan = six_view_plan()
     T = dag.TaskId
-    plan.complete.add(T("stage", 0, 1))
+    plan = dataclasses.replace(six_view_plan(), complete=frozenset({T("stage", 0, 1)}))
     units = dag.plan_units(plan, [4, 2, 1])
     stage0 = [u for u in units if u.tasks[0].kind == "stage" and u.tasks[0].stage == 0]
     assert [[t.index for t in u.tasks] for u in stage0] == [[0, 2, 3, 4], [5]]
@@ -320,7 +321,7 @@ def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, share
     sources' final-stage maps only, it is: no reference has 2 reference views among its
     sources), and each reference's confidence is stored."""
     from patchflow.pipeline.fusion import fuse_view
-    from patchflow.service.job.fusion_step import cloud_warnings, fusion_options, fusion_plan, map_getter
+    from patchflow.service.job.fusion_step import cloud_warnings, fusion_options, map_getter
     from patchflow.service.scenes import read_scene
 
     names = read_scene(tiny_spec(sequence_dir, tmp_path / "job.zarr")).meta.names
@@ -330,13 +331,15 @@ def test_scattered_reference_views_fuse_to_a_cloud(sequence_dir, tmp_path, share
     store = JobStore.create(spec.output.store, spec.model_dump_json())
     steps.import_step(spec, store)
     meta = store.read_scene()
-    finest, sources = fusion_plan(spec, meta)
+    whole = job_plan(spec, meta)
+    finest, sources = whole.finest_stage, whole.fusion_sources
     ref_ids = [int(v) for v in meta.ref_views]
     assert len(ref_ids) == 10 and all(finest[v] == 2 for v in ref_ids)
     assert all(len(set(meta.sources(v)) & set(ref_ids)) < 2 for v in ref_ids)
     assert all(set(meta.sources(v)) <= set(sources[v]) for v in ref_ids)
     # A fusion task plans only its own references, and gets what the whole job's plan says.
-    assert fusion_plan(spec, meta, refs=ref_ids[3:5]) == (finest, {v: sources[v] for v in ref_ids[3:5]})
+    mine = job_plan(spec, meta, fusion_refs=ref_ids[3:5])
+    assert (mine.finest_stage, mine.fusion_sources) == (finest, {v: sources[v] for v in ref_ids[3:5]})
     plan = dag.plan_job(spec, meta, store)
     fusion_deps = {t for p in range(len(plan.fusion_groups)) for t in dag.task_deps(plan)[dag.TaskId("fusion", -1, p)]}
     assert any(t.stage == 1 for t in fusion_deps)  # waits for sources' coarser (finest) stage

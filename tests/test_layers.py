@@ -37,7 +37,6 @@ FORBIDDEN = {
 # (test_known_circles_are_exact fails until then).
 KNOWN_CIRCLES = {
     frozenset({"patchflow.pipeline.masking", "patchflow.pipeline.patchmatch"}),
-    frozenset({"patchflow.service.job.fusion_step", "patchflow.service.job.steps"}),
     frozenset({"patchflow.storage.lease", "patchflow.storage.store"}),
 }
 

@@ -17,6 +17,8 @@ from patchflow.pipeline.masking import stage_mask
 from patchflow.pipeline.roi import RoiBox, RoiOptions, box_from_points, clip_depth_ranges, ray_box_mask, resolve_roi
 from patchflow.pipeline.synthetic import make_scene
 from patchflow.service.job import steps
+from patchflow.service.job.fusion_step import fusion_step
+from patchflow.service.job.plan import job_plan
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.job.spec import spec_from_dict
 from patchflow.storage.store import JobStore
@@ -65,7 +67,7 @@ def run_steps(spec) -> tuple[JobStore, dict]:
     steps.import_step(spec, store)
     meta = store.read_scene()
     computed = total = unmasked = 0
-    for k, views in enumerate(steps.needed_views(meta, spec)):
+    for k, views in enumerate(job_plan(spec, meta).stage_views):
         for v in views:
             steps.stage_step(spec, store, k, v)
             rec = store.marker("maps", k, v)
@@ -75,7 +77,7 @@ def run_steps(spec) -> tuple[JobStore, dict]:
             unmasked += rec.get("pixels_unmasked", h * w)
     refs = list(meta.ref_views)
     for p, i in enumerate(range(0, len(refs), 4)):
-        steps.fusion_step(spec, store, refs[i:i + 4], p)
+        fusion_step(spec, store, refs[i:i + 4], p)
     return store, {"computed_px": computed, "total_px": total, "unmasked_px": unmasked}
 
 

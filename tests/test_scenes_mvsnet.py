@@ -55,7 +55,7 @@ def test_mvsnet_reader(tmp_path: Path):
 def test_mvsnet_frame_ids_partial_pairs_and_zero_sources(tmp_path: Path):
     """Frame-numbered views, a pair.txt listing a subset, a zero-source row: read (before,
     the first two were refused), the zero-source and unlisted views are sources only."""
-    from patchflow.service.job.steps import needed_views
+    from patchflow.service.job.plan import job_plan
 
     root = make_frame_mvsnet_scene(tmp_path / "m")
     spec = mvsnet_spec(root, num_source_views=3)
@@ -65,7 +65,7 @@ def test_mvsnet_frame_ids_partial_pairs_and_zero_sources(tmp_path: Path):
     assert meta.sources(0) == [1, 2, 3] and meta.sources(1) == [0, 2, 3]
     assert meta.sources(2) == [] and meta.sources(3) == []
     # Geometric consistency never asks for maps of a view that cannot be reconstructed.
-    assert needed_views(meta, spec) == [[0, 1]] * len(spec.patchmatch.scales)
+    assert job_plan(spec, meta).stage_views == [[0, 1]] * len(spec.patchmatch.scales)
     # ref_views naming them: the error names pair.txt (and its line), not sparse points.
     with pytest.raises(PatchflowInputError) as ei:
         read_scene(mvsnet_spec(root, ref_views=["00000003.jpg", "00000012.jpg"]))
@@ -86,7 +86,8 @@ def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
     """Before: a view with a zero-source pair.txt row that another view uses as a source got
     stage tasks (geometric consistency wants its maps), which crashed in Ray with
     'StageProblem needs at least one source view'."""
-    from patchflow.service.job import dag, steps
+    from patchflow.service.job import dag
+    from patchflow.service.job.plan import job_plan
 
     root = make_mvsnet_scene(tmp_path / "m", n=3)
     lines = (root / "pair.txt").read_text().splitlines()
@@ -95,7 +96,7 @@ def test_zero_source_view_is_left_out_of_the_task_graph(tmp_path: Path):
     spec = mvsnet_spec(root)
     meta = read_scene(spec).meta
     assert 2 in meta.sources(0) and meta.sources(2) == []
-    need = steps.needed_views(meta, spec)
+    need = job_plan(spec, meta).stage_views
     assert all(2 not in views for views in need) and need[-1] == [0, 1]
 
     from patchflow.service.job.importer import import_scene

@@ -14,6 +14,7 @@ from patchflow.pipeline.networks import NETWORK_SCALES
 from patchflow.pipeline.patchmatch import make_view_tensors, reconstruct_views, run_stage, stage_seed
 from patchflow.pipeline.types import StageProblem
 from patchflow.service.job import steps
+from patchflow.service.job.plan import job_plan
 from patchflow.service.job.spec import JobSpec, spec_from_dict
 from patchflow.storage.store import JobStore
 from tests.conftest import require_scene
@@ -46,7 +47,7 @@ def run_stages(spec: JobSpec, store: JobStore) -> dict[tuple[int, int], dict]:
     """Every stage task of the job in stage order, as the DAG would run them."""
     meta = store.read_scene()
     return {(k, v): steps.stage_step(spec, store, k, v, run_id="r1")
-            for k, views in enumerate(steps.needed_views(meta, spec)) for v in views}
+            for k, views in enumerate(job_plan(spec, meta).stage_views) for v in views}
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +80,7 @@ def test_import_step_writes_cameras_and_images_then_keeps_them(ncc_job):
 def test_stage_steps_write_maps_with_their_seed(ncc_job):
     spec, store, first = ncc_job
     meta = store.read_scene()
-    need = steps.needed_views(meta, spec)
+    need = job_plan(spec, meta).stage_views
     assert need[2] == sorted(meta.ref_views) and set(need[1]) > set(need[2])
     for (k, v), out in first.items():
         assert out["computed"] and not out["skipped"], (k, v)
@@ -129,7 +130,7 @@ def test_service_maps_equal_library_maps(ncc_job):
     meta = store.read_scene()
     images = [store.read_image(v) for v in range(meta.num_views)]
     opts = spec.patchmatch
-    need = steps.needed_views(meta, spec)
+    need = job_plan(spec, meta).stage_views
     lib = reconstruct_views(opts, meta, images, views=need[0])
     for v in need[2]:
         got = store.read_maps(2, v)

@@ -1,11 +1,13 @@
 """Ray wiring of one job: which tasks exist, what each waits for, what it may ask for.
 
-Owns the task graph (features per image, one task per (stage, view), fusion parts, PLY) and
-its submission with plain `f.remote(*refs)` chaining: a stage-k task of view i receives the
-refs of stage k-1 of i and (geometric consistency) of i's sources as top-level arguments, so
-Ray starts it as soon as exactly those are done (no barrier between stages). Refs carry
-small dicts; arrays go through the store. Complete outputs are found from their done-markers
-before submission and get no task. It never computes anything itself (see service/job/steps.py).
+Owns the task graph (features per image, one task per (stage, view), fusion parts, PLY) over the
+job plan (`service/job/plan.py`: which views, sources and parts; this module adds which tasks
+the store already holds) and its submission with plain `f.remote(*refs)` chaining: a stage-k
+task of view i receives the refs of stage k-1 of i and (geometric consistency) of i's sources as
+top-level arguments, so Ray starts it as soon as exactly those are done (no barrier between
+stages). Refs carry small dicts; arrays go through the store. Complete outputs are found from
+their done-markers before submission and get no task. It never computes anything itself (see
+service/job/steps.py).
 
 Scale: `WindowedSubmitter` keeps only a window of Ray tasks in flight (4 per task slot), in
 topological order, so the driver holds a few dozen refs however many views the job has, and
@@ -18,21 +20,16 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from patchflow.pipeline.camera import NETWORK_SCALES, scaled_size
 from patchflow.service.job import steps
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.job.fusion_step import fusion_plan, write_ply
-from patchflow.service.job.partition import (  # noqa: F401 - FUSION_GROUP_SIZE re-exported
-    FUSION_GROUP_SIZE,
-    fusion_layout,
-    partition_stage_views,
-    scene_partitions,
-    selected_partitions,
-)
+from patchflow.service.job.fusion_step import fusion_step, write_ply
+from patchflow.service.job.partition import FUSION_GROUP_SIZE  # noqa: F401 - re-exported
+from patchflow.service.job.plan import JobPlan, TaskId, job_plan
 from patchflow.service.job.spec import JobSpec
 from patchflow.storage.store import JobStore, _fsspec_for, is_url
 
@@ -40,8 +37,6 @@ from patchflow.storage.store import JobStore, _fsspec_for, is_url
 # and importing this module loads no Ray.
 
 __all__ = [
-    "TaskId",
-    "JobPlan",
     "FUSION_GROUP_SIZE",
     "plan_job",
     "task_options",
@@ -55,125 +50,28 @@ __all__ = [
     "default_window",
 ]
 
-@dataclass(frozen=True, order=True)
-class TaskId:
-    """One task of the graph. kind: features | stage | fusion | ply; index: view or part."""
-
-    kind: str
-    stage: int = -1
-    index: int = -1
-
-    def label(self) -> str:
-        if self.kind == "stage":
-            return f"stage{self.stage}/view{self.index}"
-        if self.kind in ("features", "fusion"):
-            return f"{self.kind}/{self.index}"
-        return self.kind
-
-
-@dataclass
-class JobPlan:
-    """All tasks of one job and which of them are already complete in the store."""
-
-    feature_views: list[int]
-    stage_views: list[list[int]]
-    fusion_groups: list[list[int]]
-    sources: dict[int, list[int]]
-    geometric_consistency: bool
-    complete: set[TaskId] = field(default_factory=set)
-    # fusion: views each reference is fused against and each view's finest stage (see
-    # service.job.fusion_step.fusion_plan); empty = its pair sources at the finest stage
-    fusion_sources: dict[int, list[int]] = field(default_factory=dict)
-    finest_stage: dict[int, int] = field(default_factory=dict)
-    # fused parts this run builds (some partitions only); None = every group
-    fusion_part_ids: list[int] | None = None
-
-    def part_ids(self) -> list[int]:
-        """Fused parts this run builds: indices into fusion_groups."""
-        if self.fusion_part_ids is None:
-            return list(range(len(self.fusion_groups)))
-        return list(self.fusion_part_ids)
-
-    def all_tasks(self) -> list[TaskId]:
-        out = [TaskId("features", -1, v) for v in self.feature_views]
-        for k, views in enumerate(self.stage_views):
-            out += [TaskId("stage", k, v) for v in views]
-        out += [TaskId("fusion", -1, p) for p in self.part_ids()]
-        out.append(TaskId("ply"))
-        return out
-
-    def group_name(self, tid: TaskId) -> str:
-        """Progress-bar group of a task: 'features', 'stage0'.., 'fusion'."""
-        if tid.kind == "stage":
-            return f"stage{tid.stage}"
-        return "fusion" if tid.kind in ("fusion", "ply") else tid.kind
-
-    def totals(self) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for t in self.all_tasks():
-            out[self.group_name(t)] = out.get(self.group_name(t), 0) + 1
-        return out
-
-
 def plan_job(spec: JobSpec, meta, store, overwrite: bool = False) -> JobPlan:
-    """The task graph of `spec` over `meta`, with complete outputs marked (unless overwrite)."""
-    stage_views = steps.needed_views(meta, spec)
-    learned = spec.patchmatch.scorer == "learned"
-    used: set[int] = set()
-    for views in stage_views:
-        for v in views:
-            used.add(v)
-            used.update(meta.sources(v))
-    feature_views = sorted(used) if learned else []
-    refs = list(stage_views[-1])
-    groups, part_ids = _partition_plan(spec, meta, refs)
-    plan = JobPlan(
-        feature_views=feature_views,
-        stage_views=stage_views,
-        fusion_groups=groups,
-        sources={v: meta.sources(v) for v in sorted(used)},
-        geometric_consistency=bool(spec.patchmatch.geometric_consistency),
-    )
-    plan.finest_stage, plan.fusion_sources = _fusion_plan(spec, meta)
-    if part_ids is not None:  # some partitions only: their fused parts and the maps these need
-        plan.fusion_part_ids = part_ids
-        mine = sorted({v for p in part_ids for v in groups[p]})
-        plan.stage_views = stage_views = partition_stage_views(
-            spec, meta, stage_views, mine, plan.finest_stage, plan.fusion_sources)
-        used = {v for views in stage_views for v in views}
-        used |= {j for v in used for j in meta.sources(v)}
-        if learned:
-            plan.feature_views = feature_views = sorted(used)
+    """The job plan of `spec` over `meta` (`plan.job_plan`), with the tasks already complete
+    in `store` marked (unless overwrite)."""
+    plan = job_plan(spec, meta)
     if overwrite:
         return plan
+    complete: set[TaskId] = set()
     # One listing of the store's done index per kind and stage (not one read per view).
-    if feature_views:
-        have = set(feature_views)
+    if plan.feature_views:
+        have = set(plan.feature_views)
         for kind in ("features", "coplanarity"):
             for s_idx in range(len(NETWORK_SCALES)):
                 have &= set(store.done_indices(kind, s_idx))
-        plan.complete.update(TaskId("features", -1, v) for v in feature_views if v in have)
-    for k, views in enumerate(stage_views):
+        complete.update(TaskId("features", -1, v) for v in plan.feature_views if v in have)
+    for k, views in enumerate(plan.stage_views):
         done = set(store.done_indices("maps", k))
-        plan.complete.update(TaskId("stage", k, v) for v in views if v in done)
+        complete.update(TaskId("stage", k, v) for v in views if v in done)
     parts = set(int(p) for p in store.fused_parts())
     for p in plan.part_ids():
         if p in parts:
-            plan.complete.add(TaskId("fusion", -1, p))
-    return plan
-
-
-def _partition_plan(spec: JobSpec, meta, refs: list[int]) -> tuple[list[list[int]], list[int] | None]:
-    """(fusion groups over the whole job, part ids of the selected partitions or None = all)."""
-    groups, owner = fusion_layout(spec, meta, refs)
-    if spec.partition.only is None:
-        return groups, None
-    chosen = set(selected_partitions(spec, scene_partitions(spec, meta)))
-    return groups, [p for p, o in enumerate(owner) if o in chosen]
-
-
-def _fusion_plan(spec: JobSpec, meta) -> tuple[dict[int, int], dict[int, list[int]]]:
-    return fusion_plan(spec, meta)
+            complete.add(TaskId("fusion", -1, p))
+    return replace(plan, complete=frozenset(complete))
 
 
 # ----------------------------------------------------------------------------- resources
@@ -328,8 +226,8 @@ def _stage_task(spec, store_path, stage, view, overwrite, run_id, *deps):
 def _fusion_task(spec, store_path, part, views, overwrite, run_id, *deps):
     if (c := _cancelled(store_path, run_id, TaskId("fusion", -1, part).label())) is not None:
         return c
-    out = steps.fusion_step(spec, _open_store(store_path), views=list(views), part=int(part),
-                            overwrite=overwrite, run_id=run_id)
+    out = fusion_step(spec, _open_store(store_path), views=list(views), part=int(part),
+                      overwrite=overwrite, run_id=run_id)
     return {"step": "fusion", "part": int(part), "views": list(views),
             **(out if isinstance(out, dict) else {})}
 

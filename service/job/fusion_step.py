@@ -1,12 +1,12 @@
 """Fusion step: fuse a group of reference views from the job store into one fused part, and
 stream all parts into one binary PLY.
 
-Each reference is fused against the views `fusion_plan` picks among every view that has maps
-(see `pipeline.fusion.fusion_views`), each at its finest computed stage. Maps are read through
-the store's zarr arrays (chunked reads; `pipeline.fusion` only slices them). Per reference view
-the step writes its confidence and masks (store `confidence/`), then the part and its
-done-marker last; a complete part is skipped unless `overwrite`. Memory per task is bounded by
-the part's own points plus a few images.
+Each reference is fused against the views the job plan (`plan.py`) picks among every view that
+has maps (see `pipeline.fusion.fusion_views`), each at its finest computed stage. Maps are read
+through the store's zarr arrays (chunked reads; `pipeline.fusion` only slices them). Per
+reference view the step writes its confidence and masks (store `confidence/`), then the part and
+its done-marker last; a complete part is skipped unless `overwrite`. Memory per task is bounded
+by the part's own points plus a few images.
 """
 from __future__ import annotations
 
@@ -21,10 +21,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from patchflow.pipeline.fusion import fuse_view_full, fusion_views
+from patchflow.pipeline.fusion import fuse_view_full
 from patchflow.pipeline.options import FusionOptions
 from patchflow.service.job.masks import filter_fused, roi_of_store
-from patchflow.service.job.steps import needed_views
+from patchflow.service.job.plan import final_stage, fusion_options, job_plan
 from patchflow.storage.export import PlyWriter, ply_vertex_count
 from patchflow.storage.store import _fsspec_for, is_url
 
@@ -75,37 +75,9 @@ def finest_map_getter(store, finest: dict[int, int]):
     return get_maps
 
 
-def final_stage(spec) -> int:
-    return len(spec.patchmatch.scales) - 1
-
-
-def fusion_plan(spec, meta, refs: Sequence[int] | None = None) -> tuple[dict[int, int], dict[int, list[int]]]:
-    """(finest, sources) of a job: finest[v] = the finest stage at which view v gets maps (every
-    view of `steps.needed_views`), sources[ref] = the views reference `ref` is fused against
-    (`pipeline.fusion.fusion_views` over the views with maps), for every reference view of the
-    job or only `refs` (a fusion task plans its own views, so a job's fusion costs O(views), not
-    O(views^2)). Cameras only, so the DAG and the fusion step agree."""
-    stages = needed_views(meta, spec)
-    finest: dict[int, int] = {}
-    for k, views in enumerate(stages):
-        for v in views:
-            finest[int(v)] = k
-    opts = fusion_options(spec)
-    if refs is None:
-        refs = stages[-1]
-    refs = [int(v) for v in refs]
-    sources = {r: fusion_views(meta, r, finest, opts.max_fusion_views, opts.min_view_overlap) for r in refs}
-    return finest, sources
-
-
-def fusion_options(spec) -> FusionOptions:
-    opts = getattr(spec, "fusion", None)
-    return opts if isinstance(opts, FusionOptions) else FusionOptions()
-
-
 def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[int], overwrite: bool = False,
                 run_id: str | None = None) -> dict:
-    """Fuse reference `views` (finest-stage maps, against the views of `fusion_plan`) into fused
+    """Fuse reference `views` (finest-stage maps, against the views of the job plan) into fused
     part `part` of `store`, writing each view's confidence first.
 
     Also accepts (spec, store, part, views). Returns {'part', 'views', 'computed', 'points',
@@ -124,7 +96,8 @@ def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[in
     stage = final_stage(spec)
     log.info("fusion part %d, views %s, stage %d, options:\n%s", part, views, stage, pprint.pformat(opts.model_dump()))
     meta = store.read_scene()
-    finest, plan_sources = fusion_plan(spec, meta, refs=views)
+    plan = job_plan(spec, meta, fusion_refs=views)  # its own references only
+    finest, plan_sources = plan.finest_stage, plan.fusion_sources
     get_maps = finest_map_getter(store, finest)
     score_max = float(spec.patchmatch.score_max)
     max_src = max((len(plan_sources.get(v, [])) for v in views), default=0)

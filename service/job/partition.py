@@ -1,5 +1,5 @@
-"""Partitions of a job: which views each partition owns, which fused parts and (stage, view)
-tasks a job that reconstructs some partitions needs.
+"""Partitions of a job: which views each partition owns, which fused parts it owns, and which
+partitions a job reconstructs (the maps these need are worked out by `plan.py`).
 
 Wires `pipeline.partition` to the job spec (`partition.max_views`, `overlap_rings`, `only`).
 Everything here is a function of the cameras, pairs and spec, so the driver, the DAG and a
@@ -8,6 +8,7 @@ later run over the same store agree on part numbers. Computes nothing itself.
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Sequence
 
 import numpy as np
 
@@ -15,7 +16,7 @@ from patchflow.pipeline.partition import Partition, partition_views
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.job.spec import JobSpec
 
-__all__ = ["FUSION_GROUP_SIZE", "scene_partitions", "fusion_layout", "selected_partitions", "partition_stage_views"]
+__all__ = ["FUSION_GROUP_SIZE", "scene_partitions", "fusion_layout", "selected_partitions"]
 
 FUSION_GROUP_SIZE = 4
 """Reference views fused per fusion task (fixed, so a restarted job finds the same parts)."""
@@ -52,39 +53,19 @@ def selected_partitions(spec: JobSpec, parts: list[Partition]) -> list[int]:
     return sorted(set(int(i) for i in only))
 
 
-def fusion_layout(spec: JobSpec, meta, refs: list[int]) -> tuple[list[list[int]], list[int]]:
+def fusion_layout(spec: JobSpec, meta, refs: list[int],
+                  partitions: Sequence[Partition] | None = None) -> tuple[list[list[int]], list[int]]:
     """(groups, part_of_partition): fused parts over the whole job, partition by partition;
     groups[p] = the reference views of part p (FUSION_GROUP_SIZE at a time, all from one
     partition's core); part_of_partition[p] = that partition. A reference view is in exactly
-    one part: the border rule (pipeline.partition)."""
+    one part: the border rule (pipeline.partition). partitions: `scene_partitions(spec, meta)`
+    when the caller has them already."""
     refset = set(int(v) for v in refs)
     groups: list[list[int]] = []
     owner: list[int] = []
-    for part in scene_partitions(spec, meta):
+    for part in (scene_partitions(spec, meta) if partitions is None else partitions):
         core = [v for v in part.core if v in refset]
         for i in range(0, len(core), FUSION_GROUP_SIZE):
             groups.append(core[i:i + FUSION_GROUP_SIZE])
             owner.append(part.index)
     return groups, owner
-
-
-def partition_stage_views(spec: JobSpec, meta, full: list[list[int]], refs: list[int],
-                          finest: dict[int, int], fusion_sources: dict[int, list[int]]) -> list[list[int]]:
-    """Views each stage computes when only reference views `refs` are fused: the closure (own
-    and, with geometric consistency, source maps one stage down) of `refs` at the finest stage
-    and of every view they are fused against at that view's finest stage in the whole job.
-    Every map is the one the whole job computes (same inputs, same seed)."""
-    num = len(full)
-    need = [set() for _ in range(num)]
-    for r in refs:
-        need[num - 1].add(int(r))
-        for j in fusion_sources.get(int(r), []):
-            need[finest.get(int(j), num - 1)].add(int(j))
-    gc = spec.patchmatch.geometric_consistency
-    for k in range(num - 1, 0, -1):
-        below = set(need[k])
-        if gc:
-            for v in need[k]:
-                below.update(meta.sources(v))
-        need[k - 1] |= below
-    return [sorted(s & set(full[k])) for k, s in enumerate(need)]

@@ -33,6 +33,7 @@ from patchflow.service.job import dag, steps
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.job.fusion_step import cloud_warnings, write_ply
 from patchflow.service.job.mesh_step import mesh_step
+from patchflow.service.job.plan import JobPlan
 from patchflow.service.job.spec import JobSpec, spec_hash
 from patchflow.storage.lease import StoreLease
 from patchflow.storage.store import JobStore
@@ -199,7 +200,7 @@ class _Tally:
     """Progress of the task graph: tasks done, computed and skipped per group, when each
     group's last task ended, the PLY task's result; forwards each finished task to on_event."""
 
-    def __init__(self, plan: dag.JobPlan, on_event: Callable[[dict], None] | None):
+    def __init__(self, plan: JobPlan, on_event: Callable[[dict], None] | None):
         self.plan = plan
         self.totals = plan.totals()
         self.skipped: dict[str, int] = {}
@@ -317,7 +318,7 @@ def _plan(spec: JobSpec, store, overwrite: bool):
     return meta, dag.plan_job(spec, meta, store, overwrite=overwrite)
 
 
-def _run_graph(spec: JobSpec, store, meta, plan: dag.JobPlan, tally: _Tally, ray_life: _RayLifetime, *,
+def _run_graph(spec: JobSpec, store, meta, plan: JobPlan, tally: _Tally, ray_life: _RayLifetime, *,
                run_id: str, progress: bool, cancel_event: threading.Event | None, overwrite: bool,
                lease: StoreLease) -> None:
     """Run every task of `plan` not yet complete in Ray (windowed submission), or, when all
@@ -411,7 +412,7 @@ def _mesh(spec: JobSpec, store, tally: _Tally, overwrite: bool) -> dict | None:
     return res
 
 
-def _done_result(spec: JobSpec, store, run_id: str, imported: dict, plan: dag.JobPlan, tally: _Tally,
+def _done_result(spec: JobSpec, store, run_id: str, imported: dict, plan: JobPlan, tally: _Tally,
                  mesh: dict | None, t_import: float, t_start: float) -> RunResult:
     timings = {g: round(tally.group_end[g] - tally.t_graph, 3) for g in tally.group_end}
     timings["import"] = round(t_import, 3)

@@ -1,4 +1,5 @@
-"""The job's steps: import, features, one PatchMatch stage of one view, fusion.
+"""The job's steps: import, features, one PatchMatch stage of one view (fusion is
+`service/job/fusion_step.py`, the mesh `service/job/mesh_step.py`).
 
 Each step is a plain function `step(spec, store, ..., overwrite=False) -> dict`: it reads its
 inputs from the job store, calls a pure `pipeline` function, writes its outputs and writes
@@ -36,10 +37,8 @@ __all__ = [
     "import_step",
     "features_step",
     "stage_step",
-    "fusion_step",
     "stage_seed",
     "task_record",
-    "needed_views",
     "select_device",
     "spec_wants_gpu",
     "get_model",
@@ -161,28 +160,6 @@ def _scene(store) -> Any:
                 _SCENES.clear()
             _SCENES[key] = meta
     return meta
-
-
-def needed_views(meta, spec: JobSpec) -> list[list[int]]:
-    """Views computed at each stage (list over stages of sorted view indices).
-
-    The finest stage computes the reference views. With geometric consistency a stage-k task
-    reads the stage-(k-1) maps of all its source views, so stage k-1 covers the closure:
-    needed[k-1] = needed[k] + sources of needed[k], less the views that have no source view
-    themselves (e.g. a zero-source row of an MVSNet pair.txt): those cannot be reconstructed,
-    serve as photometric sources only, and geometric consistency skips them.
-    """
-    opts = spec.patchmatch
-    num_stages = len(opts.scales)
-    need: list[set[int]] = [set() for _ in range(num_stages)]
-    need[-1] = {int(v) for v in meta.ref_views if meta.sources(int(v))}
-    for k in range(num_stages - 1, 0, -1):
-        below = set(need[k])
-        if opts.geometric_consistency:
-            for v in need[k]:
-                below.update(j for j in meta.sources(v) if meta.sources(j))
-        need[k - 1] = below
-    return [sorted(s) for s in need]
 
 
 def _kernel_record(opts, device: str) -> dict:
@@ -366,10 +343,3 @@ def stage_step(
     store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
     out.update(computed=True, seconds=seconds, pid=record["pid"])
     return out
-
-
-def fusion_step(*args, **kwargs):
-    """Fusion of a group of reference views into one fused part (service/job/fusion_step.py)."""
-    from patchflow.service.job import fusion_step as _fusion  # noqa: PLC0415 - cycle: fusion_step imports steps
-
-    return _fusion.fusion_step(*args, **kwargs)
