@@ -1,10 +1,11 @@
-"""The job's steps: import, features, one PatchMatch stage of one view, fusion.
+"""The job's steps: import, features, one PatchMatch stage of one view (fusion is
+`service/job/fusion_step.py`, the mesh `service/job/mesh_step.py`).
 
 Each step is a plain function `step(spec, store, ..., overwrite=False) -> dict`: it reads its
 inputs from the job store, calls a pure `pipeline` function, writes its outputs and writes
 their done-marker last. A step whose outputs are complete returns at once (unless
 `overwrite`), so a restarted job redoes only unfinished work. Steps know nothing about Ray;
-`service/dag.py` wraps them in tasks. They return small dicts (never arrays), which travel
+`service/job/dag.py` wraps them in tasks. They return small dicts (never arrays), which travel
 as Ray results.
 """
 from __future__ import annotations
@@ -28,8 +29,8 @@ from patchflow.pipeline.context import make_view_tensors
 from patchflow.pipeline.patchmatch import stage_generator, stage_seed
 from patchflow.pipeline.types import StageMaps, StageProblem
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.importer import import_scene
-from patchflow.service.spec import JobSpec
+from patchflow.service.job.importer import import_scene
+from patchflow.service.job.spec import JobSpec
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +38,8 @@ __all__ = [
     "import_step",
     "features_step",
     "stage_step",
-    "fusion_step",
     "stage_seed",
     "task_record",
-    "needed_views",
     "select_device",
     "spec_wants_gpu",
     "get_model",
@@ -164,28 +163,6 @@ def _scene(store) -> Any:
     return meta
 
 
-def needed_views(meta, spec: JobSpec) -> list[list[int]]:
-    """Views computed at each stage (list over stages of sorted view indices).
-
-    The finest stage computes the reference views. With geometric consistency a stage-k task
-    reads the stage-(k-1) maps of all its source views, so stage k-1 covers the closure:
-    needed[k-1] = needed[k] + sources of needed[k], less the views that have no source view
-    themselves (e.g. a zero-source row of an MVSNet pair.txt): those cannot be reconstructed,
-    serve as photometric sources only, and geometric consistency skips them.
-    """
-    opts = spec.patchmatch
-    num_stages = len(opts.scales)
-    need: list[set[int]] = [set() for _ in range(num_stages)]
-    need[-1] = {int(v) for v in meta.ref_views if meta.sources(int(v))}
-    for k in range(num_stages - 1, 0, -1):
-        below = set(need[k])
-        if opts.geometric_consistency:
-            for v in need[k]:
-                below.update(j for j in meta.sources(v) if meta.sources(j))
-        need[k - 1] = below
-    return [sorted(s) for s in need]
-
-
 def _kernel_record(opts, device: str) -> dict:
     """Which supporting-pixel path a stage used on CPU: 'fused' (the C++ extension loaded in
     this process), 'plain', or 'plain (<why the build/load failed>)'. Never triggers a build."""
@@ -204,7 +181,7 @@ def _kernel_record(opts, device: str) -> dict:
 
 # ----------------------------------------------------------------------------- steps
 def import_step(spec: JobSpec, store, overwrite: bool = False) -> dict:
-    """Write cameras and working-size images to the store (resumable; see service/importer)."""
+    """Write cameras and working-size images to the store (resumable; see service/job/importer)."""
     t0 = time.perf_counter()
     meta = import_scene(spec, store, overwrite=overwrite)
     return {
@@ -329,7 +306,7 @@ def stage_step(
             coplanarity=cop,
             device=device,
         )
-        mask = store.read_mask(j)  # masks / ROI (service/masks.py); None when the job has none
+        mask = store.read_mask(j)  # masks / ROI (service/job/masks.py); None when the job has none
         if mask is not None:
             vt.mask = stage_mask(mask, vt.hw, device)
         return vt
@@ -367,10 +344,3 @@ def stage_step(
     store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
     out.update(computed=True, seconds=seconds, pid=record["pid"])
     return out
-
-
-def fusion_step(*args, **kwargs):
-    """Fusion of a group of reference views into one fused part (service/fusion_step.py)."""
-    from patchflow.service import fusion_step as _fusion  # noqa: PLC0415 - cycle: fusion_step imports steps
-
-    return _fusion.fusion_step(*args, **kwargs)

@@ -1,6 +1,6 @@
 """Driver of one job: connect to Ray, import the scene, submit the task graph, follow it.
 
-`run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/api.py) call; it
+`run_job` is what `patchflow run`, `patchflow demo` and the REST API (service/server/api.py) call; it
 returns a `RunResult` whether the job finished or was cancelled (`to_summary()` is the dict
 `patchflow run --json` prints and the REST API stores).
 Local mode starts an in-process Ray instance (no dashboard) whose session files (sockets,
@@ -28,11 +28,13 @@ from typing import Any, Callable
 from tqdm import tqdm
 
 from patchflow.pipeline import networks
-from patchflow.service import cluster, dag, steps
+from patchflow.service import cluster
+from patchflow.service.job import dag, steps
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.fusion_step import cloud_warnings, write_ply
-from patchflow.service.mesh_step import mesh_step
-from patchflow.service.spec import JobSpec, spec_hash
+from patchflow.service.job.fusion_step import cloud_warnings, write_ply
+from patchflow.service.job.mesh_step import mesh_step
+from patchflow.service.job.plan import JobPlan
+from patchflow.service.job.spec import JobSpec, spec_hash
 from patchflow.storage.lease import StoreLease
 from patchflow.storage.store import JobStore
 
@@ -198,7 +200,7 @@ class _Tally:
     """Progress of the task graph: tasks done, computed and skipped per group, when each
     group's last task ended, the PLY task's result; forwards each finished task to on_event."""
 
-    def __init__(self, plan: dag.JobPlan, on_event: Callable[[dict], None] | None):
+    def __init__(self, plan: JobPlan, on_event: Callable[[dict], None] | None):
         self.plan = plan
         self.totals = plan.totals()
         self.skipped: dict[str, int] = {}
@@ -316,7 +318,7 @@ def _plan(spec: JobSpec, store, overwrite: bool):
     return meta, dag.plan_job(spec, meta, store, overwrite=overwrite)
 
 
-def _run_graph(spec: JobSpec, store, meta, plan: dag.JobPlan, tally: _Tally, ray_life: _RayLifetime, *,
+def _run_graph(spec: JobSpec, store, meta, plan: JobPlan, tally: _Tally, ray_life: _RayLifetime, *,
                run_id: str, progress: bool, cancel_event: threading.Event | None, overwrite: bool,
                lease: StoreLease) -> None:
     """Run every task of `plan` not yet complete in Ray (windowed submission), or, when all
@@ -400,7 +402,7 @@ def _stop_tasks(exc: BaseException, store, sub: dag.WindowedSubmitter, run_id: s
 
 
 def _mesh(spec: JobSpec, store, tally: _Tally, overwrite: bool) -> dict | None:
-    """The job's closing mesh (service/mesh_step.py, in the driver) when spec.mesh.enabled."""
+    """The job's closing mesh (service/job/mesh_step.py, in the driver) when spec.mesh.enabled."""
     if not spec.mesh.enabled:
         return None
     t_mesh = time.perf_counter()
@@ -410,7 +412,7 @@ def _mesh(spec: JobSpec, store, tally: _Tally, overwrite: bool) -> dict | None:
     return res
 
 
-def _done_result(spec: JobSpec, store, run_id: str, imported: dict, plan: dag.JobPlan, tally: _Tally,
+def _done_result(spec: JobSpec, store, run_id: str, imported: dict, plan: JobPlan, tally: _Tally,
                  mesh: dict | None, t_import: float, t_start: float) -> RunResult:
     timings = {g: round(tally.group_end[g] - tally.t_graph, 3) for g in tally.group_end}
     timings["import"] = round(t_import, 3)
