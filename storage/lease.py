@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from patchflow.storage.store import LEASE_DIR, StoreError, fsspec_for, is_url
+from patchflow.storage.location import LEASE_DIR, StoreError, fsspec_for, is_url
 
 log = logging.getLogger(__name__)
 

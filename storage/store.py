@@ -84,6 +84,15 @@ from zarr.storage import LocalStore
 
 from patchflow.pipeline.camera import NETWORK_SCALES
 from patchflow.pipeline.types import SceneMeta, StageMaps
+from patchflow.storage.lease import read_lease
+from patchflow.storage.location import (  # noqa: F401 - part of this module's interface
+    LEASE_DIR,
+    NON_CONTENT,
+    StoreError,
+    fsspec_for,
+    is_url,
+    s3_storage_options,
+)
 
 FORMAT = "patchflow-job-store"
 FORMAT_VERSION = 1
@@ -107,18 +116,6 @@ _CAMERA_ARRAYS = (
     "pair_scores",
     "ref_views",
 )
-
-
-class StoreError(Exception):
-    """A store path is unusable (missing, not a patchflow store, wrong contents).
-
-    `path` names the store. The CLI and the REST API treat it as a user error.
-    """
-
-    def __init__(self, message: str, *, path: str | os.PathLike | None = None):
-        self.path = str(path) if path is not None else None
-        self.field = None
-        super().__init__(f"{self.path}: {message}" if self.path else message)
 
 
 class StoreMismatchError(StoreError):
@@ -212,55 +209,9 @@ def _diff_paths(a: Any, b: Any, prefix: str, out: list[str]) -> None:
         out.append(prefix[:-1] or "job_json")
 
 
+
+
 # --------------------------------------------------------------------------- where the bytes live
-def is_url(location: str | os.PathLike) -> bool:
-    """True for an object-store URL such as 's3://bucket/prefix' (anything 'proto://' except
-    file://); such stores go through fsspec, local folders through the file system."""
-    s = str(location)
-    return "://" in s and not s.startswith("file://")
-
-
-def s3_storage_options() -> dict:
-    """fsspec/s3fs options for s3:// stores. Credentials come from botocore's usual chain
-    (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_SESSION_TOKEN, AWS_PROFILE and
-    ~/.aws/credentials, instance roles); AWS_ENDPOINT_URL_S3 or AWS_ENDPOINT_URL points at an
-    S3-compatible server (MinIO, Ceph, a test server)."""
-    opts: dict[str, Any] = {}
-    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
-    if endpoint:
-        opts["endpoint_url"] = endpoint
-    if os.environ.get("AWS_PROFILE"):
-        opts["profile"] = os.environ["AWS_PROFILE"]
-    return opts
-
-
-def fsspec_for(url: str, *, asynchronous: bool = False):
-    """(fsspec filesystem, root path without protocol) of an object-store URL such as
-    's3://bucket/prefix'; StoreError naming the URL when its protocol cannot be served."""
-    try:
-        import fsspec  # noqa: PLC0415 - object-store URLs only (local stores never load it)
-    except ImportError:  # pragma: no cover - fsspec comes with zarr
-        raise StoreError("object-store URLs need fsspec", path=url) from None
-    proto = url.split("://", 1)[0]
-    opts = s3_storage_options() if proto in ("s3", "s3a") else {}
-    try:
-        fs = fsspec.filesystem(proto, asynchronous=asynchronous, **opts)
-    except ImportError as err:
-        raise StoreError(f"{proto}:// stores need an extra package ({err}); install patchflow[s3]",
-                         path=url) from None
-    except ValueError as err:
-        raise StoreError(f"unsupported store URL ({err})", path=url) from None
-    return fs, url.split("://", 1)[1].rstrip("/")
-
-
-_fsspec_for = fsspec_for  # the name service/job/dag.py imports
-
-# Root entries that are no store content: `adapt/` (written by `patchflow adapt` before the
-# job's first run) and the writer lease (storage/lease.py, taken before the store exists).
-LEASE_DIR = "_lease"
-NON_CONTENT = frozenset({"adapt", LEASE_DIR})
-
-
 class _LocalFiles:
     """Plain-file access below a local store folder (keys use '/')."""
 
@@ -1154,7 +1105,6 @@ def inspect_store(path: str | os.PathLike, max_views: int = 50) -> str:
     state_at = root.get("state_at")
     when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(state_at)) + " UTC" if state_at else "?"
     lines.append(f"state     {done['state']}   (set {when})")
-    from patchflow.storage.lease import read_lease  # noqa: PLC0415 - storage.lease imports this module
 
     holder = read_lease(path)
     if holder is not None:

@@ -32,12 +32,10 @@ FORBIDDEN = {
     "patchflow.pipeline": ("patchflow.storage", "patchflow.service"),
     "patchflow.storage": ("patchflow.service",),
 }
-# The circles there are today, all closed by an import deferred into a function. They are to
-# go (issue 25); this list only keeps new ones out. Remove an entry once its circle is gone
-# (test_known_circles_are_exact fails until then).
-KNOWN_CIRCLES = {
-    frozenset({"patchflow.storage.lease", "patchflow.storage.store"}),
-}
+# Circles closed by an import deferred into a function that are tolerated for now: none (the
+# last three went in issue 25). A new one fails test_known_circles_are_exact; list it here only
+# with an issue that removes it.
+KNOWN_CIRCLES: set[frozenset[str]] = set()
 
 
 @dataclass(frozen=True)

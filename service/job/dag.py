@@ -31,7 +31,7 @@ from patchflow.service.job.fusion_step import fusion_step, write_ply
 from patchflow.service.job.partition import FUSION_GROUP_SIZE  # noqa: F401 - re-exported
 from patchflow.service.job.plan import JobPlan, TaskId, job_plan
 from patchflow.service.job.spec import JobSpec
-from patchflow.storage.store import JobStore, _fsspec_for, is_url
+from patchflow.storage.store import JobStore, fsspec_for, is_url
 
 # Ray is imported inside the functions that use it: planning and the steps work without Ray,
 # and importing this module loads no Ray.
@@ -163,7 +163,7 @@ def cancel_marker(store_path: str, run_id: str) -> str:
 
 
 def _marker_fs(marker: str):
-    return _fsspec_for(marker)[0] if is_url(marker) else None
+    return fsspec_for(marker)[0] if is_url(marker) else None
 
 
 def request_cancel(store_path: str, run_id: str) -> None:

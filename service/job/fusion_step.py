@@ -26,7 +26,7 @@ from patchflow.pipeline.options import FusionOptions
 from patchflow.service.job.masks import filter_fused, roi_of_store
 from patchflow.service.job.plan import final_stage, fusion_options, job_plan
 from patchflow.storage.export import PlyWriter, ply_vertex_count
-from patchflow.storage.store import _fsspec_for, is_url
+from patchflow.storage.store import fsspec_for, is_url
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +187,7 @@ def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> 
 def _write_remote_ply(store, url: str, overwrite: bool) -> dict:
     """The PLY of an object-store job: streamed to a local temporary file, then uploaded in
     one put (S3 objects appear whole), kept when it already holds the store's point count."""
-    fs = _fsspec_for(url)[0]
+    fs = fsspec_for(url)[0]
     count = int(store.fused_count())
     with tempfile.TemporaryDirectory(prefix="patchflow-ply-") as tmp:
         local = Path(tmp) / "job.ply"

@@ -20,7 +20,7 @@ from pathlib import Path, PurePosixPath
 
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.job.spec import ColmapSource, JobSpec
-from patchflow.storage.store import _fsspec_for, is_url
+from patchflow.storage.store import fsspec_for, is_url
 
 __all__ = ["is_remote_scene", "mirror_scene", "scene_cache_root"]
 
@@ -62,7 +62,7 @@ def mirror_scene(spec: JobSpec) -> JobSpec:
     """
     url = str(spec.scene.path).rstrip("/")
     try:
-        fs, root = _fsspec_for(url)
+        fs, root = fsspec_for(url)
     except Exception as err:  # noqa: BLE001 - StoreError / missing s3fs: one message
         raise PatchflowInputError(f"cannot open {url}: {err}", field="scene.path") from None
     folders = [(field, _relative_inside(rel, field, url), is_dir) for field, rel, is_dir in _folders(spec)]
