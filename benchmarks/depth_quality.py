@@ -190,7 +190,7 @@ CONFIGS = {
     "ncc+gc": dict(PAPER, scorer="ncc", geometric_consistency=True),
     # the `quality` preset, read from the preset: a 4th stage at 1/2 whose geometric
     # consistency sees the sources' 1/2-scale maps (ACMM-style final pass)
-    "ncc+gc+refine": dict(PRESETS["quality"]["patchmatch"]),
+    "ncc+gc+refine": dict(PRESETS["quality"].fields()["patchmatch"]),
     # issue 11 ablations, each on top of ncc+gc (paper stages 1/8, 1/4, 1/2, 8/3/3)
     "ncc+gc+checker": dict(PAPER, scorer="ncc", geometric_consistency=True, propagation="checkerboard",
                            refinement="separate"),
@@ -202,7 +202,7 @@ CONFIGS = {
                         iterations_per_scale=(8, 3, 3, 1)),
     # the engine settings of preset `full`, read from the preset itself: the default plus a
     # second local stage at the working resolution (geometric consistency on the sources' final maps)
-    "full": dict(PRESETS["full"]["patchmatch"]),
+    "full": dict(PRESETS["full"].fields()["patchmatch"]),
     # the default with the last stage searched in full (15 candidates instead of 8)
     "default-fullsearch": dict(last_stage_search="full"),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)

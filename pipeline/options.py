@@ -1,4 +1,4 @@
-"""Frozen option models of the algorithm steps (PatchMatch, fusion).
+"""Frozen option models of the algorithm steps (PatchMatch, fusion, masks).
 
 Owns every tunable number of `pipeline/`, with units in field names and bounds. The job spec
 (`service/spec.py`) embeds these models; nothing here reads files or knows about Ray.
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class FrozenModel(BaseModel):
@@ -250,3 +250,31 @@ class FusionOptions(FrozenModel):
         if self.median_kernel_px % 2 == 0:
             raise ValueError("median_kernel_px must be odd")
         return self
+
+
+class MaskOptions(FrozenModel):
+    """Per-image masks: pixels at or below `threshold` are never reconstructed."""
+
+    path: str = Field(
+        ..., min_length=1,
+        description="Mask folder; the mask of image `a/b.jpg` is `a/b.jpg.png` (COLMAP's convention) "
+        "or `a/b.png`. Single-channel or RGB PNG at the image's size; relative paths resolve "
+        "against the spec file's folder.",
+    )
+    missing_masks: Literal["error", "unmasked"] = Field(
+        "error",
+        description="An image without a mask file: 'error' (the job is refused, naming the image) or "
+        "'unmasked' (that image is reconstructed everywhere).",
+    )
+    threshold: int = Field(
+        0, ge=0, le=254,
+        description="Mask values <= threshold are ignored (0: COLMAP's convention, only 0 is ignored; "
+        "127 for anti-aliased masks like DTU's).",
+    )
+
+    @field_validator("path")
+    @classmethod
+    def _not_blank(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("path must not be empty")
+        return v

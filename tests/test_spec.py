@@ -185,13 +185,32 @@ def test_yaml_round_trip(tmp_path: Path):
     assert load_spec(f) == s
 
 
+def test_presets_are_typed_and_hr_is_paper_at_3200_px():
+    """Presets are validated option models (a bad value fails at import, not at a user's
+    run); `hr` is `paper` with its image cap and fusion chunking, not a second copy."""
+    from patchflow.pipeline.options import PatchMatchOptions
+    from patchflow.service.job.spec import Preset
+
+    assert all(isinstance(p, Preset) for p in PRESETS.values())
+    paper, hr = PRESETS["paper"], PRESETS["hr"]
+    assert isinstance(paper.patchmatch, PatchMatchOptions) and hr.patchmatch == paper.patchmatch
+    assert (hr.max_image_size_px, paper.max_image_size_px) == (3200, 1920)
+    assert hr.num_source_views == paper.num_source_views
+    assert hr.fusion.rows_per_chunk == 64 and "rows_per_chunk" not in paper.fields()["fusion"]
+    # only the fields a preset sets are merged under a spec, in declaration order
+    assert list(paper.fields()) == ["num_source_views", "max_image_size_px", "patchmatch", "fusion"]
+    assert "seed" not in paper.fields()["patchmatch"]
+    with pytest.raises(ValueError):
+        Preset(patchmatch=PatchMatchOptions(scales=(0.5,), iterations_per_scale=(1, 2)))
+
+
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_presets_apply_and_validate(name: str, tmp_path: Path):
     base = spec_from_dict(_d())
     s = apply_preset(base, name)
     assert isinstance(s, JobSpec)
     assert base == spec_from_dict(_d())  # never mutated
-    for key, val in PRESETS[name].items():
+    for key, val in PRESETS[name].fields().items():
         if isinstance(val, dict):
             for k2, v2 in val.items():
                 got = getattr(getattr(s, key), k2)
@@ -298,11 +317,11 @@ def test_preset_keeps_fields_the_spec_sets(tmp_path: Path):
     spec = load_spec(f)
     paper = apply_preset(spec, "paper")
     assert paper.max_image_size_px == 800  # user's, not paper's 1920
-    assert paper.num_source_views == PRESETS["paper"]["num_source_views"]  # unset: preset's
+    assert paper.num_source_views == PRESETS["paper"].num_source_views  # unset: preset's
     assert paper.patchmatch.scorer == "ncc" and paper.patchmatch.seed == 7
     assert paper.patchmatch.iterations_per_scale == (8, 3, 3)  # unset nested field: preset's
     assert paper.fusion.max_normal_deg == 25.0
-    assert paper.fusion.max_reprojection_px == PRESETS["paper"]["fusion"]["max_reprojection_px"]
+    assert paper.fusion.max_reprojection_px == PRESETS["paper"].fusion.max_reprojection_px
     assert paper.scene == spec.scene and paper.output == spec.output
     # The input is unchanged, and a spec built in code (tag left at its default) works too.
     assert spec.max_image_size_px == 800 and spec.num_source_views == 6
@@ -422,9 +441,9 @@ def test_template_leaves_preset_fields_to_the_preset(tmp_path: Path):
     )
     for name in PRESETS:
         applied = apply_preset(spec, name)
-        pm = PRESETS[name]["patchmatch"]
+        pm = PRESETS[name].fields()["patchmatch"]
         assert applied.patchmatch.iterations_per_scale == tuple(pm["iterations_per_scale"]), name
-        assert applied.num_source_views == PRESETS[name].get("num_source_views", 6), name
+        assert applied.num_source_views == PRESETS[name].fields().get("num_source_views", 6), name
     # The commented defaults are true: uncommenting every field line gives the same spec.
     import re
 

@@ -147,7 +147,7 @@ def _main(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
         return 0
     if args.list_presets:
-        sys.stdout.write(yaml.safe_dump(json.loads(json.dumps(PRESETS)), sort_keys=False))
+        sys.stdout.write(yaml.safe_dump(json.loads(json.dumps({k: p.fields() for k, p in PRESETS.items()})), sort_keys=False))
         return 0
     if args.check:
         return _check(args)

@@ -1,6 +1,7 @@
 """Per-image masks and the region of interest at import: what each view may reconstruct.
 
-Owns `MaskOptions` (the job spec's `masks` section), finding and reading mask files (COLMAP's
+Owns finding and reading mask files for the job spec's `masks` section (`MaskOptions` in
+pipeline/options.py; COLMAP's
 convention: `<mask folder>/<image name>.png`, e.g. `masks/a/img1.jpg.png`; `<image stem>.png`
 is accepted too, as DTU ships them; pixel value <= threshold = ignore, 0 by default), and
 `prepare_view_masks`: the working-size pixel mask of every view, the user's mask AND (with a
@@ -17,44 +18,15 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import Field, field_validator
 
-from patchflow.pipeline.options import FrozenModel
+from patchflow.pipeline.options import MaskOptions
 from patchflow.pipeline.roi import RoiBox, clip_depth_ranges, ray_box_mask, resolve_roi
 from patchflow.service.errors import PatchflowInputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MaskOptions", "mask_file", "read_working_mask", "prepare_view_masks", "resolve_scene_roi",
+__all__ = ["mask_file", "read_working_mask", "prepare_view_masks", "resolve_scene_roi",
            "apply_roi_to_meta"]
-
-
-class MaskOptions(FrozenModel):
-    """Per-image masks: pixels at or below `threshold` are never reconstructed."""
-
-    path: str = Field(
-        ..., min_length=1,
-        description="Mask folder; the mask of image `a/b.jpg` is `a/b.jpg.png` (COLMAP's convention) "
-        "or `a/b.png`. Single-channel or RGB PNG at the image's size; relative paths resolve "
-        "against the spec file's folder.",
-    )
-    missing_masks: Literal["error", "unmasked"] = Field(
-        "error",
-        description="An image without a mask file: 'error' (the job is refused, naming the image) or "
-        "'unmasked' (that image is reconstructed everywhere).",
-    )
-    threshold: int = Field(
-        0, ge=0, le=254,
-        description="Mask values <= threshold are ignored (0: COLMAP's convention, only 0 is ignored; "
-        "127 for anti-aliased masks like DTU's).",
-    )
-
-    @field_validator("path")
-    @classmethod
-    def _not_blank(cls, v: str) -> str:
-        if not v.strip():
-            raise ValueError("path must not be empty")
-        return v
 
 
 def mask_file(folder: Path, image_name: str) -> Path | None:

@@ -17,10 +17,9 @@ import yaml
 from pydantic import BaseModel, BeforeValidator, Field, ValidationError, field_validator
 
 from patchflow.pipeline.meshing import MeshOptions
-from patchflow.pipeline.options import FrozenModel, FusionOptions, PatchMatchOptions
+from patchflow.pipeline.options import FrozenModel, FusionOptions, MaskOptions, PatchMatchOptions
 from patchflow.pipeline.roi import RoiOptions
 from patchflow.service.errors import PatchflowInputError
-from patchflow.service.job.masks import MaskOptions
 
 __all__ = [
     "ColmapSource",
@@ -30,6 +29,7 @@ __all__ = [
     "RayCompute",
     "JobSpec",
     "PRESETS",
+    "Preset",
     "apply_preset",
     "load_spec",
     "spec_from_dict",
@@ -367,112 +367,102 @@ class JobSpec(FrozenModel):
 
 
 # ------------------------------------------------------------------------------ presets
-# Defaults for the fields a spec leaves unset: a field the user wrote in the spec (or passed to
-# `spec_from_dict`) wins over the preset. Nested dicts (patchmatch, fusion) merge field by field.
-#: the paper's PatchMatch-RL iteration (fixed +-1/3/5 propagation, paired refinement, nearest
-#: upsampling, the same search at every stage): presets built on the paper's three stages pin it,
-#: so that they do not change with the default engine of PatchMatchOptions
-_PAPER_ENGINE: dict[str, Any] = {
-    "propagation": "fixed",
-    "refinement": "paired",
-    "upsampling": "nearest",
-    "view_selection": "current",
-    "planar_prior": False,
-    "last_stage_search": "full",
-}
+class Preset(FrozenModel):
+    """A named set of defaults for the fields a spec leaves unset (`--preset NAME`).
 
-PRESETS: dict[str, dict[str, Any]] = {
-    # Cheaper than `paper`: about half the iterations and fewer sources. All 8 supporting
-    # pixels are kept. Adaptive sampling of 3 (paper "Adapt-3"; the fused kernels then warp 10
-    # of the 25 ncc window samples) is faster still, 0.35 against 0.47 s/view on
-    # hololens_000_dev with depth within 1 point at 5 and 10 cm, but fuses half the points on
-    # middlebury temple (docs/results.md); set patchmatch.adaptive_sampling_k: 3 for that.
-    "fast": {
-        "num_source_views": 4,
-        "patchmatch": {
-            "scales": (0.125, 0.25, 0.5),
-            "iterations_per_scale": (4, 2, 1),
-            **_PAPER_ENGINE,
-            "adaptive_sampling_k": 8,
-            "num_selected_views": 2,
-            "geometric_consistency": True,
-        },
-        "fusion": {"min_consistent_views": 2},
-    },
-    # Paper inference (Sec. 4): 8/3/3 iterations, 3 selected views, all 8 supporting pixels,
-    # geometric consistency, up to 10 sources, 1920 px (their low-resolution setting).
-    "paper": {
-        "num_source_views": 10,
-        "max_image_size_px": 1920,
-        "patchmatch": {
-            "scales": (0.125, 0.25, 0.5),
-            "iterations_per_scale": (8, 3, 3),
-            "scorer": "learned",
-            "num_selected_views": 3,
-            "geometric_consistency": True,
-            "adaptive_sampling_k": 8,
-            **_PAPER_ENGINE,
-        },
-        "fusion": {
-            "max_reprojection_px": 2.0,
-            "max_relative_depth": 0.01,
-            "max_normal_deg": 10.0,
-            "upsample_median": True,
-        },
-    },
-    # ncc with a refinement stage: after the paper's 1/8, 1/4, 1/2 stages, two more iterations
-    # at 1/2 whose geometric consistency uses the sources' 1/2-scale maps (ACMM's final
-    # geometric-consistency pass) instead of their 1/4-scale ones. hololens_000_dev: +2.0 points
-    # within 5 cm and +2.2 within 10 cm over 8/3/3, for about 40 % more time (docs/results.md).
-    "quality": {
-        "patchmatch": {
-            "scales": (0.125, 0.25, 0.5, 0.5),
-            "iterations_per_scale": (8, 3, 3, 2),
-            "scorer": "ncc",
-            "num_selected_views": 3,
-            "geometric_consistency": True,
-            "adaptive_sampling_k": 8,
-            **_PAPER_ENGINE,
-        },
-        "fusion": {"upsample_median": True},
-    },
-    # ncc doing more at the working resolution than the default (issue 11): after the
-    # default's four stages (1/8, 1/4, 1/2, 1) a second local stage at the working resolution
-    # whose geometric consistency sees the sources' working-resolution maps instead of their
-    # 1/2-scale ones (ACMM's final geometric-consistency pass at the finest scale). The image
-    # cap stays the default's 1600 px: the memory of a 3200 px working-resolution stage was not
-    # measured. On the 9 hololens_000_dev frames (540x360): 41.8 /
-    # 62.9 % within 5 / 10 cm and AbsRel 0.066 against the default's 40.8 / 61.8 % and 0.068,
-    # for about 1.3x the default's CPU time per view (docs/results.md).
-    "full": {
-        "patchmatch": {
-            "scales": (0.125, 0.25, 0.5, 1.0, 1.0),
-            "iterations_per_scale": (8, 3, 1, 1, 1),
-            "scorer": "ncc",
-            "num_selected_views": 3,
-            "geometric_consistency": True,
-            "propagation": "checkerboard",
-            "refinement": "separate",
-            "upsampling": "bilateral",
-            "view_selection": "joint",
-            "last_stage_search": "local",
-        },
-    },
-    # Paper high-resolution setting: 3200 px longest side (ETH3D 3200x2112).
-    "hr": {
-        "num_source_views": 10,
+    Only the fields given when the preset is built count (pydantic's `model_fields_set`, field
+    by field inside `patchmatch` and `fusion`): a field the user wrote in the spec wins over
+    the preset, every other field keeps JobSpec's default. The measured effect of each preset
+    is in docs/results.md.
+    """
+
+    num_source_views: int | None = None
+    max_image_size_px: int | None = None
+    patchmatch: PatchMatchOptions | None = None
+    fusion: FusionOptions | None = None
+
+    def fields(self) -> dict[str, Any]:
+        """The preset's own fields as a nested dict (`patchmatch` / `fusion` as dicts of the
+        fields set on them), in declaration order: what `apply_preset` merges under a spec."""
+        return _explicit_fields(self)
+
+
+#: The paper's PatchMatch-RL iteration (fixed +-1/3/5 propagation, paired refinement, nearest
+#: upsampling, the same search at every stage). Presets built on the paper's three stages pin
+#: it, so that they do not change with the default engine of PatchMatchOptions.
+_PAPER_ENGINE: dict[str, Any] = dict(
+    propagation="fixed",
+    refinement="paired",
+    upsampling="nearest",
+    view_selection="current",
+    planar_prior=False,
+    last_stage_search="full",
+)
+#: The paper's three stages (1/8, 1/4, 1/2 of the working size) with its 8/3/3 iterations, 3
+#: selected views, all 8 supporting pixels and geometric consistency.
+_PAPER_STAGES: dict[str, Any] = dict(
+    scales=(0.125, 0.25, 0.5),
+    iterations_per_scale=(8, 3, 3),
+    num_selected_views=3,
+    geometric_consistency=True,
+    adaptive_sampling_k=8,
+    **_PAPER_ENGINE,
+)
+
+#: Paper inference (Sec. 4): the learned scorer on the paper's stages, up to 10 sources, its
+#: 1920 px low-resolution setting and its fusion thresholds.
+_PAPER = Preset(
+    num_source_views=10,
+    max_image_size_px=1920,
+    patchmatch=PatchMatchOptions(scorer="learned", **_PAPER_STAGES),
+    fusion=FusionOptions(max_reprojection_px=2.0, max_relative_depth=0.01, max_normal_deg=10.0,
+                         upsample_median=True),
+)
+
+PRESETS: dict[str, Preset] = {
+    # Cheaper than `paper`: about half the iterations, fewer sources and selected views. All 8
+    # supporting pixels are kept (adaptive sampling of 3 is faster still but fuses fewer points
+    # on some scenes; docs/results.md compares them).
+    "fast": Preset(
+        num_source_views=4,
+        patchmatch=PatchMatchOptions(**{**_PAPER_STAGES, "iterations_per_scale": (4, 2, 1),
+                                        "num_selected_views": 2}),
+        fusion=FusionOptions(min_consistent_views=2),
+    ),
+    "paper": _PAPER,
+    # ncc with a refinement stage: after the paper's stages two more iterations at 1/2 whose
+    # geometric consistency uses the sources' 1/2-scale maps (ACMM's final geometric-consistency
+    # pass) instead of their 1/4-scale ones.
+    "quality": Preset(
+        patchmatch=PatchMatchOptions(**{**_PAPER_STAGES, "scorer": "ncc", "scales": (0.125, 0.25, 0.5, 0.5),
+                                        "iterations_per_scale": (8, 3, 3, 2)}),
+        fusion=FusionOptions(upsample_median=True),
+    ),
+    # ncc doing more at the working resolution than the default: after the default's four
+    # stages (1/8, 1/4, 1/2, 1) a second local stage at the working resolution whose geometric
+    # consistency sees the sources' working-resolution maps (ACMM's final pass at the finest
+    # scale). The image cap stays the default's 1600 px (a 3200 px working-resolution stage's
+    # memory was not measured).
+    "full": Preset(
+        patchmatch=PatchMatchOptions(
+            scales=(0.125, 0.25, 0.5, 1.0, 1.0),
+            iterations_per_scale=(8, 3, 1, 1, 1),
+            scorer="ncc",
+            num_selected_views=3,
+            geometric_consistency=True,
+            propagation="checkerboard",
+            refinement="separate",
+            upsampling="bilateral",
+            view_selection="joint",
+            last_stage_search="local",
+        ),
+    ),
+    # The paper's high-resolution setting (3200 px longest side, as ETH3D's 3200x2112): `paper`
+    # at 3200 px, fusing in row chunks to bound memory.
+    "hr": _PAPER.model_copy(update={
         "max_image_size_px": 3200,
-        "patchmatch": {
-            "scales": (0.125, 0.25, 0.5),
-            "iterations_per_scale": (8, 3, 3),
-            "scorer": "learned",
-            "num_selected_views": 3,
-            "geometric_consistency": True,
-            "adaptive_sampling_k": 8,
-            **_PAPER_ENGINE,
-        },
-        "fusion": {"max_reprojection_px": 2.0, "rows_per_chunk": 64},
-    },
+        "fusion": FusionOptions(max_reprojection_px=2.0, rows_per_chunk=64),
+    }),
 }
 
 
@@ -496,7 +486,9 @@ def _explicit_fields(model: BaseModel) -> dict[str, Any]:
     # Union tags (scene.type, compute.mode) are kept even when left at their default, so the
     # merged dict still validates into the same member.
     tags = {"type", "mode"} & set(type(model).model_fields)
-    for name in model.model_fields_set | tags:
+    for name in type(model).model_fields:  # declaration order: stable output
+        if name not in model.model_fields_set and name not in tags:
+            continue
         value = getattr(model, name)
         out[name] = _explicit_fields(value) if isinstance(value, BaseModel) else value
     return out
@@ -513,7 +505,7 @@ def apply_preset(spec: JobSpec, name: str) -> JobSpec:
         raise PatchflowInputError(
             f"unknown preset '{name}' (choose from {', '.join(sorted(PRESETS))})", field="preset"
         )
-    merged = _deep_merge(PRESETS[name], _explicit_fields(spec))
+    merged = _deep_merge(PRESETS[name].fields(), _explicit_fields(spec))
     return spec_from_dict(merged, source=f"<preset {name}>")
 
 
@@ -544,11 +536,11 @@ def preset_overrides(spec: JobSpec, name: str) -> tuple[list[str], int]:
         raise PatchflowInputError(
             f"unknown preset '{name}' (choose from {', '.join(sorted(PRESETS))})", field="preset"
         )
-    preset_leaves = _leaves(PRESETS[name])
+    preset_leaves = _leaves(PRESETS[name].fields())
     explicit = _leaves(_explicit_fields(spec))
     applied = apply_preset(spec, name)
     pure = spec_from_dict(
-        _deep_merge(PRESETS[name], {"name": spec.name, "scene": _explicit_fields(spec.scene),
+        _deep_merge(PRESETS[name].fields(), {"name": spec.name, "scene": _explicit_fields(spec.scene),
                                     "output": _explicit_fields(spec.output)}),
         source=f"<preset {name}>",
     )
@@ -731,7 +723,7 @@ def spec_template(spec: JobSpec, preset: str | None = None) -> str:
     """
     explicit = _explicit_fields(spec)
     if preset is not None:
-        explicit = _deep_merge(PRESETS[preset], explicit)
+        explicit = _deep_merge(PRESETS[preset].fields(), explicit)
         spec = apply_preset(spec, preset)
     full = spec.model_dump(mode="json")
     lines: list[str] = []
