@@ -15,6 +15,23 @@ REPO = Path(__file__).resolve().parents[1]
 
 def pytest_addoption(parser):
     parser.addoption("--device", default="cpu", help="torch device for kernel tests (cpu, cuda)")
+    parser.addoption("--test-order", default="file",
+                     help="'file' (as written), 'reverse', or 'random:SEED': run the collected tests "
+                     "in that order, to check that no test depends on another having run before it")
+
+
+def pytest_collection_modifyitems(config, items):
+    order = config.getoption("--test-order")
+    if order == "file":
+        return
+    if order == "reverse":
+        items.reverse()
+    elif order.startswith("random:") and order[7:].isdigit():
+        import random
+
+        random.Random(int(order[7:])).shuffle(items)
+    else:
+        raise pytest.UsageError(f"--test-order must be file, reverse or random:SEED, got {order!r}")
 
 
 @pytest.fixture(scope="session")
