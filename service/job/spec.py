@@ -579,7 +579,10 @@ def preset_warning(spec: JobSpec, name: str, source: str) -> str | None:
 _TAGS = {"colmap", "mvsnet", "local", "ray"}
 
 
-def _loc_to_field(loc: tuple) -> str:
+def field_path(loc: tuple) -> str:
+    """The dotted field path of a pydantic error location, e.g. ('scene', 'colmap', 'path')
+    -> 'scene.path', ('ref_views', 2) -> 'ref_views[2]' (the tag of a discriminated union
+    left out); '<root>' for an empty location. One rule for the CLI's and the REST errors."""
     parts = [str(p) for p in loc]
     # Discriminated unions put the tag into the location: scene.colmap.path -> scene.path.
     if len(parts) > 1 and parts[0] in ("scene", "compute") and parts[1] in _TAGS:
@@ -596,7 +599,7 @@ def _loc_to_field(loc: tuple) -> str:
 def _validation_to_input_error(err: ValidationError, source: str) -> PatchflowInputError:
     items = []
     for e in err.errors():
-        field = _loc_to_field(tuple(e.get("loc", ())))
+        field = field_path(tuple(e.get("loc", ())))
         msg = e.get("msg", "invalid value")
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]

@@ -13,7 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from patchflow.service.scenes.paths import _confine_image, _err, _find_model_dir, _resolve_dir, _scene_folders, imgs_file_of
+from patchflow.service.scenes.paths import (
+    confine_image,
+    find_model_dir,
+    imgs_file_of,
+    resolve_dir,
+    scene_error,
+    scene_folders,
+)
 from patchflow.service.scenes.checks import check_K, check_pose
 from patchflow.service.scenes.images import probe_image
 from patchflow.service.scenes.types import RawScene
@@ -53,9 +60,9 @@ def _data_lines(path: Path) -> list[tuple[int, str]]:
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
     except UnicodeDecodeError:
-        raise _err("not a UTF-8 text file", path) from None
+        raise scene_error("not a UTF-8 text file", path) from None
     except OSError as e:
-        raise _err(f"cannot read: {e}", path) from None
+        raise scene_error(f"cannot read: {e}", path) from None
     return [(i + 1, ln) for i, ln in enumerate(text.splitlines())]
 
 
@@ -63,9 +70,9 @@ def _num(tok: str, path: Path, lineno: int, field: str, kind=float):
     try:
         v = kind(tok)
     except ValueError:
-        raise _err(f"line {lineno}: '{tok}' is not a valid {kind.__name__}", path, field) from None
+        raise scene_error(f"line {lineno}: '{tok}' is not a valid {kind.__name__}", path, field) from None
     if kind is float and not math.isfinite(v):
-        raise _err(f"line {lineno}: value is {tok} (must be finite)", path, field)
+        raise scene_error(f"line {lineno}: value is {tok} (must be finite)", path, field)
     return v
 
 
@@ -77,7 +84,7 @@ def validate_colmap_text(model: Path) -> None:
     cams_p, imgs_p, pts_p = model / "cameras.txt", model / "images.txt", model / "points3D.txt"
     for p in (cams_p, imgs_p, pts_p):
         if not p.is_file():
-            raise _err("file of the COLMAP text model is missing", p)
+            raise scene_error("file of the COLMAP text model is missing", p)
     cam_ids = _validate_cameras_txt(cams_p)
     img_ids, obs_refs = _validate_images_txt(imgs_p, cam_ids)
     pt_ids = _validate_points3d_txt(pts_p, img_ids)
@@ -85,7 +92,7 @@ def validate_colmap_text(model: Path) -> None:
         for pid in pids:
             if pid == -1 or pid in pt_ids:
                 continue
-            raise _err(
+            raise scene_error(
                 f"line {lineno}: image {iid} observes point {pid}, which is not in points3D.txt",
                 imgs_p,
                 "POINT3D_ID",
@@ -101,20 +108,20 @@ def _validate_cameras_txt(cams_p: Path) -> set[int]:
             continue
         tok = s.split()
         if len(tok) < 4:
-            raise _err(f"line {lineno}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]", cams_p, "MODEL")
+            raise scene_error(f"line {lineno}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]", cams_p, "MODEL")
         cid = _num(tok[0], cams_p, lineno, "CAMERA_ID", int)
         if cid in cam_ids:
-            raise _err(f"line {lineno}: camera {cid} is defined twice", cams_p, "CAMERA_ID")
+            raise scene_error(f"line {lineno}: camera {cid} is defined twice", cams_p, "CAMERA_ID")
         model_name = tok[1]
         if model_name not in COLMAP_MODELS:
-            raise _err(f"line {lineno}: unknown camera model '{model_name}'", cams_p, "MODEL")
+            raise scene_error(f"line {lineno}: unknown camera model '{model_name}'", cams_p, "MODEL")
         w = _num(tok[2], cams_p, lineno, "WIDTH", int)
         h = _num(tok[3], cams_p, lineno, "HEIGHT", int)
         if w <= 0 or h <= 0:
-            raise _err(f"line {lineno}: image size must be positive, got {w}x{h}", cams_p, "WIDTH")
+            raise scene_error(f"line {lineno}: image size must be positive, got {w}x{h}", cams_p, "WIDTH")
         want = COLMAP_MODELS[model_name]
         if len(tok) - 4 != want:
-            raise _err(
+            raise scene_error(
                 f"line {lineno}: {model_name} takes {want} params, got {len(tok) - 4}", cams_p, "PARAMS"
             )
         params = [_num(t, cams_p, lineno, "PARAMS") for t in tok[4:]]
@@ -122,10 +129,10 @@ def _validate_cameras_txt(cams_p: Path) -> set[int]:
         if model_name in ("RADIAL_FISHEYE",):
             nfoc = 1
         if any(f <= 0 for f in params[:nfoc]):
-            raise _err(f"line {lineno}: focal length must be > 0, got {params[:nfoc]}", cams_p, "PARAMS")
+            raise scene_error(f"line {lineno}: focal length must be > 0, got {params[:nfoc]}", cams_p, "PARAMS")
         cam_ids.add(cid)
     if not cam_ids:
-        raise _err("no cameras in the model (empty sparse model)", cams_p, "CAMERA_ID")
+        raise scene_error("no cameras in the model (empty sparse model)", cams_p, "CAMERA_ID")
     return cam_ids
 
 
@@ -145,28 +152,28 @@ def _validate_images_txt(imgs_p: Path, cam_ids: set[int]) -> tuple[dict[int, int
             continue
         tok = s.split(None, 9)
         if len(tok) < 10:
-            raise _err(
+            raise scene_error(
                 f"line {lineno}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", imgs_p, "NAME"
             )
         iid = _num(tok[0], imgs_p, lineno, "IMAGE_ID", int)
         if iid in img_ids:
-            raise _err(f"line {lineno}: image id {iid} is defined twice", imgs_p, "IMAGE_ID")
+            raise scene_error(f"line {lineno}: image id {iid} is defined twice", imgs_p, "IMAGE_ID")
         q = np.array([_num(t, imgs_p, lineno, "QVEC") for t in tok[1:5]])
         for t in tok[5:8]:
             _num(t, imgs_p, lineno, "TVEC")
         qn = float(np.linalg.norm(q))
         if abs(qn - 1.0) > 1e-3:
-            raise _err(
+            raise scene_error(
                 f"line {lineno}: rotation quaternion has norm {qn:.6g}, not 1 (not a rotation)",
                 imgs_p,
                 "QVEC",
             )
         cid = _num(tok[8], imgs_p, lineno, "CAMERA_ID", int)
         if cid not in cam_ids:
-            raise _err(f"line {lineno}: camera {cid} does not exist in cameras.txt", imgs_p, "CAMERA_ID")
+            raise scene_error(f"line {lineno}: camera {cid} does not exist in cameras.txt", imgs_p, "CAMERA_ID")
         name = tok[9].strip()
         if name in names:
-            raise _err(f"line {lineno}: image name '{name}' appears twice", imgs_p, "NAME")
+            raise scene_error(f"line {lineno}: image name '{name}' appears twice", imgs_p, "NAME")
         names.add(name)
         # The POINTS2D line follows directly (it may be empty).
         npts = 0
@@ -175,7 +182,7 @@ def _validate_images_txt(imgs_p: Path, cam_ids: set[int]) -> tuple[dict[int, int
             i += 1
             ptok = pl.split()
             if len(ptok) % 3 != 0:
-                raise _err(
+                raise scene_error(
                     f"line {plineno}: POINTS2D must be (X, Y, POINT3D_ID) triples, got {len(ptok)} values",
                     imgs_p,
                     "POINTS2D",
@@ -184,9 +191,9 @@ def _validate_images_txt(imgs_p: Path, cam_ids: set[int]) -> tuple[dict[int, int
             npts = len(ptok) // 3
         img_ids[iid] = npts
     if not img_ids:
-        raise _err("no images in the model (empty sparse model)", imgs_p, "IMAGE_ID")
+        raise scene_error("no images in the model (empty sparse model)", imgs_p, "IMAGE_ID")
     if len(img_ids) == 1:
-        raise _err(
+        raise scene_error(
             f"the sparse model has one view only ('{next(iter(names))}'); multi-view stereo needs "
             "at least two posed images that overlap",
             imgs_p,
@@ -220,14 +227,14 @@ def _validate_points3d_txt(pts_p: Path, img_ids: dict[int, int]) -> set[int]:
             continue
         tok = s.split()
         if len(tok) < 8 or (len(tok) - 8) % 2 != 0:
-            raise _err(
+            raise scene_error(
                 f"line {lineno}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] (IMAGE_ID, POINT2D_IDX pairs)",
                 pts_p,
                 "TRACK",
             )
         pid = _num(tok[0], pts_p, lineno, "POINT3D_ID", int)
         if pid in pt_ids:
-            raise _err(f"line {lineno}: point {pid} is defined twice", pts_p, "POINT3D_ID")
+            raise scene_error(f"line {lineno}: point {pid} is defined twice", pts_p, "POINT3D_ID")
         for t in tok[1:4]:
             _num(t, pts_p, lineno, "XYZ")
         try:  # fast path: the whole track at once; anything wrong -> the checks one by one
@@ -238,9 +245,9 @@ def _validate_points3d_txt(pts_p: Path, img_ids: dict[int, int]) -> set[int]:
             tid = _num(tok[k], pts_p, lineno, "TRACK", int)
             idx = _num(tok[k + 1], pts_p, lineno, "TRACK", int)
             if tid not in img_ids:
-                raise _err(f"line {lineno}: track names image {tid}, which does not exist", pts_p, "TRACK")
+                raise scene_error(f"line {lineno}: track names image {tid}, which does not exist", pts_p, "TRACK")
             if not (0 <= idx < img_ids[tid]):
-                raise _err(
+                raise scene_error(
                     f"line {lineno}: track names point2D {idx} of image {tid}, which has {img_ids[tid]}",
                     pts_p,
                     "TRACK",
@@ -254,9 +261,9 @@ def _colmap_camera(cam, path: Path, field: str):
     model = cam.model.name
     p = np.asarray(cam.params, dtype=np.float64)
     if not np.all(np.isfinite(p)):
-        raise _err(f"camera {cam.camera_id}: params contain NaN or infinite values", path, field)
+        raise scene_error(f"camera {cam.camera_id}: params contain NaN or infinite values", path, field)
     if model not in PINHOLE_MODELS + UNDISTORTED_MODELS:
-        raise _err(
+        raise scene_error(
             f"camera {cam.camera_id}: model {model} is not supported; undistort the images first "
             "with COLMAP's image_undistorter (it writes a PINHOLE model)",
             path,
@@ -317,7 +324,7 @@ def read_points3d_bin(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     data = path.read_bytes()
     buf = np.frombuffer(data, dtype=np.uint8)
     if len(data) < 8:
-        raise _err("file is truncated", path, "POINT3D_ID")
+        raise scene_error("file is truncated", path, "POINT3D_ID")
     n = int.from_bytes(data[:8], "little")
     starts = np.empty(n, dtype=np.int64)
     lengths = np.empty(n, dtype=np.int64)
@@ -326,13 +333,13 @@ def read_points3d_bin(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     size = len(data)
     for i in range(n):
         if off + 51 > size:
-            raise _err(f"file is truncated at point {i} of {n}", path, "TRACK")
+            raise scene_error(f"file is truncated at point {i} of {n}", path, "TRACK")
         L = from_bytes(data[off + 43 : off + 51], "little")
         starts[i] = off
         lengths[i] = L
         off += 51 + 8 * L
     if off > size:
-        raise _err(f"file is truncated (tracks of {n} points need {off} bytes, file has {size})", path, "TRACK")
+        raise scene_error(f"file is truncated (tracks of {n} points need {off} bytes, file has {size})", path, "TRACK")
     ids = _gather(buf, starts, 8).view("<u8").reshape(-1)
     rank = np.empty(n, dtype=np.int64)
     order = np.argsort(ids, kind="stable")
@@ -358,22 +365,22 @@ def read_colmap(src: ColmapSource, root: Path) -> RawScene:
     """
     import pycolmap
 
-    model = _find_model_dir(src, root)
+    model = find_model_dir(src, root)
     has_bin = all((model / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
     if not has_bin:
         validate_colmap_text(model)
     try:
         rec = pycolmap.Reconstruction(str(model))
     except Exception as e:  # noqa: BLE001 - pycolmap raises assorted types
-        raise _err(f"pycolmap cannot read the sparse model: {e}", model, "scene.sparse_dir") from None
+        raise scene_error(f"pycolmap cannot read the sparse model: {e}", model, "scene.sparse_dir") from None
     if rec.num_images() == 0:
-        raise _err("the sparse model has no images (empty sparse model)", imgs_file_of(model), "IMAGE_ID")
-    images_dir = _resolve_dir(root, src.images_dir)
+        raise scene_error("the sparse model has no images (empty sparse model)", imgs_file_of(model), "IMAGE_ID")
+    images_dir = resolve_dir(root, src.images_dir)
     if not images_dir.is_dir():
-        raise _err("image folder does not exist", images_dir, "scene.images_dir")
+        raise scene_error("image folder does not exist", images_dir, "scene.images_dir")
     cams_file = model / ("cameras.bin" if has_bin else "cameras.txt")
     imgs_file = model / ("images.bin" if has_bin else "images.txt")
-    folders = _scene_folders(root, images_dir)
+    folders = scene_folders(root, images_dir)
 
     images = _posed_images(rec, model, imgs_file)
     names = [im.name for im in images]
@@ -403,10 +410,10 @@ def _posed_images(rec, model: Path, imgs_file: Path) -> list:
         log.warning("%d image(s) without a pose (not registered) are ignored: %s", len(unposed), unposed[:5])
         images = [im for im in images if im.has_pose]
         if not images:
-            raise _err("no image of the sparse model has a pose (none registered)", imgs_file_of(model), "QVEC")
+            raise scene_error("no image of the sparse model has a pose (none registered)", imgs_file_of(model), "QVEC")
     if len(images) == 1:
         extra = f" ({len(unposed)} other image(s) have no pose)" if unposed else ""
-        raise _err(
+        raise scene_error(
             f"the sparse model has one view only ('{images[0].name}'){extra}; multi-view stereo "
             "needs at least two posed images that overlap",
             imgs_file,
@@ -415,7 +422,7 @@ def _posed_images(rec, model: Path, imgs_file: Path) -> list:
     names = [im.name for im in images]
     dup = {n for n in names if names.count(n) > 1} if len(set(names)) != len(names) else set()
     if dup:
-        raise _err(f"image name(s) {sorted(dup)} appear more than once", imgs_file, "NAME")
+        raise scene_error(f"image name(s) {sorted(dup)} appear more than once", imgs_file, "NAME")
     return images
 
 
@@ -431,7 +438,7 @@ def _colmap_views(rec, images: list, images_dir: Path, folders: list[Path], cams
     cam_cache: dict[int, tuple] = {}
     for v, im in enumerate(images):
         if not rec.exists_camera(im.camera_id):
-            raise _err(f"image '{im.name}' uses camera {im.camera_id}, which does not exist", imgs_file, "CAMERA_ID")
+            raise scene_error(f"image '{im.name}' uses camera {im.camera_id}, which does not exist", imgs_file, "CAMERA_ID")
         cam = rec.cameras[im.camera_id]
         if im.camera_id not in cam_cache:
             cam_cache[im.camera_id] = _colmap_camera(cam, cams_file, "PARAMS")
@@ -441,10 +448,10 @@ def _colmap_views(rec, images: list, images_dir: Path, folders: list[Path], cams
         check_pose(cam_T_world[v], imgs_file, f"QVEC/TVEC of image '{im.name}'")
         K[v] = Kv
         distortion.append(None if dist is None else (Kv.copy(), dist))
-        path = _confine_image(im.name, images_dir / im.name, folders, imgs_file, "NAME")
+        path = confine_image(im.name, images_dir / im.name, folders, imgs_file, "NAME")
         hw = probe_image(path)
         if hw != (cam.height, cam.width):
-            raise _err(
+            raise scene_error(
                 f"image is {hw[1]}x{hw[0]} but camera {im.camera_id} says {cam.width}x{cam.height}",
                 path,
                 "WIDTH/HEIGHT",
@@ -473,6 +480,6 @@ def _colmap_observations(rec, model: Path, has_bin: bool, view_of_image: dict[in
     ov = ov_all[keep]
     op = track_pt[keep]
     if P and not np.all(np.isfinite(pts)):
-        raise _err("sparse points contain NaN or infinite coordinates", model / "points3D", "XYZ")
+        raise scene_error("sparse points contain NaN or infinite coordinates", model / "points3D", "XYZ")
     return pts, ov, op
 

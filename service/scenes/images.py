@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from patchflow.service.scenes.paths import _err
+from patchflow.service.scenes.paths import scene_error
 
 if TYPE_CHECKING:
     from patchflow.service.scenes.types import LoadedScene
@@ -68,7 +68,7 @@ def probe_image(path: Path) -> tuple[int, int]:
     formats are decoded. Raises PatchflowInputError naming the file.
     """
     if not path.is_file():
-        raise _err("image file does not exist", path, "image")
+        raise scene_error("image file does not exist", path, "image")
     try:
         size = path.stat().st_size
         with open(path, "rb") as f:
@@ -77,28 +77,28 @@ def probe_image(path: Path) -> tuple[int, int]:
                 f.seek(max(0, size - 64))
             tail = f.read(64) if size > 65536 else head[-64:]
     except OSError as e:
-        raise _err(f"cannot read image: {e}", path, "image") from None
+        raise scene_error(f"cannot read image: {e}", path, "image") from None
     if size == 0:
-        raise _err("image file is empty", path, "image")
+        raise scene_error("image file is empty", path, "image")
     hw = _png_size(head)
     if hw is not None:
         if b"IEND" not in tail:
-            raise _err("PNG file is truncated (no IEND chunk at its end)", path, "image")
+            raise scene_error("PNG file is truncated (no IEND chunk at its end)", path, "image")
     elif head[:2] == b"\xff\xd8":
         hw = _jpeg_size(head)
         if hw is None and size > 65536:
             hw = _jpeg_size(path.read_bytes())
         if b"\xff\xd9" not in tail.rstrip(b"\x00\r\n "):
-            raise _err("JPEG file is truncated (no end-of-image marker)", path, "image")
+            raise scene_error("JPEG file is truncated (no end-of-image marker)", path, "image")
         if hw is None:
-            raise _err("JPEG file has no frame header (corrupt)", path, "image")
+            raise scene_error("JPEG file has no frame header (corrupt)", path, "image")
     else:
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if img is None:
-            raise _err("not a readable image (OpenCV cannot decode it)", path, "image")
+            raise scene_error("not a readable image (OpenCV cannot decode it)", path, "image")
         hw = (int(img.shape[0]), int(img.shape[1]))
     if hw[0] <= 0 or hw[1] <= 0:
-        raise _err(f"image has an invalid size {hw[1]}x{hw[0]}", path, "image")
+        raise scene_error(f"image has an invalid size {hw[1]}x{hw[0]}", path, "image")
     return hw
 
 
@@ -109,7 +109,7 @@ def _to_rgb_u8(img: np.ndarray, path: Path) -> np.ndarray:
     elif img.dtype in (np.float32, np.float64):
         img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     elif img.dtype != np.uint8:
-        raise _err(f"unsupported pixel type {img.dtype}", path, "image")
+        raise scene_error(f"unsupported pixel type {img.dtype}", path, "image")
     if img.ndim == 2:
         return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     if img.ndim == 3 and img.shape[2] == 1:
@@ -118,7 +118,7 @@ def _to_rgb_u8(img: np.ndarray, path: Path) -> np.ndarray:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if img.ndim == 3 and img.shape[2] == 4:
         return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    raise _err(f"unsupported image layout {img.shape}", path, "image")
+    raise scene_error(f"unsupported image layout {img.shape}", path, "image")
 
 
 def read_image_rgb(path: Path) -> np.ndarray:
@@ -129,7 +129,7 @@ def read_image_rgb(path: Path) -> np.ndarray:
     """
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise _err("not a readable image (OpenCV cannot decode it)", path, "image")
+        raise scene_error("not a readable image (OpenCV cannot decode it)", path, "image")
     return _to_rgb_u8(img, path)
 
 
@@ -148,7 +148,7 @@ def load_working_image(scene: LoadedScene, view: int) -> np.ndarray:
     rgb = read_image_rgb(path)
     oh, ow = (int(x) for x in meta.original_sizes[view])
     if rgb.shape[:2] != (oh, ow):
-        raise _err(
+        raise scene_error(
             f"image is {rgb.shape[1]}x{rgb.shape[0]} but its camera says {ow}x{oh}", path, "image"
         )
     dist = scene.distortion[view] if scene.distortion else None
@@ -168,5 +168,5 @@ def verify_image_decodes(scene: LoadedScene, view: int) -> None:
     if img is None:
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise _err("not a readable image (OpenCV cannot decode it)", path, "image")
+        raise scene_error("not a readable image (OpenCV cannot decode it)", path, "image")
 

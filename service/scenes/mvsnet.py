@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from patchflow.service.scenes.paths import _confine_image, _err, _mvsnet_images, _resolve_dir, _scene_folders
+from patchflow.service.scenes.paths import confine_image, mvsnet_images, resolve_dir, scene_error, scene_folders
 from patchflow.service.scenes.checks import check_K, check_pose
 from patchflow.service.scenes.images import probe_image
 from patchflow.service.scenes.types import RawScene
@@ -75,14 +75,14 @@ def read_cam_file(path: Path) -> tuple[np.ndarray, np.ndarray, DepthLine | None]
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
-        raise _err(f"cannot read camera file: {e}", path) from None
+        raise scene_error(f"cannot read camera file: {e}", path) from None
     lines = [ln.strip() for ln in text.splitlines()]
 
     def block(tag: str, rows: int, cols: int) -> np.ndarray:
         try:
             at = lines.index(tag)
         except ValueError:
-            raise _err(f"no '{tag}' line", path, tag) from None
+            raise scene_error(f"no '{tag}' line", path, tag) from None
         vals: list[float] = []
         j = at + 1
         while len(vals) < rows * cols and j < len(lines):
@@ -91,19 +91,19 @@ def read_cam_file(path: Path) -> tuple[np.ndarray, np.ndarray, DepthLine | None]
                     try:
                         vals.append(float(t))
                     except ValueError:
-                        raise _err(f"line {j + 1}: '{t}' is not a number", path, tag) from None
+                        raise scene_error(f"line {j + 1}: '{t}' is not a number", path, tag) from None
             j += 1
         if len(vals) < rows * cols:
-            raise _err(f"expected {rows}x{cols} numbers after '{tag}', got {len(vals)}", path, tag)
+            raise scene_error(f"expected {rows}x{cols} numbers after '{tag}', got {len(vals)}", path, tag)
         m = np.array(vals[: rows * cols]).reshape(rows, cols)
         if not np.all(np.isfinite(m)):
-            raise _err("values must be finite (found NaN or inf)", path, tag)
+            raise scene_error("values must be finite (found NaN or inf)", path, tag)
         return m, j
 
     E, _ = block("extrinsic", 4, 4)
     K, end = block("intrinsic", 3, 3)
     if np.abs(E[3] - np.array([0, 0, 0, 1.0])).max() > 1e-9:
-        raise _err("last row of the 4x4 extrinsic must be 0 0 0 1", path, "extrinsic")
+        raise scene_error("last row of the 4x4 extrinsic must be 0 0 0 1", path, "extrinsic")
     check_pose(E, path, "extrinsic")
     # Negligible skew (decomposition noise, e.g. DTU's 0.0002 px) is dropped: PINHOLE cameras.
     if abs(K[0, 1]) < 1e-2:
@@ -115,9 +115,9 @@ def read_cam_file(path: Path) -> tuple[np.ndarray, np.ndarray, DepthLine | None]
     try:
         d = tuple(float(t) for t in lines[at].split())
     except ValueError:
-        raise _err(f"line {at + 1}: depth line '{lines[at]}' is not numeric", path, "depth") from None
+        raise scene_error(f"line {at + 1}: depth line '{lines[at]}' is not numeric", path, "depth") from None
     if len(d) < 2 or not all(math.isfinite(x) for x in d):
-        raise _err(
+        raise scene_error(
             f"line {at + 1}: depth line needs 'depth_min depth_interval [num_depth] [depth_max]' "
             f"(or 'depth_min depth_max' with scene.depth_line: max), got '{lines[at]}'",
             path,
@@ -139,7 +139,7 @@ def depth_line_range(line: DepthLine, reading: str, path: Path) -> tuple[float, 
         lo, hi = d[0], implied_interval_max(d)
         how = "'depth_min depth_interval [num_depth]' (MVSNet's convention)"
     if not (lo > 0 and hi > lo):
-        raise _err(
+        raise scene_error(
             f"line {line.lineno} '{line.text}' read as {how}: depth range min must be > 0 and < max, "
             f"got ({lo:g}, {hi:g})",
             path,
@@ -192,7 +192,7 @@ def check_interval_reading(lines: list[DepthLine], paths: list[Path], limits: np
         reasons.append(f"the interval {d1[i]:g} is larger than the minimum {d0[i]:g}")
     if beyond[i]:
         reasons.append(f"beyond {limits[i]:.4g} no camera pair sees 1 px of parallax")
-    raise _err(_ambiguity_message(lines[i], hi[i], reasons, bad.size, len(lines)), paths[i], "depth")
+    raise scene_error(_ambiguity_message(lines[i], hi[i], reasons, bad.size, len(lines)), paths[i], "depth")
 
 
 def _ambiguity_message(line: DepthLine, hi: float, reasons: list[str], n_bad: int, n: int) -> str:
@@ -260,14 +260,14 @@ def _read_pair_file(path: Path, ids: list[int]) -> tuple[list[list[tuple[int, fl
     may still be sources) and may give a view zero sources.
     """
     if not path.is_file():
-        raise _err("pair file does not exist", path, "scene.pair_file")
+        raise scene_error("pair file does not exist", path, "scene.pair_file")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
-        raise _err(f"cannot read pair file: {e}", path, "scene.pair_file") from None
+        raise scene_error(f"cannot read pair file: {e}", path, "scene.pair_file") from None
     toks_lines = [(i + 1, ln.split()) for i, ln in enumerate(text.splitlines()) if ln.strip()]
     if not toks_lines:
-        raise _err("pair file is empty", path, "view count")
+        raise scene_error("pair file is empty", path, "view count")
     view_of = {fid: v for v, fid in enumerate(ids)}
     N = len(ids)
     known = f"views {ids[0]}..{ids[-1]}" if ids == list(range(ids[0], ids[-1] + 1)) else f"{N} camera files"
@@ -275,49 +275,49 @@ def _read_pair_file(path: Path, ids: list[int]) -> tuple[list[list[tuple[int, fl
     try:
         n = int(t[0])
     except (ValueError, IndexError):
-        raise _err(f"line {lineno}: first line must be the number of views", path, "view count") from None
+        raise scene_error(f"line {lineno}: first line must be the number of views", path, "view count") from None
     if not (0 < n <= N):
-        raise _err(f"pair file lists {n} views but the cams folder has {N}", path, "view count")
+        raise scene_error(f"pair file lists {n} views but the cams folder has {N}", path, "view count")
     out: list[list[tuple[int, float]] | None] = [None] * N
     src_line: dict[int, int] = {}
     k = 1
     for _ in range(n):
         if k >= len(toks_lines):
-            raise _err(f"pair file ends early: expected {n} views", path, "view id")
+            raise scene_error(f"pair file ends early: expected {n} views", path, "view id")
         ln_ref, tref = toks_lines[k]
         try:
             ref = int(tref[0])
         except (ValueError, IndexError):
-            raise _err(f"line {ln_ref}: '{' '.join(tref)}' is not a view id", path, "view id") from None
+            raise scene_error(f"line {ln_ref}: '{' '.join(tref)}' is not a view id", path, "view id") from None
         if ref not in view_of:
-            raise _err(f"line {ln_ref}: view {ref} has no camera file ({known})", path, "view id")
+            raise scene_error(f"line {ln_ref}: view {ref} has no camera file ({known})", path, "view id")
         rv = view_of[ref]
         if out[rv] is not None:
-            raise _err(f"line {ln_ref}: view {ref} is listed twice", path, "view id")
+            raise scene_error(f"line {ln_ref}: view {ref} is listed twice", path, "view id")
         if k + 1 >= len(toks_lines):
-            raise _err(f"line {ln_ref}: view {ref} has no source line", path, "sources")
+            raise scene_error(f"line {ln_ref}: view {ref} has no source line", path, "sources")
         ln_src, ts = toks_lines[k + 1]
         k += 2
         try:
             m = int(ts[0])
             vals = [float(x) for x in ts[1:]]
         except (ValueError, IndexError):
-            raise _err(f"line {ln_src}: source line must be 'count id score ...'", path, "sources") from None
+            raise scene_error(f"line {ln_src}: source line must be 'count id score ...'", path, "sources") from None
         if m < 0 or len(vals) != 2 * m:
-            raise _err(f"line {ln_src}: says {m} sources but has {len(vals) // 2}", path, "sources")
+            raise scene_error(f"line {ln_src}: says {m} sources but has {len(vals) // 2}", path, "sources")
         srcs = []
         for a in range(m):
             sid, score = vals[2 * a], vals[2 * a + 1]
             if sid != int(sid) or int(sid) not in view_of:
-                raise _err(
+                raise scene_error(
                     f"line {ln_src}: source view {sid:g} of view {ref} has no camera file ({known})",
                     path,
                     "sources",
                 )
             if int(sid) == ref:
-                raise _err(f"line {ln_src}: view {ref} lists itself as a source", path, "sources")
+                raise scene_error(f"line {ln_src}: view {ref} lists itself as a source", path, "sources")
             if not math.isfinite(score):
-                raise _err(f"line {ln_src}: score must be finite", path, "sources")
+                raise scene_error(f"line {ln_src}: score must be finite", path, "sources")
             srcs.append((view_of[int(sid)], score))
         out[rv] = srcs
         src_line[rv] = ln_src
@@ -333,7 +333,7 @@ def _mvsnet_cam_files(cams_dir: Path) -> dict[int, Path]:
             continue
         fid = int(m.group(1))
         if fid in found:
-            raise _err(f"two camera files for view {fid}: {found[fid].name} and {f.name}", cams_dir,
+            raise scene_error(f"two camera files for view {fid}: {found[fid].name} and {f.name}", cams_dir,
                        "scene.cams_dir")
         found[fid] = f
     return found
@@ -351,26 +351,26 @@ def read_mvsnet(src: MvsnetSource, root: Path, use_depth_lines: bool = True) -> 
     file in frame order, image headers probed (one size for all), depth ranges from the cam
     files when every file has a depth line (read as `src.depth_line` says; not read when
     `use_depth_lines` is False, e.g. the job spec sets depth_range), source lists from pair.txt."""
-    cams_dir = _resolve_dir(root, src.cams_dir)
+    cams_dir = resolve_dir(root, src.cams_dir)
     if not cams_dir.is_dir():
-        raise _err("camera folder does not exist", cams_dir, "scene.cams_dir")
-    images_dir = _resolve_dir(root, src.images_dir).resolve()
+        raise scene_error("camera folder does not exist", cams_dir, "scene.cams_dir")
+    images_dir = resolve_dir(root, src.images_dir).resolve()
     if not images_dir.is_dir():
-        raise _err("image folder does not exist", images_dir, "scene.images_dir")
+        raise scene_error("image folder does not exist", images_dir, "scene.images_dir")
     cam_files = _mvsnet_cam_files(cams_dir)
     if not cam_files:
-        raise _err("no camera files (expected %08d_cam.txt)", cams_dir, "scene.cams_dir")
+        raise scene_error("no camera files (expected %08d_cam.txt)", cams_dir, "scene.cams_dir")
     ids = sorted(cam_files)  # frame ids; view index i is frame ids[i]
     N = len(ids)
     if N == 1:
-        raise _err(
+        raise scene_error(
             f"the cams folder has one view only ({cam_files[ids[0]].name}); multi-view stereo needs "
             "at least two views that overlap",
             cams_dir,
             "scene.cams_dir",
         )
-    by_stem = _mvsnet_images(images_dir)
-    folders = _scene_folders(root, images_dir)
+    by_stem = mvsnet_images(images_dir)
+    folders = scene_folders(root, images_dir)
     K = np.zeros((N, 3, 3))
     cam_T_world = np.zeros((N, 4, 4))
     sizes = np.zeros((N, 2), dtype=np.int64)
@@ -381,11 +381,11 @@ def read_mvsnet(src: MvsnetSource, root: Path, use_depth_lines: bool = True) -> 
         depth_lines.append(line)
         img = _mvsnet_image_of(fid, by_stem)
         if img is None:
-            raise _err(f"image of view {fid} not found (expected {fid:08d}.<png|jpg|...>)", images_dir, "image")
-        img = _confine_image(img.name, img, folders, img, "image")
+            raise scene_error(f"image of view {fid} not found (expected {fid:08d}.<png|jpg|...>)", images_dir, "image")
+        img = confine_image(img.name, img, folders, img, "image")
         hw = probe_image(img)
         if i > 0 and tuple(sizes[0]) != hw:
-            raise _err(
+            raise scene_error(
                 f"image is {hw[1]}x{hw[0]} but view {ids[0]} is {sizes[0][1]}x{sizes[0][0]}; all images "
                 "of an MVSNet folder must have one size",
                 img,
@@ -397,7 +397,7 @@ def read_mvsnet(src: MvsnetSource, root: Path, use_depth_lines: bool = True) -> 
     if use_depth_lines:
         ranges, depth_origin = mvsnet_depth_ranges(depth_lines, [cam_files[f] for f in ids], cam_T_world, K,
                                                    src.depth_line)
-    pair_path = _resolve_dir(root, src.pair_file)
+    pair_path = resolve_dir(root, src.pair_file)
     pairs, pair_lines = _read_pair_file(pair_path, ids)
     unlisted = [paths[v].name for v in range(N) if v not in pair_lines]
     if unlisted:

@@ -14,7 +14,7 @@ import numpy as np
 
 from patchflow.pipeline.camera import scale_intrinsics
 from patchflow.pipeline.types import SceneMeta
-from patchflow.service.scenes.paths import _err, _resolve_dir
+from patchflow.service.scenes.paths import resolve_dir, scene_error
 from patchflow.service.scenes.colmap import read_colmap
 from patchflow.service.scenes.images import working_size
 from patchflow.service.scenes.mvsnet import read_mvsnet
@@ -47,20 +47,20 @@ def read_scene(spec: JobSpec, options: ViewSelectionOptions | None = None) -> Lo
     src = spec.scene
     root = Path(src.path).expanduser()
     if not root.is_dir():
-        raise _err("scene folder does not exist", root, "scene.path")
+        raise scene_error("scene folder does not exist", root, "scene.path")
     if isinstance(src, ColmapSource):
         raw = read_colmap(src, root)
         where = root / src.sparse_dir
     else:
         raw = read_mvsnet(src, root, use_depth_lines=spec.depth_range is None)
-        where = _resolve_dir(root, src.cams_dir)
+        where = resolve_dir(root, src.cams_dir)
     given, origin = _depth_ranges(spec, raw, where, options)
     ranges = clamp_depth_ranges(given, options)
     origin += _raised_minima_note(given, ranges, raw.names, options)
     mode = src.view_selection if isinstance(src, ColmapSource) else "covisibility"
     order = capture_order(raw.names)
     if mode == "sequence" and order is None:
-        raise _err("view_selection 'sequence' needs image names that end in distinct frame numbers "
+        raise scene_error("view_selection 'sequence' needs image names that end in distinct frame numbers "
                    f"(e.g. '00012.png'), got {raw.names[0]!r}, ...", root / src.images_dir,
                    "scene.view_selection")
     log.info("view selection: %s", mode if mode != "auto" else ("sequence" if order is not None else "covisibility"))
@@ -123,14 +123,14 @@ def _depth_ranges(spec: JobSpec, raw: RawScene, where: Path,
         origin = "the sparse points each view sees"
         missing = np.flatnonzero(np.isnan(ranges[:, 0]))
         if missing.size:
-            raise _err(
+            raise scene_error(
                 f"no depth range for view '{raw.names[missing[0]]}': it sees no sparse points; set "
                 "depth_range in the job spec",
                 where,
                 "depth_range",
             )
     else:
-        raise _err(
+        raise scene_error(
             "the scene gives no depth range (no sparse points, no depth line): set depth_range "
             "in the job spec",
             where,
@@ -153,7 +153,7 @@ def _ref_views_by_name(spec: JobSpec, raw: RawScene, root: Path) -> list[int]:
             if not close and stem.isdigit():  # '12' for '00000012.jpg'
                 close = [n for n in raw.names if Path(n).stem.isdigit() and int(Path(n).stem) == int(stem)]
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise _err(f"image '{name}' is not in the scene{hint}", root, f"ref_views[{k}]")
+            raise scene_error(f"image '{name}' is not in the scene{hint}", root, f"ref_views[{k}]")
         ref_views.append(index[name])
     return ref_views
 
@@ -183,14 +183,14 @@ def _with_sources(ref_views: list[int], pairs: np.ndarray, spec: JobSpec, raw: R
             line = raw.pair_lines.get(v)
             why = (f"its row in {raw.pair_file.name} (line {line}) lists no source views" if line is not None
                    else f"{raw.pair_file.name} does not list it")
-            raise _err(
+            raise scene_error(
                 f"reference view '{raw.names[v]}' has no usable source view: {why}; add sources "
                 "to its row in the pair file or remove it from ref_views (it can still serve as "
                 "a source of other views)",
                 raw.pair_file,
                 f"ref_views[{k}]",
             )
-        raise _err(
+        raise scene_error(
             f"reference view '{raw.names[v]}' has no usable source view (no other view shares "
             "enough sparse points with a triangulation angle of at least "
             f"{options.min_triangulation_angle_deg:g} degree); remove it from ref_views",
@@ -205,5 +205,5 @@ def _with_sources(ref_views: list[int], pairs: np.ndarray, spec: JobSpec, raw: R
         )
         ref_views = [v for v in ref_views if v not in set(no_src)]
         if not ref_views:
-            raise _err("no view has a usable source view: nothing to reconstruct", root, "ref_views")
+            raise scene_error("no view has a usable source view: nothing to reconstruct", root, "ref_views")
     return ref_views

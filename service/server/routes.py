@@ -21,7 +21,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from patchflow.service.server.executor import Executor
 from patchflow.service.server.jobs_db import FINAL_STATES, PUBLIC_STATES, JobsDB, new_job_id, shown_state
-from patchflow.service.job.spec import _loc_to_field  # one rule for field paths: CLI and REST agree
+from patchflow.service.job.spec import field_path  # one rule for field paths: CLI and REST agree
 
 if TYPE_CHECKING:
     from patchflow.service.server.settings import ServerSettings
@@ -440,7 +440,7 @@ def _field_errors(err: ValidationError) -> list[dict]:
             msg = msg[len("Value error, "):]
         if e.get("type") == "extra_forbidden":
             msg = "unknown field (not part of the job spec; check the spelling)"
-        items.append({"field": _loc_to_field(tuple(e.get("loc", ()))), "msg": msg,
+        items.append({"field": field_path(tuple(e.get("loc", ()))), "msg": msg,
                       "type": e.get("type"), "loc": list(e.get("loc", ()))})
     return items
 
