@@ -160,16 +160,16 @@ def test_fusion_step_parts_and_ply(job_store, tmp_path):
     spec, store, sc = job_store
     r0 = fusion_step(spec, store, [0, 1, 2], 0)
     assert r0["computed"] and r0["points"] > 1000
-    r1 = fusion_step(spec, store, 1, [3, 4, 5])  # the DAG's (part, views) order works too
+    r1 = fusion_step(spec, store, [3, 4, 5], 1)
     assert r1["computed"] and r1["part"] == 1
     assert fusion_step(spec, store, [0, 1, 2], 0)["computed"] is False  # resumable: skipped
     assert store.fused_parts() == [0, 1]
     assert store.marker("fused", 0)["views"] == [0, 1, 2]
     total = store.fused_count()
     assert total == r0["points"] + r1["points"]
-    res = store_ply(spec, store, overwrite=False)  # the DAG's call form
+    res = store_ply(store, overwrite=False)
     assert res["ply"] == str(default_ply_path(store)) and res["points"] == total and res["computed"]
-    assert store_ply(spec, store, overwrite=False)["computed"] is False
+    assert store_ply(store, overwrite=False)["computed"] is False
     back = read_ply(res["ply"])
     pts0, _, col0 = store.read_fused_part(0)
     np.testing.assert_array_equal(back["points"][: len(pts0)], pts0)

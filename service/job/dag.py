@@ -235,7 +235,7 @@ def _fusion_task(spec, store_path, part, views, overwrite, run_id, *deps):
 def _ply_task(spec, store_path, overwrite, run_id, *deps):
     if (c := _cancelled(store_path, run_id, TaskId("ply").label())) is not None:
         return c
-    out = write_ply(spec, _open_store(store_path), overwrite=overwrite)
+    out = write_ply(_open_store(store_path), overwrite=overwrite)
     if not isinstance(out, dict):
         out = {"ply": str(out)}
     return {"step": "ply", **out}

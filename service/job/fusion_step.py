@@ -75,17 +75,15 @@ def finest_map_getter(store, finest: dict[int, int]):
     return get_maps
 
 
-def fusion_step(spec, store, views: Sequence[int] | int, part: int | Sequence[int], overwrite: bool = False,
+def fusion_step(spec, store, views: Sequence[int], part: int, overwrite: bool = False,
                 run_id: str | None = None) -> dict:
     """Fuse reference `views` (finest-stage maps, against the views of the job plan) into fused
     part `part` of `store`, writing each view's confidence first.
 
-    Also accepts (spec, store, part, views). Returns {'part', 'views', 'computed', 'points',
-    'pixels', 'seconds'}: pixels = reconstructed (valid-depth) reference pixels at the fusion
-    resolution; computed is False when the part was already complete and not overwritten.
+    Returns {'part', 'views', 'computed', 'points', 'pixels', 'seconds'}: pixels = reconstructed
+    (valid-depth) reference pixels at the fusion resolution; computed is False when the part was
+    already complete and not overwritten.
     """
-    if isinstance(views, (int, np.integer)) and not isinstance(part, (int, np.integer)):
-        views, part = part, views
     views = [int(v) for v in views]
     part = int(part)
     out: dict = {"part": part, "views": views, "computed": False}
@@ -147,26 +145,17 @@ def default_ply_path(store) -> Path:
     """Where a job's PLY goes by default: next to the store, `<store name without .zarr>.ply`."""
     name = str(store.path).rstrip("/").rsplit("/", 1)[-1]
     ply = (name[:-5] if name.endswith(".zarr") else name) + ".ply"
-    if getattr(store, "remote", False):
+    if store.remote:
         return store.sibling(ply)  # an object-store URL beside the store
     return Path(store.path).with_name(ply)
 
 
-def write_ply(*args, overwrite: bool = True, path: str | Path | None = None) -> dict:
-    """Stream every complete fused part of a store into one binary little-endian PLY.
+def write_ply(store, path: str | Path | None = None, *, overwrite: bool = True) -> dict:
+    """Stream every complete fused part of `store` into one binary little-endian PLY.
 
-    Forms: write_ply(store, path=None) or write_ply(spec, store, overwrite=...) (the DAG's).
     Without a path the PLY goes to `default_ply_path(store)`. With overwrite=False an existing
     PLY with the store's point count is kept. Returns {'ply': path, 'points': n, 'computed'}.
     """
-    if len(args) == 2 and hasattr(args[1], "iter_fused"):
-        store = args[1]
-    elif len(args) == 2:
-        store, path = args[0], args[1]
-    elif len(args) == 1:
-        store = args[0]
-    else:
-        raise TypeError("write_ply(store, path=None) or write_ply(spec, store)")
     path = path if path is not None else default_ply_path(store)
     if is_url(path):
         return _write_remote_ply(store, str(path), overwrite)

@@ -329,7 +329,7 @@ def _run_graph(spec: JobSpec, store, meta, plan: JobPlan, tally: _Tally, ray_lif
     if not todo:
         # Everything is complete: no Ray needed, only (re)write the PLY if it is stale.
         bars = _Progress(tally.totals, tally.skipped, False)
-        tally.finished(dag.TaskId("ply"), write_ply(spec, store, overwrite=overwrite), bars)
+        tally.finished(dag.TaskId("ply"), write_ply(store, overwrite=overwrite), bars)
         return
     if cancel_event is not None and cancel_event.is_set():
         raise JobCancelled()  # before any task exists: nothing to cancel in Ray
