@@ -48,14 +48,15 @@ be reached or refused a request), 2 bad input; `patchflow status` adds 3 FAILED,
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
-    """PatchflowInputError plus the store's StoreError when the store module is loaded (a
-    StoreError can only come from it, and importing it here would cost a torch import)."""
+    """PatchflowInputError plus the store's StoreError when its module (storage.location) is
+    loaded (a StoreError can only come from it, and importing it here would cost a torch
+    import: the storage package loads the store)."""
     from patchflow.service.errors import PatchflowInputError
 
     types: list[type[BaseException]] = [PatchflowInputError]
-    store_mod = sys.modules.get("patchflow.storage.store")
-    if store_mod is not None and hasattr(store_mod, "StoreError"):
-        types.append(store_mod.StoreError)
+    location = sys.modules.get("patchflow.storage.location")
+    if location is not None:
+        types.append(location.StoreError)
     return tuple(types)
 
 
@@ -89,6 +90,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"patchflow {_version()}")
+    parser.set_defaults(_main=None, _unavailable=False)  # a chosen command's parser sets both
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, help_text in COMMANDS.items():
         if name != only:
@@ -127,9 +129,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     only = chosen if chosen in COMMANDS else None
     parser = build_parser(only=only)
     args, extra = parser.parse_known_args(argv)
-    if extra and not getattr(args, "_unavailable", False):
+    if extra and not args._unavailable:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
-    if getattr(args, "_main", None) is None:
+    if args._main is None:
         parser.print_help()
         return 0 if not argv else 2
     try:

@@ -16,6 +16,7 @@ processes (and their descendants) by PID: SIGTERM, then SIGKILL after a grace pe
 from __future__ import annotations
 
 import ctypes
+import inspect
 import json
 import logging
 import os
@@ -162,7 +163,7 @@ def call(fn, *args, what: str, job_id: str | None = None, **kwargs):
     (connection lost or refused, authentication, an HTTP error such as the dashboard's 500
     "No available agent to submit job") a one-line PatchflowClusterError (exit 1).
     """
-    owner = getattr(fn, "__self__", None) or (args[0] if args else None)
+    owner = fn.__self__ if inspect.ismethod(fn) else (args[0] if args else None)
     addr = getattr(owner, "_address", "") or "the cluster"
     try:
         return fn(*args, **kwargs)

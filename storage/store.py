@@ -313,6 +313,8 @@ class JobStore:
         self.read_only = read_only
         self._zstore = None
         self._files_obj = None
+        self._index_flag: bool | None = None  # whether the store keeps the done index, read once
+        self._scene_cache: tuple | None = None  # (done_at, light scene) of `_scene_light`
 
     # ------------------------------------------------------------------ pickling / opening
     def __getstate__(self) -> dict:
@@ -517,7 +519,7 @@ class JobStore:
 
     def _has_index(self) -> bool:
         """Whether this store keeps the done index (stores created by this version do)."""
-        if getattr(self, "_index_flag", None) is None:
+        if self._index_flag is None:
             self._index_flag = bool(self._root_attrs().get("done_index", False))
         return self._index_flag
 
@@ -567,7 +569,7 @@ class JobStore:
         attrs = self._node_attrs("scene/cameras")
         if not attrs.get("done"):
             return None
-        cached = getattr(self, "_scene_cache", None)
+        cached = self._scene_cache
         if cached is not None and cached[0] == attrs.get("done_at"):
             return cached[1]
         light = {

@@ -19,6 +19,7 @@ import shlex
 import sys
 import tempfile
 import time
+from enum import Enum
 from pathlib import Path
 
 TERMINAL = {"SUCCEEDED", "FAILED", "STOPPED"}
@@ -64,7 +65,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def status_str(status) -> str:
-    return str(getattr(status, "value", status)).split(".")[-1]
+    """A Ray job status (ray's JobStatus enum, or its text) as its bare name, e.g. 'RUNNING'."""
+    return str(status.value if isinstance(status, Enum) else status).split(".")[-1]
 
 
 def exit_code(status: str) -> int:

@@ -98,7 +98,7 @@ def read_working_mask(path: Path, original_hw: tuple[int, int], working_hw: tupl
 def resolve_scene_roi(spec, meta) -> RoiBox | None:
     """The spec's region of interest as a box (None without one); PatchflowInputError when
     `roi: auto` meets a scene without sparse points."""
-    roi = getattr(spec, "roi", None)
+    roi = spec.roi
     if roi is None:
         return None
     try:
@@ -123,8 +123,8 @@ def prepare_view_masks(spec, scene, meta, box: RoiBox | None, views: list[int] |
     Every mask file is found and checked before anything is returned, so a missing or broken
     mask refuses the job before the store is touched (missing_masks: error names the image).
     """
-    mopts: MaskOptions | None = getattr(spec, "masks", None)
-    roi = getattr(spec, "roi", None)
+    mopts: MaskOptions | None = spec.masks
+    roi = spec.roi
     use_roi = box is not None and roi is not None and roi.skip_outside_pixels
     if mopts is None and not use_roi:
         return None
@@ -154,7 +154,7 @@ def prepare_view_masks(spec, scene, meta, box: RoiBox | None, views: list[int] |
         f = files.get(v)
         if f is not None:
             ohw = (int(meta.original_sizes[v][0]), int(meta.original_sizes[v][1]))
-            dist = scene.distortion[v] if getattr(scene, "distortion", None) else None
+            dist = scene.distortion[v] if scene.distortion else None
             m &= read_working_mask(f, ohw, hw, mopts.threshold, dist)
         if use_roi:
             m &= ray_box_mask(box, meta.K[v], meta.cam_T_world[v], hw)
@@ -175,7 +175,7 @@ def scene_extent_attrs(spec, box: RoiBox | None, view_masks: dict[int, np.ndarra
         total = sum(int(m.size) for m in view_masks.values())
         kept = sum(int(m.sum()) for m in view_masks.values())
         parts = []
-        if getattr(spec, "masks", None) is not None:
+        if spec.masks is not None:
             parts.append(f"mask folder {spec.masks.path}")
         if box is not None and spec.roi.skip_outside_pixels:
             parts.append("pixels whose ray misses the roi")

@@ -95,9 +95,9 @@ def final_stage(spec) -> int:
     return len(spec.patchmatch.scales) - 1
 
 
-def fusion_options(spec) -> FusionOptions:
-    opts = getattr(spec, "fusion", None)
-    return opts if isinstance(opts, FusionOptions) else FusionOptions()
+def fusion_options(spec: JobSpec) -> FusionOptions:
+    """The fusion options of `spec` (a typed field with defaults)."""
+    return spec.fusion
 
 
 def job_plan(spec: JobSpec, meta, fusion_refs: Sequence[int] | None = None) -> JobPlan:

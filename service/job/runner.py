@@ -34,7 +34,7 @@ from patchflow.service.errors import PatchflowInputError
 from patchflow.service.job.fusion_step import cloud_warnings, write_ply
 from patchflow.service.job.mesh_step import mesh_step
 from patchflow.service.job.plan import JobPlan
-from patchflow.service.job.spec import JobSpec, spec_hash
+from patchflow.service.job.spec import JobSpec, LocalCompute, spec_hash
 from patchflow.storage.lease import StoreLease
 from patchflow.storage.store import JobStore
 
@@ -75,7 +75,8 @@ def _ray_init(spec: JobSpec, address: str | None) -> tuple[bool, str | None]:
         if address is None and spec.compute.mode == "ray":
             address = spec.compute.address
         if address is None or address == "local":
-            num_cpus = getattr(spec.compute, "num_cpus", None) or os.cpu_count() or 1
+            local_cpus = spec.compute.num_cpus if isinstance(spec.compute, LocalCompute) else None
+            num_cpus = local_cpus or os.cpu_count() or 1
             temp_dir = local_ray_temp_dir()  # not /tmp/ray, where another Ray may live
             try:
                 ray.init(address="local", num_cpus=int(num_cpus), _temp_dir=temp_dir, **kwargs)
@@ -460,7 +461,7 @@ def _check_weights(spec: JobSpec) -> None:
     """The learned scorer needs the shipped weights; say so before any task starts."""
     if spec.patchmatch.scorer != "learned":
         return
-    if getattr(spec, "learned_weights", None) is not None:
+    if spec.learned_weights is not None:
         steps.resolve_weights(spec)  # raises naming the missing file
         return
     path = networks.WEIGHTS_DIR / networks.DEFAULT_WEIGHTS

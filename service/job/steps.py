@@ -30,7 +30,7 @@ from patchflow.pipeline.patchmatch import stage_generator, stage_seed
 from patchflow.pipeline.types import StageMaps, StageProblem
 from patchflow.service.errors import PatchflowInputError
 from patchflow.service.job.importer import import_scene
-from patchflow.service.job.spec import JobSpec
+from patchflow.service.job.spec import JobSpec, RayCompute
 
 log = logging.getLogger(__name__)
 
@@ -76,8 +76,8 @@ def spec_wants_gpu(spec: JobSpec) -> bool:
     """Whether the job may use GPUs: cluster mode with num_gpus_per_task > 0, or local mode
     (which hands tasks a share of the machine's GPUs when it has any)."""
     c = spec.compute
-    if c.mode == "ray":
-        return float(getattr(c, "num_gpus_per_task", 0) or 0) > 0
+    if isinstance(c, RayCompute):
+        return c.num_gpus_per_task > 0
     return True
 
 
@@ -112,7 +112,7 @@ def adapt_dir(store_path) -> Path:
 def resolve_weights(spec: JobSpec):
     """Path of the learned weights the spec selects, or None for the shipped ones. Raises
     PatchflowInputError (field learned_weights) when the selected file does not exist."""
-    lw = getattr(spec, "learned_weights", None)
+    lw = spec.learned_weights
     if lw is None:
         return None
     if lw == ADAPTED_WEIGHTS:
@@ -151,7 +151,7 @@ def model_loads(device: str) -> int:
 
 def _scene(store) -> Any:
     """SceneMeta of the store, read once per process (it never changes within a job)."""
-    key = (str(getattr(store, "path", id(store))), str(getattr(store, "job_json", "")))
+    key = (str(store.path), str(store.job_json))
     with _LOCK:
         meta = _SCENES.get(key)
     if meta is None:
