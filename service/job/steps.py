@@ -257,6 +257,66 @@ def _maps_to_cpu(maps):
                      visibility=cpu(maps.visibility), score=cpu(maps.score))
 
 
+def _stage_view_tensors(store, meta, j: int, scale: float, device: str, net_scale: int | None):
+    """ViewTensors of view `j` at `scale`: its image and camera, the learned features and
+    coplanarity of network scale `net_scale` (None: the NCC scorer, no features), and its
+    pixel mask (masks / ROI, service/job/masks.py) when the job has one."""
+    feats = cop = None
+    if net_scale is not None:
+        feats = _as_tensor(store.read_features(net_scale, j), device, torch.float32)
+        cop = _as_tensor(store.read_coplanarity(net_scale, j), device, torch.float32)
+    vt = make_view_tensors(
+        store.read_image(j),
+        np.asarray(meta.K[j]),
+        np.asarray(meta.cam_T_world[j]),
+        scale,
+        features=feats,
+        coplanarity=cop,
+        device=device,
+    )
+    mask = store.read_mask(j)  # None when the job has no masks / ROI
+    if mask is not None:
+        vt.mask = stage_mask(mask, vt.hw, device)
+    return vt
+
+
+def _stage_problem(opts, store, meta, stage: int, view: int, device: str, net_scale: int | None) -> StageProblem:
+    """The StageProblem of `view` at `stage`: the reference's and its sources' view tensors,
+    its depth range, and from stage 1 on its previous-stage maps (and, with geometric
+    consistency, the sources' previous-stage maps, None where a source has none)."""
+    scale = float(opts.scales[stage])
+    sources = meta.sources(view)
+    prev_ref = prev_sources = None
+    if stage > 0:
+        prev_ref = _maps_to(store.read_maps(stage - 1, view), device)
+        if opts.geometric_consistency:
+            prev_sources = [
+                _maps_to(store.read_maps(stage - 1, j), device) if store.maps_done(stage - 1, j) else None
+                for j in sources
+            ]
+    return StageProblem(
+        stage=int(stage),
+        ref=_stage_view_tensors(store, meta, view, scale, device, net_scale),
+        sources=[_stage_view_tensors(store, meta, j, scale, device, net_scale) for j in sources],
+        depth_range=(float(meta.depth_ranges[view][0]), float(meta.depth_ranges[view][1])),
+        prev_ref=prev_ref,
+        prev_sources=prev_sources,
+        extra={"view": int(view)},
+    )
+
+
+def _stage_extra(opts, device: str, problem: StageProblem, learned: bool, extra: dict | None) -> dict:
+    """What a stage's record adds to `task_record`: the kernel path, the caller's `extra`, the
+    pixels computed (masks / ROI) and the model loads of this process (learned scorer)."""
+    out = {**_kernel_record(opts, device), **(extra or {})}
+    if problem.ref.mask is not None:  # masks / ROI: how much of the view was reconstructed
+        out["pixels_computed"] = computed_pixels(problem.ref.mask, problem.ref.hw)
+        out["pixels_unmasked"] = int(problem.ref.mask.sum())
+    if learned:
+        out["model_loads"] = model_loads(device)
+    return out
+
+
 def stage_step(
     spec: JobSpec,
     store,
@@ -283,64 +343,21 @@ def stage_step(
     opts = spec.patchmatch
     meta = _scene(store)
     device = select_device(spec)
-    scale = float(opts.scales[stage])
     learned = opts.scorer == "learned"
-    s_idx = nearest_network_scale(scale) if learned else None
-    sources = meta.sources(view)
-    if not sources:
+    net_scale = nearest_network_scale(float(opts.scales[stage])) if learned else None
+    if not meta.sources(view):
         raise PatchflowInputError(
             f"view '{meta.names[view]}' has no source view and cannot be reconstructed (it can "
             "only serve as a source of other views)", field="ref_views")
-
-    def view_tensors(j: int):
-        feats = cop = None
-        if learned:
-            feats = _as_tensor(store.read_features(s_idx, j), device, torch.float32)
-            cop = _as_tensor(store.read_coplanarity(s_idx, j), device, torch.float32)
-        vt = make_view_tensors(
-            store.read_image(j),
-            np.asarray(meta.K[j]),
-            np.asarray(meta.cam_T_world[j]),
-            scale,
-            features=feats,
-            coplanarity=cop,
-            device=device,
-        )
-        mask = store.read_mask(j)  # masks / ROI (service/job/masks.py); None when the job has none
-        if mask is not None:
-            vt.mask = stage_mask(mask, vt.hw, device)
-        return vt
-
-    prev_ref = prev_sources = None
-    if stage > 0:
-        prev_ref = _maps_to(store.read_maps(stage - 1, view), device)
-        if opts.geometric_consistency:
-            prev_sources = [
-                _maps_to(store.read_maps(stage - 1, j), device) if store.maps_done(stage - 1, j) else None
-                for j in sources
-            ]
-    problem = StageProblem(
-        stage=int(stage),
-        ref=view_tensors(view),
-        sources=[view_tensors(j) for j in sources],
-        depth_range=(float(meta.depth_ranges[view][0]), float(meta.depth_ranges[view][1])),
-        prev_ref=prev_ref,
-        prev_sources=prev_sources,
-        extra={"view": int(view)},
-    )
+    problem = _stage_problem(opts, store, meta, stage, view, device, net_scale)
     seed = stage_seed(opts.seed, stage, view)  # the library's derivation (run_stage's default)
     generator = stage_generator(opts, stage, device, view)
     model = get_model(device, resolve_weights(spec)) if learned else None
     with torch.no_grad():
         maps = run_stage_masked(opts, problem, model=model, generator=generator)
     seconds = time.perf_counter() - t0
-    extra = {**_kernel_record(opts, device), **(extra or {})}
-    if problem.ref.mask is not None:  # masks / ROI: how much of the view was reconstructed
-        extra["pixels_computed"] = computed_pixels(problem.ref.mask, problem.ref.hw)
-        extra["pixels_unmasked"] = int(problem.ref.mask.sum())
-    if learned:
-        extra["model_loads"] = model_loads(device)
-    record = task_record(run_id, seconds=seconds, seed=seed, device=device, **(extra or {}))
+    record = task_record(run_id, seconds=seconds, seed=seed, device=device,
+                         **_stage_extra(opts, device, problem, learned, extra))
     store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
     out.update(computed=True, seconds=seconds, pid=record["pid"])
     return out
