@@ -642,6 +642,15 @@ def _plt():
     return plt
 
 
+def _save_figure(fig, ctx: "Context", name: str) -> Path:
+    """Lay out `fig`, write it as figures/<name> (110 dpi), close it; returns the file."""
+    fig.tight_layout()
+    path = ctx.fig(name)
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def _errbar(ax, x, timings: list[common.Timing], **kw):
     med = [t.median for t in timings]
     lo = [t.median - t.min for t in timings]
@@ -776,10 +785,7 @@ def section_quality(ctx: Context) -> str:
     ax.set_title(f"{QUALITY_SCENE}: depth error ({r['num_views']} views)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = ctx.fig("quality_depth_error.png")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = _save_figure(fig, ctx, "quality_depth_error.png")
     out.append(f"\n![cumulative depth error]({ctx.rel(path)})")
     return "\n".join(out)
 
@@ -873,10 +879,7 @@ def section_ablations(ctx: Context) -> str:
         ax.invert_yaxis()
         ax.set_xlabel("seconds per view (median, min-max)")
         ax.set_title("Inference ablations")
-        fig.tight_layout()
-        path = ctx.fig("ablations.png")
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        path = _save_figure(fig, ctx, "ablations.png")
         out.append(f"\n![ablations]({ctx.rel(path)})")
     if base is None or not base.ok:
         raise RuntimeError("the baseline configuration failed; see the table")
@@ -953,10 +956,7 @@ def section_size(ctx: Context) -> str:
         ax2.set_ylabel("peak memory [MiB]", color="tab:red")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-        fig.tight_layout()
-        path = ctx.fig(fname)
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        path = _save_figure(fig, ctx, fname)
         out.append(f"\n![{title}]({ctx.rel(path)})")
     if len(size_pts) >= 2:
         a, b = size_pts[0], size_pts[-1]
@@ -1095,10 +1095,7 @@ def section_scaling(ctx: Context) -> str:
     axes[1].set_xticklabels(["1 node", "2 nodes"])
     axes[1].set_ylabel("job wall time [s]")
     axes[1].set_title(f"{p.scaling_job_views} views: 1 vs 2 Ray nodes")
-    fig.tight_layout()
-    path = ctx.fig("scaling.png")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = _save_figure(fig, ctx, "scaling.png")
     out.append(f"\n![scaling]({ctx.rel(path)})")
     return "\n".join(out)
 
@@ -1283,10 +1280,7 @@ def large_model_text(m: dict, ctx: Context) -> str:
     ax.set_title(f"Model: {m['views']}-view job")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = ctx.fig("large_scene_model.png")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    path = _save_figure(fig, ctx, "large_scene_model.png")
     return (f"Model for more nodes (`large_scene.model`, from the job's per-task costs, Ray's "
             f"per-unit cost and the {m['views']}-view plan; {m['cpus_per_node']} CPUs per node): "
             f"T(N) = import + max(W / (N c), ceil(U / (N c)) W / U, L, U d) + PLY with W = "
