@@ -756,6 +756,15 @@ _RESULT_FIELDS = (
 )
 
 
+#: (section or None, field, values meaning what specs from before the field meant).
+_FIELDS_ADDED_LATER: tuple[tuple[str | None, str, tuple], ...] = (
+    (None, "masks", (None,)),
+    (None, "roi", (None,)),
+    ("scene", "depth_line", ("auto", "interval")),  # MVSNet's 'depth_min depth_interval'
+    ("scene", "view_selection", ("covisibility",)),  # every COLMAP scene's selection before
+)
+
+
 def spec_hash(spec: JobSpec) -> str:
     """Stable hex SHA-256 of the canonical JSON of the parts that determine results.
 
@@ -767,12 +776,11 @@ def spec_hash(spec: JobSpec) -> str:
     if spec.partition.max_views > 0:  # the fused parts follow the partitions (not `only`)
         data["partition"] = {"max_views": spec.partition.max_views,
                              "overlap_rings": spec.partition.overlap_rings}
-    for optional in ("masks", "roi"):  # unset: the hash of a spec from before these fields
-        if data.get(optional) is None:
-            data.pop(optional, None)
-    if data["scene"].get("depth_line") in ("auto", "interval"):  # what every spec before
-        data["scene"].pop("depth_line")  # the field meant: stores made then keep their hash
-    if data["scene"].get("view_selection") == "covisibility":  # the selection of every COLMAP
-        data["scene"].pop("view_selection")  # spec before the field: those stores keep their hash
+    # A field added after stores existed is left out while it holds what every spec before it
+    # meant, so that those stores keep their hash (and resume).
+    for section, name, before in _FIELDS_ADDED_LATER:
+        part = data if section is None else data[section]
+        if name in part and part[name] in before:
+            part.pop(name)
     canon = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canon.encode("utf-8")).hexdigest()
