@@ -30,8 +30,12 @@ setup: $(STAMP)
 demo: setup
 	$(BIN)/patchflow demo --out outputs/demo
 
+# Two pytest workers (pytest-xdist), one test file per worker at a time (--dist loadfile: a
+# module's fixtures, e.g. its Ray cluster or server, are set up once); TEST_WORKERS=0 runs in
+# one process. Every test makes its own Ray / server / store, so the two never share state.
+TEST_WORKERS ?= 2
 test: setup
-	$(BIN)/python -m pytest -v --durations=15 tests
+	$(BIN)/python -m pytest -v --durations=15 -n $(TEST_WORKERS) --dist loadfile tests
 
 bench-quick: setup
 	$(BIN)/python benchmarks/report.py --quick

@@ -18,10 +18,12 @@ default-joint (its view selection per plane instead), default-fullsearch (its la
 searched in full), full (preset `full`: the default plus a second local stage at the working
 resolution), learned, learned+gc (paper engine), learned-default (the learned scorer on the
 default engine). Every config but full and the default ones pins the paper's engine (PAPER),
-whatever PatchMatchOptions' defaults are.
+whatever PatchMatchOptions' defaults are. patchmatchnet: the peer itself
+(benchmarks/patchmatchnet_peer.py, its code and weights from ../shared/peers) on the reference
+frames with the same sources and depth ranges, timed per reference frame.
 Timing: wall s/view and process CPU s/view (all threads), the latter steadier on a shared machine.
 
-Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc]
+Usage: .venv/bin/python benchmarks/depth_quality.py [--configs ncc,ncc+gc,ncc+gc+refine,learned,learned+gc,patchmatchnet]
        [--frames 19,34,...] [--set key=value ...] (PatchMatchOptions overrides, JSON values)
        [--weights FILE] (learned configs: these weights instead of the shipped ones)
 Reads cameras with pycolmap (COLMAP (0.5, 0.5) pixel centres converted to (0, 0)); depth range
@@ -35,6 +37,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -217,6 +220,49 @@ CONFIGS = {
 }
 
 
+#: the peer, run by benchmarks/patchmatchnet_peer.py on the reference frames only (it needs no
+#: source maps) with the same sources and depth ranges
+PEER_CONFIG = "patchmatchnet"
+
+
+def _our_maps(cfg, overrides, weights, meta, images, needed):
+    """(maps per view, wall s, CPU s, views timed) of one config (None maps: skipped)."""
+    opts = PatchMatchOptions(**{**CONFIGS[cfg], **overrides})
+    model = None
+    if opts.scorer == "learned":
+        try:
+            from patchflow.pipeline.networks import load_pretrained, model_from_file
+
+            model = model_from_file(weights) if weights else load_pretrained("cpu")
+        except Exception as e:  # noqa: BLE001
+            print(f"[{cfg}] skipped: no learned model ({e})")
+            return None, 0.0, 0.0, 0
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    maps = reconstruct_views(opts, meta, images, model=model, views=needed)
+    return maps, time.perf_counter() - t0, time.process_time() - c0, len(needed)
+
+
+def _peer_maps(meta, images, refs):
+    """PatchmatchNet's depth of the reference frames, as `_our_maps` returns (None: unavailable)."""
+    import patchmatchnet_peer as peer
+
+    reason = peer.unavailable_reason()
+    if reason:
+        print(f"[{PEER_CONFIG}] skipped: {reason}")
+        return None
+    net = peer.load()
+    maps = {}
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    for r in refs:
+        views = [r, *meta.sources(r)]
+        d = peer.depth(net, [images[v] for v in views], [meta.K[v] for v in views],
+                       [meta.cam_T_world[v] for v in views], tuple(meta.depth_ranges[r]))
+        maps[r] = SimpleNamespace(depth=torch.from_numpy(d))
+    return maps, time.perf_counter() - t0, time.process_time() - c0, len(refs)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--configs", default="ncc,ncc+gc,ncc+gc+refine,learned,learned+gc")
@@ -247,21 +293,15 @@ def main(argv=None) -> int:
         overrides[k] = json.loads(v)
     results = {}
     for cfg in args.configs.split(","):
-        opts = PatchMatchOptions(**{**CONFIGS[cfg], **overrides})
-        model = None
-        if opts.scorer == "learned":
-            try:
-                from patchflow.pipeline.networks import load_pretrained, model_from_file
-
-                model = model_from_file(args.weights) if args.weights else load_pretrained("cpu")
-            except Exception as e:  # noqa: BLE001
-                print(f"[{cfg}] skipped: no learned model ({e})")
+        if cfg == PEER_CONFIG:
+            peer = _peer_maps(meta, images, refs)
+            if peer is None:
                 continue
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        maps = reconstruct_views(opts, meta, images, model=model, views=needed)
-        dt = time.perf_counter() - t0
-        dc = time.process_time() - c0
+            maps, dt, dc, n_timed = peer
+        else:
+            maps, dt, dc, n_timed = _our_maps(cfg, overrides, args.weights, meta, images, needed)
+            if maps is None:
+                continue
         # Two readings of the same maps: nearest upsampling alone, and nearest + median as
         # fusion upsamples (paper Sec. 4.1), which is what the fused cloud is built from.
         for suffix, median_px in (("", 0), ("+med", args.median_px)):
@@ -279,11 +319,11 @@ def main(argv=None) -> int:
                 acc["pred"].append(up)
                 acc["gt"].append(gt)
             allm = metrics(np.concatenate([p.ravel() for p in acc["pred"]]), np.concatenate([g.ravel() for g in acc["gt"]]))
-            allm["seconds_per_view"] = dt / len(needed)
-            allm["cpu_seconds_per_view"] = dc / len(needed)
+            allm["seconds_per_view"] = dt / n_timed
+            allm["cpu_seconds_per_view"] = dc / n_timed
             results[cfg + suffix] = {"all": allm, "per_frame": dict(zip(frames, per))}
-            print(f"[{cfg + suffix}] {len(needed)} views in {dt:.1f} s ({dt / len(needed):.2f} s/view, "
-                  f"{dc / len(needed):.2f} CPU s/view); "
+            print(f"[{cfg + suffix}] {n_timed} views in {dt:.1f} s ({dt / n_timed:.2f} s/view, "
+                  f"{dc / n_timed:.2f} CPU s/view); "
                   f"per frame within 5cm: " + " ".join(f"{f}:{m['within_5cm']:.2f}" for f, m in zip(frames, per)), flush=True)
     print()
     print(f"{'config':<12} {'<2cm':>7} {'<5cm':>7} {'<10cm':>7} {'AbsRel':>7} {'med[m]':>7} {'s/view':>7} {'CPU s/v':>7}")

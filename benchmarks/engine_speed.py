@@ -11,8 +11,14 @@ than wall time). --repeats R times the view R times in the same process (feature
 and reports the fastest run ("s/view", its "cpu s" and stages) and the median wall time
 ("med s"); the learned weights are loaded before the timed region. Anchor: PatchmatchNet 0.97 s/view and 608 MiB peak RSS at 540x360 with 4 sources on this CPU.
 
-Usage: .venv/bin/python benchmarks/engine_speed.py [--scenes hololens,dtu] [--scorers ncc,learned]
-       [--k 3,5,8] [--gc on,off] [--kernel auto,off] [--threads N] [--repeats R] [--set key=json ...]
+Scorer `patchmatchnet`: the peer itself (benchmarks/patchmatchnet_peer.py, code and weights
+imported from ../shared/peers/PatchmatchNet) on the same view, sources and depth range; with it
+the run ends with each configuration's time and memory as multiples of the peer's. --rounds R
+alternates all configurations R times (a drifting machine load hits all of them alike).
+
+Usage: .venv/bin/python benchmarks/engine_speed.py [--scenes hololens,dtu] [--scorers ncc,learned,patchmatchnet]
+       [--k 3,5,8] [--gc on,off] [--kernel auto,off] [--threads N] [--repeats R] [--rounds R]
+       [--set key=json ...] [--json FILE]
 """
 from __future__ import annotations
 
@@ -28,6 +34,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("PATCHFLOW_SHARED_DATA", REPO.parent / "shared" / "data"))
 ANCHOR = {"seconds_per_view": 0.97, "peak_rss_mib": 608}
+#: scorer name of the peer configuration: PatchmatchNet itself, timed in the same run
+PEER = "patchmatchnet"
 
 
 def _child(cfg: dict) -> dict:
@@ -53,6 +61,8 @@ def _child(cfg: dict) -> dict:
         ref = 24
         srcs = best_sources(ids, ref, 4)
     imgs = {v: cv2.cvtColor(cv2.imread(str(scene / "images" / names[v])), cv2.COLOR_BGR2RGB) for v in [ref, *srcs]}
+    if cfg["scorer"] == PEER:
+        return _child_peer(cfg, imgs, K, T, sparse, ref, srcs)
     opts = PatchMatchOptions(
         scorer=cfg["scorer"], geometric_consistency=cfg["gc"], adaptive_sampling_k=cfg["k"],
         fused_kernel=cfg["kernel"], **cfg.get("overrides", {}),
@@ -74,6 +84,31 @@ def _child(cfg: dict) -> dict:
         **best, "median_seconds_per_view": walls[len(walls) // 2], "runs": len(runs),
         "peak_rss_mib": rss, "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads(),
     }
+
+
+def _child_peer(cfg: dict, imgs, K, T, sparse, ref, srcs) -> dict:
+    """PatchmatchNet (benchmarks/patchmatchnet_peer.py) on the same view, sources and depth
+    range; timed like ours (network built and weights read before the timed region)."""
+    import torch
+
+    import patchmatchnet_peer as peer
+    from depth_quality import depth_range
+
+    net = peer.load()
+    views = [ref, *srcs]
+    runs = []
+    for _ in range(max(1, int(cfg.get("repeats", 1)))):
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        peer.depth(net, [imgs[v] for v in views], [K[v] for v in views], [T[v] for v in views],
+                   depth_range(sparse[ref]))
+        runs.append({"seconds_per_view": time.perf_counter() - t0, "cpu_seconds_per_view": time.process_time() - c0,
+                     "feature_seconds": 0.0, "stage_seconds": []})
+    best = min(runs, key=lambda r: r["seconds_per_view"])
+    walls = sorted(r["seconds_per_view"] for r in runs)
+    return {**best, "median_seconds_per_view": walls[len(walls) // 2], "runs": len(runs),
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads()}
 
 
 def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
@@ -121,6 +156,37 @@ def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
     return {"seconds_per_view": total, "cpu_seconds_per_view": cpu, "feature_seconds": t_feat, "stage_seconds": stage_s}
 
 
+def _run_child(cfg: dict) -> dict:
+    """One configuration in a fresh subprocess (its peak RSS is its own)."""
+    p = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True)
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+    if p.returncode != 0 or not line:
+        return {"error": (p.stderr.strip().splitlines() or ["?"])[-1]}
+    return json.loads(line[-1][7:])
+
+
+def _print_ratios(rows: list[dict]) -> None:
+    """Per scene: each configuration's best s/view and peak memory over PatchmatchNet's."""
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        peer = [r for r in rows if r["scene"] == scene and r["scorer"] == PEER]
+        if not peer:
+            continue
+        t0 = min(r["seconds_per_view"] for r in peer)
+        m0 = min(r["peak_rss_mib"] for r in peer)
+        seen = {}
+        for r in rows:
+            if r["scene"] != scene or r["scorer"] == PEER:
+                continue
+            key = (r["scorer"], r["gc"], r["k"], r["kernel"], json.dumps(r["overrides"], sort_keys=True))
+            best = seen.get(key)
+            if best is None or r["seconds_per_view"] < best["seconds_per_view"]:
+                seen[key] = r
+        for (scorer, gc, k, kernel, ov), r in seen.items():
+            print(f"{scene}: {scorer} gc={'on' if gc else 'off'} k={k} {kernel} {ov if ov != '{}' else ''}: "
+                  f"{r['seconds_per_view'] / t0:.2f}x PatchmatchNet's time ({t0:.2f} s), "
+                  f"{r['peak_rss_mib'] / m0:.2f}x its peak memory ({m0:.0f} MiB)", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="hololens,dtu")
@@ -131,6 +197,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="timed runs per configuration (fastest reported)")
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
+    ap.add_argument("--rounds", type=int, default=1, help="run every configuration this many times, alternating")
+    ap.add_argument("--json", default="", help="write every row to this JSON file")
     ap.add_argument("--child", default="", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -140,9 +208,7 @@ def main(argv=None) -> int:
     for kv in args.set:
         k, v = kv.split("=", 1)
         overrides[k] = json.loads(v)
-    rows = []
-    print(f"{'scene':<9} {'scorer':<8} {'gc':<4} {'k':>2} {'kernel':<6} {'s/view':>8} {'med s':>7} {'cpu s':>7} "
-          f"{'feat s':>6} {'peak MiB':>9} stages [s]", flush=True)
+    cfgs = []
     for scene in args.scenes.split(","):
         for scorer in args.scorers.split(","):
             for gc in args.gc.split(","):
@@ -150,19 +216,28 @@ def main(argv=None) -> int:
                     for kernel in args.kernel.split(","):
                         cfg = dict(scene=scene, scorer=scorer, gc=gc == "on", k=k, kernel=kernel,
                                    threads=args.threads, repeats=args.repeats, overrides=overrides)
-                        p = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)],
-                                           capture_output=True, text=True)
-                        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-                        if p.returncode != 0 or not line:
-                            print(f"{scene:<9} {scorer:<8} {gc:<4} {k:>2} {kernel:<6} failed: "
-                                  f"{(p.stderr.strip().splitlines() or ['?'])[-1]}", flush=True)
-                            continue
-                        r = json.loads(line[0][7:])
-                        rows.append({**cfg, **r})
-                        print(f"{scene:<9} {scorer:<8} {gc:<4} {k:>2} {kernel:<6} {r['seconds_per_view']:8.2f} "
-                              f"{r['median_seconds_per_view']:7.2f} {r['cpu_seconds_per_view']:7.2f} "
-                              f"{r['feature_seconds']:6.2f} {r['peak_rss_mib']:9.0f} "
-                              + " ".join(f"{s:.2f}" for s in r["stage_seconds"]), flush=True)
+                        if scorer == PEER:  # its settings are its own: one row per scene
+                            cfg.update(gc=False, k=0, kernel="-", overrides={})
+                        if cfg not in cfgs:
+                            cfgs.append(cfg)
+    rows = []
+    print(f"{'scene':<9} {'scorer':<13} {'gc':<4} {'k':>2} {'kernel':<6} {'s/view':>8} {'med s':>7} {'cpu s':>7} "
+          f"{'feat s':>6} {'peak MiB':>9} stages [s]", flush=True)
+    for _ in range(max(1, args.rounds)):  # rounds alternate the configurations (load drifts)
+        for cfg in cfgs:
+            r = _run_child(cfg)
+            gc = "on" if cfg["gc"] else "off"
+            head = f"{cfg['scene']:<9} {cfg['scorer']:<13} {gc:<4} {cfg['k']:>2} {cfg['kernel']:<6}"
+            if "error" in r:
+                print(f"{head} failed: {r['error']}", flush=True)
+                continue
+            rows.append({**cfg, **r})
+            print(f"{head} {r['seconds_per_view']:8.2f} {r['median_seconds_per_view']:7.2f} "
+                  f"{r['cpu_seconds_per_view']:7.2f} {r['feature_seconds']:6.2f} {r['peak_rss_mib']:9.0f} "
+                  + " ".join(f"{x:.2f}" for x in r["stage_seconds"]), flush=True)
+    _print_ratios(rows)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
     print(f"anchor: PatchmatchNet {ANCHOR['seconds_per_view']} s/view, {ANCHOR['peak_rss_mib']} MiB at 540x360, 4 sources")
     return 0
 

@@ -243,6 +243,7 @@ def test_store_of_another_job_is_409(server):
 
 def test_bad_spec_gets_field_errors(server):
     with httpx.Client(base_url=server.url, timeout=10) as c:
+        total_before = c.get("/jobs", headers=auth()).json()["total"]  # earlier tests' jobs
         bad = tiny_spec("bad", "bad.zarr")
         bad["patchmatch"]["iterations_per_scale"] = [1]
         bad["fusion"] = {"max_normal_deg": -3}
@@ -262,7 +263,7 @@ def test_bad_spec_gets_field_errors(server):
         r = c.post("/jobs", json={**tiny_spec("x", None), "scene": {"type": "colmap", "path": "none"}},
                    headers=auth())
         assert r.status_code == 400
-        assert c.get("/jobs", headers=auth()).json()["total"] == 0
+        assert c.get("/jobs", headers=auth()).json()["total"] == total_before  # none queued
 
 
 def test_paths_outside_roots_are_refused(server):
@@ -615,15 +616,18 @@ def test_job_resumes_after_its_worker_dies(server):
                 break
             time.sleep(0.1)
         assert j["state"] == "running", j
+        # the job runs on one of the server's workers; an earlier test may have left the other
+        # one idle: kill both, so the job's own worker is among them whichever slot it has
         pids = server.worker_pids()
-        assert len(pids) == 1
-        os.kill(pids[0], signal.SIGKILL)
+        assert 1 <= len(pids) <= server.workers
+        for pid in pids:
+            os.kill(pid, signal.SIGKILL)
         final = wait_final(c, [job_id], timeout=300)[job_id]
         j = c.get(f"/jobs/{job_id}", headers=auth()).json()
     assert final["state"] == "done", final
     assert j["attempts"] == 2 and j["interruptions"] == 1 and "worker exited" in j["note"], j
     assert sum(j["summary"]["skipped"].values()) >= 1  # the second run reused the first's work
-    assert server.worker_pids() and pids[0] not in server.worker_pids()
+    assert server.worker_pids() and not set(pids) & set(server.worker_pids())
 
 
 def test_worker_tells_ray_failures_from_job_errors():
