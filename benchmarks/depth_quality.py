@@ -14,7 +14,8 @@ separate refinement; ncc+gc+joint: joint view selection; ncc+gc+prior: planar pr
 ncc+gc+bilateral: bilateral plane upsampling; ncc+gc+full: a final 1-iteration stage at the
 working resolution), default (PatchMatchOptions() as is: since issue 11 stages 1/8 to 1 with
 checkerboard propagation, bilateral upsampling, a 'local' last stage and joint view selection),
-default-joint (its view selection per plane instead), default-fullsearch (its last stage
+default-joint (its view selection per plane instead), default-fullwindow (its last stage
+with the whole ncc window, as before issue 26), default-fullsearch (its last stage
 searched in full), full (preset `full`: the default plus a second local stage at the working
 resolution), learned, learned+gc (paper engine), learned-default (the learned scorer on the
 default engine). Every config but full and the default ones pins the paper's engine (PAPER),
@@ -186,7 +187,7 @@ def build_meta(frames, names, K, T, sparse, size, num_src=4, sources: dict[int, 
 #: comparable when PatchMatchOptions' defaults change
 PAPER = dict(scales=(0.125, 0.25, 0.5), iterations_per_scale=(8, 3, 3), propagation="fixed",
              refinement="paired", view_selection="current", upsampling="nearest", planar_prior=False,
-             last_stage_search="full")
+             last_stage_search="full", last_stage_window="full")
 
 CONFIGS = {
     "ncc": dict(PAPER, scorer="ncc", geometric_consistency=False),
@@ -210,6 +211,9 @@ CONFIGS = {
     "default-fullsearch": dict(last_stage_search="full"),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)
     "default": dict(),
+    # ablation: the default with the whole ncc window at the working-resolution stage (as
+    # before issue 26) instead of its checkerboard half
+    "default-fullwindow": dict(last_stage_window="full"),
     # ablation: the default engine with the per-plane view selection instead of ACMH's joint one
     "default-joint": dict(view_selection="current"),
     "learned": dict(PAPER, scorer="learned", geometric_consistency=False),

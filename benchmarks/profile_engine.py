@@ -1,7 +1,7 @@
 """Where the engine's time goes: one view of benchmarks/engine_speed.py (hololens_000_dev
-00084.png at 540x360, 4 sources, every stage) sampled by py-spy (native frames included, so the
-fused C++ kernels and torch's own ops count where they run), summarised per stage and per
-function of patchflow.pipeline.
+00084.png at 540x360, 4 sources, every stage) sampled by py-spy (Python frames; --native adds the
+C++ kernels' and torch's own frames, at a large cost in speed), summarised per function of
+patchflow.pipeline.
 
 Prints the per-stage wall times of the run, and the functions of pipeline/ with their
 inclusive share (time spent in them and everything they call), plus the leaf frames outside
@@ -9,7 +9,7 @@ patchflow (torch ops, the C++ kernel) with their self share. py-spy is not a dep
 project: `pip install py-spy` into the venv first.
 
 Usage: .venv/bin/python benchmarks/profile_engine.py [--scorer ncc|learned] [--repeats 3]
-       [--rate 200] [--set key=json ...] [--json FILE]
+       [--rate 200] [--native] [--set key=json ...] [--json FILE]
 """
 from __future__ import annotations
 
@@ -68,6 +68,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--native", action="store_true",
+                    help="also sample native frames (C++ kernels, torch ops); slows the run ~5x, so "
+                    "shares shift towards the sampled native code")
     ap.add_argument("--json", default="")
     args = ap.parse_args(argv)
     spy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
@@ -79,7 +82,7 @@ def main(argv=None) -> int:
                repeats=args.repeats, overrides=overrides)
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "stacks.txt"
-        cmd = [spy, "record", "--native", "--format", "raw", "--rate", str(args.rate), "--output", str(raw),
+        cmd = [spy, "record", *(["--native"] if args.native else []), "--format", "raw", "--rate", str(args.rate), "--output", str(raw),
                "--", sys.executable, str(REPO / "benchmarks" / "engine_speed.py"), "--child", json.dumps(cfg)]
         p = subprocess.run(cmd, capture_output=True, text=True)
         result = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -90,7 +93,7 @@ def main(argv=None) -> int:
         summary = summarise(raw, args.top)
     print(f"{args.scorer}: best of {args.repeats} {timing['seconds_per_view']:.2f} s/view, stages "
           + " / ".join(f"{s:.2f}" for s in timing["stage_seconds"]) + f" s; {summary['samples']} samples "
-          f"(all {args.repeats} runs, py-spy --native at {args.rate} Hz)")
+          f"(all {args.repeats} runs, py-spy{' --native' if args.native else ''} at {args.rate} Hz)")
     print("\ninclusive share, pipeline functions:")
     for name, share in summary["inclusive"]:
         print(f"  {100 * share:5.1f} %  {name}")

@@ -24,7 +24,7 @@ from .geometry import pixel_rays
 from .options import PatchMatchOptions
 from .scorers import PhotometricInputs, Scorer, SourceDepths, WarpGeometry, make_scorer
 from .scoring import bilateral_weights, support_offsets
-from .search_space import LOCAL_PROPAGATION, PROPAGATION_OFFSETS, is_local_stage
+from .search_space import LOCAL_PROPAGATION, PROPAGATION_OFFSETS, at_last_scale, is_local_stage
 from .source_masks import mask_projection, masked_support
 from .types import StageProblem, ViewTensors
 
@@ -234,11 +234,24 @@ def _matching_inputs(options: PatchMatchOptions, problem: StageProblem, model, d
     else:
         feat_ref = rgb_to_gray(ref.image.float())
         feat_src = torch.stack([rgb_to_gray(s.image.float()) for s in problem.sources])
-        radius = options.ncc_window_radius
-        step = options.ncc_window_step_px if radius > 1 else options.support_dilation_px
-        offsets = support_offsets(step, radius, device=device)
+        offsets = ncc_window_offsets(options, problem.stage, device)
         support = bilateral_weights(feat_ref, offsets, options.ncc_sigma_color, options.ncc_sigma_spatial_px)
     return feat_ref, feat_src, offsets, support
+
+
+def ncc_window_offsets(options: PatchMatchOptions, stage: int, device=None) -> Tensor:
+    """Offsets (Q, 2) int64 (dx, dy) of the ncc scorer's window at `stage`: the 3x3 pattern with
+    support_dilation_px spacing (radius 1), else the (2r+1)^2 window with ncc_window_step_px
+    spacing; at the last stage's resolution with last_stage_window 'checker', the samples whose
+    window coordinates (i, j) have an even sum (centre kept, row-major, centre at Q // 2)."""
+    radius = options.ncc_window_radius
+    if radius == 1:
+        return support_offsets(options.support_dilation_px, 1, device=device)
+    step = options.ncc_window_step_px
+    offsets = support_offsets(step, radius, device=device)
+    if options.last_stage_window == "checker" and at_last_scale(options, stage):
+        offsets = offsets[(offsets // step).sum(dim=1) % 2 == 0]
+    return offsets
 
 
 def _source_masks(problem: StageProblem, device) -> Tensor | None:

@@ -109,6 +109,13 @@ class PatchMatchOptions(FrozenModel):
     ncc_window_step_px: int = Field(
         2, ge=1, le=8, description="ncc scorer: spacing of the window samples when ncc_window_radius > 1, pixels."
     )
+    last_stage_window: Literal["full", "checker"] = Field(
+        "checker",
+        description="ncc scorer with ncc_window_radius > 1: the window samples of the stages at the "
+        "last stage's resolution (not the first stage): 'full' (all (2r+1)^2) or 'checker' (those "
+        "whose window coordinates sum to an even number: 13 of 25, the same footprint; about 40 % "
+        "less scoring at the most expensive stage). Coarser stages keep the full window.",
+    )
     propagation: Literal["fixed", "checkerboard"] = Field(
         "checkerboard",
         description="Candidate propagation: 'fixed' (PatchMatch-RL: the neighbours at +-1, 3, 5 on "

@@ -3,7 +3,7 @@
 Owns the propagation offsets (fixed PatchMatch-RL neighbours, PROPAGATION_OFFSETS; adaptive
 checkerboard sampling regions, CHECKERBOARD_REGIONS), the number of random perturbations
 (NUM_PERTURBED*, per `refinement`), the reduced search of a 'local' last stage
-(`last_stage_search`: LOCAL_*, `is_local_stage`) and the counts `num_perturbed` /
+(`last_stage_search`: LOCAL_*, `is_local_stage`; `at_last_scale`) and the counts `num_perturbed` /
 `num_candidates`. Offsets are (dx, dy) in pixels of the stage's grid (x right, y down). Plain
 constants and functions of PatchMatchOptions: no tensors.
 """
@@ -50,7 +50,14 @@ NUM_PERTURBED_LOCAL = 3
 def is_local_stage(options: PatchMatchOptions, stage: int) -> bool:
     """True when last_stage_search is 'local' and `stage` (not the first) runs at the last
     stage's resolution (the last stage, and any stage before it at that same scale)."""
-    return options.last_stage_search == "local" and stage > 0 and options.scales[stage] == options.scales[-1]
+    return options.last_stage_search == "local" and at_last_scale(options, stage)
+
+
+def at_last_scale(options: PatchMatchOptions, stage: int) -> bool:
+    """True when `stage` (not the first) runs at the last stage's resolution (the last stage, and
+    any stage before it at that same scale): the stages of `last_stage_search` and
+    `last_stage_window`."""
+    return stage > 0 and options.scales[stage] == options.scales[-1]
 
 
 def num_perturbed(options: PatchMatchOptions, stage: int | None = None) -> int:

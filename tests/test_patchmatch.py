@@ -160,6 +160,35 @@ def test_adaptive_sampling_and_dense_window(scene, device):
         assert (rel < 0.03).float().mean() > 0.7, (upd, (rel < 0.03).float().mean())
 
 
+def test_last_stage_window_checker_halves_the_window_at_the_last_scale(scene, device):
+    """last_stage_window 'checker': the 5x5 window loses the samples of odd i + j (13 of 25 kept,
+    the centre in the middle) at the stages at the last stage's scale only, and a stage there
+    still recovers the plane; 'full' keeps all 25 everywhere."""
+    from patchflow.pipeline.context import ncc_window_offsets
+
+    opts = PatchMatchOptions()  # default: checker, scales 1/8 .. 1
+    coarse = ncc_window_offsets(opts, 2)
+    fine = ncc_window_offsets(opts, 3)
+    assert coarse.shape == (25, 2) and fine.shape == (13, 2)
+    assert fine[13 // 2].tolist() == [0, 0]
+    assert ((fine // opts.ncc_window_step_px).sum(dim=1) % 2 == 0).all()
+    assert {tuple(o) for o in fine.tolist()} <= {tuple(o) for o in coarse.tolist()}
+    assert (fine.abs().max(dim=0).values == coarse.abs().max(dim=0).values).all()  # same footprint
+    full = opts.model_copy(update={"last_stage_window": "full"})
+    assert ncc_window_offsets(full, 3).shape == (25, 2)
+    assert ncc_window_offsets(PatchMatchOptions(scales=(1.0,), iterations_per_scale=(4,)), 0).shape == (25, 2)
+    one = PatchMatchOptions(scales=(0.5, 1.0, 1.0), iterations_per_scale=(2, 1, 1))
+    assert [ncc_window_offsets(one, s).shape[0] for s in range(3)] == [25, 13, 13]
+    assert ncc_window_offsets(opts.model_copy(update={"ncc_window_radius": 1}), 3).shape == (9, 2)
+    # a stage at the last scale (stage 1 of 1/2, 1) with the checker window still finds the plane
+    two = PatchMatchOptions(scales=(0.5, 1.0), iterations_per_scale=(6, 3), num_selected_views=2,
+                            geometric_consistency=False, last_stage_search="full")
+    first = run_stage(two, _problem(scene, stage=0, scale=0.5, device=device))
+    second = run_stage(two, _problem(scene, stage=1, scale=1.0, prev_ref=first, device=device))
+    rel = _rel_err(second.depth, scene[3][0])
+    assert (rel < 0.03).float().mean() > 0.7, (rel < 0.03).float().mean()
+
+
 def _meta(scene, sizes):
     K, poses, images, depths, _ = scene
     N = len(images)

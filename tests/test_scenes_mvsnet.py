@@ -308,7 +308,9 @@ def test_depth_line_keeps_store_hashes():
     from patchflow.service.job.spec import spec_from_dict, spec_hash
 
     def h(**scene):
+        # last_stage_window 'full': what every spec meant before that field (issue 26) existed
         return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "mvsnet", "path": "/data/scene", **scene},
+                                         "patchmatch": {"last_stage_window": "full"},
                                          "output": {"store": "/data/o.zarr"}}))
 
     # spec_hash of this spec computed by patchflow at 186c175, before the field existed.

@@ -426,7 +426,9 @@ def test_view_selection_store_hashes():
     from patchflow.service.job.spec import spec_from_dict, spec_hash
 
     def h(**scene):
+        # last_stage_window 'full': what every spec meant before that field (issue 26) existed
         return spec_hash(spec_from_dict({"name": "t", "scene": {"type": "colmap", "path": "/data/scene", **scene},
+                                         "patchmatch": {"last_stage_window": "full"},
                                          "output": {"store": "/data/o.zarr"}}))
 
     # spec_hash of this spec computed by patchflow at ec8df0d, before the field existed.

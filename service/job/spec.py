@@ -397,6 +397,7 @@ _PAPER_ENGINE: dict[str, Any] = dict(
     view_selection="current",
     planar_prior=False,
     last_stage_search="full",
+    last_stage_window="full",
 )
 #: The paper's three stages (1/8, 1/4, 1/2 of the working size) with its 8/3/3 iterations, 3
 #: selected views, all 8 supporting pixels and geometric consistency.
@@ -762,6 +763,7 @@ _FIELDS_ADDED_LATER: tuple[tuple[str | None, str, tuple], ...] = (
     (None, "roi", (None,)),
     ("scene", "depth_line", ("auto", "interval")),  # MVSNet's 'depth_min depth_interval'
     ("scene", "view_selection", ("covisibility",)),  # every COLMAP scene's selection before
+    ("patchmatch", "last_stage_window", ("full",)),  # the whole ncc window at every stage
 )
 
 
