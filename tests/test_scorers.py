@@ -75,7 +75,8 @@ def inputs_device(inputs):
 
 def tolerance(impl: str, dtype=torch.float64, kind: str = "") -> tuple[float, float]:
     """(rtol, bad fraction) against the float64 plain reference. The fused NCC accumulates its
-    moments in float64; the plain float32 NCC has the single-pass variance's cancellation error."""
+    moments of intensities shifted by the pixel's own (CUDA: in float64), so its variance does
+    not cancel; the plain float32 NCC has the single-pass variance's cancellation error."""
     if dtype == torch.float64 and impl != "fused-cuda":
         return 1e-9, 0.0
     if dtype == torch.float32 and impl == "plain" and kind == "ncc":
@@ -236,9 +237,9 @@ def test_ncc_full_float64(impl, device, case, seed):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_float32_close_to_float64(impl, device, seed):
-    """float32 inputs: within rounding of the float64 plain path (the fused NCC accumulates its
-    moments in float64, so it is close to float64 and to float32 plain up to that path's own
-    cancellation error)."""
+    """float32 inputs: within rounding of the float64 plain path (the fused NCC accumulates
+    shifted moments (CUDA: float64 ones), so it is close to float64 and to float32 plain up to
+    that path's own cancellation error)."""
     p = make_problem(seed + 20, S=3, N=4, C=16, G=4, H=16, W=20, baseline=0.6, dtype=torch.float32)
     for kind in ("correlation", "ncc"):
         inputs, planes, support = scoring_inputs(p, device, kind)

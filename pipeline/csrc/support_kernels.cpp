@@ -98,7 +98,7 @@ struct Scratch {
   std::vector<int32_t> i00, ox, oy; // top-left source pixel index, steps to the right / lower corner
   std::vector<T> xv, yv;            // ncc: reference and source intensities of the samples
   std::vector<T> acc;               // correlation: W x C per-channel sums
-  std::vector<double> mom;          // ncc: 6 x W moments
+  std::vector<T> mom;               // ncc: 6 x W moments (of samples shifted by the pixel's own intensity)
   std::vector<T> gsel;              // selected views: 12 x W per-pixel A (9), b (3) of the row
   std::vector<int32_t> base;        // selected views: offset of each pixel's source image
   std::vector<int32_t> sdx, sdy, ridx;  // compact supports: per-pixel offset and reference index
@@ -320,7 +320,10 @@ __attribute__((always_inline)) inline void correlation_row_impl(const Problem<T>
 
 // ---------------------------------------------------------------------------------------------
 // Weighted NCC of one row (formula and accumulation order of `pipeline.scoring.support_ncc`;
-// moments in double: the single-pass variance E[x^2] - E[x]^2 cancels badly in float32).
+// moments in the input type, of the samples shifted by the pixel's own reference intensity:
+// NCC is shift-invariant, and the shift keeps the single-pass variance E[x^2] - E[x]^2 from
+// cancelling in float32 (a flat patch's moments are then near 0, not near its brightness^2);
+// float32 moments vectorise twice as wide as the double ones they replaced).
 // SEL: row = (j, n, v) over the per-pixel selected sources P.view[j] (output J x N x H x W);
 // else row = (s, n, v) (output S x N x H x W).
 // COMPACT: P.Q slots with per-pixel offsets P.slot and weights (Q x H x W), see row_warp.
@@ -334,13 +337,14 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
   const T* src_s = SEL ? P.src : P.src + s * P.Hs * P.Ws;
   if constexpr (SEL) select_row_geometry(P, P.view + s * HW + v * W, sc);
   row_planes(P, n, v, sc);
-  double* sa = sc.mom.data();
-  double* sx = sa + W;
-  double* sy = sx + W;
-  double* sxx = sy + W;
-  double* syy = sxx + W;
-  double* sxy = syy + W;
-  std::fill(sc.mom.begin(), sc.mom.end(), 0.0);
+  T* sa = sc.mom.data();
+  T* sx = sa + W;
+  T* sy = sx + W;
+  T* sxx = sy + W;
+  T* syy = sxx + W;
+  T* sxy = syy + W;
+  std::fill(sc.mom.begin(), sc.mom.end(), T(0));
+  const T* centre = P.ref + v * W;  // NCC is shift-invariant: moments of (x - c, y - c) cancel far less
   const T* a = sc.a.data();
   T* xv = sc.xv.data();
   T* yv = sc.yv.data();
@@ -372,9 +376,9 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
     // moments (SIMD; invalid samples add exact zeros)
 #pragma GCC ivdep
     for (int u = 0; u < Wi; ++u) {
-      const double au = a[u], x = xv[u], y = yv[u];
-      const double ax = au * x;
-      const double ay = au * y;
+      const T au = a[u], x = xv[u] - centre[u], y = yv[u] - centre[u];
+      const T ax = au * x;
+      const T ay = au * y;
       sa[u] += au;
       sx[u] += ax;
       sy[u] += ay;
@@ -385,19 +389,19 @@ __attribute__((always_inline)) inline void ncc_row_impl(const Problem<T>& P, int
   }
   const T* total = P.total + v * W;
   T* o = P.out + (s * N + n) * HW + v * W;
-  const double mvar = double(P.min_var), mfrac = double(P.min_weight_fraction);
+  const T mvar = P.min_var, mfrac = P.min_weight_fraction;
   const T invalid = P.invalid;
 #pragma GCC ivdep
   for (int u = 0; u < Wi; ++u) {  // SIMD: one reciprocal, no short-circuit
-    const double A = std::max(sa[u], 1e-12);
-    const double iA = 1.0 / A;
-    const double mx = sx[u] * iA, my = sy[u] * iA;
-    const double vx = sxx[u] * iA - mx * mx;
-    const double vy = syy[u] * iA - my * my;
-    const double cxy = sxy[u] * iA - mx * my;
-    const bool ok = (sa[u] >= mfrac * double(total[u])) & (sa[u] > 0) & (vx >= mvar) & (vy >= mvar);
-    const double c = std::min(1.0, std::max(-1.0, cxy / std::sqrt(std::max(vx * vy, 1e-20))));
-    o[u] = ok ? static_cast<T>(c) : invalid;
+    const T A = std::max(sa[u], T(1e-12));
+    const T iA = T(1) / A;
+    const T mx = sx[u] * iA, my = sy[u] * iA;
+    const T vx = sxx[u] * iA - mx * mx;
+    const T vy = syy[u] * iA - my * my;
+    const T cxy = sxy[u] * iA - mx * my;
+    const bool ok = (sa[u] >= mfrac * total[u]) & (sa[u] > T(0)) & (vx >= mvar) & (vy >= mvar);
+    const T c = std::min(T(1), std::max(T(-1), cxy / std::sqrt(std::max(vx * vy, T(1e-20)))));
+    o[u] = ok ? c : invalid;
   }
 }
 
