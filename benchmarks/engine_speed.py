@@ -18,7 +18,7 @@ alternates all configurations R times (a drifting machine load hits all of them 
 
 Usage: .venv/bin/python benchmarks/engine_speed.py [--scenes hololens,dtu] [--scorers ncc,learned,patchmatchnet]
        [--k 3,5,8] [--gc on,off] [--kernel auto,off] [--threads N] [--repeats R] [--rounds R]
-       [--set key=json ...] [--json FILE]
+       [--preset NAME] [--set key=json ...] [--json FILE]
 """
 from __future__ import annotations
 
@@ -197,6 +197,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="timed runs per configuration (fastest reported)")
     ap.add_argument("--set", action="append", default=[], help="PatchMatchOptions override key=json")
+    ap.add_argument("--preset", default="", help="engine fields of this job-spec preset (e.g. fast) as overrides "
+                    "(scorer, gc and k stay the --scorers / --gc / --k given)")
     ap.add_argument("--rounds", type=int, default=1, help="run every configuration this many times, alternating")
     ap.add_argument("--json", default="", help="write every row to this JSON file")
     ap.add_argument("--child", default="", help=argparse.SUPPRESS)
@@ -205,6 +207,12 @@ def main(argv=None) -> int:
         print("RESULT " + json.dumps(_child(json.loads(args.child))), flush=True)
         return 0
     overrides = {}
+    if args.preset:  # the preset's engine fields, then --set on top
+        sys.path.insert(0, str(REPO))
+        from patchflow.service.job.spec import PRESETS
+
+        overrides.update({k: v for k, v in (PRESETS[args.preset].fields().get("patchmatch") or {}).items()
+                          if k not in ("scorer", "geometric_consistency", "adaptive_sampling_k", "fused_kernel")})
     for kv in args.set:
         k, v = kv.split("=", 1)
         overrides[k] = json.loads(v)

@@ -147,9 +147,36 @@ def main(argv=None) -> int:
     print(f"[{args.preset} stride {args.stride}{' ' + ' '.join(args.set) if args.set else ''}] "
           f"fused {res['fused_points']} points, thinned {res['num_pred']} vs sensor {res['num_gt']}; "
           f"{line}; wall {wall}")
+    split = engine_split(run)
+    if split:
+        res["split"] = split
+        print(f"split of the job's wall time ({split['wall_s']:.0f} s, {split['slots']} task slots): engine "
+              f"{100 * split['engine_share']:.1f} %, outside it {100 * split['outside_share']:.1f} % (import "
+              f"{split['import_s']:.0f} s, fusion from the last stage task to the PLY {split['after_stages_s']:.0f} s, "
+              f"store reads/writes in stage tasks {split['task_io_s']:.0f} task-s; Ray start-up and scheduling the rest)")
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))
     return 0
+
+
+def engine_split(run: dict) -> dict | None:
+    """Where the job's wall time went, from its own timings: engine share = the engine's
+    task-seconds / (wall x concurrent task slots, local mode: this machine's CPUs); the rest is
+    import, Ray start-up and scheduling, store reads and writes, fusion."""
+    t = (run.get("summary") or {}).get("timings") or {}
+    if not t or run.get("wall_s") is None or "engine_task_seconds" not in t:
+        return None
+    slots = os.cpu_count() or 1
+    wall = float(run["wall_s"])
+    stages = [v for k, v in t.items() if k.startswith("stage") and k[5:].isdigit()]
+    # group timings: when the group's last task ended, from the start of the task graph
+    groups = [v for k, v in t.items() if k not in ("import", "total", "engine_task_seconds", "stage_task_seconds")]
+    engine = float(t["engine_task_seconds"]) / (wall * slots)
+    return {"wall_s": wall, "slots": slots, "engine_task_s": t["engine_task_seconds"],
+            "stage_task_s": t["stage_task_seconds"], "import_s": t.get("import", 0.0),
+            "after_stages_s": max(groups) - max(stages) if stages else 0.0,
+            "task_io_s": t["stage_task_seconds"] - t["engine_task_seconds"],
+            "engine_share": engine, "outside_share": 1.0 - engine, "timings": t}
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ task graph's structure (closure of views, dependencies without stage barriers)."
 from __future__ import annotations
 
 import math
+import os
 import dataclasses
 import threading
 from pathlib import Path
@@ -85,6 +86,9 @@ def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
         d = maps.depth.numpy()
         assert np.isfinite(d).all() and (d >= lo * 0.999).all() and (d <= hi * 1.001).all()
     assert first.computed == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
+    # the engine's own task-seconds, inside the stage tasks' end-to-end ones
+    t = first.timings
+    assert 0 < t["engine_task_seconds"] <= t["stage_task_seconds"] <= (os.cpu_count() or 1) * t["total"]
     ply = Path(first.ply)
     assert ply.is_file() and ply.stat().st_size > 200
     assert store.fused_count() > 0
@@ -95,7 +99,7 @@ def test_local_run_writes_everything_then_rerun_skips(scene_dir, tmp_path):
     ply_mtime = ply.stat().st_mtime_ns
     second = run_job(spec, progress=False)
     assert second.state == "done" and second.run_id != first.run_id
-    assert second.computed == {}
+    assert second.computed == {} and second.timings["engine_task_seconds"] == 0
     assert second.skipped == {"stage0": n, "stage1": n, "stage2": n, "fusion": 2}
     after = {key: (m["run_id"], m["done_at"], m["pid"])
              for key, m in stage_markers(store, spec, meta).items()}

@@ -132,7 +132,10 @@ class RunResult:
     """What `run_job` returns, for a finished and for a cancelled run alike.
 
     state: 'done' or 'cancelled' (a failed run raises instead). timings: seconds per group
-    (when its last task ended, from the start of the task graph), 'import' and 'total'.
+    (when its last task ended, from the start of the task graph), 'import' and 'total', and
+    task-seconds summed over the tasks this run computed (concurrent tasks add up):
+    'engine_task_seconds' (inside run_stage and feature extraction) and 'stage_task_seconds'
+    (those tasks end to end, store reads and writes included).
     computed / skipped / counts: tasks per group. ray: units, window and max_in_flight of the
     windowed submission (empty when no task ran in Ray). warnings: a fused cloud with no
     points or under 1 % of the reconstructed pixels, with the likely reason. A cancelled run
@@ -215,6 +218,8 @@ class _Tally:
         self.on_event = on_event
         self.t_graph = time.perf_counter()
         self.units: dict[str, int] = {}
+        self.engine_seconds = 0.0  # run_stage / feature extraction inside the tasks, summed
+        self.task_seconds = 0.0  # the same tasks end to end (store reads and writes included)
 
     def finished(self, tid: dag.TaskId, res: Any, bars: _Progress) -> None:
         g = self.plan.group_name(tid)
@@ -224,6 +229,9 @@ class _Tally:
             self.skipped[g] = self.skipped.get(g, 0) + 1
         else:
             self.computed[g] = self.computed.get(g, 0) + 1
+            if isinstance(res, dict):
+                self.engine_seconds += float(res.get("engine_seconds", 0.0))
+                self.task_seconds += float(res.get("task_seconds", 0.0))
         if tid.kind == "ply":
             self.ply = res
         bars.update(g)
@@ -418,6 +426,9 @@ def _done_result(spec: JobSpec, store, run_id: str, imported: dict, plan: JobPla
     timings = {g: round(tally.group_end[g] - tally.t_graph, 3) for g in tally.group_end}
     timings["import"] = round(t_import, 3)
     timings["total"] = round(time.perf_counter() - t_start, 3)
+    # task-seconds (summed over concurrent tasks): in the engine, and in engine tasks end to end
+    timings["engine_task_seconds"] = round(tally.engine_seconds, 3)
+    timings["stage_task_seconds"] = round(tally.task_seconds, 3)
     warnings = cloud_warnings(store)
     for w in warnings:
         log.warning("job %s: %s", spec.name, w)

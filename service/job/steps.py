@@ -214,8 +214,10 @@ def features_step(
     rgb = store.read_image(view)  # (H, W, 3) uint8
     x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device)
     x = x.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # 1 x 3 x H x W
+    t_engine = time.perf_counter()
     with torch.no_grad():
         feats, cops = model.extract(x)
+    engine = time.perf_counter() - t_engine
     record = task_record(run_id, device=device, model_loads=model_loads(device),
                          seconds=time.perf_counter() - t0, **(extra or {}))
     for s, (f, c) in enumerate(zip(feats, cops)):
@@ -224,7 +226,8 @@ def features_step(
         store.write_coplanarity(s, view, c[0].to(torch.float16).cpu().numpy(), attrs=record,
                                 overwrite=overwrite)
     out["computed"] = True
-    out["seconds"] = time.perf_counter() - t0
+    out["seconds"] = out["task_seconds"] = time.perf_counter() - t0
+    out["engine_seconds"] = engine
     return out
 
 
@@ -353,11 +356,16 @@ def stage_step(
     seed = stage_seed(opts.seed, stage, view)  # the library's derivation (run_stage's default)
     generator = stage_generator(opts, stage, device, view)
     model = get_model(device, resolve_weights(spec)) if learned else None
+    t_engine = time.perf_counter()
     with torch.no_grad():
         maps = run_stage_masked(opts, problem, model=model, generator=generator)
+        maps = _maps_to_cpu(maps)
+    engine = time.perf_counter() - t_engine
     seconds = time.perf_counter() - t0
     record = task_record(run_id, seconds=seconds, seed=seed, device=device,
                          **_stage_extra(opts, device, problem, learned, extra))
-    store.write_maps(stage, view, _maps_to_cpu(maps), attrs=record, overwrite=overwrite)
-    out.update(computed=True, seconds=seconds, pid=record["pid"])
+    store.write_maps(stage, view, maps, attrs=record, overwrite=overwrite)
+    # seconds: inputs read + engine; engine_seconds: run_stage alone; task_seconds: with the write
+    out.update(computed=True, seconds=seconds, engine_seconds=engine, task_seconds=time.perf_counter() - t0,
+               pid=record["pid"])
     return out
