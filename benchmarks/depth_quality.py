@@ -209,6 +209,8 @@ CONFIGS = {
     "full": dict(PRESETS["full"].fields()["patchmatch"]),
     # the default with the last stage searched in full (15 candidates instead of 8)
     "default-fullsearch": dict(last_stage_search="full"),
+    # the engine settings of preset `fast`, read from the preset itself
+    "fast": dict(PRESETS["fast"].fields()["patchmatch"]),
     # PatchMatchOptions' defaults as they are (the default preset's engine settings)
     "default": dict(),
     # ablation: the default with the whole ncc window at the working-resolution stage (as

@@ -421,13 +421,27 @@ _PAPER = Preset(
 )
 
 PRESETS: dict[str, Preset] = {
-    # Cheaper than `paper`: about half the iterations, fewer sources and selected views. All 8
-    # supporting pixels are kept (adaptive sampling of 3 is faster still but fuses fewer points
-    # on some scenes; docs/results.md compares them).
+    # About a third of the default's time: the default engine (adaptive checkerboard
+    # propagation, joint view selection, bilateral upsampling, a local last stage with the
+    # checkerboard window) on the paper's three stages (maps at 1/2 of the working size) with
+    # 4/2/1 iterations, 4 sources and 2 selected views. All 8 supporting pixels are kept. Its
+    # engine is pinned here, so that it does not change with PatchMatchOptions' defaults.
     "fast": Preset(
         num_source_views=4,
-        patchmatch=PatchMatchOptions(**{**_PAPER_STAGES, "iterations_per_scale": (4, 2, 1),
-                                        "num_selected_views": 2}),
+        patchmatch=PatchMatchOptions(
+            scales=(0.125, 0.25, 0.5),
+            iterations_per_scale=(4, 2, 1),
+            num_selected_views=2,
+            geometric_consistency=True,
+            adaptive_sampling_k=8,
+            propagation="checkerboard",
+            refinement="separate",
+            upsampling="bilateral",
+            view_selection="joint",
+            planar_prior=False,
+            last_stage_search="local",
+            last_stage_window="checker",
+        ),
         fusion=FusionOptions(min_consistent_views=2),
     ),
     "paper": _PAPER,
