@@ -399,6 +399,18 @@ _PAPER_ENGINE: dict[str, Any] = dict(
     last_stage_search="full",
     last_stage_window="full",
 )
+#: The default engine's iteration as of issue 26 (adaptive checkerboard propagation, separate
+#: refinement, bilateral upsampling, joint view selection, a local last stage with the
+#: checkerboard window), pinned by presets that run it on other stages.
+_DEFAULT_ENGINE: dict[str, Any] = dict(
+    propagation="checkerboard",
+    refinement="separate",
+    upsampling="bilateral",
+    view_selection="joint",
+    planar_prior=False,
+    last_stage_search="local",
+    last_stage_window="checker",
+)
 #: The paper's three stages (1/8, 1/4, 1/2 of the working size) with its 8/3/3 iterations, 3
 #: selected views, all 8 supporting pixels and geometric consistency.
 _PAPER_STAGES: dict[str, Any] = dict(
@@ -434,13 +446,7 @@ PRESETS: dict[str, Preset] = {
             num_selected_views=2,
             geometric_consistency=True,
             adaptive_sampling_k=8,
-            propagation="checkerboard",
-            refinement="separate",
-            upsampling="bilateral",
-            view_selection="joint",
-            planar_prior=False,
-            last_stage_search="local",
-            last_stage_window="checker",
+            **_DEFAULT_ENGINE,
         ),
         fusion=FusionOptions(min_consistent_views=2),
     ),
