@@ -56,8 +56,8 @@ def is_local_stage(options: PatchMatchOptions, stage: int) -> bool:
 def at_last_scale(options: PatchMatchOptions, stage: int) -> bool:
     """True when `stage` (not the first) runs at the last stage's resolution (the last stage, and
     any stage before it at that same scale): the stages of `last_stage_search` and
-    `last_stage_window`."""
-    return stage > 0 and options.scales[stage] == options.scales[-1]
+    `last_stage_window`. A stage index past `options.scales` (a hand-built StageProblem) is not."""
+    return 0 < stage < len(options.scales) and options.scales[stage] == options.scales[-1]
 
 
 def num_perturbed(options: PatchMatchOptions, stage: int | None = None) -> int:

@@ -32,7 +32,8 @@ def test_run_job_returns_a_done_result_then_a_resumed_one(scene_dir, tmp_path, s
     assert result.num_views == 4 and result.ref_views == [0, 1, 2, 3]
     assert result.counts == {"stage0": 4, "stage1": 4, "stage2": 4, "fusion": 2}
     assert result.computed == result.counts and result.skipped == {}
-    assert set(result.timings) == {"stage0", "stage1", "stage2", "fusion", "import", "total"}
+    assert set(result.timings) == {"stage0", "stage1", "stage2", "fusion", "import", "total",
+                                   "engine_task_seconds", "stage_task_seconds"}
     assert 0 < result.timings["stage0"] <= result.timings["fusion"] < result.timings["total"]
     assert result.ray["units"] >= 1 and 1 <= result.ray["max_in_flight"] <= result.ray["window"]
     summary = result.to_summary()
