@@ -45,7 +45,8 @@ def _child(cfg: dict) -> dict:
 
     sys.path.insert(0, str(REPO / "benchmarks"))
     sys.path.insert(0, str(REPO))
-    from depth_quality import best_sources, read_colmap
+    from depth_quality import best_sources, depth_range, read_colmap
+    from view_timing import time_view
 
     from patchflow.pipeline.options import PatchMatchOptions
 
@@ -76,84 +77,37 @@ def _child(cfg: dict) -> dict:
         from patchflow.pipeline.networks import load_pretrained
 
         model = load_pretrained("cpu")
-    runs = [_time_view(opts, model, imgs, K, T, sparse, ref, srcs) for _ in range(max(1, int(cfg.get("repeats", 1))))]
-    best = min(runs, key=lambda r: r["seconds_per_view"])
-    walls = sorted(r["seconds_per_view"] for r in runs)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return {
-        **best, "median_seconds_per_view": walls[len(walls) // 2], "runs": len(runs),
-        "peak_rss_mib": rss, "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads(),
-    }
+    dr = depth_range(sparse[ref])
+    runs = [time_view(opts, model, imgs, K, T, dr, ref, srcs) for _ in range(max(1, int(cfg.get("repeats", 1))))]
+    return _summary(runs, imgs[ref])
+
+
+def _summary(runs: list[dict], ref_image) -> dict:
+    """The fastest run with the median, this process's peak RSS, the view size and threads."""
+    import torch
+    from view_timing import best_of
+
+    return {**best_of(runs), "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "size": list(ref_image.shape[:2]), "threads": torch.get_num_threads()}
 
 
 def _child_peer(cfg: dict, imgs, K, T, sparse, ref, srcs) -> dict:
     """PatchmatchNet (benchmarks/patchmatchnet_peer.py) on the same view, sources and depth
     range; timed like ours (network built and weights read before the timed region)."""
-    import torch
-
     import patchmatchnet_peer as peer
     from depth_quality import depth_range
 
     net = peer.load()
     views = [ref, *srcs]
+    dr = depth_range(sparse[ref])
     runs = []
     for _ in range(max(1, int(cfg.get("repeats", 1)))):
         c0 = time.process_time()
         t0 = time.perf_counter()
-        peer.depth(net, [imgs[v] for v in views], [K[v] for v in views], [T[v] for v in views],
-                   depth_range(sparse[ref]))
+        peer.depth(net, [imgs[v] for v in views], [K[v] for v in views], [T[v] for v in views], dr)
         runs.append({"seconds_per_view": time.perf_counter() - t0, "cpu_seconds_per_view": time.process_time() - c0,
                      "feature_seconds": 0.0, "stage_seconds": []})
-    best = min(runs, key=lambda r: r["seconds_per_view"])
-    walls = sorted(r["seconds_per_view"] for r in runs)
-    return {**best, "median_seconds_per_view": walls[len(walls) // 2], "runs": len(runs),
-            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-            "size": list(imgs[ref].shape[:2]), "threads": torch.get_num_threads()}
-
-
-def _time_view(opts, model, imgs, K, T, sparse, ref, srcs) -> dict:
-    """One timed reconstruction of view `ref` (features and all stages)."""
-    import torch
-
-    from depth_quality import depth_range
-
-    from patchflow.pipeline.camera import nearest_network_scale
-    from patchflow.pipeline.context import make_view_tensors
-    from patchflow.pipeline.patchmatch import run_stage
-    from patchflow.pipeline.types import StageProblem
-
-    feats = {}
-    cpu0 = time.process_time()
-    t0 = time.perf_counter()
-    if opts.scorer == "learned":
-        with torch.no_grad():
-            for v, im in imgs.items():
-                x = torch.from_numpy(im).permute(2, 0, 1).float()[None] / 255
-                f, c = model.extract(x)
-                feats[v] = ([a[0] for a in f], [a[0] for a in c])
-    t_feat = time.perf_counter() - t0
-    dr = depth_range(sparse[ref])
-    prev = None
-    stage_s = []
-    for stage, scale in enumerate(opts.scales):
-        si = nearest_network_scale(scale) if opts.scorer == "learned" else None  # as reconstruct_views
-
-        def vt(v):
-            f = c = None
-            if si is not None:
-                f, c = feats[v][0][si], feats[v][1][si]
-            return make_view_tensors(imgs[v], K[v], T[v], scale, f, c)
-
-        ts = time.perf_counter()
-        pb = StageProblem(
-            stage=stage, ref=vt(ref), sources=[vt(v) for v in srcs], depth_range=dr, prev_ref=prev,
-            prev_sources=[prev] * len(srcs) if (prev is not None and opts.geometric_consistency) else None,
-        )
-        prev = run_stage(opts, pb, model)
-        stage_s.append(time.perf_counter() - ts)
-    total = time.perf_counter() - t0
-    cpu = time.process_time() - cpu0
-    return {"seconds_per_view": total, "cpu_seconds_per_view": cpu, "feature_seconds": t_feat, "stage_seconds": stage_s}
+    return _summary(runs, imgs[ref])
 
 
 def _run_child(cfg: dict) -> dict:

@@ -144,51 +144,23 @@ def make_problem(height: int, width: int):
 
 def time_view(scorer: str, problem, device: str, repeats: int, model=None) -> dict:
     """Fastest of `repeats` runs (after one warm-up) of every stage of view 0 with the default
-    engine and `scorer`; learned: features of all 5 images inside the timed region."""
+    engine and `scorer` (benchmarks/view_timing.py, as engine_speed.py times a view); learned:
+    features of all 5 images inside the timed region."""
     import torch
+    from view_timing import best_of
+    from view_timing import time_view as timed_run
 
-    from patchflow.pipeline.camera import nearest_network_scale
-    from patchflow.pipeline.context import make_view_tensors
     from patchflow.pipeline.options import PatchMatchOptions
-    from patchflow.pipeline.patchmatch import run_stage
-    from patchflow.pipeline.types import StageProblem
 
     images, Ks, Ts, depth_range = problem
     opts = PatchMatchOptions(scorer=scorer)
+    views = dict(enumerate(images))
 
-    def sync():
-        if device == "cuda":
-            torch.cuda.synchronize()
-
-    def once() -> tuple[float, list[float]]:
-        sync()
-        t0 = time.perf_counter()
-        feats = {}
-        if scorer == "learned":
-            with torch.no_grad():
-                for v, im in enumerate(images):
-                    x = torch.from_numpy(im).to(device).permute(2, 0, 1).float()[None] / 255
-                    f, c = model.extract(x)
-                    feats[v] = ([a[0] for a in f], [a[0] for a in c])
-        prev, stages = None, []
-        for stage, scale in enumerate(opts.scales):
-            ts = time.perf_counter()
-            si = nearest_network_scale(scale) if scorer == "learned" else None
-            vts = [make_view_tensors(images[v], Ks[v], Ts[v], scale,
-                                     None if si is None else feats[v][0][si],
-                                     None if si is None else feats[v][1][si], device)
-                   for v in range(len(images))]
-            pb = StageProblem(stage=stage, ref=vts[0], sources=vts[1:], depth_range=depth_range, prev_ref=prev,
-                              prev_sources=[prev] * NUM_SOURCES if prev is not None else None)
-            prev = run_stage(opts, pb, model)
-            sync()
-            stages.append(time.perf_counter() - ts)
-        return time.perf_counter() - t0, stages
+    def once() -> dict:
+        return timed_run(opts, model, views, Ks, Ts, depth_range, 0, list(range(1, len(images))), device)
 
     once()  # warm-up: kernel builds / Triton compiles, allocator
-    runs = [once() for _ in range(max(1, repeats))]
-    best = min(runs, key=lambda r: r[0])
-    out = {"seconds_per_view": best[0], "stage_seconds": best[1], "runs": len(runs)}
+    out = best_of([once() for _ in range(max(1, repeats))])
     if device == "cuda":
         out["peak_gpu_mib"] = torch.cuda.max_memory_allocated() / 2**20
     return out

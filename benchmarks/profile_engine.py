@@ -32,7 +32,7 @@ def _frames(stack: str) -> list[str]:
 
 
 def summarise(raw: Path, top: int = 25) -> dict:
-    """Shares of the samples taken inside `_time_view` (the timed region): inclusive per
+    """Shares of the samples taken inside `view_timing.time_view` (the timed region): inclusive per
     function of patchflow (a function counted once per sample however deep it recurses) and
     self per leaf frame (where the CPU was)."""
     incl = collections.Counter()
@@ -43,7 +43,7 @@ def summarise(raw: Path, top: int = 25) -> dict:
         if not stack or not count.isdigit():
             continue
         frames = _frames(stack)
-        if not any("_time_view" in f for f in frames):
+        if not any(f.startswith("time_view (") and "view_timing" in f for f in frames):
             continue
         n = int(count)
         total += n
